@@ -1,0 +1,1 @@
+"""Orchestration: trials, launcher, Monte Carlo, timing analysis, reports, the CLI."""

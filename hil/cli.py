@@ -1,0 +1,79 @@
+"""The ``dualcan`` command line.
+
+Each subcommand lives in its own module ``hil.cmd_<name>`` exposing
+``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when
+their subcommand is chosen, so ``dualcan --help`` is instant.
+
+Exit codes: 0 success, 1 the run failed (the message says why), 2 user error (bad
+arguments or configuration: one line naming the problem, never a traceback), and
+for ``controller``/``run`` the firmware's fault classes (:class:`firmware.faults.Fault`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from protocol.configtools import ConfigError
+
+#: name -> (module, one-line help). Order is the order shown by ``--help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("hil.cmd_run", "HIL dry run: bus + emulator + controller processes, with outputs"),
+    "sim": ("hil.cmd_sim", "one trial in one process (no CAN), prints the paper's cost"),
+    "montecarlo": ("hil.cmd_montecarlo", "the paper's Monte Carlo comparison (Table I, Fig. 2)"),
+    "jitter": ("hil.cmd_jitter", "realtime loop timing over CAN, compared with cyclictest"),
+    "bus": ("hil.cmd_bus", "run the embedded default bus (python-can-remote on 127.0.0.1)"),
+    "emulator": ("hil.cmd_emulator", "the plant-emulator node (two ODrive-like axes + robot)"),
+    "controller": ("hil.cmd_controller", "the firmware node (dual adaptive controller)"),
+    "fuzz": ("hil.cmd_fuzz", "a hostile node: floods and malformed frames"),
+    "replay": ("hil.cmd_replay", "re-run the firmware core on a recorded CAN log and compare"),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="dualcan",
+        description="Dual adaptive control of a differential-drive robot over CAN "
+        "(Bugeja & Fabri). Firmware, plant emulator, HIL dry runs, timing, Monte Carlo.",
+        epilog="Run 'dualcan COMMAND --help' for a command's options. "
+        "Exit codes: 0 ok, 1 run failed, 2 usage/config error, 3+ firmware fault class.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if only is None or name == only:
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    only = chosen if chosen in COMMANDS else "__none__"
+    parser = build_parser(only=only)
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    try:
+        return int(args._run(args))
+    except ConfigError as exc:
+        print(f"dualcan {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dualcan {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
