@@ -1,0 +1,91 @@
+"""The neuro-stochastic weight estimator (11)-(12) on filterpy's ``KalmanFilter``.
+
+State-space model (11): w*_k+1 = w*_k, y_k = H_k−1 w*_k + ε_k, with
+H_k−1 = [Φ_k−1  Γ_k−1] (Def. 3.5) and the weight vector ordered as Def. 3.6,
+ŵ = [ŵ_1ᵀ ŵ_2ᵀ ĝ_1 ĝ_2]ᵀ (length 2·L_f + 2). Filterpy runs the predictive-type
+Kalman filter of Lemma 3.1: with F = I and Q = 0 its predict step is the
+identity and is skipped; its update is (12), ŵ_k+1 = ŵ_k + K_k i_k,
+P_k+1 = P_k − K_k H_k−1 P_k (filterpy uses the algebraically equal Joseph form,
+which keeps P symmetric positive definite in floating point).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from filterpy.kalman import KalmanFilter
+
+from firmware.core.config import EstimatorConfig
+
+F64 = npt.NDArray[np.float64]
+
+
+def initial_weights(L_f: int, cfg: EstimatorConfig, seed: int) -> F64:
+    """ŵ_0 ~ N(w̄_0, diag(w0_sigma_f², w0_sigma_g²)), shape (2·L_f + 2,) (§IV)."""
+    rng = np.random.default_rng(seed)
+    w0 = np.empty(2 * L_f + 2)
+    w0[: 2 * L_f] = rng.normal(0.0, cfg.w0_sigma_f, 2 * L_f)
+    w0[2 * L_f] = cfg.g1_mean + rng.normal(0.0, cfg.w0_sigma_g)
+    w0[2 * L_f + 1] = cfg.g2_mean + rng.normal(0.0, cfg.w0_sigma_g)
+    return w0
+
+
+def initial_covariance(L_f: int, cfg: EstimatorConfig) -> F64:
+    """P_0 = R_w0 (Assumption 3.4), diagonal, shape (2·L_f + 2, 2·L_f + 2)."""
+    return np.diag(np.r_[np.full(2 * L_f, cfg.p0_f), cfg.p0_g, cfg.p0_g])
+
+
+def fill_H(H: F64, phi: F64, tau_r: float, tau_l: float) -> None:
+    """Write H_k−1 = [Φ_k−1 Γ_k−1] of Def. 3.5 into ``H`` (shape (2, 2·L_f + 2)).
+
+    Only the non-zero blocks are written; the zero blocks of Φ are set once.
+    """
+    L = phi.shape[0]
+    H[0, :L] = phi
+    H[1, L : 2 * L] = phi
+    H[0, 2 * L] = tau_r
+    H[0, 2 * L + 1] = tau_l
+    H[1, 2 * L] = tau_l
+    H[1, 2 * L + 1] = tau_r
+
+
+class WeightEstimator:
+    """Kalman estimator of ŵ and P (Lemma 3.1) holding a filterpy ``KalmanFilter``."""
+
+    def __init__(self, L_f: int, cfg: EstimatorConfig, w0: F64) -> None:
+        n = 2 * L_f + 2
+        self.L_f = L_f
+        self.kf = KalmanFilter(dim_x=n, dim_z=2)
+        self.kf.x = w0.reshape(n, 1).copy()
+        self.kf.P = initial_covariance(L_f, cfg)
+        self.kf.R = np.eye(2) * cfg.R_eps
+        self.kf.Q = np.eye(n) * cfg.q_drift
+        self._drift = cfg.q_drift > 0.0
+        self.H = np.zeros((2, n))  # H_k−1, rewritten in place each step
+        self._z = np.zeros((2, 1))  # y_k as filterpy's column vector
+
+    @property
+    def w(self) -> F64:
+        """ŵ (view, shape (2·L_f + 2,)), after the last update: ŵ_k+1."""
+        x: F64 = self.kf.x
+        return x[:, 0]
+
+    @property
+    def P(self) -> F64:
+        """P (shape (n, n)) after the last update: P_k+1."""
+        P: F64 = self.kf.P
+        return P
+
+    def update(self, phi_prev: F64, tau_r: float, tau_l: float, y0: float, y1: float) -> None:
+        """One step of (12): measurement y_k = ν_k − ν_k−1 with H_k−1 from φ_f(ν_k−1), τ_k−1."""
+        fill_H(self.H, phi_prev, tau_r, tau_l)
+        if self._drift:
+            self.kf.predict()
+        self._z[0, 0] = y0
+        self._z[1, 0] = y1
+        self.kf.update(self._z, H=self.H)
+
+    def innovation(self) -> tuple[float, float]:
+        """i_k = y_k − H_k−1 ŵ_k of the last update."""
+        y = self.kf.y
+        return float(y[0, 0]), float(y[1, 0])

@@ -1,0 +1,167 @@
+"""Scenarios: one place that decides everything the paper leaves open (DESIGN.md
+point 7) and builds, from (scenario, mode, seed), the controller's and the
+plant's configurations.
+
+Modes differ *only* as the paper says: Q3 (Remark 3.6) or law (7) for TNA.
+Everything random is drawn from one trial seed with common random numbers: the
+robot, the noise and ŵ0 are the same for every mode of a trial.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from firmware.core.config import (
+    ControllerConfig,
+    EstimatorConfig,
+    Geometry,
+    KinematicGains,
+    Mode,
+    NominalDynamics,
+    RBFConfig,
+    ReferenceConfig,
+)
+from plant_emulator.physics.params import ParameterSpread, RobotParams
+from plant_emulator.physics.plant import PlantConfig
+from plant_emulator.physics.sensors import EncoderConfig
+from protocol.configtools import ConfigError, from_mapping
+
+TWO_PI = 2.0 * np.pi
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A documented experimental setting (docs/reproduction.md explains each choice)."""
+
+    name: str = "paper"
+    seconds: float = 180.0
+    T: float = 0.05
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    initial_pose: tuple[float, float, float] = (-0.5, -0.5, 0.0)
+    spread: ParameterSpread = field(default_factory=ParameterSpread)
+    eps_sigma: float = 0.01
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    gains: KinematicGains = field(default_factory=KinematicGains)
+    kd: float = 0.0
+    q1: tuple[float, float] = (1.0, 1.0)
+    q2: tuple[float, float] = (1e-4, 1e-4)
+    rbf: RBFConfig = field(default_factory=RBFConfig)
+    p0_f: float = 0.01
+    p0_g: float = 0.0125
+    w0_sigma_f: float = 0.02
+    w0_sigma_g: float = 0.05
+    torque_limit: float | None = None
+
+    def __post_init__(self) -> None:
+        if not self.seconds > 0.0:
+            raise ConfigError(f"seconds: expected a positive number, got {self.seconds!r}")
+        if not self.T > 0.0:
+            raise ConfigError(f"T: expected a positive number, got {self.T!r}")
+
+    @property
+    def steps(self) -> int:
+        """Number of control steps k = 0 … steps−1 in a run."""
+        return int(round(self.seconds / self.T))
+
+    @property
+    def R_eps(self) -> float:
+        """Variance of each component of y_k's noise seen by the estimator.
+
+        y_k = ν_k − ν_k−1 of *measured* rates: the plant's ε_k plus the difference
+        of two independent velocity-estimate errors, σ_ε² + 2(2π σ_vel)².
+        """
+        s_v = TWO_PI * self.encoder.vel_noise
+        return self.eps_sigma**2 + 2.0 * s_v * s_v
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "paper": Scenario(),
+    "circle": Scenario(name="circle", reference=ReferenceConfig(shape="circle", size=5.0)),
+}
+
+
+def get_scenario(name: str, seconds: float | None = None, **overrides: Any) -> Scenario:
+    """A named scenario, optionally with its duration and fields changed."""
+    if name not in SCENARIOS:
+        raise ConfigError(f"scenario: expected one of {', '.join(SCENARIOS)}, got {name!r}")
+    sc = SCENARIOS[name]
+    if seconds is not None:
+        overrides["seconds"] = seconds
+    if overrides:
+        sc = from_mapping(Scenario, {**_as_mapping(sc), **overrides}, "scenario")
+    return sc
+
+
+def _as_mapping(sc: Scenario) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(sc):
+        v = getattr(sc, f.name)
+        out[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+    return out
+
+
+def trial_seeds(seed: int) -> tuple[int, int, int]:
+    """(robot_seed, noise_seed, w0_seed) derived from one trial seed."""
+    a, b, c = np.random.SeedSequence(seed).generate_state(3)
+    return int(a), int(b), int(c)
+
+
+def controller_config(sc: Scenario, mode: Mode, seed: int, **overrides: Any) -> ControllerConfig:
+    """The firmware's configuration for ``mode`` on trial ``seed`` of ``sc``."""
+    _, _, w0_seed = trial_seeds(seed)
+    nominal = RobotParams()
+    cfg = ControllerConfig(
+        mode=mode,
+        T=sc.T,
+        kd=sc.kd,
+        q1=sc.q1,
+        q2=sc.q2,
+        torque_limit=sc.torque_limit,
+        initial_pose=sc.initial_pose,
+        w0_seed=w0_seed,
+        geometry=Geometry(b=nominal.b, r=nominal.r),
+        nominal=NominalDynamics(
+            d=nominal.d,
+            m_c=nominal.m_c,
+            m_w=nominal.m_w,
+            I_c=nominal.I_c,
+            I_w=nominal.I_w,
+            I_m=nominal.I_m,
+            viscous=nominal.viscous_r,
+            coulomb=nominal.coulomb_r,
+            coulomb_speed=nominal.coulomb_speed,
+        ),
+        gains=sc.gains,
+        rbf=sc.rbf,
+        estimator=EstimatorConfig(
+            p0_f=sc.p0_f,
+            p0_g=sc.p0_g,
+            w0_sigma_f=sc.w0_sigma_f,
+            w0_sigma_g=sc.w0_sigma_g,
+            R_eps=sc.R_eps,
+        ),
+        reference=sc.reference,
+    )
+    if overrides:
+        cfg = from_mapping(ControllerConfig, {**_as_mapping(cfg), **overrides}, "controller")  # type: ignore[arg-type]
+    return cfg
+
+
+def plant_config(sc: Scenario, seed: int) -> PlantConfig:
+    """The emulated robot of trial ``seed`` of ``sc`` (identical for every mode)."""
+    robot_seed, noise_seed, _ = trial_seeds(seed)
+    return PlantConfig(
+        nominal=RobotParams(),
+        spread=sc.spread,
+        randomise=True,
+        robot_seed=robot_seed,
+        noise_seed=noise_seed,
+        T=sc.T,
+        eps_sigma=sc.eps_sigma,
+        encoder=sc.encoder,
+        initial_pose=sc.initial_pose,
+    )

@@ -1,0 +1,140 @@
+"""One trial in one process: the controller core closed around the plant physics.
+
+The loop is exactly what the two nodes do over CAN in lockstep: at each k the
+plant reports its encoders, the core computes τ_k, the plant integrates T with
+τ_k held. The cost is the paper's: the accumulated Euclidean norm of the pose
+error p_r,k − p_k over the run, from the *true* pose, heading error wrapped.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from firmware.core.config import Mode
+from firmware.core.controller import Controller
+from firmware.core.kinematic import wrap_angle
+from firmware.core.reference import Reference
+from hil.scenario import Scenario, controller_config, get_scenario, plant_config
+from plant_emulator.physics.plant import Plant
+
+F64 = npt.NDArray[np.float64]
+
+#: A trial whose pose-error norm exceeds this [m] (or turns non-finite) has diverged;
+#: it is stopped there and its cost is accumulated with this norm for the remaining
+#: steps (reported, never silently: ``diverged`` and ``diverged_at``).
+DIVERGENCE_NORM = 50.0
+
+
+def pose_error_norm(ref: F64, pose: tuple[float, float, float]) -> float:
+    """‖p_r − p‖ with the heading error wrapped to (−π, π]."""
+    dx, dy = ref[0] - pose[0], ref[1] - pose[1]
+    dphi = wrap_angle(ref[2] - pose[2])
+    return math.sqrt(dx * dx + dy * dy + dphi * dphi)
+
+
+@dataclass
+class TrialResult:
+    """Outcome of one trial. Series have one row per step k (shape (steps, …))."""
+
+    mode: str
+    seed: int
+    scenario: str
+    steps: int
+    T: float
+    cost: float
+    final_error: float
+    max_torque: float
+    diverged: bool
+    diverged_at: int | None
+    fault: str | None
+    wall_time: float
+    series: dict[str, F64] | None = None
+
+    def summary(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.__dict__.items() if k != "series"}
+        d["seconds"] = self.steps * self.T
+        return d
+
+
+def run_trial(
+    mode: Mode,
+    seed: int = 0,
+    seconds: float | None = None,
+    scenario: str | Scenario = "paper",
+    record: bool = False,
+    controller_overrides: dict[str, Any] | None = None,
+) -> TrialResult:
+    """Run one trial and return its cost (and, with ``record``, its time series).
+
+    Series: t [s], ref (x_r, y_r, φ_r) [m, m, rad], pose (true x, y, φ), odom
+    (odometry x, y, φ), tau (τ_r, τ_l) [N·m], err (pose error norm), nu (ν_r, ν_l)
+    [rad/s].
+    """
+    sc = get_scenario(scenario, seconds) if isinstance(scenario, str) else scenario
+    if seconds is not None and not isinstance(scenario, str):
+        sc = get_scenario(sc.name, seconds) if sc.name in ("paper", "circle") else sc
+    ccfg = controller_config(sc, mode, seed, **(controller_overrides or {}))
+    ctrl = Controller(ccfg)
+    plant = Plant(plant_config(sc, seed))
+    ref = Reference(sc.reference)
+    n = sc.steps
+    rk = np.zeros(5)
+    if record:
+        S = {
+            "t": np.zeros(n),
+            "ref": np.zeros((n, 3)),
+            "pose": np.zeros((n, 3)),
+            "odom": np.zeros((n, 3)),
+            "tau": np.zeros((n, 2)),
+            "err": np.zeros(n),
+            "nu": np.zeros((n, 2)),
+        }
+    cost, max_tau, err = 0.0, 0.0, 0.0
+    diverged_at: int | None = None
+    t0 = time.perf_counter()
+    for k in range(n):
+        ref.sample(k * sc.T, rk)
+        pose = plant.true_pose
+        err = pose_error_norm(rk, pose)
+        if not math.isfinite(err) or err > DIVERGENCE_NORM:
+            diverged_at = k
+            cost += DIVERGENCE_NORM * (n - k)
+            err = DIVERGENCE_NORM
+            break
+        cost += err
+        enc = plant.encoders()
+        tau = ctrl.step(*enc)
+        max_tau = max(max_tau, abs(tau[0]), abs(tau[1]))
+        if record:
+            S["t"][k] = k * sc.T
+            S["ref"][k] = rk[:3]
+            S["pose"][k] = pose
+            S["odom"][k] = ctrl.pose
+            S["tau"][k] = tau
+            S["err"][k] = err
+            S["nu"][k] = plant.nu
+        plant.advance(tau[0], tau[1])
+    wall = time.perf_counter() - t0
+    if record and diverged_at is not None:
+        S = {key: v[:diverged_at] for key, v in S.items()}
+    return TrialResult(
+        mode=mode,
+        seed=seed,
+        scenario=sc.name,
+        steps=n,
+        T=sc.T,
+        cost=cost,
+        final_error=err,
+        max_torque=max_tau,
+        diverged=diverged_at is not None,
+        diverged_at=diverged_at,
+        fault=ctrl.fault,
+        wall_time=wall,
+        series=S if record else None,
+    )
