@@ -65,7 +65,7 @@ class Scenario:
     @property
     def steps(self) -> int:
         """Number of control steps k = 0 … steps−1 in a run."""
-        return int(round(self.seconds / self.T))
+        return round(self.seconds / self.T)
 
     @property
     def R_eps(self) -> float:

@@ -118,7 +118,7 @@ class Plant:
         """½ νᵀ M̄ ν [J]."""
         nr, nl = self.nu
         M = self.dynamics.M_bar
-        return 0.5 * (M[0, 0] * nr * nr + 2.0 * M[0, 1] * nr * nl + M[1, 1] * nl * nl)
+        return float(0.5 * (M[0, 0] * nr * nr + 2.0 * M[0, 1] * nr * nl + M[1, 1] * nl * nl))
 
     def is_finite(self) -> bool:
         return all(math.isfinite(v) for v in self.state)
