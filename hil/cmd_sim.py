@@ -1,0 +1,67 @@
+"""``dualcan sim``: one trial in one process (no CAN), the paper's cost and a summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from firmware.core.config import MODES
+from hil.scenario import SCENARIOS
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode (default dual)")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="duration [s] (default: scenario's, 180)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="trial seed: robot, noise and initial weights"
+    )
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument("--config", metavar="FILE", help="TOML with [scenario] and [controller] tables")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--out", metavar="DIR", help="save summary.json, series.npz and path.png here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.runconfig import load_run_config
+    from hil.trial import run_trial
+
+    sc, overrides = load_run_config(args.config, args.scenario, args.seconds)
+    res = run_trial(
+        args.mode, args.seed, scenario=sc, record=bool(args.out), controller_overrides=overrides
+    )
+    summary = res.summary()
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        assert res.series is not None
+        np.savez_compressed(out / "series.npz", **res.series)
+        from hil.plots import plot_path
+
+        plot_path(
+            res.series["ref"][:, :2],
+            {f"robot ({args.mode})": res.series["pose"][:, :2]},
+            out / "path.png",
+            title=f"{sc.name}: {args.mode}, seed {args.seed}, cost {res.cost:.1f}",
+        )
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        summary["out"] = str(out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"{args.mode} seed {args.seed} on {sc.name}, {summary['seconds']:.0f} s: "
+            f"cost {res.cost:.2f}  final error {res.final_error:.4f}  "
+            f"max |tau| {res.max_torque:.2f} N·m  wall {res.wall_time:.2f} s"
+            + (f"  DIVERGED at step {res.diverged_at}" if res.diverged else "")
+            + (f"  FAULT: {res.fault}" if res.fault else "")
+        )
+        if args.out:
+            print(f"wrote {args.out}/summary.json, series.npz, path.png")
+    sys.stdout.flush()
+    return 1 if res.fault else 0

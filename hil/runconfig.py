@@ -1,0 +1,48 @@
+"""The user's TOML run configuration: ``[scenario]`` and ``[controller]`` tables.
+
+Example::
+
+    [scenario]
+    seconds = 60
+    eps_sigma = 0.02
+    [scenario.spread]
+    friction = 0.3
+
+    [controller]
+    q3_scale = -0.5      # only with mode = "dual"
+    torque_limit = 20.0
+
+``[scenario]`` keys are the fields of :class:`hil.scenario.Scenario`;
+``[controller]`` keys are overrides of :class:`firmware.core.config.ControllerConfig`
+(checked when the controller is built). Unknown tables or keys are errors.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from hil.scenario import Scenario, get_scenario
+from protocol.configtools import ConfigError, load_toml
+
+KNOWN_TABLES = ("scenario", "controller", "plant", "node", "faults")
+
+
+def load_run_config(
+    path: str | None, scenario: str = "paper", seconds: float | None = None
+) -> tuple[Scenario, dict[str, Any]]:
+    """(scenario with the file's overrides, controller overrides) from ``path``."""
+    data: dict[str, Any] = load_toml(path) if path else {}
+    for key, value in data.items():
+        if key not in KNOWN_TABLES:
+            raise ConfigError(f"{path}: {key}: unknown table; known: {', '.join(KNOWN_TABLES)}")
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: {key}: expected a table, got {value!r}")
+    sc_over = dict(data.get("scenario", {}))
+    name = sc_over.pop("name", scenario)
+    if seconds is not None:
+        sc_over["seconds"] = seconds
+    sc = get_scenario(name, **sc_over)
+    ctrl = dict(data.get("controller", {}))
+    if "mode" in ctrl:
+        raise ConfigError(f"{path}: controller.mode: set the mode with --mode, not in the file")
+    return sc, ctrl
