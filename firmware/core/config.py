@@ -179,6 +179,8 @@ class ControllerConfig:
     or "printed" (Definition 3.9 as printed, y_d = ν_c,k+1 − ν_c,k).
     ``torque_limit`` [N·m] clips each wheel torque; None = no limit (the paper).
     ``initial_pose`` (x, y, φ) [m, m, rad] is the robot's known start pose.
+    ``wire_float32`` rounds output torques to float32, as the CAN frame carries them
+    (off only to check closed-loop algebra to float64 precision).
     ``w0_seed`` seeds the random initial weights ŵ0 ~ N(w̄0, R_w0) (§IV).
     """
 
@@ -193,6 +195,7 @@ class ControllerConfig:
     torque_limit: float | None = None
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     w0_seed: int = 0
+    wire_float32: bool = True
     geometry: Geometry = field(default_factory=Geometry)
     nominal: NominalDynamics = field(default_factory=NominalDynamics)
     gains: KinematicGains = field(default_factory=KinematicGains)

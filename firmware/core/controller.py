@@ -111,7 +111,8 @@ class Controller:
         lim = cfg.torque_limit
         if lim is not None:
             tau = (min(max(tau[0], -lim), lim), min(max(tau[1], -lim), lim))
-        tau = (f32(tau[0]), f32(tau[1]))
+        if cfg.wire_float32:
+            tau = (f32(tau[0]), f32(tau[1]))
         if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
             return self._latch("torque overflows float32")
         self.nu_prev, self.nu = nu, nu

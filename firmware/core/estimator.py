@@ -6,7 +6,9 @@ H_k−1 = [Φ_k−1  Γ_k−1] (Def. 3.5) and the weight vector ordered as Def. 
 Kalman filter of Lemma 3.1: with F = I and Q = 0 its predict step is the
 identity and is skipped; its update is (12), ŵ_k+1 = ŵ_k + K_k i_k,
 P_k+1 = P_k − K_k H_k−1 P_k (filterpy uses the algebraically equal Joseph form,
-which keeps P symmetric positive definite in floating point).
+which keeps P positive definite in floating point). After each update P is
+re-symmetrised, P ← ½(P + Pᵀ), in place: rounding in the Joseph form leaves a
+relative asymmetry of ~1e-12 that would otherwise random-walk over long runs.
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ class WeightEstimator:
         self._drift = cfg.q_drift > 0.0
         self.H = np.zeros((2, n))  # H_k−1, rewritten in place each step
         self._z = np.zeros((2, 1))  # y_k as filterpy's column vector
+        self._sym = np.zeros((n, n))  # scratch for the re-symmetrisation
 
     @property
     def w(self) -> F64:
@@ -84,6 +87,9 @@ class WeightEstimator:
         self._z[0, 0] = y0
         self._z[1, 0] = y1
         self.kf.update(self._z, H=self.H)
+        P = self.kf.P
+        np.add(P, P.T, out=self._sym)
+        np.multiply(self._sym, 0.5, out=P)
 
     def innovation(self) -> tuple[float, float]:
         """i_k = y_k − H_k−1 ŵ_k of the last update."""
