@@ -278,7 +278,7 @@ def test_realtime_failures_are_reported(fake: FakeClock, monkeypatch: pytest.Mon
     def eperm(*args: object) -> None:
         raise PermissionError(1, "Operation not permitted")
 
-    monkeypatch.setattr(scheduler.os, "sched_setscheduler", eperm)
+    monkeypatch.setattr(os, "sched_setscheduler", eperm)
     loop = FixedRateLoop(0.001, 10, cpu_affinity={4095}, sched_fifo_priority=50)
     run_n(loop, 2)
     rep = loop.realtime_report
