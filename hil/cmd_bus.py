@@ -1,0 +1,187 @@
+"""``dualcan bus``: run the embedded default CAN bus.
+
+python-can-remote's server relaying a python-can ``virtual`` bus, on 127.0.0.1 by
+default. Nodes join it with ``interface="remote"`` and the printed URL (the default
+``ws://127.0.0.1:54701/`` needs no option at all). Prints the URL as one line on
+stdout, then serves until SIGTERM/SIGINT (exit 0). ``--measure SECONDS`` instead
+measures the round-trip latency through it and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, BusOpenError
+
+STATUS_PERIOD = 0.5  #: seconds between status-file writes (the contract: at least 1 Hz)
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535 (0 = a free port), got {value}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not 0 < value < 1e6:
+        raise argparse.ArgumentTypeError(f"seconds must be > 0, got {text}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--host",
+        default=DEFAULT_HOST,
+        help="address to listen on (default %(default)s). WARNING: anything but a loopback "
+        "address exposes the bus, and so the robot's motors, to everyone who can reach "
+        "the port: there is no authentication",
+    )
+    parser.add_argument(
+        "--port",
+        type=_port,
+        default=DEFAULT_PORT,
+        help="TCP port (default %(default)s; 0 = any free port, see the printed URL)",
+    )
+    parser.add_argument(
+        "--channel",
+        default=DEFAULT_CHANNEL,
+        help="name of the server's python-can virtual channel (default %(default)s)",
+    )
+    parser.add_argument(
+        "--status-file",
+        type=Path,
+        metavar="PATH",
+        help="write JSON {node, state, url, clients, time} here at least once per second "
+        "(for healthchecks); state 'stopped' on exit",
+    )
+    parser.add_argument(
+        "--measure",
+        type=_seconds,
+        metavar="SECONDS",
+        help="measure round-trip latency through the bus for SECONDS (two client "
+        "processes ping-pong frames), print median/p99/max in µs, then exit",
+    )
+    parser.add_argument(
+        "--burst",
+        type=int,
+        choices=range(1, 9),
+        default=1,
+        metavar="N",
+        help="with --measure: frames per ping and per pong (2 = one lockstep cycle: two "
+        "torque frames out, two encoder frames back; default %(default)s)",
+    )
+
+
+def _write_status(path: Path, status: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(status) + "\n")
+    os.replace(tmp, path)  # atomic: a reader never sees a half-written file
+
+
+def run(args: argparse.Namespace) -> int:
+    from protocol.bus import EmbeddedBusServer
+
+    prog = "dualcan bus"
+    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.host.startswith("127."):
+        print(
+            f"{prog}: warning: listening on {args.host}: anyone who can reach port "
+            f"{args.port} can send frames to the robot (no authentication)",
+            file=sys.stderr,
+        )
+    server = EmbeddedBusServer(args.host, args.port, args.channel)
+    try:
+        url = server.start()
+    except BusOpenError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    status_file: Path | None = args.status_file
+    status_warned = False
+
+    def status(state: str) -> None:
+        nonlocal status_warned
+        if status_file is None:
+            return
+        doc = {
+            "node": "bus",
+            "state": state,
+            "url": url,
+            "clients": server.clients,
+            "time": time.time(),
+            "pid": os.getpid(),
+            "channel": args.channel,
+        }
+        try:
+            _write_status(status_file, doc)
+        except OSError as exc:
+            if not status_warned:
+                print(f"{prog}: warning: cannot write {status_file}: {exc}", file=sys.stderr)
+                status_warned = True
+
+    try:
+        if status_file is not None:
+            try:
+                status_file.parent.mkdir(parents=True, exist_ok=True)
+                _write_status(status_file, {"node": "bus", "state": "starting", "url": url})
+            except OSError as exc:
+                print(f"{prog}: error: cannot write status file {status_file}: {exc}",
+                      file=sys.stderr)  # fmt: skip
+                return 2
+        status("running")
+        print(url, flush=True)
+        if args.measure is not None:
+            return _measure(url, args, stop, lambda: status("running"))
+        while not stop.wait(STATUS_PERIOD):
+            status("running")
+        return 0
+    finally:
+        server.stop()
+        status("stopped")
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _measure(
+    url: str, args: argparse.Namespace, stop: threading.Event, tick: Callable[[], object]
+) -> int:
+    from hil.buslatency import measure_detached
+
+    try:
+        st = measure_detached(url, args.measure, args.burst, stop=stop, tick=tick)
+    except RuntimeError as exc:
+        print(f"dualcan bus: error: {exc}", file=sys.stderr)
+        return 1
+    if st is None:
+        print("dualcan bus: measurement interrupted", file=sys.stderr)
+        return 0
+    print(
+        f"round trip through {url} (burst {args.burst}, {args.measure:g} s, n={st.n}, "
+        f"lost={st.lost}): median {st.median_us:.0f} us, p99 {st.p99_us:.0f} us, "
+        f"max {st.max_us:.0f} us",
+        flush=True,
+    )
+    return 0 if st.lost == 0 else 1
