@@ -479,6 +479,8 @@ def to_json(report: dict[str, Any]) -> dict[str, Any]:
             return {k: clean(v) for k, v in x.items()}
         if isinstance(x, (list, tuple)):
             return [clean(v) for v in x]
+        if isinstance(x, (set, frozenset)):
+            return sorted(clean(v) for v in x)
         if isinstance(x, float) and not math.isfinite(x):
             return None
         if isinstance(x, np.generic):

@@ -171,6 +171,7 @@ def test_table_plot_and_json(tmp_path: Path) -> None:
     plot_jitter(compare([1, 2], None, period_ns=1000), tmp_path / "k.png")
     doc = json.loads(json.dumps(timing.to_json(rep)))
     assert "samples" not in doc and doc["ours"]["count"] == 3
+    assert timing.to_json({"cpus": frozenset({2, 1}), "x": math.nan}) == {"cpus": [1, 2], "x": None}
     assert "(no cyclictest)" in format_table(compare([1], None, period_ns=1000))
 
 
