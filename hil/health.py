@@ -12,7 +12,8 @@ fault's label (``"stale-feedback"``, ...). Extra keys are allowed and ignored he
 ``python -m hil.health PATH [--max-age 5] [--node NAME]`` is the Docker
 ``HEALTHCHECK``: it exits 0 and prints one line when the file exists, parses, is at
 most ``max-age`` seconds old by its ``time`` field, names the expected node (when
-``--node`` is given), reports no fault and a state other than ``"fault"``.
+``--node`` is given), reports no fault and a state other than ``"fault"`` (or
+``"failed"``, ``"error"``, ``"stopped"``: a node that has stopped is not healthy).
 Otherwise it exits 1 with one line naming why. It never exits 2, even on bad
 arguments, because Docker reserves exit code 2 of a health check.
 
@@ -38,6 +39,9 @@ DEFAULT_MAX_AGE = 5.0
 
 #: Exit codes of the health check (Docker: 0 healthy, 1 unhealthy, 2 reserved).
 HEALTHY, UNHEALTHY = 0, 1
+
+#: States that are unhealthy even without a fault: a node that stopped or failed.
+UNHEALTHY_STATES = frozenset({"fault", "failed", "error", "stopped"})
 
 
 def write_status(path: str | os.PathLike[str], **fields: Any) -> None:
@@ -111,8 +115,8 @@ def _diagnose(
     state = status.get("state")
     if fault is not None:
         return f"{path}: {who or 'node'} reports fault {fault!r} (state {state!r})", status
-    if state == "fault":
-        return f"{path}: {who or 'node'} is in state 'fault'", status
+    if state in UNHEALTHY_STATES:
+        return f"{path}: {who or 'node'} is in state {state!r}", status
     return None, status
 
 
