@@ -285,29 +285,33 @@ class RemoteBus(can_remote.RemoteBus):  # type: ignore[misc]
                     ws.socket.close()
             raise BusOpenError(_connect_error(url, exc)) from exc
         self._websocket = ws
+        self._lost: str | None = None  # why the connection is gone, once it is
         self.socket = ws.socket
         self.channel_info = self.remote_protocol.channel_info
         self.channel = channel
         can.BusABC.__init__(self, channel)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        if self._websocket.closed:
-            raise can.CanOperationError("bus server connection is closed")
+        if self._lost is not None or self._websocket.closed:
+            raise can.CanOperationError(self._lost or "bus server connection is closed")
         try:
             msg: can.Message | None = super().recv(timeout)
         except WebsocketClosed as exc:
-            raise can.CanOperationError(f"bus server closed the connection ({exc})") from exc
+            self._lost = f"bus server closed the connection ({exc})"
+            raise can.CanOperationError(self._lost) from exc
         except (OSError, ValueError) as exc:
-            raise can.CanOperationError(f"bus server connection lost: {exc}") from exc
+            self._lost = f"bus server connection lost: {exc}"
+            raise can.CanOperationError(self._lost) from exc
         return msg
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self._websocket.closed:
-            raise can.CanOperationError("bus server connection is closed")
+        if self._lost is not None or self._websocket.closed:
+            raise can.CanOperationError(self._lost or "bus server connection is closed")
         try:
             self.remote_protocol.send_msg(msg)
         except (OSError, ValueError) as exc:
-            raise can.CanOperationError(f"bus server connection lost: {exc}") from exc
+            self._lost = f"bus server connection lost: {exc}"
+            raise can.CanOperationError(self._lost) from exc
 
     def shutdown(self) -> None:
         if self._is_shutdown:
@@ -377,7 +381,7 @@ class _RelayProtocol(RemoteServerProtocol):  # type: ignore[misc]
         recv, send = self.bus.recv, self.send_msg
         try:
             while self.running:
-                msg = recv(0.5)
+                msg = recv(0.2)
                 if msg is not None:
                     send(msg)
         except Exception:
