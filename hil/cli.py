@@ -16,6 +16,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from protocol.bus import BusOpenError
 from protocol.configtools import ConfigError
 
 #: name -> (module, one-line help). Order is the order shown by ``--help``.
@@ -67,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
     try:
         return int(args._run(args))
-    except ConfigError as exc:
+    except (ConfigError, BusOpenError) as exc:
         print(f"dualcan {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -12,6 +12,15 @@ Example::
     q3_scale = -0.5      # only with mode = "dual"
     torque_limit = 20.0
 
+    [node]               # the firmware node (firmware.node.NodeConfig)
+    stale_periods = 5
+
+    [emulator]           # the emulator node (plant_emulator.node.EmulatorNodeConfig)
+    watchdog_timeout = 0.5
+
+    [faults]             # fault injection on the node's bus (hil.faults grammar)
+    spec = "drop=0.05,delay=2ms"
+
 ``[scenario]`` keys are the fields of :class:`hil.scenario.Scenario`;
 ``[controller]`` keys are overrides of :class:`firmware.core.config.ControllerConfig`
 (checked when the controller is built). Unknown tables or keys are errors.
@@ -24,19 +33,31 @@ from typing import Any
 from hil.scenario import Scenario, get_scenario
 from protocol.configtools import ConfigError, load_toml
 
-KNOWN_TABLES = ("scenario", "controller", "plant", "node", "faults")
+KNOWN_TABLES = ("scenario", "controller", "node", "emulator", "faults")
 
 
-def load_run_config(
-    path: str | None, scenario: str = "paper", seconds: float | None = None
-) -> tuple[Scenario, dict[str, Any]]:
-    """(scenario with the file's overrides, controller overrides) from ``path``."""
+def _read(path: str | None) -> dict[str, Any]:
     data: dict[str, Any] = load_toml(path) if path else {}
     for key, value in data.items():
         if key not in KNOWN_TABLES:
             raise ConfigError(f"{path}: {key}: unknown table; known: {', '.join(KNOWN_TABLES)}")
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: {key}: expected a table, got {value!r}")
+    return data
+
+
+def load_table(path: str | None, table: str) -> dict[str, Any]:
+    """The raw ``[table]`` of the file (empty if absent or no file); checked by the caller."""
+    if table not in KNOWN_TABLES:  # pragma: no cover - programming error
+        raise ValueError(table)
+    return dict(_read(path).get(table, {}))
+
+
+def load_run_config(
+    path: str | None, scenario: str = "paper", seconds: float | None = None
+) -> tuple[Scenario, dict[str, Any]]:
+    """(scenario with the file's overrides, controller overrides) from ``path``."""
+    data = _read(path)
     sc_over = dict(data.get("scenario", {}))
     name = sc_over.pop("name", scenario)
     if seconds is not None:

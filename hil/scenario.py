@@ -10,6 +10,7 @@ robot, the noise and ŵ0 are the same for every mode of a trial.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +27,7 @@ from firmware.core.config import (
     ReferenceConfig,
 )
 from plant_emulator.physics.params import ParameterSpread, RobotParams
-from plant_emulator.physics.plant import PlantConfig
+from plant_emulator.physics.plant import DEFAULT_H, PlantConfig
 from plant_emulator.physics.sensors import EncoderConfig
 from protocol.configtools import ConfigError, from_mapping
 
@@ -154,6 +155,7 @@ def controller_config(sc: Scenario, mode: Mode, seed: int, **overrides: Any) -> 
 def plant_config(sc: Scenario, seed: int) -> PlantConfig:
     """The emulated robot of trial ``seed`` of ``sc`` (identical for every mode)."""
     robot_seed, noise_seed, _ = trial_seeds(seed)
+    n_sub = max(1, math.ceil(sc.T / DEFAULT_H - 1e-9))  # internal steps per T, h <= 5 ms
     return PlantConfig(
         nominal=RobotParams(),
         spread=sc.spread,
@@ -161,6 +163,7 @@ def plant_config(sc: Scenario, seed: int) -> PlantConfig:
         robot_seed=robot_seed,
         noise_seed=noise_seed,
         T=sc.T,
+        h=sc.T / n_sub,
         eps_sigma=sc.eps_sigma,
         encoder=sc.encoder,
         initial_pose=sc.initial_pose,

@@ -74,6 +74,7 @@ class Controller:
         self.tau = (0.0, 0.0)  # τ_k (as output)
         self.innovation = (0.0, 0.0)  # i_k
         self.fault: str | None = None
+        self._resync = False  # after skipped instants: y_k would span several T
 
     # ------------------------------------------------------------------ step
     def step(self, pos_r: float, pos_l: float, vel_r: float, vel_l: float) -> tuple[float, float]:
@@ -117,6 +118,7 @@ class Controller:
             return self._latch("torque overflows float32")
         self.nu_prev, self.nu = nu, nu
         self.nu_c, self.nu_c_next = nu_c, nu_c_next
+        self._resync = False
         self.tau = tau
         self.k += 1
         return tau
@@ -125,7 +127,7 @@ class Controller:
         self, nu: tuple[float, float], nu_c: tuple[float, float], nu_c_next: tuple[float, float]
     ) -> tuple[float, float]:
         est, L = self.estimator, self.L_f
-        if self.k > 0:
+        if self.k > 0 and not self._resync:
             # (12) with y_k = ν_k − ν_k−1 (Def. 3.7) and H_k−1 = [Φ_k−1 Γ_k−1]
             est.update(
                 self.phi_prev,
@@ -156,6 +158,16 @@ class Controller:
         # Keep φ_f(ν_k) for H_k at the next step (swap the preallocated buffers).
         self.phi_prev, self.phi_k = self.phi_k, self.phi_prev
         return tau
+
+    def skip(self, n: int) -> None:
+        """Instants k … k+n−1 passed without a step (a realtime stall).
+
+        The reference clock moves on; the next Kalman update is skipped, because
+        y = ν_k − ν_k−n would not be the one-step output of (11).
+        """
+        if n > 0:
+            self.k += n
+            self._resync = True
 
     def _latch(self, why: str) -> tuple[float, float]:
         self.fault = why

@@ -1,0 +1,615 @@
+"""The firmware node: the controller core behind a CAN interface, as on a drive board.
+
+Start-up, as on real hardware (docs/hardware.md):
+
+1. wait for a heartbeat from both axes (``startup_timeout``); an axis that reports an
+   error is a fault (errors are cleared on the drive by a person, not by us);
+2. ``Set_Controller_Mode`` torque/passthrough, ``Set_Input_Torque`` 0 and
+   ``Set_Axis_State`` CLOSED_LOOP_CONTROL to both axes;
+3. confirm CLOSED_LOOP_CONTROL in a later heartbeat of each axis.
+
+Then one cycle per sampling instant k:
+
+* **lockstep**: a cycle runs when a new encoder estimate of *both* axes has arrived;
+* **realtime**: :class:`firmware.scheduler.FixedRateLoop` wakes on absolute monotonic
+  deadlines; the cycle drains the receive queue and uses the newest estimates.
+  Deadlines skipped in a stall advance the reference clock
+  (:meth:`Controller.skip`).
+
+A cycle: check the peers (heartbeat age, axis state and error, feedback age), run the
+pure core, send both torques, send telemetry (status, tracking error, estimator
+health, timing). Messages and arrays are allocated once.
+
+Every fault path ends the same way (:meth:`FirmwareNode.safe_stop`): both torques 0,
+both axes IDLE, the status frame with state FAULT and the fault bit, Estop if the
+axes do not acknowledge IDLE within ``ack_timeout``, one line naming the cause, and
+the :class:`firmware.faults.Fault` as exit code.
+
+Every received frame is counted by kind; malformed ones (wrong length, unknown id,
+non-finite or out-of-range values) are counted by reason and dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import can
+import numpy as np
+
+from firmware.core.controller import Controller
+from firmware.faults import Fault
+from firmware.scheduler import FixedRateLoop, GcPolicy
+from protocol import codec
+from protocol.configtools import ConfigError
+from protocol.status import StatusWriter
+
+Clock = Literal["lockstep", "realtime"]
+SIDE = ("0 (right)", "1 (left)")
+#: Reasons a frame is dropped (index into ``FirmwareNode.dropped``).
+DROP_REASONS = ("bad-length", "unknown-id", "non-finite", "out-of-range")
+BAD_LENGTH, UNKNOWN_ID, NON_FINITE, OUT_OF_RANGE = range(4)
+MODE_CODE = {name: i for i, name in enumerate(codec.MODE_NAMES)}
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Scheduling and safety limits of the firmware node (times in seconds).
+
+    Stale feedback: in realtime an estimate older than ``max(stale_periods·T,
+    stale_floor)`` is a fault; in lockstep, waiting longer than ``lockstep_timeout``
+    for the next step's estimates is. The floor exists because shared virtual
+    machines stall for ~140 ms now and then (docs/timing.md); on a real board set it
+    to 0. ``max_speed`` [turns/s] and ``max_position`` [turns] bound plausible
+    encoder values. ``inject_stall_at``/``inject_stall_s`` put a sleep into the core
+    step of one cycle: a test hook for the timing machinery.
+    """
+
+    clock: Clock = "lockstep"
+    seconds: float | None = None
+    right_node: int = codec.AXIS_RIGHT
+    left_node: int = codec.AXIS_LEFT
+    startup_timeout: float = 5.0
+    stale_periods: int = 5
+    stale_floor: float = 0.25
+    lockstep_timeout: float = 1.0
+    heartbeat_timeout: float = 1.0
+    ack_timeout: float = 0.3
+    telemetry_every: int | None = None  #: cycles between telemetry (default: 10 Hz)
+    max_rx_per_cycle: int = 256
+    max_speed: float = 200.0
+    max_position: float = 1e7
+    spin_margin: float = 200e-6
+    gc_policy: GcPolicy = "freeze"
+    cpu_affinity: tuple[int, ...] | None = None
+    sched_fifo_priority: int | None = None
+    record_capacity: int = 0
+    inject_stall_at: int | None = None
+    inject_stall_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("lockstep", "realtime"):
+            raise ConfigError(f"clock: expected 'lockstep' or 'realtime', got {self.clock!r}")
+        if self.seconds is not None and not self.seconds > 0:
+            raise ConfigError(f"seconds: expected a positive number, got {self.seconds!r}")
+        for name in ("startup_timeout", "lockstep_timeout", "heartbeat_timeout", "ack_timeout"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(
+                    f"{name}: expected a positive number, got {getattr(self, name)!r}"
+                )
+        if self.stale_periods < 1:
+            raise ConfigError(
+                f"stale_periods: expected an integer >= 1, got {self.stale_periods!r}"
+            )
+        if self.gc_policy not in ("freeze", "disable", "off"):
+            raise ConfigError(f"gc_policy: expected freeze, disable or off, got {self.gc_policy!r}")
+
+
+class _StopError(Exception):
+    """Internal: leave the loop with a fault (or a clean end)."""
+
+    def __init__(self, fault: Fault, why: str) -> None:
+        super().__init__(why)
+        self.fault, self.why = fault, why
+
+
+def _msg(arb_id: int, dlc: int = 8) -> can.Message:
+    return can.Message(arbitration_id=arb_id, is_extended_id=False, data=bytearray(dlc))
+
+
+class FirmwareNode:
+    """The controller firmware on one bus. ``run()`` returns the exit :class:`Fault`."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        controller: Controller,
+        cfg: NodeConfig,
+        status: StatusWriter | None = None,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        self.bus, self.ctrl, self.cfg = bus, controller, cfg
+        self.T = controller.T
+        self.status = status or StatusWriter(None, "controller")
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.cls = codec.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
+        ids = self.cls.ids
+        c = codec
+        self.n_cycles = None if cfg.seconds is None else round(cfg.seconds / self.T)
+        self.telemetry_every = cfg.telemetry_every or max(1, round(0.1 / self.T))
+        if cfg.clock == "realtime":
+            self.stale_limit = max(cfg.stale_periods * self.T, cfg.stale_floor)
+        else:
+            self.stale_limit = cfg.lockstep_timeout
+        # -- preallocated frames ---------------------------------------------------
+        self.m_torque = (_msg(ids[c.TORQUE_RIGHT]), _msg(ids[c.TORQUE_LEFT]))
+        self.m_state = (_msg(ids[c.SET_AXIS_STATE_RIGHT]), _msg(ids[c.SET_AXIS_STATE_LEFT]))
+        self.m_mode = (
+            _msg(ids[c.SET_CONTROLLER_MODE_RIGHT]),
+            _msg(ids[c.SET_CONTROLLER_MODE_LEFT]),
+        )
+        self.m_estop = (_msg(ids[c.ESTOP_RIGHT], 0), _msg(ids[c.ESTOP_LEFT], 0))
+        self.m_status = _msg(codec.ID_CONTROLLER_STATUS)
+        self.m_track = _msg(codec.ID_TRACKING_ERROR)
+        self.m_health = _msg(codec.ID_ESTIMATOR_HEALTH)
+        self.m_timing = _msg(codec.ID_CONTROLLER_TIMING)
+        # -- preallocated receive state -------------------------------------------
+        self.enc_pos = [0.0, 0.0]
+        self.enc_vel = [0.0, 0.0]
+        self.enc_time = [0.0, 0.0]  # wall time (msg timestamp) of the newest estimate
+        self.enc_count = [0, 0]
+        self.enc_used = [0, 0]
+        self.hb_state = [codec.AXIS_STATE_UNDEFINED, codec.AXIS_STATE_UNDEFINED]
+        self.hb_error = [0, 0]
+        self.hb_time = [0.0, 0.0]  # monotonic receipt time
+        self.hb_count = [0, 0]
+        self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)
+        self.dropped = np.zeros(len(DROP_REASONS), dtype=np.int64)
+        self.foreign = 0
+        self.rx_total = 0
+        self.tx_errors = 0
+        # -- per-cycle timing records (jitter) ------------------------------------
+        n = cfg.record_capacity
+        self.rec_core_ns = np.zeros(n, dtype=np.int64)
+        self.rec_send_ns = np.zeros(n, dtype=np.int64)
+        self.rec_age_ns = np.zeros(n, dtype=np.int64)
+        self.rec_e2e_ns = np.full(n, -1, dtype=np.int64)
+        self._last_tx_wall = 0.0  # wall time of the last torque send
+        self._e2e_open = -1  # record index waiting for its first reflected estimate
+        # -- state -----------------------------------------------------------------
+        self.state = codec.STATE_INIT
+        self.fault = Fault.NONE
+        self.fault_bits = 0
+        self.why = ""
+        self.cycles = 0
+        self.misses = 0
+        self.max_abs_torque = 0.0
+        self.loop: FixedRateLoop | None = None
+        self._stop_reason: str | None = None
+        self.t_start = 0.0
+        self.t_running = 0.0
+        self.t_last_feedback = 0.0  # monotonic receipt of the newest encoder estimate
+        self.t_safe = 0.0  # monotonic: zero torques and IDLE sent
+        self.t_end_loop = 0.0  # monotonic: the loop ended (fault or done)
+        self.acknowledged = False
+        self.estop_sent = False
+
+    # ================================================================== control
+    def stop(self, reason: str = "interrupted") -> None:
+        """Request a clean stop at the next cycle boundary (signal-safe)."""
+        self._stop_reason = reason
+        if self.loop is not None:
+            self.loop.stop()
+
+    # ================================================================ receiving
+    def handle(self, msg: can.Message) -> None:
+        """Classify, validate and store one frame. Never raises on bad input."""
+        self.rx_total += 1
+        kind = self.cls.classify_message(msg)
+        self.counts[kind] += 1
+        if kind == codec.ENCODER_RIGHT or kind == codec.ENCODER_LEFT:
+            v = codec.decode_encoder_estimates(msg.data)
+            if v is None:  # pragma: no cover - classify checked the length
+                self.dropped[BAD_LENGTH] += 1
+                return
+            pos, vel = v
+            if not (math.isfinite(pos) and math.isfinite(vel)):
+                self.dropped[NON_FINITE] += 1
+                return
+            if abs(vel) > self.cfg.max_speed or abs(pos) > self.cfg.max_position:
+                self.dropped[OUT_OF_RANGE] += 1
+                return
+            side = kind & 1
+            self.enc_pos[side] = pos
+            self.enc_vel[side] = vel
+            now_wall = time.time()
+            ts = msg.timestamp
+            self.enc_time[side] = ts if 0.0 < now_wall - ts < 10.0 else now_wall
+            self.enc_count[side] += 1
+            self.t_last_feedback = time.monotonic()
+            i = self._e2e_open
+            if i >= 0 and self.enc_time[side] >= self._last_tx_wall:
+                self.rec_e2e_ns[i] = int((self.enc_time[side] - self._last_tx_wall) * 1e9)
+                self._e2e_open = -1
+        elif kind == codec.HEARTBEAT_RIGHT or kind == codec.HEARTBEAT_LEFT:
+            hb = codec.decode_heartbeat(msg.data)
+            if hb is None:  # pragma: no cover
+                self.dropped[BAD_LENGTH] += 1
+                return
+            side = kind & 1
+            self.hb_error[side], self.hb_state[side] = hb
+            self.hb_time[side] = time.monotonic()
+            self.hb_count[side] += 1
+        elif kind == codec.BAD_LENGTH:
+            self.dropped[BAD_LENGTH] += 1
+        elif kind == codec.UNKNOWN:
+            self.dropped[UNKNOWN_ID] += 1
+        else:  # well-formed frames we do not consume (our own kinds from others, truth)
+            self.foreign += 1
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout=max(0.0, timeout))
+        except (can.CanError, OSError, ValueError) as exc:
+            raise _StopError(Fault.BUS_ERROR, f"receive failed: {exc}") from None
+
+    def _drain(self) -> None:
+        """Handle everything queued, at most ``max_rx_per_cycle`` frames (floods)."""
+        for _ in range(self.cfg.max_rx_per_cycle):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            self.handle(msg)
+
+    # ================================================================== sending
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.tx_errors += 1
+            raise _StopError(Fault.BUS_ERROR, f"send failed: {exc}") from None
+
+    def _send_quiet(self, msg: can.Message) -> None:
+        """Send on the way down: a failure is counted, never raised."""
+        try:
+            self.bus.send(msg)
+        except Exception:  # the safe stop must complete, whatever the bus does
+            self.tx_errors += 1
+
+    def _send_torques(self, tau_r: float, tau_l: float) -> None:
+        codec.encode_input_torque(self.m_torque[0].data, tau_r)
+        codec.encode_input_torque(self.m_torque[1].data, tau_l)
+        self._send(self.m_torque[0])
+        self._send(self.m_torque[1])
+
+    def _send_status(self, quiet: bool = False) -> None:
+        codec.encode_controller_status(
+            self.m_status.data,
+            self.state,
+            MODE_CODE[self.ctrl.cfg.mode],
+            self.fault_bits & 0xFFFF,
+            self.cycles,
+        )
+        (self._send_quiet if quiet else self._send)(self.m_status)
+
+    def _send_telemetry(self, lateness_ns: int, core_ns: int) -> None:
+        ctrl = self.ctrl
+        e = ctrl.e
+        codec.encode_tracking_error(
+            self.m_track.data, e[0], e[1], e[2], math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
+        )
+        i = ctrl.innovation
+        codec.encode_estimator_health(self.m_health.data, ctrl.trace_P(), math.hypot(i[0], i[1]))
+        codec.encode_controller_timing(
+            self.m_timing.data, core_ns / 1000.0, lateness_ns / 1000.0, self.misses
+        )
+        self._send_status()
+        self._send(self.m_track)
+        self._send(self.m_health)
+        self._send(self.m_timing)
+
+    # ================================================================== start-up
+    def _wait(self, until: Callable[[], bool], timeout: float, period: float = 0.1) -> bool:
+        """Receive until ``until()`` holds or ``timeout`` passes; status every period."""
+        t_end = time.monotonic() + timeout
+        next_status = 0.0
+        while not until():
+            now = time.monotonic()
+            if self._stop_reason is not None:
+                raise _StopError(Fault.INTERRUPTED, self._stop_reason)
+            if now >= t_end:
+                return False
+            if now >= next_status:
+                self._send_status()
+                self.status.update(state=codec.STATE_NAMES[self.state].lower())
+                next_status = now + period
+            msg = self._recv(min(t_end, next_status) - now)
+            if msg is not None:
+                self.handle(msg)
+        return True
+
+    def startup(self) -> None:
+        cfg = self.cfg
+        self.state = codec.STATE_STARTUP
+        self.t_start = time.monotonic()
+        if not self._wait(lambda: min(self.hb_count) > 0, cfg.startup_timeout):
+            missing = [SIDE[s] for s in (0, 1) if self.hb_count[s] == 0]
+            raise _StopError(
+                Fault.STARTUP,
+                f"no heartbeat from axis {' and '.join(missing)} within {cfg.startup_timeout:g} s",
+            )
+        for s in (0, 1):
+            if self.hb_error[s]:
+                raise _StopError(
+                    Fault.AXIS_ERROR,
+                    f"axis {SIDE[s]} reports error {self.hb_error[s]:#x} at start-up "
+                    "(clear it on the drive first)",
+                )
+        for s in (0, 1):
+            codec.encode_set_controller_mode(
+                self.m_mode[s].data, codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH
+            )
+            self._send(self.m_mode[s])
+        self._send_torques(0.0, 0.0)
+        for s in (0, 1):
+            codec.encode_set_axis_state(self.m_state[s].data, codec.CLOSED_LOOP_CONTROL)
+            self._send(self.m_state[s])
+        seen = list(self.hb_count)
+
+        def confirmed() -> bool:
+            return all(
+                self.hb_count[s] > seen[s] and self.hb_state[s] == codec.CLOSED_LOOP_CONTROL
+                for s in (0, 1)
+            )
+
+        if not self._wait(confirmed, cfg.startup_timeout):
+            bad = [s for s in (0, 1) if self.hb_state[s] != codec.CLOSED_LOOP_CONTROL]
+            s = bad[0] if bad else 0
+            raise _StopError(
+                Fault.STARTUP,
+                f"axis {SIDE[s]} did not enter CLOSED_LOOP_CONTROL within "
+                f"{cfg.startup_timeout:g} s "
+                f"(state {self.hb_state[s]}, error {self.hb_error[s]:#x})",
+            )
+        self.state = codec.STATE_RUNNING
+        self.t_running = time.monotonic()
+        self.log(
+            f"dualcan controller: axes in closed loop after {self.t_running - self.t_start:.3f} s;"
+            f" {self.cfg.clock} loop, T = {self.T * 1e3:g} ms, mode {self.ctrl.cfg.mode}"
+        )
+
+    # ================================================================ the loop
+    def _check_peers(self) -> None:
+        now = time.monotonic()
+        for s in (0, 1):
+            if now - self.hb_time[s] > self.cfg.heartbeat_timeout:
+                raise _StopError(
+                    Fault.PEER_LOST,
+                    f"no heartbeat from axis {SIDE[s]} for {now - self.hb_time[s]:.3f} s "
+                    f"(limit {self.cfg.heartbeat_timeout:g} s)",
+                )
+            if self.hb_error[s] or self.hb_state[s] != codec.CLOSED_LOOP_CONTROL:
+                raise _StopError(
+                    Fault.AXIS_ERROR,
+                    f"axis {SIDE[s]} left closed loop: state {self.hb_state[s]}, "
+                    f"error {self.hb_error[s]:#x}",
+                )
+
+    def _cycle(self, lateness_ns: int) -> None:
+        ctrl = self.ctrl
+        if self.cfg.clock == "realtime":
+            now_wall = time.time()
+            for s in (0, 1):
+                age = now_wall - self.enc_time[s]
+                if self.enc_count[s] == 0 or age > self.stale_limit:
+                    raise _StopError(
+                        Fault.STALE_FEEDBACK,
+                        f"encoder estimate of axis {SIDE[s]} is {age:.3f} s old "
+                        f"(limit {self.stale_limit:.3f} s)",
+                    )
+            age_ns = int((now_wall - min(self.enc_time)) * 1e9)
+        else:
+            age_ns = 0
+        self.enc_used[0], self.enc_used[1] = self.enc_count[0], self.enc_count[1]
+        t0 = time.perf_counter_ns()
+        if self.cycles == self.cfg.inject_stall_at:
+            time.sleep(self.cfg.inject_stall_s)
+        tau = ctrl.step(self.enc_pos[0], self.enc_pos[1], self.enc_vel[0], self.enc_vel[1])
+        t1 = time.perf_counter_ns()
+        if ctrl.fault is not None:
+            raise _StopError(Fault.NON_FINITE, f"core fault: {ctrl.fault}")
+        self._send_torques(tau[0], tau[1])
+        self._last_tx_wall = time.time()
+        t2 = time.perf_counter_ns()
+        a = abs(tau[0]) if abs(tau[0]) > abs(tau[1]) else abs(tau[1])
+        if a > self.max_abs_torque:
+            self.max_abs_torque = a
+        i = self.cycles
+        if i < self.cfg.record_capacity:
+            self.rec_core_ns[i] = t1 - t0
+            self.rec_send_ns[i] = t2 - t1
+            self.rec_age_ns[i] = age_ns
+            self._e2e_open = i
+        self.cycles += 1
+        if self.cycles % self.telemetry_every == 0:
+            self._send_telemetry(lateness_ns, t1 - t0)
+        if self.cycles % 20 == 0:
+            self.status.update(state="running", cycles=self.cycles, misses=self.misses)
+
+    def _run_lockstep(self) -> None:
+        n = self.n_cycles
+        while n is None or self.cycles < n:
+            waited_from = time.monotonic()
+            while not (
+                self.enc_count[0] > self.enc_used[0] and self.enc_count[1] > self.enc_used[1]
+            ):
+                if self._stop_reason is not None:
+                    raise _StopError(Fault.INTERRUPTED, self._stop_reason)
+                now = time.monotonic()
+                if now - waited_from > self.stale_limit:
+                    s = 0 if self.enc_count[0] <= self.enc_used[0] else 1
+                    raise _StopError(
+                        Fault.STALE_FEEDBACK,
+                        f"no encoder estimate from axis {SIDE[s]} for {now - waited_from:.3f} s "
+                        f"(lockstep limit {self.stale_limit:g} s)",
+                    )
+                msg = self._recv(min(0.05, self.stale_limit - (now - waited_from)))
+                if msg is not None:
+                    self.handle(msg)
+                self._check_peers()
+            self._check_peers()
+            self._cycle(0)
+
+    def _run_realtime(self) -> None:
+        cfg = self.cfg
+        n = self.n_cycles
+        affinity = set(cfg.cpu_affinity) if cfg.cpu_affinity else None
+        loop = FixedRateLoop(
+            self.T,
+            capacity=cfg.record_capacity,
+            spin_margin_s=cfg.spin_margin,
+            gc_policy=cfg.gc_policy,
+            cpu_affinity=affinity,
+            sched_fifo_priority=cfg.sched_fifo_priority,
+        )
+        self.loop = loop
+        last_k = -1
+        with loop:
+            while not loop.stopped:
+                k, _deadline, lateness = loop.wait_next()
+                if loop.stopped or self._stop_reason is not None:
+                    loop.done_cycle()
+                    break
+                if n is not None and k >= n:
+                    loop.done_cycle()
+                    break
+                if last_k >= 0 and k > last_k + 1:
+                    self.ctrl.skip(k - last_k - 1)
+                last_k = k
+                try:
+                    self._drain()
+                    self._check_peers()
+                    self._cycle(lateness)
+                finally:
+                    if loop.done_cycle():
+                        pass
+                    self.misses = loop.misses
+        if self._stop_reason is not None:
+            raise _StopError(Fault.INTERRUPTED, self._stop_reason)
+
+    # ================================================================ safe stop
+    def safe_stop(self, fault: Fault, why: str) -> None:
+        """Torques 0, axes IDLE, fault on the status frame, Estop if unacknowledged."""
+        self.fault = fault
+        self.why = why
+        self.fault_bits |= fault.bit
+        self.state = codec.STATE_STOPPED if fault == Fault.NONE else codec.STATE_FAULT
+        for s in (0, 1):
+            codec.encode_input_torque(self.m_torque[s].data, 0.0)
+            self._send_quiet(self.m_torque[s])
+        for s in (0, 1):
+            codec.encode_set_axis_state(self.m_state[s].data, codec.IDLE)
+            self._send_quiet(self.m_state[s])
+        self.t_safe = time.monotonic()
+        self._send_status(quiet=True)
+        if min(self.hb_count) == 0:
+            return  # never saw the axes: nothing to acknowledge
+        seen = list(self.hb_count)
+        t_end = time.monotonic() + self.cfg.ack_timeout
+        try:
+            while time.monotonic() < t_end:
+                msg = self.bus.recv(timeout=max(0.0, t_end - time.monotonic()))
+                if msg is not None:
+                    self.handle(msg)
+                if all(
+                    self.hb_count[s] > seen[s] and self.hb_state[s] == codec.IDLE for s in (0, 1)
+                ):
+                    self.acknowledged = True
+                    break
+        except Exception:  # a broken bus cannot acknowledge: Estop below
+            pass
+        if not self.acknowledged:
+            for s in (0, 1):
+                self._send_quiet(self.m_estop[s])
+            self.estop_sent = True
+        self._send_status(quiet=True)
+
+    def run(self) -> Fault:
+        """Start up, run the loop, always end in the safe state. Returns the fault."""
+        fault, why = Fault.NONE, "done"
+        try:
+            self.startup()
+            if self.cfg.clock == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+            why = f"completed {self.cycles} cycles"
+        except _StopError as stop:
+            fault, why = stop.fault, stop.why
+        except KeyboardInterrupt:
+            fault, why = Fault.INTERRUPTED, "interrupted"
+        except Exception as exc:  # any internal fault must end in the safe state
+            fault, why = Fault.INTERNAL, f"{type(exc).__name__}: {exc}"
+        self.t_end_loop = time.monotonic()
+        self.safe_stop(fault, why)
+        if fault == Fault.NONE:
+            self.log(f"dualcan controller: done: {why}; torques 0, axes IDLE")
+        else:
+            extra = "" if self.acknowledged else "; axes did not acknowledge IDLE: Estop sent"
+            self.log(f"dualcan controller: FAULT {fault.label}: {why}{extra}")
+        self.status.update(
+            force=True, state="fault" if fault else "stopped", fault=fault.label if fault else None,
+            reason=why, cycles=self.cycles,
+        )  # fmt: skip
+        return fault
+
+    # ================================================================ results
+    def summary(self) -> dict[str, object]:
+        loop = self.loop
+        st = loop.stats() if loop is not None else None
+        return {
+            "fault": self.fault.label if self.fault else None,
+            "exit_code": int(self.fault),
+            "reason": self.why,
+            "clock": self.cfg.clock,
+            "mode": self.ctrl.cfg.mode,
+            "T": self.T,
+            "cycles": self.cycles,
+            "misses": self.misses,
+            "max_abs_torque": self.max_abs_torque,
+            "startup_s": (self.t_running - self.t_start) if self.t_running else None,
+            "loop_s": (self.t_end_loop - self.t_running) if self.t_running else None,
+            "reaction_s": (self.t_safe - self.t_last_feedback) if self.t_last_feedback else None,
+            "acknowledged": self.acknowledged,
+            "estop_sent": self.estop_sent,
+            "rx_total": self.rx_total,
+            "rx_by_kind": {codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
+            "dropped": {r: int(n) for r, n in zip(DROP_REASONS, self.dropped)},
+            "foreign": self.foreign,
+            "tx_errors": self.tx_errors,
+            "core_fault": self.ctrl.fault,
+            "loop": dataclasses.asdict(st) if st is not None else None,
+            "config": dataclasses.asdict(self.cfg),
+        }
+
+    def timing_arrays(self) -> dict[str, np.ndarray]:
+        """Per-cycle records [ns] (realtime): loop records plus core/send/age/e2e."""
+        n = min(self.cycles, self.cfg.record_capacity)
+        out: dict[str, np.ndarray] = {
+            "core_ns": self.rec_core_ns[:n].copy(),
+            "send_ns": self.rec_send_ns[:n].copy(),
+            "feedback_age_ns": self.rec_age_ns[:n].copy(),
+            "e2e_ns": self.rec_e2e_ns[:n].copy(),
+        }
+        if self.loop is not None:
+            r = self.loop.records()
+            for name in ("k", "deadline_ns", "wake_ns", "lateness_ns", "compute_ns", "spin_ns",
+                         "missed", "skipped", "stall_lateness_ns"):  # fmt: skip
+                out[f"loop_{name}"] = getattr(r, name)
+            out["wake_lateness_ns"] = r.wake_lateness_ns()
+        return out

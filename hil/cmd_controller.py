@@ -1,0 +1,101 @@
+"""``dualcan controller``: the firmware node (the dual adaptive controller on CAN)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from firmware.core.config import MODES
+from hil.nodeargs import add_bus_arguments, check_table, duration, install_stop_handlers, period
+from hil.scenario import SCENARIOS
+
+
+def _stall(text: str) -> tuple[int, float]:
+    cycle, _, secs = text.partition(":")
+    try:
+        return int(cycle), duration(secs)
+    except (ValueError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(
+            f"expected CYCLE:DURATION, e.g. 20:5ms, got {text!r}"
+        ) from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    p.add_argument(
+        "--config", metavar="FILE", help="TOML: [scenario], [controller], [node], [faults]"
+    )
+    p.add_argument("--mode", choices=MODES, default="dual")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument("--seed", type=int, default=0, help="trial seed (initial weights ŵ0)")
+    p.add_argument("--period", type=period, help="sampling interval T, 1ms..1s (default 50ms)")
+    p.add_argument(
+        "--seconds", type=float, help="run this long, then stop safely (default: forever)"
+    )
+    p.add_argument("--torque-limit", type=float, help="clip each wheel torque to ± this [N·m]")
+    p.add_argument("--stale-periods", type=int, help="realtime: feedback older than N·T is a fault")
+    p.add_argument("--spin-margin", type=duration, help="realtime: busy-wait before each deadline")
+    p.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy in the loop")
+    p.add_argument("--affinity", help="realtime: pin to CPUs, e.g. 1 or 0,1 (reported if refused)")
+    p.add_argument(
+        "--fifo", type=int, metavar="PRIO", help="realtime: SCHED_FIFO priority if permitted"
+    )
+    p.add_argument("--status-file", metavar="PATH", help="JSON status for healthchecks (>= 1 Hz)")
+    p.add_argument("--summary", metavar="PATH", help="write a JSON summary here on exit")
+    p.add_argument("--timing-out", metavar="PATH", help="write per-cycle timing records (.npz)")
+    p.add_argument("--inject-stall", type=_stall, metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
+
+
+def run(args: argparse.Namespace) -> int:
+    from firmware.core.config import ControllerConfig
+    from firmware.core.controller import Controller
+    from firmware.node import FirmwareNode, NodeConfig
+    from hil.nodeargs import open_node_bus
+    from hil.runconfig import load_run_config, load_table
+    from hil.scenario import controller_config, get_scenario
+    from protocol.configtools import replace_checked
+    from protocol.status import StatusWriter
+
+    sc, ctrl_over = load_run_config(args.config, args.scenario)
+    if args.period is not None:
+        sc = get_scenario(sc.name, T=args.period)
+    if args.torque_limit is not None:
+        ctrl_over["torque_limit"] = args.torque_limit
+    ccfg: ControllerConfig = controller_config(sc, args.mode, args.seed, **ctrl_over)
+    ncfg = check_table(NodeConfig, load_table(args.config, "node"), "node")
+    changes: dict[str, object] = {"clock": args.clock}
+    if args.seconds is not None:
+        changes["seconds"] = args.seconds
+    if args.stale_periods is not None:
+        changes["stale_periods"] = args.stale_periods
+    if args.spin_margin is not None:
+        changes["spin_margin"] = args.spin_margin
+    if args.gc is not None:
+        changes["gc_policy"] = args.gc
+    if args.affinity:
+        changes["cpu_affinity"] = [int(c) for c in args.affinity.split(",")]
+    if args.fifo is not None:
+        changes["sched_fifo_priority"] = args.fifo
+    if args.timing_out and not ncfg.record_capacity:
+        secs = args.seconds or 600.0
+        changes["record_capacity"] = round(secs / sc.T) + 16
+    if args.inject_stall:
+        changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
+    ncfg = replace_checked(ncfg, "node", **changes)
+    faults = load_table(args.config, "faults").get("spec")
+    bus = open_node_bus(args, faults)
+    node = FirmwareNode(bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"))
+    install_stop_handlers(node.stop)
+    try:
+        fault = node.run()
+    finally:
+        if args.summary:
+            Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
+        if args.timing_out:
+            np.savez(args.timing_out, T=sc.T, **node.timing_arrays())
+        bus.shutdown()
+    return int(fault)

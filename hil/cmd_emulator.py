@@ -1,0 +1,70 @@
+"""``dualcan emulator``: the plant-emulator node (two ODrive-like axes + the robot)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from hil.nodeargs import add_bus_arguments, check_table, duration, install_stop_handlers, period
+from hil.scenario import SCENARIOS
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    p.add_argument("--config", metavar="FILE", help="TOML: [scenario], [emulator], [faults]")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument("--seed", type=int, default=0, help="trial seed (robot and noise)")
+    p.add_argument("--period", type=period, help="sampling interval T (default: scenario's, 50ms)")
+    p.add_argument("--seconds", type=float, help="stop after this much simulated time")
+    p.add_argument("--watchdog", type=duration, help="axis torque watchdog (default 0.5s)")
+    p.add_argument("--encoder-period", type=duration, help="realtime: estimate period (default T)")
+    p.add_argument(
+        "--idle-exit", type=duration, help="exit if no frame for this long (default 30s)"
+    )
+    p.add_argument("--status-file", metavar="PATH", help="JSON status for healthchecks (>= 1 Hz)")
+    p.add_argument("--summary", metavar="PATH", help="write a JSON summary here on exit")
+    p.add_argument(
+        "--truth-out", metavar="PATH", help="write the float64 true pose per step (.npz)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.nodeargs import open_node_bus
+    from hil.runconfig import load_run_config, load_table
+    from hil.scenario import get_scenario, plant_config
+    from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+    from plant_emulator.physics.plant import Plant
+    from protocol.status import StatusWriter
+
+    sc, _ = load_run_config(args.config, args.scenario)
+    if args.period is not None:
+        sc = get_scenario(sc.name, T=args.period) if sc.name in SCENARIOS else sc
+    node_over = load_table(args.config, "emulator")
+    ncfg = check_table(EmulatorNodeConfig, node_over, "emulator")
+    changes = {
+        "clock": args.clock,
+        **({"watchdog_timeout": args.watchdog} if args.watchdog else {}),
+        **({"encoder_period": args.encoder_period} if args.encoder_period else {}),
+        **({"idle_exit": args.idle_exit} if args.idle_exit else {}),
+        **({"max_sim_seconds": args.seconds} if args.seconds else {}),
+    }
+    ncfg = dataclasses.replace(ncfg, **changes)
+    faults = load_table(args.config, "faults").get("spec")
+    bus = open_node_bus(args, faults)
+    plant = Plant(plant_config(sc, args.seed))
+    node = EmulatorNode(bus, plant, ncfg, StatusWriter(args.status_file, "emulator"))
+    install_stop_handlers(node.stop)
+    try:
+        code = node.run()
+    finally:
+        if args.truth_out:
+            np.savez(args.truth_out, T=sc.T, **node.truth_arrays())
+        if args.summary:
+            Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
+        bus.shutdown()
+    return code

@@ -1,0 +1,81 @@
+"""``dualcan run``: the HIL dry run (bus + emulator + controller processes)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from firmware.core.config import MODES
+from hil.nodeargs import period
+from hil.scenario import SCENARIOS
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode (default dual)")
+    p.add_argument("--seconds", type=float, default=180.0, help="run length [s] (default 180)")
+    p.add_argument("--seed", type=int, default=0, help="trial seed: robot, noise, ŵ0")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: deterministic, as fast as possible; realtime: wall clock",
+    )
+    p.add_argument("--period", type=period, help="sampling interval T (default 50ms)")
+    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
+    p.add_argument("--channel", "-c", help="channel, e.g. vcan0 (with --interface socketcan)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<time>-...)")
+    p.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help="faults on the controller's bus, e.g. drop=0.05,delay=2ms,dir=recv",
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML run configuration (docs/config.md)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.faults import parse_faults
+    from hil.launcher import RunOptions, run_hil
+    from hil.runconfig import load_run_config
+
+    load_run_config(args.config, args.scenario, args.seconds)  # fail fast on a bad file
+    if args.faults:
+        parse_faults(args.faults)
+    if args.interface == "socketcan" and not args.channel:
+        print(
+            "dualcan run: error: --interface socketcan needs --channel (e.g. vcan0)",
+            file=sys.stderr,
+        )
+        return 2
+    opts = RunOptions(
+        mode=args.mode,
+        seconds=args.seconds,
+        seed=args.seed,
+        scenario=args.scenario,
+        clock=args.clock,
+        period=args.period,
+        interface=args.interface,
+        channel=args.channel,
+        out=args.out,
+        faults=args.faults,
+        config=args.config,
+        progress=not args.no_progress,
+    )
+    code, s = run_hil(opts)
+    out = s["out"]
+    procs = s["processes"]
+    if s["ok"]:
+        print(
+            f"ok: {s['cycles']} steps, {s['wall_time_s']:.1f} s wall "
+            f"(loop {s['steps_per_second']:.0f} steps/s); cost {s['cost']:.2f}, "
+            f"final error {s['final_error']:.4f}, max |tau| {s['max_torque']:.2f} N·m"
+        )
+    else:
+        why = s["interrupted"] or procs["controller"]["reason"] or "see summary.json"
+        print(
+            f"FAILED ({why}); controller exit {procs['controller']['returncode']}, "
+            f"emulator exit {procs['emulator']['returncode']}"
+        )
+    print(f"outputs: {out}/can.log, summary.json, path.png")
+    return code

@@ -1,0 +1,372 @@
+"""The HIL dry run: bus, emulator process and controller process, with outputs.
+
+:func:`run_hil` starts the embedded default bus (unless a bus is given), a CAN logger,
+the emulator and the controller as two real processes (``python -m hil emulator`` /
+``controller``), shows progress from the controller's status frames, stops
+everything on success, failure, a dead process or Ctrl-C, and leaves in the output
+folder:
+
+* ``can.log``: every frame, candump format (python-can's ``CanutilsLogWriter``),
+  flushed every half second, so it is parseable up to the moment anything died;
+* ``summary.json``: cost, errors, timing, frame counts, exit codes and reasons;
+* ``path.png``: reference vs robot path;
+* the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true
+  pose per step, from which the cost is computed) and, in realtime, ``timing.npz``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from firmware.core.reference import Reference
+from firmware.faults import Fault
+from hil.scenario import get_scenario
+from hil.trial import pose_error_norm
+from protocol import codec
+from protocol.bus import EmbeddedBusServer, open_bus
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What ``dualcan run`` runs. ``interface=None``: the embedded default bus."""
+
+    mode: str = "dual"
+    seconds: float = 180.0
+    seed: int = 0
+    scenario: str = "paper"
+    clock: str = "lockstep"
+    period: float | None = None
+    interface: str | None = None
+    channel: str | None = None
+    out: str | None = None
+    faults: str | None = None  #: fault spec for the controller's bus
+    emulator_faults: str | None = None
+    config: str | None = None
+    progress: bool = True
+    extra_controller: tuple[str, ...] = ()
+    extra_emulator: tuple[str, ...] = ()
+    timeout: float | None = None  #: overall wall-time limit (default: generous)
+
+
+@dataclass
+class ProcessResult:
+    name: str
+    returncode: int | None = None
+    signal: str | None = None
+    reason: str | None = None
+    summary: dict[str, Any] | None = None
+    stderr_tail: list[str] = field(default_factory=list)
+
+
+def default_out(opts: RunOptions) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}-{opts.clock}-{opts.mode}-s{opts.seed}"
+
+
+class _Progress(can.Listener):
+    """Follows the controller's status frames (cycle count, state)."""
+
+    def __init__(self) -> None:
+        self.cycle = 0
+        self.state = -1
+        self.frames = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames += 1
+        if msg.arbitration_id == codec.ID_CONTROLLER_STATUS:
+            st = codec.decode_controller_status(msg.data)
+            if st is not None:
+                self.state, self.cycle = st[0], st[3]
+
+
+def _node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "hil", name, "--interface", iface, "--channel", chan]
+    cmd += ["--clock", opts.clock, "--seed", str(opts.seed), "--scenario", opts.scenario]
+    if opts.period is not None:
+        cmd += ["--period", f"{opts.period}"]
+    if opts.config:
+        cmd += ["--config", opts.config]
+    cmd += ["--summary", str(out / f"{name}.json")]
+    if name == "emulator":
+        cmd += ["--truth-out", str(out / "truth.npz"), "--idle-exit", "10"]
+        if opts.emulator_faults:
+            cmd += ["--faults", opts.emulator_faults]
+        cmd += list(opts.extra_emulator)
+    else:
+        cmd += ["--mode", opts.mode, "--seconds", f"{opts.seconds}"]
+        if opts.clock == "realtime":
+            cmd += ["--timing-out", str(out / "timing.npz")]
+        if opts.faults:
+            cmd += ["--faults", opts.faults]
+        cmd += list(opts.extra_controller)
+    return cmd
+
+
+def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (
+        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
+    )
+    env["PYTHONUNBUFFERED"] = "1"
+    fh = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed by the OS
+    return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd())
+
+
+def _describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
+    if p is None or p.returncode is None:
+        return None, None
+    rc = p.returncode
+    if rc < 0:
+        return rc, signal.Signals(-rc).name
+    return rc, None
+
+
+def _terminate(p: subprocess.Popen[bytes], grace: float) -> None:
+    if p.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(grace)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(path.read_text())
+        return data if isinstance(data, dict) else None
+    except (OSError, ValueError):
+        return None
+
+
+def _tail(path: Path, n: int = 6) -> list[str]:
+    try:
+        return path.read_text(errors="replace").splitlines()[-n:]
+    except OSError:
+        return []
+
+
+def log_frames(path: Path) -> dict[str, Any]:
+    """Frame counts by kind and the torque sequence per axis, from a candump log."""
+    counts: dict[str, int] = {}
+    torques: tuple[list[float], list[float]] = ([], [])
+    n = 0
+    for msg in can.LogReader(str(path)):
+        n += 1
+        kind = codec.classify_message(msg)
+        name = codec.kind_name(kind)
+        counts[name] = counts.get(name, 0) + 1
+        if kind in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT):
+            t = codec.decode_input_torque(msg.data)
+            if t is not None:
+                torques[kind & 1].append(t)
+    return {"total": n, "by_kind": counts, "torques": torques}
+
+
+def evaluate_truth(truth_path: Path, scenario: Any, n_steps: int) -> dict[str, Any] | None:
+    """The paper's cost from the emulator's float64 truth, over steps 0 … n−1."""
+    try:
+        with np.load(truth_path) as z:
+            step, pose = z["step"], z["pose"]
+    except (OSError, KeyError, ValueError):
+        return None
+    ref = Reference(scenario.reference)
+    rk = np.zeros(5)
+    cost, err = 0.0, math.nan
+    used = 0
+    for s, p in zip(step, pose):
+        if s >= n_steps:
+            break
+        ref.sample(int(s) * scenario.T, rk)
+        err = pose_error_norm(rk, (float(p[0]), float(p[1]), float(p[2])))
+        cost += err
+        used += 1
+    return {"cost": cost, "final_error": err, "steps_evaluated": used, "pose": pose[:used]}
+
+
+def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
+    """Run one HIL dry run; returns (exit code, summary)."""
+    out = Path(opts.out) if opts.out else default_out(opts)
+    out.mkdir(parents=True, exist_ok=True)
+    sc = get_scenario(opts.scenario, opts.seconds, **({"T": opts.period} if opts.period else {}))
+    n_steps = sc.steps
+    t_wall0 = time.monotonic()
+    server: EmbeddedBusServer | None = None
+    if opts.interface is None and opts.channel is None:
+        server = EmbeddedBusServer(port=0, channel=f"dualcan-{os.getpid()}")
+        url = server.start()
+        iface, chan = "remote", url
+        log_bus: can.BusABC = can.Bus(interface="virtual", channel=server.channel)
+    else:
+        iface = opts.interface or "remote"
+        chan = opts.channel or ""
+        log_bus = open_bus(opts.interface, opts.channel)
+    log_path = out / "can.log"
+    writer = can.CanutilsLogWriter(str(log_path))
+    progress = _Progress()
+    notifier = can.Notifier(log_bus, [writer, progress], timeout=0.1)
+    stop_flush = threading.Event()
+
+    def flusher() -> None:
+        while not stop_flush.wait(0.5):
+            with contextlib.suppress(Exception):
+                writer.file.flush()
+
+    threading.Thread(target=flusher, name="can-log-flush", daemon=True).start()
+    emu = _spawn(_node_cmd("emulator", opts, iface, chan, out), out / "emulator.out")
+    ctl = _spawn(_node_cmd("controller", opts, iface, chan, out), out / "controller.out")
+    limit = opts.timeout or (
+        opts.seconds * 1.5 + 60 if opts.clock == "realtime" else opts.seconds * 2 + 60
+    )
+    interrupted: str | None = None
+    died_first: str | None = None
+    bar = None
+    if opts.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=n_steps,
+            unit="step",
+            desc=f"{opts.clock} {opts.mode}",
+            file=sys.stderr,
+            leave=False,
+            disable=None,
+        )
+    old_int = signal.getsignal(signal.SIGINT)
+    old_term = signal.getsignal(signal.SIGTERM)
+
+    def on_signal(signum: int, _f: object) -> None:
+        nonlocal interrupted
+        interrupted = signal.Signals(signum).name
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        while True:
+            if ctl.poll() is not None:
+                break
+            if emu.poll() is not None and died_first is None:
+                died_first = "emulator"  # the controller must notice and stop safely
+            if interrupted:
+                _terminate(ctl, 5.0)
+                break
+            if time.monotonic() - t_wall0 > limit:
+                interrupted = f"timeout after {limit:.0f} s"
+                _terminate(ctl, 5.0)
+                break
+            if bar is not None:
+                bar.n = min(progress.cycle, n_steps)
+                bar.refresh()
+            time.sleep(0.1)
+        _terminate(emu, 5.0)
+    finally:
+        if ctl.poll() is None:
+            _terminate(ctl, 2.0)
+        if emu.poll() is None:
+            _terminate(emu, 2.0)
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+        if bar is not None:
+            bar.close()
+        time.sleep(0.1)  # let the last frames reach the logger
+        notifier.stop()
+        stop_flush.set()
+        writer.stop()
+        log_bus.shutdown()
+        if server is not None:
+            server.stop()
+    wall = time.monotonic() - t_wall0
+    return _finish(opts, out, sc, n_steps, ctl, emu, wall, interrupted, died_first)
+
+
+def _finish(
+    opts: RunOptions,
+    out: Path,
+    sc: Any,
+    n_steps: int,
+    ctl: subprocess.Popen[bytes],
+    emu: subprocess.Popen[bytes],
+    wall: float,
+    interrupted: str | None,
+    died_first: str | None,
+) -> tuple[int, dict[str, Any]]:
+    procs = {}
+    for name, p in (("controller", ctl), ("emulator", emu)):
+        rc, sig = _describe(p)
+        summ = _read_json(out / f"{name}.json")
+        reason = (summ or {}).get("reason") or (summ or {}).get("exit_reason")
+        if sig:
+            reason = f"killed by {sig}" + (f" (after: {reason})" if reason else "")
+        procs[name] = ProcessResult(name, rc, sig, reason, summ, _tail(out / f"{name}.out"))
+    frames = log_frames(out / "can.log")
+    truth = evaluate_truth(out / "truth.npz", sc, n_steps)
+    c = procs["controller"]
+    cycles = (c.summary or {}).get("cycles", 0)
+    loop_s = (c.summary or {}).get("loop_s")
+    ok = c.returncode == 0 and interrupted is None and died_first is None
+    tr, tl = frames["torques"]
+    summary: dict[str, Any] = {
+        "ok": ok,
+        "options": asdict(opts),
+        "out": str(out),
+        "scenario": sc.name,
+        "steps": n_steps,
+        "cycles": cycles,
+        "wall_time_s": wall,
+        "steps_per_second": (cycles / loop_s) if loop_s else None,
+        "cost": truth["cost"] if truth else None,
+        "cost_source": "truth.npz (float64 true pose)" if truth else None,
+        "final_error": truth["final_error"] if truth else None,
+        "max_torque": max((abs(t) for t in tr + tl), default=0.0),
+        "interrupted": interrupted,
+        "died_first": died_first,
+        "frames": {"total": frames["total"], "by_kind": frames["by_kind"]},
+        "processes": {
+            k: {
+                "returncode": v.returncode,
+                "signal": v.signal,
+                "reason": v.reason,
+                "output_tail": v.stderr_tail,
+            }
+            for k, v in procs.items()
+        },
+        "controller": c.summary,
+        "emulator": procs["emulator"].summary,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    if truth is not None and len(truth["pose"]):
+        from hil.plots import plot_path
+
+        ref = Reference(sc.reference)
+        rk = np.zeros(5)
+        ref_xy = np.array([(ref.sample(k * sc.T, rk), rk[:2].copy())[1] for k in range(n_steps)])
+        plot_path(
+            ref_xy,
+            {f"robot ({opts.mode}, over CAN)": truth["pose"][:, :2]},
+            out / "path.png",
+            title=f"{opts.clock} {opts.mode} seed {opts.seed}: cost {summary['cost']:.1f}",
+        )
+    if ok:
+        code = 0
+    elif c.returncode not in (None, 0) and c.signal is None:
+        code = c.returncode
+    else:
+        code = int(Fault.RUN_FAILED)
+    return code, summary

@@ -1,0 +1,387 @@
+"""The plant-emulator node: two ODrive-like axes and the robot behind them, on CAN.
+
+Two clocks (DESIGN.md):
+
+* **lockstep**: once both axes are in CLOSED_LOOP_CONTROL the node publishes the
+  encoder estimates of step 0; from then on it advances the robot by exactly T of
+  simulated time when it has received a torque command for *both* axes since its
+  last publication, then publishes both estimates of the next step. Heartbeats
+  follow simulated time (every ``heartbeat_period``) while stepping, wall time
+  otherwise. Same seed ⇒ the same frames, on any transport.
+* **realtime**: from the moment both axes are in closed loop the robot is integrated
+  in wall time, one internal step h per tick on an absolute monotonic grid (ticks
+  missed in a stall are caught up: the robot keeps moving while we were not
+  looking); torques are applied by zero-order hold as they arrive; encoder
+  estimates go out every ``encoder_period`` and heartbeats every
+  ``heartbeat_period`` of wall time.
+
+The torque watchdog runs on wall time in both clocks. Frames for other nodes are
+ignored; malformed frames are counted and dropped. The true pose is published
+(Sim_Pose frames) for logs and kept, at float64, for the run's cost (``truth``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import can
+import numpy as np
+
+from plant_emulator.axis import EmulatedAxis
+from plant_emulator.physics.plant import Plant
+from protocol import codec
+from protocol.configtools import ConfigError
+from protocol.status import StatusWriter
+
+Clock = Literal["lockstep", "realtime"]
+
+
+@dataclass(frozen=True)
+class EmulatorNodeConfig:
+    """Behaviour of the emulator node (times in seconds)."""
+
+    clock: Clock = "lockstep"
+    watchdog_timeout: float | None = 0.5
+    heartbeat_period: float = 0.1
+    encoder_period: float | None = None  #: realtime publication period (default: T)
+    right_node: int = codec.AXIS_RIGHT
+    left_node: int = codec.AXIS_LEFT
+    publish_truth: bool = True
+    truth_period: float = 0.1  #: Sim_Pose frames every this much simulated time
+    max_sim_seconds: float | None = None  #: stop when simulated time reaches this
+    idle_exit: float | None = 30.0  #: exit when no frame at all arrives for this long
+    torque_limit: float | None = None  #: the drives' own limit (None: as commanded)
+    truth_capacity: int = 200_000  #: preallocated rows of the recorded truth
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("lockstep", "realtime"):
+            raise ConfigError(f"clock: expected 'lockstep' or 'realtime', got {self.clock!r}")
+        if self.watchdog_timeout is not None and not self.watchdog_timeout > 0:
+            raise ConfigError(
+                f"watchdog_timeout: expected a positive number, got {self.watchdog_timeout!r}"
+            )
+        if not self.heartbeat_period > 0:
+            raise ConfigError(
+                f"heartbeat_period: expected a positive number, got {self.heartbeat_period!r}"
+            )
+        if self.encoder_period is not None and not self.encoder_period > 0:
+            raise ConfigError(
+                f"encoder_period: expected a positive number, got {self.encoder_period!r}"
+            )
+
+
+def _msg(arb_id: int, dlc: int = 8) -> can.Message:
+    return can.Message(arbitration_id=arb_id, is_extended_id=False, data=bytearray(dlc))
+
+
+class EmulatorNode:
+    """Run the emulator on ``bus`` until stopped; see the module docstring."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        plant: Plant,
+        cfg: EmulatorNodeConfig,
+        status: StatusWriter | None = None,
+        log: Callable[[str], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.bus, self.plant, self.cfg = bus, plant, cfg
+        self.status = status or StatusWriter(None, "emulator")
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.now = clock
+        self.classifier = codec.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
+        wd = cfg.watchdog_timeout
+        self.axes = (EmulatedAxis("0 (right)", wd, cfg.torque_limit),
+                     EmulatedAxis("1 (left)", wd, cfg.torque_limit))  # fmt: skip
+        ids = self.classifier.ids
+        c = codec
+        self._hb = (_msg(ids[c.HEARTBEAT_RIGHT]), _msg(ids[c.HEARTBEAT_LEFT]))
+        self._enc = (_msg(ids[c.ENCODER_RIGHT]), _msg(ids[c.ENCODER_LEFT]))
+        self._pose_xy = _msg(codec.ID_SIM_POSE_XY)
+        self._pose_phi = _msg(codec.ID_SIM_POSE_PHI)
+        self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)  # frames received per kind
+        self.rx_total = 0
+        self.foreign = 0  # well-formed frames that are not commands to our axes
+        self.fresh = [False, False]  # lockstep: torque received since last publication
+        self.armed = False
+        self.sim_step = 0  # whole intervals T simulated since arming
+        self.published = 0
+        self.tx_errors = 0
+        self._stop = False
+        self.exit_reason = "running"
+        self._last_rx = self.now()
+        n = cfg.truth_capacity
+        self.truth = np.zeros((n, 6))  # step, x, y, φ, τ_r, τ_l (τ applied after the pose)
+        self.truth_rows = 0
+        self._hb_steps = max(1, round(cfg.heartbeat_period / plant.cfg.T))
+        enc_period = cfg.encoder_period or plant.cfg.T
+        self._truth_every = max(1, round(cfg.truth_period / enc_period))
+
+    # ------------------------------------------------------------------ control
+    def stop(self, reason: str = "stopped") -> None:
+        """Ask the node to stop (safe from a signal handler)."""
+        self.exit_reason = reason
+        self._stop = True
+
+    # --------------------------------------------------------------- receiving
+    def handle(self, msg: can.Message) -> None:
+        """One received frame: classify, decode, act. Never raises on bad input."""
+        self.rx_total += 1
+        self._last_rx = self.now()
+        kind = self.classifier.classify_message(msg)
+        self.counts[kind] += 1
+        if kind < codec.AXIS_KIND_FIRST:  # UNKNOWN or BAD_LENGTH
+            return
+        side = kind & 1
+        base = kind & ~1
+        axis = self.axes[side] if base <= codec.CLEAR_ERRORS_RIGHT else None
+        data = msg.data
+        if base == codec.TORQUE_RIGHT and axis is not None:
+            t = codec.decode_input_torque(data)
+            if t is not None:
+                axis.set_input_torque(t, self.now())
+                if math.isfinite(t):
+                    self.fresh[side] = True
+        elif base == codec.SET_AXIS_STATE_RIGHT and axis is not None:
+            s = codec.decode_set_axis_state(data)
+            if s is not None:
+                axis.set_axis_state(s, self.now())
+        elif base == codec.SET_CONTROLLER_MODE_RIGHT and axis is not None:
+            m = codec.decode_set_controller_mode(data)
+            if m is not None:
+                axis.set_controller_mode(*m)
+        elif base == codec.ESTOP_RIGHT and axis is not None:
+            axis.estop()
+        elif base == codec.CLEAR_ERRORS_RIGHT and axis is not None:
+            axis.clear_errors()
+        else:  # heartbeats/encoders from someone else, telemetry, truth: not ours
+            self.foreign += 1
+        self._drain_events()
+
+    def _drain_events(self) -> None:
+        for ax in self.axes:
+            if ax.events:
+                for e in ax.events:
+                    self.log(f"dualcan emulator: {e}")
+                ax.events.clear()
+
+    # ------------------------------------------------------------------ sending
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.tx_errors += 1
+            if self.tx_errors == 1:
+                self.log(f"dualcan emulator: send failed: {exc}")
+            if self.tx_errors > 100:
+                self.stop(f"bus error: {exc}")
+
+    def send_heartbeats(self) -> None:
+        for ax, msg in zip(self.axes, self._hb):
+            codec.encode_heartbeat(msg.data, ax.error, ax.state)
+            self._send(msg)
+
+    def publish(self) -> None:
+        """Encoder estimates of both axes (and the truth frames) for the current state."""
+        pr, pl, vr, vl = self.plant.encoders()
+        codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
+        codec.encode_encoder_estimates(self._enc[1].data, pl, vl)
+        self._send(self._enc[0])
+        self._send(self._enc[1])
+        x, y, phi = self.plant.true_pose
+        if self.cfg.publish_truth and self.published % self._truth_every == 0:
+            codec.encode_sim_pose_xy(self._pose_xy.data, x, y)
+            codec.encode_sim_pose_phi(self._pose_phi.data, phi, self.sim_step)
+            self._send(self._pose_xy)
+            self._send(self._pose_phi)
+        i = self.truth_rows
+        if i < self.truth.shape[0]:
+            row = self.truth[i]
+            row[0], row[1], row[2], row[3] = self.sim_step, x, y, phi
+            self.truth_rows = i + 1
+        self.published += 1
+        self.fresh[0] = self.fresh[1] = False
+
+    def _record_torque(self, tr: float, tl: float) -> None:
+        i = self.truth_rows - 1
+        if 0 <= i < self.truth.shape[0]:
+            self.truth[i, 4], self.truth[i, 5] = tr, tl
+
+    # --------------------------------------------------------------------- runs
+    @property
+    def closed_loop(self) -> bool:
+        return all(ax.state == codec.CLOSED_LOOP_CONTROL for ax in self.axes)
+
+    def _check_watchdogs(self, now: float) -> None:
+        for ax in self.axes:
+            if ax.check_watchdog(now):
+                self._drain_events()
+                self.send_heartbeats()  # report the error promptly
+
+    def _sim_done(self) -> bool:
+        m = self.cfg.max_sim_seconds
+        return m is not None and self.sim_step * self.plant.cfg.T >= m - 1e-12
+
+    def _idle(self, now: float) -> bool:
+        ie = self.cfg.idle_exit
+        if ie is not None and now - self._last_rx > ie:
+            self.stop(f"no frame received for {ie:.1f} s")
+            return True
+        return False
+
+    def _update_status(self) -> None:
+        fault = next((f"axis-error-{ax.error:#x}" for ax in self.axes if ax.error), None)
+        self.status.update(
+            state="armed" if self.armed else "waiting",
+            clock=self.cfg.clock,
+            sim_time=self.sim_step * self.plant.cfg.T,
+            axis_states=[ax.state for ax in self.axes],
+            axis_errors=[ax.error for ax in self.axes],
+            fault=fault,
+        )
+
+    def run(self) -> int:
+        """Run until stopped; returns the exit code (0 on a requested stop)."""
+        try:
+            if self.cfg.clock == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            self._drain_events()
+            self.status.update(force=True, state="stopped", reason=self.exit_reason)
+        return 0 if not self.exit_reason.startswith(("no frame", "bus error")) else 1
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout=max(0.0, timeout))
+        except (can.CanError, OSError, ValueError) as exc:
+            self.stop(f"bus error: {exc}")
+            return None
+
+    def _run_lockstep(self) -> None:
+        now = self.now()
+        next_hb = now
+        T = self.plant.cfg.T
+        hb = self.cfg.heartbeat_period
+        while not self._stop:
+            # While stepping, heartbeats follow simulated time (deterministic frames);
+            # whenever no step happened for a heartbeat period (start-up, a slow or
+            # dead peer) they follow wall time.
+            if now >= next_hb:
+                self.send_heartbeats()
+                next_hb = now + hb
+            wd = self.cfg.watchdog_timeout
+            timeout = min(next_hb - now, wd / 4 if wd else 0.25)
+            msg = self._recv(timeout)
+            if msg is not None:
+                self.handle(msg)
+            now = self.now()
+            self._check_watchdogs(now)
+            if not self.armed and self.closed_loop:
+                self.armed = True
+                self.log("dualcan emulator: both axes in closed loop: lockstep starts")
+                self.send_heartbeats()
+                next_hb = now + hb
+                self.publish()
+            elif self.armed and self.closed_loop and self.fresh[0] and self.fresh[1]:
+                tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
+                self._record_torque(tr, tl)
+                self.plant.advance(tr, tl)
+                self.sim_step += 1
+                if self.sim_step % self._hb_steps == 0:
+                    self.send_heartbeats()
+                next_hb = now + hb
+                if self._sim_done():
+                    self.stop(f"simulated {self.sim_step * T:.3f} s")
+                    break
+                self.publish()
+            if msg is None:
+                self._idle(now)
+            self._update_status()
+
+    def _run_realtime(self) -> None:
+        plant = self.plant
+        h = plant.cfg.h
+        T = plant.cfg.T
+        enc_period = self.cfg.encoder_period or T
+        pub_ticks = max(1, round(enc_period / h))
+        n_per_T = round(T / h)
+        max_catchup = max(1, round(1.0 / h))
+        now = self.now()
+        next_hb = now
+        t0 = 0.0
+        tick = 0
+        while not self._stop:
+            if now >= next_hb:
+                self.send_heartbeats()
+                next_hb += self.cfg.heartbeat_period
+                if next_hb < now:
+                    next_hb = now + self.cfg.heartbeat_period
+            if self.armed:
+                due = int((now - t0) / h) - tick  # ticks whose deadline has passed
+                if due > 0:
+                    if due > max_catchup:  # a stall beyond 1 s: do not freeze the node
+                        tick += due - max_catchup
+                        due = max_catchup
+                    publish = False
+                    for _ in range(due):
+                        tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
+                        plant.advance(tr, tl, n_steps=1)
+                        tick += 1
+                        if tick % n_per_T == 0:
+                            self.sim_step += 1
+                        if tick % pub_ticks == 0:
+                            publish = True
+                    if publish:
+                        self.publish()
+                        self._record_torque(tr, tl)
+                    if self._sim_done():
+                        self.stop(f"simulated {self.sim_step * T:.3f} s")
+                        break
+                next_tick = t0 + (tick + 1) * h
+            else:
+                next_tick = now + 0.05
+            msg = self._recv(min(next_tick, next_hb) - self.now())
+            while msg is not None:
+                self.handle(msg)
+                msg = self._recv(0.0) if self.now() < next_tick else None
+            now = self.now()
+            self._check_watchdogs(now)
+            if not self.armed and self.closed_loop:
+                self.armed = True
+                t0 = now
+                tick = 0
+                self.log("dualcan emulator: both axes in closed loop: realtime starts")
+                self.publish()
+            self._idle(now)
+            self._update_status()
+
+    # ------------------------------------------------------------------ results
+    def summary(self) -> dict[str, object]:
+        return {
+            "exit_reason": self.exit_reason,
+            "clock": self.cfg.clock,
+            "sim_steps": self.sim_step,
+            "published": self.published,
+            "rx_total": self.rx_total,
+            "rx_by_kind": {codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
+            "foreign": self.foreign,
+            "tx_errors": self.tx_errors,
+            "axis_errors": [ax.error for ax in self.axes],
+            "axis_states": [ax.state for ax in self.axes],
+            "torque_commands": [ax.torque_commands for ax in self.axes],
+            "config": dataclasses.asdict(self.cfg),
+        }
+
+    def truth_arrays(self) -> dict[str, np.ndarray]:
+        """Recorded truth: step, pose (x, y, φ) [m, m, rad] float64, applied τ [N·m]."""
+        t = self.truth[: self.truth_rows]
+        return {"step": t[:, 0].astype(np.int64), "pose": t[:, 1:4].copy(), "tau": t[:, 4:6].copy()}
