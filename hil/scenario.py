@@ -44,8 +44,13 @@ class Scenario:
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     initial_pose: tuple[float, float, float] = (-0.5, -0.5, 0.0)
     spread: ParameterSpread = field(default_factory=ParameterSpread)
-    eps_sigma: float = 0.01
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    #: ε_k of (5) [rad/s per step]: 0.05 is a disturbance torque of ~0.5 N·m RMS per
+    #: wheel (unmodelled caster, floor, torque ripple), the size of the modelled
+    #: friction; docs/reproduction.md, "Noise". (Was 0.01, ~0.1 N·m: below Coulomb.)
+    eps_sigma: float = 0.05
+    #: Vel_Estimate noise 0.01 turns/s: an ODrive-like PLL on an 8192-CPR encoder
+    #: read at 20 Hz (docs/reproduction.md, "Noise"). (Was 0.002 turns/s.)
+    encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(vel_noise=0.01))
     gains: KinematicGains = field(default_factory=KinematicGains)
     kd: float = 0.0
     q1: tuple[float, float] = (1.0, 1.0)
