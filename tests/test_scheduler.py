@@ -97,7 +97,9 @@ def assert_accounting(loop: FixedRateLoop, rec: CycleRecords) -> None:
     # the miss definition: work finished after the next deadline
     done = rec.wake_ns + rec.compute_ns
     assert np.array_equal(rec.missed, done > rec.deadline_ns + T)
-    assert int(rec.k[-1]) + 1 == s.cycles + s.skipped + int(rec.k[0])
+    # grid indices 0 .. k_last: each executed or skipped, exactly once
+    assert int(rec.k[0]) == int(rec.skipped[0])
+    assert int(rec.k[-1]) + 1 == s.cycles + s.skipped
 
 
 # -- fake clock: exact accounting ------------------------------------------------------
@@ -376,16 +378,31 @@ def test_real_spin_margin_spins_and_pure_sleep_does_not() -> None:
     assert spun[0.0] < spun[200e-6]
 
 
-def test_stop_from_signal_handler() -> None:
+@pytest.mark.parametrize("during", ["step", "wait"])
+def test_stop_from_signal_handler(during: str) -> None:
+    """SIGALRM -> loop.stop(): the loop ends at the next cycle boundary.
+
+    The signal is raised in cycle 5, either at once (handled inside the step) or
+    0.3 ms later (handled during the wait for cycle 6, which is then not run).
+    """
     loop = FixedRateLoop(0.001, 10)
+
+    def step(k: int, deadline_ns: int) -> bool:
+        if loop.cycles == 5:
+            if during == "step":
+                os.kill(os.getpid(), signal.SIGALRM)
+            else:
+                signal.setitimer(signal.ITIMER_REAL, 0.0003)
+        return loop.cycles < 1000
+
     old = signal.signal(signal.SIGALRM, lambda signum, frame: loop.stop())
     try:
-        signal.setitimer(signal.ITIMER_REAL, 0.05)
-        stats = loop.run(lambda k, d: True)
+        stats = loop.run(step)
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
-    assert loop.stopped and stats.cycles > 0
+    assert loop.stopped
+    assert stats.cycles == 6
 
 
 @pytest.mark.parametrize(("capacity", "overflow"), [(10_000, "stop"), (500, "stop"), (500, "ring")])
