@@ -12,7 +12,11 @@ Then one cycle per sampling instant k:
 
 * **lockstep**: a cycle runs when a new encoder estimate of *both* axes has arrived;
 * **realtime**: :class:`firmware.scheduler.FixedRateLoop` wakes on absolute monotonic
-  deadlines; the cycle drains the receive queue and uses the newest estimates.
+  deadlines; the cycle requests fresh estimates of both axes (CANSimple remote/RTR
+  frames for Get_Encoder_Estimates, which an ODrive answers at once), waits for them
+  at most ``sample_timeout``, and uses the newest estimates it has (the drives'
+  cyclic ones if the replies are late). Sampling at the deadline keeps the feedback
+  delay small against T: the dead-beat laws (7) and (14) assume none.
   Deadlines skipped in a stall advance the reference clock
   (:meth:`Controller.skip`).
 
@@ -64,8 +68,8 @@ class NodeConfig:
     Stale feedback: in realtime an estimate older than ``max(stale_periods·T,
     stale_floor)`` is a fault; in lockstep, waiting longer than ``lockstep_timeout``
     for the next step's estimates is. The floor exists because shared virtual
-    machines stall for ~140 ms now and then (docs/timing.md); on a real board set it
-    to 0. ``max_speed`` [turns/s] and ``max_position`` [turns] bound plausible
+    machines stall for ~140 ms now and then, more under load (docs/timing.md); on a
+    real board set it to 0. ``max_speed`` [turns/s] and ``max_position`` [turns] bound plausible
     encoder values. ``inject_stall_at``/``inject_stall_s`` put a sleep into the core
     step of one cycle: a test hook for the timing machinery.
     """
@@ -76,7 +80,7 @@ class NodeConfig:
     left_node: int = codec.AXIS_LEFT
     startup_timeout: float = 5.0
     stale_periods: int = 5
-    stale_floor: float = 0.25
+    stale_floor: float = 0.5
     lockstep_timeout: float = 1.0
     heartbeat_timeout: float = 1.0
     ack_timeout: float = 0.3
@@ -89,6 +93,8 @@ class NodeConfig:
     cpu_affinity: tuple[int, ...] | None = None
     sched_fifo_priority: int | None = None
     record_capacity: int = 0
+    request_feedback: bool = True  #: realtime: RTR both estimates at each deadline
+    sample_timeout: float | None = None  #: wait for the replies (default min(T/4, 5 ms))
     inject_stall_at: int | None = None
     inject_stall_s: float = 0.0
 
@@ -154,6 +160,14 @@ class FirmwareNode:
             _msg(ids[c.SET_CONTROLLER_MODE_LEFT]),
         )
         self.m_estop = (_msg(ids[c.ESTOP_RIGHT], 0), _msg(ids[c.ESTOP_LEFT], 0))
+        self.m_rtr = tuple(
+            can.Message(arbitration_id=ids[k], is_extended_id=False, is_remote_frame=True, dlc=8)
+            for k in (c.ENCODER_RIGHT, c.ENCODER_LEFT)
+        )
+        self.sample_timeout = (
+            cfg.sample_timeout if cfg.sample_timeout is not None else min(self.T / 4, 5e-3)
+        )
+        self.late_samples = 0  # cycles whose requested estimates did not arrive in time
         self.m_status = _msg(codec.ID_CONTROLLER_STATUS)
         self.m_track = _msg(codec.ID_TRACKING_ERROR)
         self.m_health = _msg(codec.ID_ESTIMATOR_HEALTH)
@@ -179,6 +193,7 @@ class FirmwareNode:
         self.rec_send_ns = np.zeros(n, dtype=np.int64)
         self.rec_age_ns = np.zeros(n, dtype=np.int64)
         self.rec_e2e_ns = np.full(n, -1, dtype=np.int64)
+        self.rec_sample_ns = np.full(n, -1, dtype=np.int64)  # RTR → both replies
         self._last_tx_wall = 0.0  # wall time of the last torque send
         self._e2e_open = -1  # record index waiting for its first reflected estimate
         # -- state -----------------------------------------------------------------
@@ -400,6 +415,25 @@ class FirmwareNode:
                     f"error {self.hb_error[s]:#x}",
                 )
 
+    def _sample(self) -> None:
+        """Request both estimates (RTR) and wait for them, at most ``sample_timeout``."""
+        seen0, seen1 = self.enc_count
+        t0 = time.perf_counter_ns()
+        self._send(self.m_rtr[0])
+        self._send(self.m_rtr[1])
+        t_end = time.monotonic() + self.sample_timeout
+        while self.enc_count[0] == seen0 or self.enc_count[1] == seen1:
+            left = t_end - time.monotonic()
+            if left <= 0:
+                self.late_samples += 1
+                return
+            msg = self._recv(left)
+            if msg is not None:
+                self.handle(msg)
+        i = self.cycles
+        if i < self.cfg.record_capacity:
+            self.rec_sample_ns[i] = time.perf_counter_ns() - t0
+
     def _cycle(self, lateness_ns: int) -> None:
         ctrl = self.ctrl
         if self.cfg.clock == "realtime":
@@ -482,23 +516,23 @@ class FirmwareNode:
         with loop:
             while not loop.stopped:
                 k, _deadline, lateness = loop.wait_next()
-                if loop.stopped or self._stop_reason is not None:
-                    loop.done_cycle()
-                    break
-                if n is not None and k >= n:
-                    loop.done_cycle()
+                if loop.stopped or self._stop_reason is not None or (n is not None and k >= n):
+                    loop.cancel_cycle()  # woken to stop, or a stall skipped past the end
                     break
                 if last_k >= 0 and k > last_k + 1:
                     self.ctrl.skip(k - last_k - 1)
                 last_k = k
                 try:
                     self._drain()
+                    if cfg.request_feedback:
+                        self._sample()
                     self._check_peers()
                     self._cycle(lateness)
                 finally:
-                    if loop.done_cycle():
-                        pass
+                    loop.done_cycle()
                     self.misses = loop.misses
+                if n is not None and k + 1 >= n:
+                    break
         if self._stop_reason is not None:
             raise _StopError(Fault.INTERRUPTED, self._stop_reason)
 
@@ -581,6 +615,7 @@ class FirmwareNode:
             "T": self.T,
             "cycles": self.cycles,
             "misses": self.misses,
+            "late_samples": self.late_samples,
             "max_abs_torque": self.max_abs_torque,
             "startup_s": (self.t_running - self.t_start) if self.t_running else None,
             "loop_s": (self.t_end_loop - self.t_running) if self.t_running else None,
@@ -605,6 +640,7 @@ class FirmwareNode:
             "send_ns": self.rec_send_ns[:n].copy(),
             "feedback_age_ns": self.rec_age_ns[:n].copy(),
             "e2e_ns": self.rec_e2e_ns[:n].copy(),
+            "sample_ns": self.rec_sample_ns[:n].copy(),
         }
         if self.loop is not None:
             r = self.loop.records()

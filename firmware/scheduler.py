@@ -466,7 +466,7 @@ class FixedRateLoop:
             return
         self._running = False
         if self._in_cycle:  # abandoned mid-cycle (exception or stop): keep the skip count
-            self._cancel_cycle()
+            self.cancel_cycle()
         self._restore()
 
     def __enter__(self) -> FixedRateLoop:
@@ -580,7 +580,7 @@ class FixedRateLoop:
         self._in_cycle = False
         return missed
 
-    def _cancel_cycle(self) -> None:
+    def cancel_cycle(self) -> None:
         """Drop a cycle that was waited for but not run; its skipped deadlines count."""
         skipped = self._pending_skipped
         if skipped:
@@ -602,7 +602,7 @@ class FixedRateLoop:
             while not self._stop:
                 k, deadline, _ = self.wait_next()
                 if self._stop:
-                    self._cancel_cycle()
+                    self.cancel_cycle()
                     break
                 cont = step(k, deadline)
                 self.done_cycle()

@@ -14,7 +14,8 @@ State machine, as a real drive behaves for the commands dualcan uses:
 * the watchdog: in closed loop, no ``Set_Input_Torque`` for ``watchdog_timeout`` s →
   WATCHDOG_TIMER_EXPIRED, IDLE, zero torque;
 * ``Estop``: ESTOP_REQUESTED latched, IDLE, zero torque;
-* ``Clear_Errors``: clears the latched error (the axis stays IDLE).
+* ``Clear_Errors``: clears the latched error (the axis stays IDLE);
+* overspeed (reported by the node): CONTROLLER_FAILED, IDLE.
 
 Time is passed in (monotonic seconds): the axis owns no clock.
 """
@@ -44,6 +45,7 @@ class EmulatedAxis:
         "torque_commands",
         "torque_limit",
         "watchdog_timeout",
+        "watchdog_trip_time",
     )
 
     def __init__(
@@ -59,6 +61,7 @@ class EmulatedAxis:
         self.input_torque = 0.0
         self.last_torque_time = 0.0
         self.torque_commands = 0
+        self.watchdog_trip_time: float | None = None  # monotonic time of the first trip
         self.events: list[str] = []  # human-readable transitions (bounded by the caller)
 
     # ------------------------------------------------------------------ commands
@@ -94,6 +97,10 @@ class EmulatedAxis:
         self.input_torque = torque
         self.last_torque_time = now
 
+    def overspeed(self, rate: float) -> None:
+        """The wheel exceeds the drive's speed limit: the drive faults and disarms."""
+        self._latch(AXIS_ERROR_CONTROLLER_FAILED, f"overspeed ({rate:.1f} rad/s)")
+
     def estop(self) -> None:
         self._latch(codec.AXIS_ERROR_ESTOP_REQUESTED, "Estop")
 
@@ -111,6 +118,8 @@ class EmulatedAxis:
             and self.state == codec.CLOSED_LOOP_CONTROL
             and now - self.last_torque_time > wd
         ):
+            if self.watchdog_trip_time is None:
+                self.watchdog_trip_time = now
             self._latch(
                 codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
                 f"watchdog: no torque command for {now - self.last_torque_time:.3f} s",

@@ -12,8 +12,11 @@ Two clocks (DESIGN.md):
   in wall time, one internal step h per tick on an absolute monotonic grid (ticks
   missed in a stall are caught up: the robot keeps moving while we were not
   looking); torques are applied by zero-order hold as they arrive; encoder
-  estimates go out every ``encoder_period`` and heartbeats every
-  ``heartbeat_period`` of wall time.
+  estimates go out every ``encoder_period`` (10 ms, ODrive's default rate) and
+  heartbeats every ``heartbeat_period`` of wall time; a remote (RTR) request for
+  Get_Encoder_Estimates is answered at once with the robot integrated up to that
+  instant, as CANSimple allows (the firmware samples this way at each deadline).
+  The true pose is recorded on the simulated-time grid k·T.
 
 The torque watchdog runs on wall time in both clocks. Frames for other nodes are
 ignored; malformed frames are counted and dropped. The true pose is published
@@ -49,7 +52,7 @@ class EmulatorNodeConfig:
     clock: Clock = "lockstep"
     watchdog_timeout: float | None = 0.5
     heartbeat_period: float = 0.1
-    encoder_period: float | None = None  #: realtime publication period (default: T)
+    encoder_period: float | None = 0.01  #: realtime cyclic estimates (ODrive default 10 ms)
     right_node: int = codec.AXIS_RIGHT
     left_node: int = codec.AXIS_LEFT
     publish_truth: bool = True
@@ -58,6 +61,7 @@ class EmulatorNodeConfig:
     idle_exit: float | None = 30.0  #: exit when no frame at all arrives for this long
     torque_limit: float | None = None  #: the drives' own limit (None: as commanded)
     truth_capacity: int = 200_000  #: preallocated rows of the recorded truth
+    overspeed: float = 300.0  #: wheel rate [rad/s] at which a drive trips (and stops)
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -104,6 +108,7 @@ class EmulatorNode:
         c = codec
         self._hb = (_msg(ids[c.HEARTBEAT_RIGHT]), _msg(ids[c.HEARTBEAT_LEFT]))
         self._enc = (_msg(ids[c.ENCODER_RIGHT]), _msg(ids[c.ENCODER_LEFT]))
+        self._rtr_side = {ids[c.ENCODER_RIGHT]: 0, ids[c.ENCODER_LEFT]: 1}
         self._pose_xy = _msg(codec.ID_SIM_POSE_XY)
         self._pose_phi = _msg(codec.ID_SIM_POSE_PHI)
         self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)  # frames received per kind
@@ -121,6 +126,14 @@ class EmulatorNode:
         self.truth = np.zeros((n, 6))  # step, x, y, φ, τ_r, τ_l (τ applied after the pose)
         self.truth_rows = 0
         self._hb_steps = max(1, round(cfg.heartbeat_period / plant.cfg.T))
+        self.rtr_replies = 0
+        self.rtr_ignored = 0
+        self.skipped_ticks = 0
+        self._h = plant.cfg.h
+        self._n_per_T = round(plant.cfg.T / plant.cfg.h)
+        self._max_catchup = max(1, round(1.0 / plant.cfg.h))
+        self._t0 = 0.0
+        self._tick = 0
         enc_period = cfg.encoder_period or plant.cfg.T
         self._truth_every = max(1, round(cfg.truth_period / enc_period))
 
@@ -135,6 +148,11 @@ class EmulatorNode:
         """One received frame: classify, decode, act. Never raises on bad input."""
         self.rx_total += 1
         self._last_rx = self.now()
+        if msg.is_remote_frame and not msg.is_extended_id:
+            side = self._rtr_side.get(msg.arbitration_id)
+            if side is not None:
+                self.reply_rtr(side)
+                return
         kind = self.classifier.classify_message(msg)
         self.counts[kind] += 1
         if kind < codec.AXIS_KIND_FIRST:  # UNKNOWN or BAD_LENGTH
@@ -189,24 +207,11 @@ class EmulatorNode:
             self._send(msg)
 
     def publish(self) -> None:
-        """Encoder estimates of both axes (and the truth frames) for the current state."""
-        pr, pl, vr, vl = self.plant.encoders()
-        codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
-        codec.encode_encoder_estimates(self._enc[1].data, pl, vl)
-        self._send(self._enc[0])
-        self._send(self._enc[1])
-        x, y, phi = self.plant.true_pose
-        if self.cfg.publish_truth and self.published % self._truth_every == 0:
-            codec.encode_sim_pose_xy(self._pose_xy.data, x, y)
-            codec.encode_sim_pose_phi(self._pose_phi.data, phi, self.sim_step)
-            self._send(self._pose_xy)
-            self._send(self._pose_phi)
-        i = self.truth_rows
-        if i < self.truth.shape[0]:
-            row = self.truth[i]
-            row[0], row[1], row[2], row[3] = self.sim_step, x, y, phi
-            self.truth_rows = i + 1
-        self.published += 1
+        """Lockstep: estimates of both axes for the current step, truth, and the record."""
+        self._publish_estimates()
+        if self.cfg.publish_truth and (self.published - 1) % self._truth_every == 0:
+            self._publish_truth_frames()
+        self._record_truth()
         self.fresh[0] = self.fresh[1] = False
 
     def _record_torque(self, tr: float, tl: float) -> None:
@@ -296,6 +301,7 @@ class EmulatorNode:
                 self._record_torque(tr, tl)
                 self.plant.advance(tr, tl)
                 self.sim_step += 1
+                self._guard_overspeed()
                 if self.sim_step % self._hb_steps == 0:
                     self.send_heartbeats()
                 next_hb = now + hb
@@ -307,60 +313,113 @@ class EmulatorNode:
                 self._idle(now)
             self._update_status()
 
-    def _run_realtime(self) -> None:
+    def _catch_up(self, now: float) -> bool:
+        """Realtime: integrate every internal step h whose tick time has passed.
+
+        Ticks missed in a stall are integrated in a burst (the robot kept moving),
+        at most one second of them (a longer stall skips the rest, counted).
+        Returns True if at least one step was integrated.
+        """
         plant = self.plant
-        h = plant.cfg.h
-        T = plant.cfg.T
-        enc_period = self.cfg.encoder_period or T
-        pub_ticks = max(1, round(enc_period / h))
-        n_per_T = round(T / h)
-        max_catchup = max(1, round(1.0 / h))
-        now = self.now()
-        next_hb = now
-        t0 = 0.0
-        tick = 0
+        due = int((now - self._t0) / self._h) - self._tick
+        if due <= 0:
+            return False
+        if due > self._max_catchup:
+            self.skipped_ticks += due - self._max_catchup
+            self._tick += due - self._max_catchup
+            due = self._max_catchup
+        for _ in range(due):
+            tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
+            if self._tick % self._n_per_T == 0:
+                self._record_truth()
+                self._record_torque(tr, tl)
+            plant.advance(tr, tl, n_steps=1)
+            self._tick += 1
+            if self._tick % self._n_per_T == 0:
+                self.sim_step += 1
+        self._guard_overspeed()
+        return True
+
+    def _guard_overspeed(self) -> None:
+        """A drive trips on overspeed (and a numerically exploding robot is stopped)."""
+        nr, nl = self.plant.nu
+        lim = self.cfg.overspeed
+        if not (abs(nr) <= lim and abs(nl) <= lim):  # also catches NaN
+            for ax in self.axes:
+                ax.overspeed(max(abs(nr), abs(nl)))
+            self.plant.stop_wheels()
+            self._drain_events()
+
+    def _record_truth(self) -> None:
+        i = self.truth_rows
+        if i < self.truth.shape[0]:
+            x, y, phi = self.plant.true_pose
+            row = self.truth[i]
+            row[0], row[1], row[2], row[3] = self.sim_step, x, y, phi
+            self.truth_rows = i + 1
+
+    def reply_rtr(self, side: int) -> None:
+        """Answer a remote (RTR) request for Get_Encoder_Estimates of one axis."""
+        if self.cfg.clock == "realtime" and self.armed:
+            self._catch_up(self.now())
+        elif self.cfg.clock == "lockstep":
+            self.rtr_ignored += 1  # lockstep publishes by step; an extra pair would desync
+            return
+        pr, pl, vr, vl = self.plant.encoders()
+        msg = self._enc[side]
+        codec.encode_encoder_estimates(msg.data, pl if side else pr, vl if side else vr)
+        self._send(msg)
+        self.rtr_replies += 1
+
+    def _publish_estimates(self) -> None:
+        pr, pl, vr, vl = self.plant.encoders()
+        codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
+        codec.encode_encoder_estimates(self._enc[1].data, pl, vl)
+        self._send(self._enc[0])
+        self._send(self._enc[1])
+        self.published += 1
+
+    def _publish_truth_frames(self) -> None:
+        x, y, phi = self.plant.true_pose
+        codec.encode_sim_pose_xy(self._pose_xy.data, x, y)
+        codec.encode_sim_pose_phi(self._pose_phi.data, phi, self.sim_step)
+        self._send(self._pose_xy)
+        self._send(self._pose_phi)
+
+    def _run_realtime(self) -> None:
+        cfg = self.cfg
+        enc_period = cfg.encoder_period or self.plant.cfg.T
+        next_hb = next_enc = next_truth = self.now()
         while not self._stop:
+            now = self.now()
             if now >= next_hb:
                 self.send_heartbeats()
-                next_hb += self.cfg.heartbeat_period
-                if next_hb < now:
-                    next_hb = now + self.cfg.heartbeat_period
+                next_hb = max(next_hb + cfg.heartbeat_period, now)
             if self.armed:
-                due = int((now - t0) / h) - tick  # ticks whose deadline has passed
-                if due > 0:
-                    if due > max_catchup:  # a stall beyond 1 s: do not freeze the node
-                        tick += due - max_catchup
-                        due = max_catchup
-                    publish = False
-                    for _ in range(due):
-                        tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
-                        plant.advance(tr, tl, n_steps=1)
-                        tick += 1
-                        if tick % n_per_T == 0:
-                            self.sim_step += 1
-                        if tick % pub_ticks == 0:
-                            publish = True
-                    if publish:
-                        self.publish()
-                        self._record_torque(tr, tl)
-                    if self._sim_done():
-                        self.stop(f"simulated {self.sim_step * T:.3f} s")
-                        break
-                next_tick = t0 + (tick + 1) * h
+                self._catch_up(now)
+                if now >= next_enc:
+                    self._publish_estimates()
+                    next_enc = max(next_enc + enc_period, now)
+                if cfg.publish_truth and now >= next_truth:
+                    self._publish_truth_frames()
+                    next_truth = max(next_truth + cfg.truth_period, now)
+                if self._sim_done():
+                    self.stop(f"simulated {self.sim_step * self.plant.cfg.T:.3f} s")
+                    break
+                wake = min(next_hb, next_enc, self._t0 + (self._tick + 1) * self._h)
             else:
-                next_tick = now + 0.05
-            msg = self._recv(min(next_tick, next_hb) - self.now())
+                wake = min(next_hb, now + 0.05)
+            msg = self._recv(wake - self.now())
             while msg is not None:
                 self.handle(msg)
-                msg = self._recv(0.0) if self.now() < next_tick else None
+                msg = self._recv(0.0) if self.now() < wake else None
             now = self.now()
             self._check_watchdogs(now)
             if not self.armed and self.closed_loop:
                 self.armed = True
-                t0 = now
-                tick = 0
+                self._t0, self._tick = now, 0
                 self.log("dualcan emulator: both axes in closed loop: realtime starts")
-                self.publish()
+                next_enc = now
             self._idle(now)
             self._update_status()
 
@@ -378,6 +437,10 @@ class EmulatorNode:
             "axis_errors": [ax.error for ax in self.axes],
             "axis_states": [ax.state for ax in self.axes],
             "torque_commands": [ax.torque_commands for ax in self.axes],
+            "rtr_replies": self.rtr_replies,
+            "rtr_ignored": self.rtr_ignored,
+            "skipped_ticks": self.skipped_ticks,
+            "watchdog_trips": [ax.watchdog_trip_time for ax in self.axes],
             "config": dataclasses.asdict(self.cfg),
         }
 

@@ -22,7 +22,8 @@ from plant_emulator.physics.sensors import EncoderConfig, encoder_reading
 from protocol.configtools import ConfigError
 
 #: Internal RK4 step [s], chosen by the step-halving test (tests/test_physics.py):
-#: halving it changes the 10-s state by < 1e-9 m / rad.
+#: halving it changes the state after 10 s by < 1e-7 (measured 1.5e-8), far below
+#: one encoder count (7.7e-4 rad).
 DEFAULT_H = 0.005
 
 
@@ -103,6 +104,14 @@ class Plant:
         pr, vr = encoder_reading(s[3], s[5], enc, float(z0))
         pl, vl = encoder_reading(s[4], s[6], enc, float(z1))
         return pr, pl, vr, vl
+
+    def stop_wheels(self) -> None:
+        """Bring the wheels to rest (a tripped drive brakes). A coordinate that is no
+        longer finite (an exploding integration) is set to 0: the robot is lost, and
+        the drives have already faulted."""
+        s = self.state
+        pose = tuple(v if math.isfinite(v) else 0.0 for v in s[:5])
+        self.state = (*pose, 0.0, 0.0)  # type: ignore[assignment]
 
     @property
     def true_pose(self) -> tuple[float, float, float]:

@@ -1,0 +1,339 @@
+"""Over CAN: the nodes through real frames, lockstep equality, realtime, the launcher."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware.core.controller import Controller
+from firmware.faults import Fault
+from firmware.node import FirmwareNode, NodeConfig
+from hil.launcher import RunOptions, log_frames, run_hil
+from hil.scenario import controller_config, get_scenario, plant_config
+from hil.trial import run_trial
+from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.physics.plant import Plant
+from protocol import codec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _vbus(channel: str) -> can.BusABC:
+    return can.Bus(interface="virtual", channel=channel)
+
+
+def _msg(arb: int, data: bytes | bytearray = b"") -> can.Message:
+    return can.Message(arbitration_id=arb, is_extended_id=False, data=data)
+
+
+class Sniffer:
+    """A third node that records every frame on the bus."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = _vbus(channel)
+        self.frames: list[can.Message] = []
+        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.bus.shutdown()
+
+    def of(self, arb: int) -> list[can.Message]:
+        return [m for m in list(self.frames) if m.arbitration_id == arb]
+
+
+def _emulator(channel: str, seed: int = 0, **cfg: object) -> tuple[EmulatorNode, threading.Thread]:
+    sc = get_scenario("paper")
+    node = EmulatorNode(_vbus(channel), Plant(plant_config(sc, seed)), EmulatorNodeConfig(**cfg),
+                        log=lambda s: None)  # fmt: skip
+    t = threading.Thread(target=node.run, daemon=True)
+    t.start()
+    return node, t
+
+
+def _wait_for(pred, timeout: float = 5.0) -> bool:  # type: ignore[no-untyped-def]
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+# --------------------------------------------------------------------------- 4: paths
+
+
+def test_startup_handshake_through_real_frames() -> None:
+    ch = f"t-{uuid.uuid4()}"
+    sniff = Sniffer(ch)
+    emu, et = _emulator(ch)
+    try:
+        sc = get_scenario("paper", seconds=1.0)
+        node = FirmwareNode(_vbus(ch), Controller(controller_config(sc, "dual", 0)),
+                            NodeConfig(seconds=1.0), log=lambda s: None)  # fmt: skip
+        assert node.run() == Fault.NONE
+        assert node.cycles == 20 and node.acknowledged
+        # The firmware's requests, in order, for each axis: torque mode, zero torque,
+        # closed loop ... then at the end zero torque and IDLE.
+        for side, node_id in ((0, 0), (1, 1)):
+            mode = sniff.of(codec.arbitration_id(node_id, codec.CMD_SET_CONTROLLER_MODE))
+            states = sniff.of(codec.arbitration_id(node_id, codec.CMD_SET_AXIS_STATE))
+            torques = sniff.of(codec.arbitration_id(node_id, codec.CMD_SET_INPUT_TORQUE))
+            assert [codec.decode_set_controller_mode(m.data) for m in mode] == [(1, 1)]
+            assert [codec.decode_set_axis_state(m.data) for m in states] == [8, 1]
+            assert mode[0].timestamp <= torques[0].timestamp <= states[0].timestamp
+            assert codec.decode_input_torque(torques[0].data) == 0.0
+            assert codec.decode_input_torque(torques[-1].data) == 0.0
+            assert len(torques) == 1 + 20 + 1
+            del side
+        assert emu.axes[0].state == codec.IDLE and emu.axes[0].error == 0
+    finally:
+        emu.stop()
+        et.join(5)
+        sniff.close()
+
+
+def test_watchdog_estop_and_clear_errors_through_real_frames() -> None:
+    ch = f"t-{uuid.uuid4()}"
+    emu, et = _emulator(ch, watchdog_timeout=0.2)
+    host = _vbus(ch)
+    hb = codec.arbitration_id(0, codec.CMD_HEARTBEAT)
+    try:
+        buf = bytearray(8)
+
+        def last_heartbeat() -> tuple[int, int] | None:
+            got = None
+            while (m := host.recv(0.0)) is not None:
+                if m.arbitration_id == hb:
+                    got = codec.decode_heartbeat(m.data)
+            return got
+
+        host.send(_msg(0x00B, codec.encode_set_controller_mode(bytearray(8), 1, 1)))
+        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
+        t_last = time.monotonic()
+        host.send(_msg(0x00E, codec.encode_input_torque(bytearray(8), 1.5)))
+        assert _wait_for(lambda: emu.axes[0].applied_torque() == 1.5, 1.0)
+        # no more torque commands: the watchdog trips, torque 0, error, IDLE
+        assert _wait_for(lambda: emu.axes[0].error & codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, 3.0)
+        assert time.monotonic() - t_last >= 0.2
+        assert emu.axes[0].applied_torque() == 0.0
+        assert _wait_for(lambda: last_heartbeat() == (0x800, codec.IDLE), 2.0)
+        # closed loop is refused while the error is latched ...
+        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        time.sleep(0.1)
+        assert emu.axes[0].state == codec.IDLE
+        # ... until Clear_Errors
+        host.send(_msg(0x018))
+        assert _wait_for(lambda: emu.axes[0].error == 0)
+        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
+        host.send(_msg(0x00E, codec.encode_input_torque(bytearray(8), 2.0)))
+        host.send(_msg(0x002))  # Estop
+        assert _wait_for(lambda: emu.axes[0].error & codec.AXIS_ERROR_ESTOP_REQUESTED)
+        assert emu.axes[0].state == codec.IDLE and emu.axes[0].applied_torque() == 0.0
+        # a non-finite torque is rejected as a drive would
+        host.send(_msg(0x018))
+        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
+        host.send(_msg(0x00E, codec.encode_input_torque(bytearray(8), math.nan)))
+        assert _wait_for(lambda: emu.axes[0].error & 0x200)
+        assert emu.axes[0].state == codec.IDLE
+        assert emu.axes[1].state == codec.IDLE  # the other axis was never addressed
+    finally:
+        emu.stop()
+        et.join(5)
+        host.shutdown()
+
+
+class FakeDrives:
+    """Two drives that heartbeat and obey state requests but send encoders only
+    while ``feeding`` is set: the stale-feedback path."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = _vbus(channel)
+        self.state = [1, 1]
+        self.feeding = threading.Event()
+        self.feeding.set()
+        self.stop = threading.Event()
+        self.torques: list[tuple[int, float]] = []
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        next_enc = 0.0
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                for n in (0, 1):
+                    self.bus.send(
+                        _msg(n << 5 | 1, codec.encode_heartbeat(bytearray(8), 0, self.state[n]))
+                    )
+                next_hb = now + 0.05
+            if now >= next_enc and self.feeding.is_set():
+                for n in (0, 1):
+                    self.bus.send(
+                        _msg(n << 5 | 9, codec.encode_encoder_estimates(bytearray(8), 0.0, 0.0))
+                    )
+                next_enc = now + 0.05
+            m = self.bus.recv(0.005)
+            if m is None:
+                continue
+            node, cmd = codec.split_id(m.arbitration_id)
+            if node in (0, 1) and cmd == codec.CMD_SET_AXIS_STATE:
+                self.state[node] = codec.decode_set_axis_state(m.data) or 1
+            elif node in (0, 1) and cmd == codec.CMD_SET_INPUT_TORQUE:
+                self.torques.append((node, codec.decode_input_torque(m.data) or 0.0))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.t.join(2)
+        self.bus.shutdown()
+
+
+def test_stale_feedback_goes_safe_through_real_frames() -> None:
+    ch = f"t-{uuid.uuid4()}"
+    drives = FakeDrives(ch)
+    sniff = Sniffer(ch)
+    try:
+        sc = get_scenario("paper")
+        cfg = NodeConfig(clock="realtime", seconds=30.0, stale_periods=3, stale_floor=0.15)
+        node = FirmwareNode(_vbus(ch), Controller(controller_config(sc, "tna", 0)), cfg,
+                            log=lambda s: None)  # fmt: skip
+        threading.Timer(1.0, drives.feeding.clear).start()  # the encoders fall silent
+        t0 = time.monotonic()
+        assert node.run() == Fault.STALE_FEEDBACK
+        assert time.monotonic() - t0 < 5.0
+        assert "encoder estimate" in node.why and "old" in node.why
+        assert node.acknowledged  # the fake drives went IDLE when asked
+        assert drives.state == [codec.IDLE, codec.IDLE]
+        assert [t for _, t in drives.torques[-2:]] == [0.0, 0.0]
+        st = [codec.decode_controller_status(m.data) for m in sniff.of(codec.ID_CONTROLLER_STATUS)]
+        assert st[-1][0] == codec.STATE_FAULT and st[-1][2] & Fault.STALE_FEEDBACK.bit
+        # reaction: safe within the stale limit (+ one period, + a stall allowance)
+        assert node.summary()["reaction_s"] < 0.15 + 0.05 + 0.3
+    finally:
+        sniff.close()
+        drives.close()
+
+
+def test_startup_without_drives_is_a_startup_fault() -> None:
+    ch = f"t-{uuid.uuid4()}"
+    node = FirmwareNode(_vbus(ch), Controller(controller_config(get_scenario("paper"), "dual", 0)),
+                        NodeConfig(startup_timeout=0.3), log=lambda s: None)  # fmt: skip
+    assert node.run() == Fault.STARTUP
+    assert "no heartbeat from axis 0 (right) and 1 (left)" in node.why
+
+
+# ------------------------------------------------------------- 2: lockstep equality
+
+
+def test_lockstep_over_the_default_bus_equals_the_in_process_trial(tmp_path: Path) -> None:
+    """Two real processes over python-can-remote: torques and cost bit for bit."""
+    code, s = run_hil(
+        RunOptions(mode="dual", seconds=20, seed=3, out=str(tmp_path), progress=False)
+    )
+    assert code == 0, s["processes"]
+    trial = run_trial("dual", seed=3, seconds=20, record=True)
+    assert trial.series is not None
+    assert s["cost"] == trial.cost
+    tr, tl = log_frames(tmp_path / "can.log")["torques"]
+    n = trial.steps
+    # start-up zero, the n commanded torques, the safe-stop zero
+    assert len(tr) == len(tl) == n + 2
+    assert np.array_equal(np.array([tr[1 : n + 1], tl[1 : n + 1]]).T, trial.series["tau"])
+    assert s["cycles"] == n
+
+
+def test_lockstep_with_python_can_virtual_bus_in_one_process() -> None:
+    """The same core and nodes on python-can's in-process virtual bus (threads)."""
+    ch = f"t-{uuid.uuid4()}"
+    sniff = Sniffer(ch)
+    emu, et = _emulator(ch, seed=1)
+    try:
+        sc = get_scenario("paper", seconds=5.0)
+        node = FirmwareNode(_vbus(ch), Controller(controller_config(sc, "hce", 1)),
+                            NodeConfig(seconds=5.0), log=lambda s: None)  # fmt: skip
+        assert node.run() == Fault.NONE
+        tr = [codec.decode_input_torque(m.data) for m in sniff.of(codec.ID_TORQUE_RIGHT)]
+    finally:
+        emu.stop()
+        et.join(5)
+        sniff.close()
+    trial = run_trial("hce", seed=1, seconds=5.0, record=True)
+    assert trial.series is not None
+    assert tr[1:-1] == list(trial.series["tau"][:, 0])
+
+
+# ------------------------------------------------------------------- 3: realtime
+
+
+def test_realtime_run_keeps_its_period_and_accounts_for_every_cycle(tmp_path: Path) -> None:
+    code, s = run_hil(RunOptions(mode="dual", seconds=10, clock="realtime", out=str(tmp_path),
+                                 progress=False))  # fmt: skip
+    assert code == 0, s["processes"]
+    ctl = s["controller"]
+    loop = ctl["loop"]
+    T_ns = loop["period_ns"]
+    # every grid deadline 0 … n−1 was either run or skipped (counted): nothing lost
+    assert loop["cycles"] + loop["skipped"] == 200
+    with np.load(tmp_path / "timing.npz") as z:
+        deadline = z["loop_deadline_ns"]
+        k = z["loop_k"]
+        lateness = z["loop_lateness_ns"]
+        missed = z["loop_missed"]
+        skipped = z["loop_skipped"]
+    # no drift: every deadline is on the original grid t0 + k·T
+    assert np.array_equal(deadline - loop["t0_ns"], k * T_ns)
+    assert np.all(lateness >= 0)
+    # accounting: the reported misses are exactly the recorded ones
+    assert loop["misses"] == int(missed.sum()) + int(skipped.sum())
+    assert ctl["misses"] == loop["misses"]
+    # the stale-feedback check ran and passed on every cycle (no fault); ages recorded
+    assert ctl["fault"] is None and ctl["dropped"]["non-finite"] == 0
+
+
+# ------------------------------------------------------------------ 5: the CLI
+
+
+def test_dualcan_run_end_to_end_from_the_cli(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run(
+        [sys.executable, "-m", "hil", "run", "--seconds", "5", "--out", str(out), "--no-progress"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "ok:" in r.stdout
+    for name in ("can.log", "summary.json", "path.png"):
+        assert (out / name).stat().st_size > 0, name
+    db = codec.load_dbc()
+    decoded = 0
+    for msg in can.LogReader(str(out / "can.log")):
+        db.decode_message(msg.arbitration_id, msg.data)  # raises on an unknown frame
+        decoded += 1
+    assert decoded > 100
+
+
+# ------------------------------------------------------------------ 6: SocketCAN
+
+
+@pytest.mark.skipif(
+    not Path("/sys/class/net/vcan0").exists(), reason="kernel vcan0 absent (no vcan module)"
+)
+def test_socketcan_vcan0_lockstep_equals_sim(tmp_path: Path) -> None:
+    code, s = run_hil(RunOptions(seconds=5, interface="socketcan", channel="vcan0",
+                                 out=str(tmp_path), progress=False))  # fmt: skip
+    assert code == 0
+    assert s["cost"] == run_trial("dual", seed=0, seconds=5).cost
