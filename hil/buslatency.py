@@ -307,7 +307,8 @@ class _Variant:
 
 
 def compare(seconds: float, burst: int = 1, slice_s: float = 2.0) -> list[LatencyStats]:
-    """Every variant for ``seconds`` in total, interleaved in ``slice_s`` slices."""
+    """Every variant for ``seconds`` in total, interleaved in ``slice_s`` slices (the
+    order reversed every other round), so that load from elsewhere hits all alike."""
     variants = [
         _Variant("tuned server, client NODELAY (dualcan default)", False, True),
         _Variant("library server, client NODELAY", True, True),
@@ -335,8 +336,8 @@ def compare(seconds: float, burst: int = 1, slice_s: float = 2.0) -> list[Latenc
             assert v.bus is not None
             _, _, v.seq = ping_loop(v.bus, 0.2, burst, warmup=0)
         rounds = max(1, round(seconds / slice_s))
-        for _ in range(rounds):
-            for v in variants:
+        for r in range(rounds):  # alternate the order: no variant always follows another
+            for v in variants if r % 2 == 0 else variants[::-1]:
                 assert v.bus is not None
                 _, lost, v.seq = ping_loop(
                     v.bus, seconds / rounds, burst, warmup=0, samples=v.samples, seq0=v.seq
