@@ -30,7 +30,10 @@ axes do not acknowledge IDLE within ``ack_timeout``, one line naming the cause, 
 the :class:`firmware.faults.Fault` as exit code.
 
 Every received frame is counted by kind; malformed ones (wrong length, unknown id,
-non-finite or out-of-range values) are counted by reason and dropped.
+non-finite or out-of-range values) are counted by reason and dropped. Every frame is
+exactly one of: dropped (by reason), consumed (an encoder estimate or heartbeat of our
+axes that was stored) or foreign (well-formed, not for us):
+``sum(dropped) + consumed + foreign == rx_total``.
 """
 
 from __future__ import annotations
@@ -59,6 +62,24 @@ SIDE = ("0 (right)", "1 (left)")
 DROP_REASONS = ("bad-length", "unknown-id", "non-finite", "out-of-range")
 BAD_LENGTH, UNKNOWN_ID, NON_FINITE, OUT_OF_RANGE = range(4)
 MODE_CODE = {name: i for i, name in enumerate(codec.MODE_NAMES)}
+#: ODrive axis error bits and states, for messages
+AXIS_ERROR_NAMES = {
+    0x1: "INVALID_STATE",
+    0x200: "CONTROLLER_FAILED",
+    0x800: "WATCHDOG_TIMER_EXPIRED",
+    0x4000: "ESTOP_REQUESTED",
+}
+AXIS_STATE_NAMES = {0: "UNDEFINED", 1: "IDLE", 8: "CLOSED_LOOP_CONTROL"}
+
+
+def describe_axis(state: int, error: int) -> str:
+    """``state 1 (IDLE), error 0x800 (WATCHDOG_TIMER_EXPIRED)`` for messages."""
+    names = [n for bit, n in AXIS_ERROR_NAMES.items() if error & bit]
+    rest = error & ~sum(b for b in AXIS_ERROR_NAMES if error & b)
+    if rest:
+        names.append(f"{rest:#x}")
+    err = f"error {error:#x}" + (f" ({'|'.join(names)})" if error else "")
+    return f"state {state} ({AXIS_STATE_NAMES.get(state, '?')}), {err}"
 
 
 @dataclass(frozen=True)
@@ -185,6 +206,7 @@ class FirmwareNode:
         self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)
         self.dropped = np.zeros(len(DROP_REASONS), dtype=np.int64)
         self.foreign = 0
+        self.consumed = 0  # stored encoder estimates and heartbeats of our axes
         self.rx_total = 0
         self.tx_errors = 0
         # -- per-cycle timing records (jitter) ------------------------------------
@@ -210,6 +232,8 @@ class FirmwareNode:
         self.t_running = 0.0
         self.t_last_feedback = 0.0  # monotonic receipt of the newest encoder estimate
         self.t_safe = 0.0  # monotonic: zero torques and IDLE sent
+        self.t_safe_wall = 0.0  # the same instant, wall clock (as the frame timestamps)
+        self.feedback_at_stop = 0.0  # wall: bus time of the older axis' newest estimate
         self.t_end_loop = 0.0  # monotonic: the loop ended (fault or done)
         self.acknowledged = False
         self.estop_sent = False
@@ -246,6 +270,7 @@ class FirmwareNode:
             ts = msg.timestamp
             self.enc_time[side] = ts if 0.0 < now_wall - ts < 10.0 else now_wall
             self.enc_count[side] += 1
+            self.consumed += 1
             self.t_last_feedback = time.monotonic()
             i = self._e2e_open
             if i >= 0 and self.enc_time[side] >= self._last_tx_wall:
@@ -260,6 +285,7 @@ class FirmwareNode:
             self.hb_error[side], self.hb_state[side] = hb
             self.hb_time[side] = time.monotonic()
             self.hb_count[side] += 1
+            self.consumed += 1
         elif kind == codec.BAD_LENGTH:
             self.dropped[BAD_LENGTH] += 1
         elif kind == codec.UNKNOWN:
@@ -399,7 +425,7 @@ class FirmwareNode:
         )
 
     # ================================================================ the loop
-    def _check_peers(self) -> None:
+    def _check_peers(self, waiting_since: float | None = None) -> None:
         now = time.monotonic()
         for s in (0, 1):
             if now - self.hb_time[s] > self.cfg.heartbeat_timeout:
@@ -409,10 +435,17 @@ class FirmwareNode:
                     f"(limit {self.cfg.heartbeat_timeout:g} s)",
                 )
             if self.hb_error[s] or self.hb_state[s] != codec.CLOSED_LOOP_CONTROL:
+                waited = ""
+                if waiting_since is not None and now - waiting_since > 0.1:
+                    missing = [SIDE[a] for a in (0, 1) if self.enc_count[a] <= self.enc_used[a]]
+                    waited = (
+                        f" while waiting {now - waiting_since:.3f} s for the encoder estimate "
+                        f"of axis {' and '.join(missing) or '?'}"
+                    )
                 raise _StopError(
                     Fault.AXIS_ERROR,
-                    f"axis {SIDE[s]} left closed loop: state {self.hb_state[s]}, "
-                    f"error {self.hb_error[s]:#x}",
+                    f"axis {SIDE[s]} left closed loop: "
+                    f"{describe_axis(self.hb_state[s], self.hb_error[s])}{waited}",
                 )
 
     def _sample(self) -> None:
@@ -495,7 +528,7 @@ class FirmwareNode:
                 msg = self._recv(min(0.05, self.stale_limit - (now - waited_from)))
                 if msg is not None:
                     self.handle(msg)
-                self._check_peers()
+                self._check_peers(waited_from)
             self._check_peers()
             self._cycle(0)
 
@@ -542,6 +575,8 @@ class FirmwareNode:
         self.fault = fault
         self.why = why
         self.fault_bits |= fault.bit
+        if min(self.enc_count) > 0:
+            self.feedback_at_stop = min(self.enc_time)
         self.state = codec.STATE_STOPPED if fault == Fault.NONE else codec.STATE_FAULT
         for s in (0, 1):
             codec.encode_input_torque(self.m_torque[s].data, 0.0)
@@ -550,6 +585,7 @@ class FirmwareNode:
             codec.encode_set_axis_state(self.m_state[s].data, codec.IDLE)
             self._send_quiet(self.m_state[s])
         self.t_safe = time.monotonic()
+        self.t_safe_wall = time.time()
         self._send_status(quiet=True)
         if min(self.hb_count) == 0:
             return  # never saw the axes: nothing to acknowledge
@@ -619,12 +655,17 @@ class FirmwareNode:
             "max_abs_torque": self.max_abs_torque,
             "startup_s": (self.t_running - self.t_start) if self.t_running else None,
             "loop_s": (self.t_end_loop - self.t_running) if self.t_running else None,
-            "reaction_s": (self.t_safe - self.t_last_feedback) if self.t_last_feedback else None,
+            # from the bus time of the newest estimate of the axis that fell silent first
+            # (what the stale check measures) to zero torques + IDLE sent
+            "reaction_s": (self.t_safe_wall - self.feedback_at_stop)
+            if self.feedback_at_stop and self.t_safe_wall
+            else None,
             "acknowledged": self.acknowledged,
             "estop_sent": self.estop_sent,
             "rx_total": self.rx_total,
             "rx_by_kind": {codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
             "dropped": {r: int(n) for r, n in zip(DROP_REASONS, self.dropped)},
+            "consumed": self.consumed,
             "foreign": self.foreign,
             "tx_errors": self.tx_errors,
             "core_fault": self.ctrl.fault,

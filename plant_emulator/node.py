@@ -112,6 +112,11 @@ class EmulatorNode:
         self._pose_xy = _msg(codec.ID_SIM_POSE_XY)
         self._pose_phi = _msg(codec.ID_SIM_POSE_PHI)
         self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)  # frames received per kind
+        #: malformed frames dropped: [bad length, unknown id]; every frame is exactly one of
+        #: dropped, consumed (a command to our axes, or an RTR for their estimates, counted
+        #: under the encoder kind it requests) or foreign
+        self.dropped = np.zeros(2, dtype=np.int64)
+        self.consumed = 0
         self.rx_total = 0
         self.foreign = 0  # well-formed frames that are not commands to our axes
         self.fresh = [False, False]  # lockstep: torque received since last publication
@@ -151,16 +156,21 @@ class EmulatorNode:
         if msg.is_remote_frame and not msg.is_extended_id:
             side = self._rtr_side.get(msg.arbitration_id)
             if side is not None:
+                self.counts[codec.ENCODER_RIGHT + side] += 1
+                self.consumed += 1
                 self.reply_rtr(side)
                 return
         kind = self.classifier.classify_message(msg)
         self.counts[kind] += 1
         if kind < codec.AXIS_KIND_FIRST:  # UNKNOWN or BAD_LENGTH
+            self.dropped[0 if kind == codec.BAD_LENGTH else 1] += 1
             return
         side = kind & 1
         base = kind & ~1
         axis = self.axes[side] if base <= codec.CLEAR_ERRORS_RIGHT else None
         data = msg.data
+        if axis is not None and base != codec.HEARTBEAT_RIGHT and base != codec.ENCODER_RIGHT:
+            self.consumed += 1  # a command to one of our axes (the classifier checked the DLC)
         if base == codec.TORQUE_RIGHT and axis is not None:
             t = codec.decode_input_torque(data)
             if t is not None:
@@ -432,6 +442,8 @@ class EmulatorNode:
             "published": self.published,
             "rx_total": self.rx_total,
             "rx_by_kind": {codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
+            "dropped": {"bad-length": int(self.dropped[0]), "unknown-id": int(self.dropped[1])},
+            "consumed": self.consumed,
             "foreign": self.foreign,
             "tx_errors": self.tx_errors,
             "axis_errors": [ax.error for ax in self.axes],
