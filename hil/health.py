@@ -17,23 +17,23 @@ most ``max-age`` seconds old by its ``time`` field, names the expected node (whe
 Otherwise it exits 1 with one line naming why. It never exits 2, even on bad
 arguments, because Docker reserves exit code 2 of a health check.
 
-:func:`write_status` is the atomic writer for hil's own processes (a temporary file
-in the same directory, then :func:`os.replace`, so a reader never sees half a file).
+:func:`write_status` is :func:`protocol.status.write_status`, re-exported: the one
+atomic writer every node uses (a temporary file in the same directory, then
+:func:`os.replace`, so a reader never sees half a file).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
+
+from protocol.status import write_status as write_status  # re-exported: the one writer
 
 DEFAULT_MAX_AGE = 5.0
 
@@ -42,30 +42,6 @@ HEALTHY, UNHEALTHY = 0, 1
 
 #: States that are unhealthy even without a fault: a node that stopped or failed.
 UNHEALTHY_STATES = frozenset({"fault", "failed", "error", "stopped"})
-
-
-def write_status(path: str | os.PathLike[str], **fields: Any) -> None:
-    """Atomically replace the status file at ``path`` with ``fields`` as JSON.
-
-    ``time`` defaults to :func:`time.time`; ``fault`` defaults to ``None``. Values
-    that JSON cannot encode are written as their ``str()``. The parent directory is
-    created if missing.
-    """
-    target = Path(path)
-    record: dict[str, Any] = {"fault": None, **fields}
-    record.setdefault("time", time.time())
-    text = json.dumps(record, default=str, sort_keys=True) + "\n"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def read_status(path: str | os.PathLike[str]) -> dict[str, Any]:

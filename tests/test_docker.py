@@ -476,7 +476,9 @@ def test_health_missing_garbage_wrong_node_and_bad_arguments(tmp_path):
     # Docker reserves exit code 2 of a health check: usage errors are 1 too
     assert run([sys.executable, "-m", "hil.health"]).returncode == 1
     assert health(p, "--max-age", "-1").returncode == 1
-    assert health(p, "--max-age", "0.5").returncode == 0
+    # a fresh file again: the calls above take a while on a loaded machine
+    p = write(tmp_path / "s.json", node="bus", state="running", fault=None, time=time.time())
+    assert health(p, "--max-age", "1.5").returncode == 0
 
 
 def test_max_age_is_honoured(tmp_path):
@@ -488,9 +490,12 @@ def test_max_age_is_honoured(tmp_path):
 def test_write_status_is_atomic_and_readable_by_the_check(tmp_path):
     sys.path.insert(0, str(REPO))
     try:
+        import protocol.status
         from hil.health import check_status, read_status, write_status
     finally:
         sys.path.remove(str(REPO))
+    # one writer for every node: hil.health re-exports protocol.status's
+    assert write_status is protocol.status.write_status
     path = tmp_path / "run" / "status.json"
     write_status(path, node="controller", state="running", cycle=1)
     status = read_status(path)
