@@ -18,7 +18,7 @@ Files in the output folder:
 - ``campaign.json``: what was run (scenario, modes, sweep, seeds, code version);
 - ``results.csv``: one row per (trial, variant), appended as trials finish and
   rewritten sorted at the end, so an interrupted and resumed campaign leaves the
-  same file as an uninterrupted one (``wall_time`` aside, which is measured);
+  same file as an uninterrupted one (``wall_time`` and ``cpu_time`` aside: measured);
 - ``summary.json``, ``table1.txt`` and the plots, written by :mod:`hil.cmd_montecarlo`.
 """
 
@@ -73,6 +73,7 @@ COLUMNS: tuple[str, ...] = (
     "final_error",
     "max_torque",
     "wall_time",
+    "cpu_time",
     "fault",
 )
 RESULTS = "results.csv"
@@ -331,7 +332,7 @@ def run_one(spec: TrialSpec) -> dict[str, str]:
     if not _blas_limited:
         limit_blas_threads(1)
         _blas_limited = True
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     try:
         res = run_trial(
             spec.mode,  # type: ignore[arg-type]
@@ -354,6 +355,7 @@ def run_one(spec: TrialSpec) -> dict[str, str]:
                 "final_error": math.nan,
                 "max_torque": math.nan,
                 "wall_time": time.perf_counter() - t0,
+                "cpu_time": time.thread_time() - c0,
                 "fault": f"exception: {type(exc).__name__}: {exc}".replace("\n", " "),
             }
         )
@@ -371,6 +373,7 @@ def run_one(spec: TrialSpec) -> dict[str, str]:
             "final_error": res.final_error,
             "max_torque": res.max_torque,
             "wall_time": res.wall_time,
+            "cpu_time": time.thread_time() - c0,
             "fault": res.fault,
         }
     )
@@ -412,6 +415,7 @@ class Row:
     final_error: float
     max_torque: float
     wall_time: float
+    cpu_time: float
     fault: str | None
 
     @classmethod
@@ -428,6 +432,7 @@ class Row:
             final_error=float(r["final_error"]),
             max_torque=float(r["max_torque"]),
             wall_time=float(r["wall_time"]),
+            cpu_time=float(r["cpu_time"]),
             fault=r["fault"] or None,
         )
 
@@ -773,6 +778,7 @@ def group_stats(rows: Sequence[Row]) -> dict[str, Any]:
         max_torque_median=float(np.median([r.max_torque for r in rows])) if rows else None,
         max_torque_max=float(max(r.max_torque for r in rows)) if rows else None,
         wall_time_median=float(np.median([r.wall_time for r in rows])) if rows else None,
+        cpu_time_median=float(np.median([r.cpu_time for r in rows])) if rows else None,
     )
     return st
 

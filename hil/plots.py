@@ -85,7 +85,7 @@ def plot_fig2(
         ax.set_ylabel("‖p_r − p‖")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        ax.set_title(f"{tag}: pose-error norm, {lo:g}–{hi:g} s")
+        ax.set_title(f"{tag}: pose-error norm, {lo:.0f}–{hi:.0f} s")
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
