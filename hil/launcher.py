@@ -62,11 +62,19 @@ class RunOptions:
     extra_controller: tuple[str, ...] = ()
     extra_emulator: tuple[str, ...] = ()
     timeout: float | None = None  #: overall wall-time limit (default: generous)
+    #: test hook: SIGKILL this child ("controller" or "emulator") once the controller's
+    #: status frames report this cycle
+    kill_child: tuple[str, int] | None = None
+    #: after the controller dies by a signal, wait at most this long for both axes to
+    #: report that they left closed loop (their watchdog) before stopping the emulator
+    safe_wait: float = 3.0
+    bus_process: bool = True  #: run the embedded bus as its own process (else a thread here)
 
 
 @dataclass
 class ProcessResult:
     name: str
+    pid: int | None = None
     returncode: int | None = None
     signal: str | None = None
     reason: str | None = None
@@ -86,13 +94,25 @@ class _Progress(can.Listener):
         self.cycle = 0
         self.state = -1
         self.frames = 0
+        self.axis_state = [codec.AXIS_STATE_UNDEFINED, codec.AXIS_STATE_UNDEFINED]
+        self.axis_error = [0, 0]
 
     def on_message_received(self, msg: can.Message) -> None:
         self.frames += 1
-        if msg.arbitration_id == codec.ID_CONTROLLER_STATUS:
+        arb = msg.arbitration_id
+        if arb == codec.ID_CONTROLLER_STATUS:
             st = codec.decode_controller_status(msg.data)
             if st is not None:
                 self.state, self.cycle = st[0], st[3]
+        elif arb == codec.ID_HEARTBEAT_RIGHT or arb == codec.ID_HEARTBEAT_LEFT:
+            hb = codec.decode_heartbeat(msg.data)
+            if hb is not None:
+                side = 0 if arb == codec.ID_HEARTBEAT_RIGHT else 1
+                self.axis_error[side], self.axis_state[side] = hb
+
+    def axes_out_of_closed_loop(self) -> bool:
+        """Both axes' latest heartbeats say they left closed loop (torque 0)."""
+        return all(s != codec.CLOSED_LOOP_CONTROL for s in self.axis_state)
 
 
 def _node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> list[str]:
@@ -126,6 +146,37 @@ def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
     env["PYTHONUNBUFFERED"] = "1"
     fh = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed by the OS
     return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd())
+
+
+def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Popen[bytes], str]:
+    """``dualcan bus --port 0`` as a child; returns it and the URL it printed."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (
+        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
+    )
+    env["PYTHONUNBUFFERED"] = "1"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hil", "bus", "--port", "0"],
+        stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"), env=env,  # noqa: SIM115
+    )  # fmt: skip
+    assert p.stdout is not None
+    t_end = time.monotonic() + timeout
+    line = b""
+    while time.monotonic() < t_end:
+        line = p.stdout.readline()
+        if line.startswith(b"ws://") or not line:
+            break
+    if not line.startswith(b"ws://"):
+        _terminate(p, 2.0)
+        raise RuntimeError(f"the bus server did not start (see {out / 'bus.out'})")
+    stdout = p.stdout
+
+    def drain() -> None:  # never let a full pipe block the server
+        for _ in iter(stdout.readline, b""):
+            pass
+
+    threading.Thread(target=drain, name="bus-stdout", daemon=True).start()
+    return p, line.decode().strip()
 
 
 def _describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
@@ -209,11 +260,16 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     n_steps = sc.steps
     t_wall0 = time.monotonic()
     server: EmbeddedBusServer | None = None
-    if opts.interface is None and opts.channel is None:
+    bus_proc: subprocess.Popen[bytes] | None = None
+    if opts.interface is None and opts.channel is None and opts.bus_process:
+        bus_proc, url = _start_bus_process(out)
+        iface, chan = "remote", url
+        log_bus: can.BusABC = open_bus("remote", url)
+    elif opts.interface is None and opts.channel is None:
         server = EmbeddedBusServer(port=0, channel=f"dualcan-{os.getpid()}")
         url = server.start()
         iface, chan = "remote", url
-        log_bus: can.BusABC = can.Bus(interface="virtual", channel=server.channel)
+        log_bus = can.Bus(interface="virtual", channel=server.channel)
     else:
         iface = opts.interface or "remote"
         chan = opts.channel or ""
@@ -237,6 +293,8 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     )
     interrupted: str | None = None
     died_first: str | None = None
+    safety: dict[str, Any] = {}
+    kill_child = opts.kill_child
     bar = None
     if opts.progress:
         from tqdm import tqdm
@@ -262,7 +320,7 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
         while True:
             if ctl.poll() is not None:
                 break
-            if emu.poll() is not None and died_first is None:
+            if emu.poll() is not None and died_first is None and not interrupted:
                 died_first = "emulator"  # the controller must notice and stop safely
             if interrupted:
                 _terminate(ctl, 5.0)
@@ -274,7 +332,25 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
             if bar is not None:
                 bar.n = min(progress.cycle, n_steps)
                 bar.refresh()
-            time.sleep(0.1)
+            if kill_child is not None and progress.cycle >= kill_child[1]:
+                victim = ctl if kill_child[0] == "controller" else emu
+                with contextlib.suppress(ProcessLookupError):
+                    victim.send_signal(signal.SIGKILL)
+                safety["killed"] = {"process": kill_child[0], "at_cycle": progress.cycle}
+                kill_child = None
+            time.sleep(0.1 if kill_child is None else 0.01)
+        if ctl.returncode is not None and ctl.returncode < 0 and not interrupted:
+            died_first = died_first or "controller"
+            # nobody commands the drives now: their watchdogs must take them out of
+            # closed loop; wait for the heartbeats that say so before stopping them
+            t_dead = time.monotonic()
+            t_end = t_dead + opts.safe_wait
+            while emu.poll() is None and time.monotonic() < t_end:
+                if progress.axes_out_of_closed_loop():
+                    safety["axes_left_closed_loop_after_s"] = time.monotonic() - t_dead
+                    break
+                time.sleep(0.01)
+            safety["axis_errors"] = list(progress.axis_error)
         _terminate(emu, 5.0)
     finally:
         if ctl.poll() is None:
@@ -292,8 +368,10 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
         log_bus.shutdown()
         if server is not None:
             server.stop()
+        if bus_proc is not None:
+            _terminate(bus_proc, 3.0)
     wall = time.monotonic() - t_wall0
-    return _finish(opts, out, sc, n_steps, ctl, emu, wall, interrupted, died_first)
+    return _finish(opts, out, sc, n_steps, ctl, emu, wall, interrupted, died_first, safety)
 
 
 def _finish(
@@ -306,6 +384,7 @@ def _finish(
     wall: float,
     interrupted: str | None,
     died_first: str | None,
+    safety: dict[str, Any] | None = None,
 ) -> tuple[int, dict[str, Any]]:
     procs = {}
     for name, p in (("controller", ctl), ("emulator", emu)):
@@ -314,7 +393,7 @@ def _finish(
         reason = (summ or {}).get("reason") or (summ or {}).get("exit_reason")
         if sig:
             reason = f"killed by {sig}" + (f" (after: {reason})" if reason else "")
-        procs[name] = ProcessResult(name, rc, sig, reason, summ, _tail(out / f"{name}.out"))
+        procs[name] = ProcessResult(name, p.pid, rc, sig, reason, summ, _tail(out / f"{name}.out"))
     frames = log_frames(out / "can.log")
     truth = evaluate_truth(out / "truth.npz", sc, n_steps)
     c = procs["controller"]
@@ -337,9 +416,11 @@ def _finish(
         "max_torque": max((abs(t) for t in tr + tl), default=0.0),
         "interrupted": interrupted,
         "died_first": died_first,
+        "safety": safety or {},
         "frames": {"total": frames["total"], "by_kind": frames["by_kind"]},
         "processes": {
             k: {
+                "pid": v.pid,
                 "returncode": v.returncode,
                 "signal": v.signal,
                 "reason": v.reason,
