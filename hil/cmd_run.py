@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from firmware.core.config import MODES
-from hil.nodeargs import period
+from hil.nodeargs import duration, period
 from hil.scenario import SCENARIOS
 
 
@@ -28,10 +28,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--faults",
         metavar="SPEC",
-        help="faults on the controller's bus, e.g. drop=0.05,delay=2ms,dir=recv",
+        help="faults on the controller's bus, e.g. drop=0.05,delay=2ms,dir=recv "
+        "(grammar: docs/faults.md)",
     )
+    p.add_argument(
+        "--emulator-faults",
+        metavar="SPEC",
+        help="faults on the emulator's bus, same grammar, e.g. drop=0.01,dir=send",
+    )
+    p.add_argument("--torque-limit", type=float, help="clip each wheel torque to ± this [N·m]")
+    p.add_argument("--watchdog", type=duration, help="the axes' torque watchdog (default 0.5s)")
+    p.add_argument("--inject-kill", type=_kill, metavar="NODE:CYCLE", help=argparse.SUPPRESS)
     p.add_argument("--config", metavar="FILE", help="TOML run configuration (docs/config.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _kill(text: str) -> tuple[str, int]:
+    name, _, cycle = text.partition(":")
+    try:
+        if name in ("controller", "emulator"):
+            return name, int(cycle)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected controller:CYCLE or emulator:CYCLE, got {text!r}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,8 +59,16 @@ def run(args: argparse.Namespace) -> int:
     from hil.runconfig import load_run_config
 
     load_run_config(args.config, args.scenario, args.seconds)  # fail fast on a bad file
-    if args.faults:
-        parse_faults(args.faults)
+    for spec in (args.faults, args.emulator_faults):
+        if spec:
+            parse_faults(spec)
+    if args.torque_limit is not None and not 0 < args.torque_limit < float("inf"):
+        print(
+            f"dualcan run: error: --torque-limit: expected a positive number, "
+            f"got {args.torque_limit!r}",
+            file=sys.stderr,
+        )
+        return 2
     if args.interface == "socketcan" and not args.channel:
         print(
             "dualcan run: error: --interface socketcan needs --channel (e.g. vcan0)",
@@ -59,6 +86,12 @@ def run(args: argparse.Namespace) -> int:
         channel=args.channel,
         out=args.out,
         faults=args.faults,
+        emulator_faults=args.emulator_faults,
+        extra_controller=(
+            ("--torque-limit", repr(args.torque_limit)) if args.torque_limit is not None else ()
+        ),
+        extra_emulator=(("--watchdog", repr(args.watchdog)) if args.watchdog else ()),
+        kill_child=args.inject_kill,
         config=args.config,
         progress=not args.no_progress,
     )
