@@ -70,10 +70,56 @@ def bench_physics(n: int) -> dict[str, float]:
     return _pct(ns)
 
 
+def bench_lockstep_virtual(seconds: float = 60.0, seed: int = 0) -> dict[str, float]:
+    """Lockstep control steps per second on python-can's in-process ``virtual`` bus:
+    the emulator node in a thread, the firmware node in this one (one GIL)."""
+    import threading
+    import uuid
+
+    import can
+
+    from firmware.node import FirmwareNode, NodeConfig
+    from hil.scenario import controller_config, get_scenario, plant_config
+    from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+
+    ch = f"bench-{uuid.uuid4()}"
+    sc = get_scenario("paper", seconds=seconds)
+    bus_e = can.Bus(interface="virtual", channel=ch)
+    bus_f = can.Bus(interface="virtual", channel=ch)
+    emu = EmulatorNode(bus_e, Plant(plant_config(sc, seed)),
+                       EmulatorNodeConfig(), log=lambda s: None)  # fmt: skip
+    t = threading.Thread(target=emu.run, daemon=True)
+    t.start()
+    node = FirmwareNode(bus_f, Controller(controller_config(sc, "dual", seed)),
+                        NodeConfig(seconds=seconds), log=lambda s: None)  # fmt: skip
+    node.run()
+    emu.stop()
+    t.join(5)
+    bus_e.shutdown()
+    bus_f.shutdown()
+    loop_s = node.t_end_loop - node.t_running
+    return {"steps": node.cycles, "loop_s": loop_s, "steps_per_second": node.cycles / loop_s}
+
+
+def bench_lockstep_remote(seconds: float = 60.0, seed: int = 0) -> dict[str, float]:
+    """Lockstep steps per second over the embedded default bus: three processes."""
+    import tempfile
+
+    from hil.launcher import RunOptions, run_hil
+
+    with tempfile.TemporaryDirectory() as d:
+        code, s = run_hil(RunOptions(seconds=seconds, seed=seed, out=d, progress=False))
+    return {"exit": code, "steps": s["cycles"], "wall_s": s["wall_time_s"],
+            "steps_per_second": s["steps_per_second"]}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m hil.bench", description=__doc__)
     ap.add_argument("--steps", type=int, default=3000, help="timed steps per mode")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--lockstep", type=float, metavar="SECONDS", default=0.0,
+                    help="also measure lockstep steps/s over CAN for a run this long "
+                    "(default bus and in-process virtual bus), 3 runs each")  # fmt: skip
     args = ap.parse_args(argv)
     report: dict[str, object] = {"step": {m: bench_step(m, args.steps) for m in MODES}}
     report["physics_interval"] = bench_physics(args.steps)
@@ -82,6 +128,16 @@ def main(argv: list[str] | None = None) -> int:
         walls = [run_trial(m, 0, seconds=180).wall_time for _ in range(3)]  # type: ignore[arg-type]
         trial[m] = {"median_s": float(np.median(walls)), "runs": walls}
     report["trial_180s"] = trial
+    if args.lockstep:
+        runs = {"remote": [], "virtual": []}  # type: dict[str, list[dict[str, float]]]
+        for _ in range(3):  # alternate, so load drifts hit both alike
+            runs["remote"].append(bench_lockstep_remote(args.lockstep))
+            runs["virtual"].append(bench_lockstep_virtual(args.lockstep))
+        report["lockstep"] = {
+            k: {"median_steps_per_second": float(np.median([r["steps_per_second"] for r in v])),
+                "runs": v}
+            for k, v in runs.items()
+        }  # fmt: skip
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -97,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'physics (T=50 ms)':<20}{ph['median_us']:>12.1f}{ph['p99_us']:>10.1f}")  # type: ignore[index]
     for m, r in trial.items():
         print(f"180-s trial {m}: median {r['median_s']:.2f} s over {len(r['runs'])} runs")
+    for k, r in report.get("lockstep", {}).items():  # type: ignore[attr-defined]
+        sps = [round(x["steps_per_second"]) for x in r["runs"]]
+        print(f"lockstep over {k:<8}: median {r['median_steps_per_second']:.0f} steps/s {sps}")
     return 0
 
 
