@@ -1,6 +1,7 @@
 # dualcan on Docker Compose. Run from this directory (docker/) or pass -f docker/compose.yaml.
 #
 #   docker compose up --build                      # bus + emulator + controller (default)
+#   docker compose up --build --exit-code-from controller   # ... and stop when it ends
 #   docker compose --profile montecarlo run --rm montecarlo
 #   sudo ./setup-vcan.sh && docker compose --profile vcan up emulator-vcan controller-vcan
 #
