@@ -485,13 +485,15 @@ def _lockstep(
                 steps.append(pending)
                 pending = None
     if pending is not None:
+        # At the end of --seconds the emulator has already published the next pair
+        # when the firmware stops: that cycle is not a step (nothing to say).
         if pending.fault is not None:
-            notes.append(f"the replayed core faults at step {pending.k}: {pending.fault}")
-        if end < len(events):
             notes.append(
-                f"the firmware stopped before sending step {pending.k}'s torques "
-                "(end of --seconds or a fault): not compared"
+                f"the replayed core faults at step {pending.k} ({pending.fault}); "
+                + ("the firmware stopped there too" if end < len(events) else "the log ends")
             )
+        elif end < len(events):
+            pass
         else:
             notes.append(f"the log ends before step {pending.k}'s torques: not compared")
     if unanswered:
@@ -542,10 +544,18 @@ def _realtime(
                 unpaired += 1
     if unpaired:
         notes.append(f"{unpaired} torque frame(s) without a partner or an estimate: ignored")
+    times = [t for _, _, t in cycles]
+    if len(times) > 10:
+        dt = statistics.median(b - a for a, b in itertools.pairwise(times))
+        if not 0.8 * T < dt < 1.25 * T:
+            notes.append(
+                f"cycles are {dt * 1e3:.3g} ms apart in the log but T = {T * 1e3:g} ms: "
+                "pass the run's --period"
+            )
     steps: list[Step] = []
     skipped = 0
     last_k = -1
-    ks = infer_deadlines([t for _, _, t in cycles], T)
+    ks = infer_deadlines(times, T)
     for (inputs, expected, t), k in zip(cycles, ks):
         if last_k >= 0 and k > last_k + 1:
             ctrl.skip(k - last_k - 1)

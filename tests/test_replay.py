@@ -313,8 +313,7 @@ def test_start_up_and_safe_stop_torques_are_not_steps(tmp_path, pre_stop_pair):
     res = replay_frames(tmp_path, synthetic_frames(30, pre_stop_pair=pre_stop_pair))
     assert len(res.steps) == 30 and not res.mismatches
     assert [s.k for s in res.steps] == list(range(30))
-    if pre_stop_pair:
-        assert any("stopped before sending step 30" in n for n in res.notes), res.notes
+    assert not res.notes, res.notes  # a normal end needs no comment
 
 
 def test_a_dropped_estimate_does_not_make_a_cycle(tmp_path):
