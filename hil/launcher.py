@@ -25,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,6 +97,7 @@ class _Progress(can.Listener):
         self.frames = 0
         self.axis_state = [codec.AXIS_STATE_UNDEFINED, codec.AXIS_STATE_UNDEFINED]
         self.axis_error = [0, 0]
+        self.error: str | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
         self.frames += 1
@@ -109,6 +111,13 @@ class _Progress(can.Listener):
             if hb is not None:
                 side = 0 if arb == codec.ID_HEARTBEAT_RIGHT else 1
                 self.axis_error[side], self.axis_state[side] = hb
+
+    def on_error(self, exc: Exception) -> None:
+        """The log bus failed (its server went away): keep the first error for the
+        summary; the log ends there. No traceback on the user's terminal."""
+        if self.error is None:
+            self.error = f"{type(exc).__name__}: {exc}"
+        time.sleep(0.05)  # the notifier retries at once: do not spin
 
     def axes_out_of_closed_loop(self) -> bool:
         """Both axes' latest heartbeats say they left closed loop (torque 0)."""
@@ -145,7 +154,20 @@ def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
     )
     env["PYTHONUNBUFFERED"] = "1"
     fh = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed by the OS
-    return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd())
+    # Own process group: a Ctrl-C at the terminal reaches the launcher only, which then
+    # stops the nodes in order (the controller first, while the drives can still
+    # acknowledge IDLE) instead of every process at once.
+    return subprocess.Popen(
+        cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd(), process_group=0
+    )
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """Linux: SIGTERM this child when the launcher dies, even by SIGKILL (no orphan bus)."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
 
 def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Popen[bytes], str]:
@@ -158,6 +180,7 @@ def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Pop
     p = subprocess.Popen(
         [sys.executable, "-m", "hil", "bus", "--port", "0"],
         stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"), env=env,  # noqa: SIM115
+        process_group=0, preexec_fn=_die_with_parent if sys.platform == "linux" else None,
     )  # fmt: skip
     assert p.stdout is not None
     t_end = time.monotonic() + timeout
@@ -257,8 +280,30 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     out = Path(opts.out) if opts.out else default_out(opts)
     out.mkdir(parents=True, exist_ok=True)
     sc = get_scenario(opts.scenario, opts.seconds, **({"T": opts.period} if opts.period else {}))
-    n_steps = sc.steps
     t_wall0 = time.monotonic()
+    interrupted: str | None = None
+    old_int = signal.getsignal(signal.SIGINT)
+    old_term = signal.getsignal(signal.SIGTERM)
+
+    def on_signal(signum: int, _f: object) -> None:
+        nonlocal interrupted
+        interrupted = signal.Signals(signum).name
+
+    # From here on SIGINT/SIGTERM ask for an orderly stop, also during start-up (the
+    # children have their own process group: they hear of it from us, in order).
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        return _run(opts, out, sc, t_wall0, lambda: interrupted)
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+
+
+def _run(
+    opts: RunOptions, out: Path, sc: Any, t_wall0: float, signalled: Callable[[], str | None]
+) -> tuple[int, dict[str, Any]]:
+    n_steps = sc.steps
     server: EmbeddedBusServer | None = None
     bus_proc: subprocess.Popen[bytes] | None = None
     if opts.interface is None and opts.channel is None and opts.bus_process:
@@ -291,7 +336,7 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     limit = opts.timeout or (
         opts.seconds * 1.5 + 60 if opts.clock == "realtime" else opts.seconds * 2 + 60
     )
-    interrupted: str | None = None
+    interrupted: str | None = signalled()
     died_first: str | None = None
     safety: dict[str, Any] = {}
     kill_child = opts.kill_child
@@ -307,17 +352,9 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
             leave=False,
             disable=None,
         )
-    old_int = signal.getsignal(signal.SIGINT)
-    old_term = signal.getsignal(signal.SIGTERM)
-
-    def on_signal(signum: int, _f: object) -> None:
-        nonlocal interrupted
-        interrupted = signal.Signals(signum).name
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
     try:
         while True:
+            interrupted = interrupted or signalled()
             if ctl.poll() is not None:
                 break
             if emu.poll() is not None and died_first is None and not interrupted:
@@ -357,12 +394,13 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
             _terminate(ctl, 2.0)
         if emu.poll() is None:
             _terminate(emu, 2.0)
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
+        interrupted = interrupted or signalled()
         if bar is not None:
             bar.close()
         time.sleep(0.1)  # let the last frames reach the logger
         notifier.stop()
+        if progress.error is not None:
+            safety["can_log_error"] = progress.error  # can.log ends at that moment
         stop_flush.set()
         writer.stop()
         log_bus.shutdown()
