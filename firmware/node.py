@@ -106,7 +106,10 @@ class NodeConfig:
     heartbeat_timeout: float = 1.0
     ack_timeout: float = 0.3
     telemetry_every: int | None = None  #: cycles between telemetry (default: 10 Hz)
-    max_rx_per_cycle: int = 256
+    max_rx_per_cycle: int = 20_000
+    #: realtime: the drain at the start of a cycle stops after this fraction of T (a
+    #: flood cannot take the loop; frames left queued age, and the stale check sees it)
+    rx_budget: float = 0.4
     max_speed: float = 200.0
     max_position: float = 1e7
     spin_margin: float = 200e-6
@@ -132,6 +135,14 @@ class NodeConfig:
         if self.stale_periods < 1:
             raise ConfigError(
                 f"stale_periods: expected an integer >= 1, got {self.stale_periods!r}"
+            )
+        if not 0.0 < self.rx_budget <= 1.0:
+            raise ConfigError(
+                f"rx_budget: expected a fraction of T in (0, 1], got {self.rx_budget!r}"
+            )
+        if self.max_rx_per_cycle < 1:
+            raise ConfigError(
+                f"max_rx_per_cycle: expected an integer >= 1, got {self.max_rx_per_cycle!r}"
             )
         if self.gc_policy not in ("freeze", "disable", "off"):
             raise ConfigError(f"gc_policy: expected freeze, disable or off, got {self.gc_policy!r}")
@@ -206,6 +217,7 @@ class FirmwareNode:
         self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)
         self.dropped = np.zeros(len(DROP_REASONS), dtype=np.int64)
         self.foreign = 0
+        self.rx_budget_hits = 0  # cycles whose drain stopped on the time budget (floods)
         self.consumed = 0  # stored encoder estimates and heartbeats of our axes
         self.rx_total = 0
         self.tx_errors = 0
@@ -300,12 +312,17 @@ class FirmwareNode:
             raise _StopError(Fault.BUS_ERROR, f"receive failed: {exc}") from None
 
     def _drain(self) -> None:
-        """Handle everything queued, at most ``max_rx_per_cycle`` frames (floods)."""
-        for _ in range(self.cfg.max_rx_per_cycle):
+        """Handle everything queued, at most ``max_rx_per_cycle`` frames and
+        ``rx_budget``·T of time (floods)."""
+        t_end = time.perf_counter() + self.cfg.rx_budget * self.T
+        for i in range(self.cfg.max_rx_per_cycle):
             msg = self._recv(0.0)
             if msg is None:
                 return
             self.handle(msg)
+            if i & 31 == 31 and time.perf_counter() > t_end:
+                self.rx_budget_hits += 1
+                return
 
     # ================================================================== sending
     def _send(self, msg: can.Message) -> None:
@@ -660,6 +677,8 @@ class FirmwareNode:
             "reaction_s": (self.t_safe_wall - self.feedback_at_stop)
             if self.feedback_at_stop and self.t_safe_wall
             else None,
+            "t_safe_wall": self.t_safe_wall or None,  # Unix time: zero torques + IDLE sent
+            "feedback_at_stop_wall": self.feedback_at_stop or None,
             "acknowledged": self.acknowledged,
             "estop_sent": self.estop_sent,
             "rx_total": self.rx_total,
@@ -667,6 +686,7 @@ class FirmwareNode:
             "dropped": {r: int(n) for r, n in zip(DROP_REASONS, self.dropped)},
             "consumed": self.consumed,
             "foreign": self.foreign,
+            "rx_budget_hits": self.rx_budget_hits,
             "tx_errors": self.tx_errors,
             "core_fault": self.ctrl.fault,
             "loop": dataclasses.asdict(st) if st is not None else None,
