@@ -125,11 +125,13 @@ def run(args: argparse.Namespace) -> int:
     code = 1 if mm and (clock == "lockstep" or args.strict) else 0
     lines: list[str] = []
     if clock == "realtime":
+        ident = f" ({res.identified} with the node's input identified from the log)"
         lines.append(
-            f"realtime log: {n} steps replayed; bit-identity is not expected (the core saw "
-            "the newest estimate at each deadline, not every pair): "
-            f"|Δτ| max {summary['max_abs_diff']:.4g} N·m, median "
+            f"realtime log: {n} steps; bit-identity is not expected (the core ran on the "
+            "newest estimates the node had read at each deadline, which the log does not "
+            f"record): |Δτ| max {summary['max_abs_diff']:.4g} N·m, median "
             f"{summary['median_abs_diff']:.4g} N·m; {n - len(mm)} of {n} steps bit-identical"
+            + (ident if res.identified else "")
             + (f", the first difference at step {mm[0].k}" if mm else "")
         )
     if not mm:

@@ -20,12 +20,19 @@ with a note: the firmware's state there is unknown.
   torque frames that follow are that step's. A cycle whose torques are not in the log
   (the log ends, or the firmware stopped first) is not a step. Bit-identical torques
   are expected: the core is pure and both sides round to float32.
-* **realtime** (a comparison): each cycle torque pair is a step, and its input is the
-  newest estimate of each axis logged before it. Deadlines skipped in a stall are
+* **realtime** (a comparison): each cycle torque pair is a step. The node sees the
+  frames in the log's order, so its input was the newest valid estimates after some
+  log event j. By the node's rule (``FirmwareNode._sample``) j is where both axes had
+  answered the cycle's remote (RTR) requests, else (no requests in the log, or late
+  answers) the last event before the torques. Deadlines skipped in a stall are
   inferred from the torque frames' timestamps (``Controller.skip``). Bit-identity is
-  not expected: the core saw the newest estimate at each deadline, and which one that
-  was is not in the log (an estimate can be logged before the torque yet have arrived
-  after the node's receive drain).
+  not expected, because the log does not say how far the node had read when it ran
+  the core: a busy node lags behind the bus. So while every step so far reproduced,
+  replay also tries the node being behind (any j since the previous step's) and the
+  skip one deadline earlier or later, on a copy of the core, and keeps the one that
+  reproduces the logged torques bit for bit (two float32 torques are a fingerprint
+  of the input). From the first step nothing reproduces, the rule alone is used, and
+  the difference is reported.
 
 :func:`replay` does the work on a :class:`ReplayInput`; :func:`load_log` reads a
 file into one; :func:`resolve_settings` finds the run settings (``summary.json`` next
@@ -35,6 +42,7 @@ into the firmware's configuration exactly as ``dualcan controller`` does.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import itertools
 import json
@@ -55,7 +63,7 @@ from protocol import codec
 from protocol.configtools import ConfigError
 
 #: event codes of :class:`ReplayInput` ``events``
-ENC, TORQUE, AXIS_STATE = 0, 1, 2
+ENC, TORQUE, AXIS_STATE, RTR = 0, 1, 2, 3
 _F32 = struct.Struct("<f")
 _U32 = struct.Struct("<I")
 
@@ -87,7 +95,8 @@ class ReplayInput:
     """The frames of a log that matter, in log order.
 
     ``events``: ``(ENC, side, pos, vel, t, valid)``, ``(TORQUE, side, bits, value, t)``,
-    ``(AXIS_STATE, side, requested_state, 0, t)``; side 0 right, 1 left.
+    ``(AXIS_STATE, side, requested_state, 0, t)``, ``(RTR, side, 0, 0, t)`` (a remote
+    request for the axis' encoder estimates); side 0 right, 1 left.
     """
 
     events: list[tuple[Any, ...]] = field(default_factory=list)
@@ -127,6 +136,7 @@ def load_log(
     except Exception as exc:  # a reader that fails on its header
         raise ReplayError(f"{p}: cannot read: {type(exc).__name__}: {exc}") from None
     ev = out.events
+    rtr_ids = {cls.ids[codec.ENCODER_RIGHT]: 0, cls.ids[codec.ENCODER_LEFT]: 1}
     try:
         it = iter(reader)
         while True:
@@ -142,8 +152,13 @@ def load_log(
                 out.read_error = f"unreadable after frame {out.frames}: {type(exc).__name__}: {exc}"
                 break
             out.frames += 1
-            kind = cls.classify_message(msg)
             t = float(msg.timestamp)
+            if msg.is_remote_frame and not msg.is_extended_id:
+                side = rtr_ids.get(msg.arbitration_id)
+                if side is not None:
+                    ev.append((RTR, side, 0, 0, t))
+                continue
+            kind = cls.classify_message(msg)
             if kind == codec.ENCODER_RIGHT or kind == codec.ENCODER_LEFT:
                 v = codec.decode_encoder_estimates(msg.data)
                 if v is None:  # pragma: no cover - classify checked the length
@@ -340,6 +355,8 @@ class Step:
     expected: list[int | None]  #: f32 bits in the log (right, left)
     t: float = 0.0  #: log timestamp of the right torque frame
     fault: str | None = None  #: the replayed core latched a fault here
+    deadline: int = -1  #: realtime: the deadline index k the core ran at
+    seen_upto: int = -1  #: realtime: the node had handled the log up to this event
 
     @property
     def identical(self) -> bool:
@@ -352,6 +369,7 @@ class ReplayResult:
     steps: list[Step]
     notes: list[str] = field(default_factory=list)
     skipped_deadlines: int = 0  #: realtime: deadlines inferred as skipped
+    identified: int = 0  #: realtime: steps whose input was not the first candidate
     unanswered: int = 0  #: lockstep: cycles whose torques are not in the log
 
     @property
@@ -506,6 +524,43 @@ def _lockstep(
     return ReplayResult("lockstep", steps, notes, unanswered=unanswered)
 
 
+Inputs = tuple[float, float, float, float]
+
+
+def _first_both(events: list[tuple[Any, ...]], lo: int, hi: int) -> int | None:
+    """Index of the first valid estimate in [lo, hi) after which both axes have had
+    one in [lo, that index]; None if they do not within the range."""
+    seen = [False, False]
+    for j in range(lo, hi):
+        e = events[j]
+        if e[0] == ENC and e[5]:
+            seen[e[1]] = True
+            if seen[0] and seen[1]:
+                return j
+    return None
+
+
+def _identify(
+    ctrl: Controller,
+    last_k: int,
+    ks: list[int],
+    cands: list[Inputs],
+    expected: list[int | None],
+) -> tuple[Controller, int, int, tuple[int, int]] | None:
+    """(core after the step, k, candidate index, torques) of the first (deadline,
+    input) that reproduces ``expected`` bit for bit, else None."""
+    want = tuple(expected)
+    for kk in ks:
+        for n, inputs in enumerate(cands):
+            trial = copy.deepcopy(ctrl)
+            if last_k >= 0 and kk > last_k + 1:
+                trial.skip(kk - last_k - 1)
+            got, fault = _run_core(trial, list(inputs[:2]), list(inputs[2:]))
+            if fault is None and got == want:
+                return trial, kk, n, got
+    return None
+
+
 def _realtime(
     events: list[tuple[Any, ...]],
     start: int,
@@ -515,36 +570,61 @@ def _realtime(
     T: float,
     notes: list[str],
 ) -> ReplayResult:
+    # The node sees the frames in the log's order (one bus, one order), so what it has
+    # when it runs the core is the newest valid estimates after some log index j.
+    newest: list[Inputs | None] = []
     pos, vel = [0.0, 0.0], [0.0, 0.0]
     count = [0, 0]
-    cycles: list[tuple[tuple[float, float, float, float], list[int | None], float]] = []
-    open_: tuple[tuple[float, float, float, float], list[int | None], float] | None = None
-    unpaired = 0
-    for i in range(end):
+    for e in events[:end]:
+        if e[0] == ENC and e[5]:
+            pos[e[1]], vel[e[1]] = e[2], e[3]
+            count[e[1]] += 1
+        newest.append((pos[0], pos[1], vel[0], vel[1]) if count[0] and count[1] else None)
+
+    # cycles: (j by the node's rule, recorded bits, time, index of the right torque)
+    cycles: list[tuple[int, list[int | None], float, int]] = []
+    unpaired = by_rtr = rtr_cycles = 0
+    lo = start + 1  # the window since the previous cycle's torques
+    open_: tuple[int, list[int | None], float, int] | None = None
+    for i in range(start + 1, end):
         e = events[i]
-        if e[0] == ENC:
-            if e[5]:
-                pos[e[1]], vel[e[1]] = e[2], e[3]
-                count[e[1]] += 1
-        elif e[0] == TORQUE and i > start and i not in stop:
-            side = e[1]
-            if side == 0:
-                if open_ is not None:
-                    unpaired += 1
-                if count[0] == 0 or count[1] == 0:
-                    unpaired += 1
-                    open_ = None
-                    continue
-                open_ = ((pos[0], pos[1], vel[0], vel[1]), [e[2], None], e[4])
-            elif open_ is not None:
+        if e[0] != TORQUE or i in stop:
+            continue
+        if e[1] == 1:
+            if open_ is None:
+                unpaired += 1
+            else:
                 open_[1][1] = e[2]
                 cycles.append(open_)
                 open_ = None
-            else:
-                unpaired += 1
+            continue
+        if open_ is not None:
+            unpaired += 1
+        window, lo = lo, i + 1
+        if newest[i - 1] is None:
+            unpaired += 1
+            open_ = None
+            continue
+        j_rule = i - 1  # the newest before the torques
+        rtr = next((j for j in range(window, i) if events[j][0] == RTR), None)
+        if rtr is not None:
+            # FirmwareNode._sample: the newest once both axes answered the request
+            rtr_cycles += 1
+            j = _first_both(events, rtr + 1, i)
+            if j is not None:
+                by_rtr += 1
+                j_rule = j
+        open_ = (j_rule, [e[2], None], e[4], i)
+    if rtr_cycles:
+        late = rtr_cycles - by_rtr
+        notes.append(
+            f"{rtr_cycles} cycles requested their estimates (RTR); for {by_rtr} the input is "
+            "the newest pair once both answers were in"
+            + (f", for {late} the newest before the torques (late answers)" if late else "")
+        )
     if unpaired:
         notes.append(f"{unpaired} torque frame(s) without a partner or an estimate: ignored")
-    times = [t for _, _, t in cycles]
+    times = [c[2] for c in cycles]
     if len(times) > 10:
         dt = statistics.median(b - a for a, b in itertools.pairwise(times))
         if not 0.8 * T < dt < 1.25 * T:
@@ -552,20 +632,54 @@ def _realtime(
                 f"cycles are {dt * 1e3:.3g} ms apart in the log but T = {T * 1e3:g} ms: "
                 "pass the run's --period"
             )
+
     steps: list[Step] = []
-    skipped = 0
+    skipped = identified = 0
     last_k = -1
-    ks = infer_deadlines(times, T)
-    for (inputs, expected, t), k in zip(cycles, ks):
-        if last_k >= 0 and k > last_k + 1:
-            ctrl.skip(k - last_k - 1)
+    j_prev = start
+    in_step = True  # every step so far reproduced: keep identifying inputs
+    for (j_rule, expected, t, i), k in zip(cycles, infer_deadlines(times, T)):
+        chosen = None
+        j = j_rule
+        if in_step:
+            # The bit pattern of two float32 torques is the fingerprint of the input.
+            # The node's rule first; then how far it may have been behind the log (any
+            # j since the previous step's, newest first) and where a skipped deadline
+            # goes: tried on copies of the core, the one that reproduces the torques.
+            js = [j_rule] + [
+                m
+                for m in range(i - 1, j_prev - 1, -1)
+                if (events[m][0] == ENC and events[m][5]) or m == j_prev
+            ]
+            js = [m for m in dict.fromkeys(js) if newest[m] is not None]
+            seen: dict[Inputs, int] = {}
+            for m in js:
+                seen.setdefault(newest[m], m)  # type: ignore[arg-type]
+            ks = [k, *range(last_k + 1, k), k + 1] if last_k >= 0 else [k]
+            chosen = _identify(ctrl, last_k, ks, list(seen), expected)
+            in_step = chosen is not None
+        if chosen is None:
+            if last_k >= 0 and k > last_k + 1:
+                ctrl.skip(k - last_k - 1)
+            got, fault = _run_core(ctrl, list(newest[j][:2]), list(newest[j][2:]))  # type: ignore[index]
+        else:
+            ctrl, kk, n, got = chosen
+            fault = None
+            j = list(seen.values())[n]
+            identified += j != j_rule or kk != k
+            k = kk
+        if last_k >= 0:
             skipped += k - last_k - 1
-        last_k = k
-        got, fault = _run_core(ctrl, list(inputs[:2]), list(inputs[2:]))
-        steps.append(Step(len(steps), inputs, got, expected, t, fault))
+        last_k, j_prev = k, j
+        steps.append(Step(len(steps), newest[j], got, expected, t, fault, k, j))  # type: ignore[arg-type]
+    if identified:
+        notes.append(
+            f"{identified} step(s) reproduced only with the node behind the log (it had not "
+            "handled the newest estimates yet) or with a skipped deadline placed elsewhere"
+        )
     if skipped:
         notes.append(f"{skipped} deadline(s) inferred as skipped from the frames' timestamps")
-    return ReplayResult("realtime", steps, notes, skipped_deadlines=skipped)
+    return ReplayResult("realtime", steps, notes, skipped_deadlines=skipped, identified=identified)
 
 
 def infer_deadlines(times: list[float], T: float) -> list[int]:
@@ -660,5 +774,6 @@ def to_json(res: ReplayResult, limit: int = 100) -> dict[str, Any]:
         "max_abs_diff": max(d) if d else 0.0,
         "median_abs_diff": statistics.median(d) if d else 0.0,
         "skipped_deadlines": res.skipped_deadlines,
+        "identified_steps": res.identified,
         "notes": res.notes,
     }

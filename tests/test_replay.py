@@ -184,6 +184,14 @@ def test_a_realtime_run_is_compared_not_matched(tmp_path):
     assert doc["settings"]["clock"] == "realtime" and doc["steps"] > 40
     strict = dualcan("replay", str(out / "can.log"), "--strict")
     assert strict.returncode == (1 if doc["mismatching_steps"] else 0), strict.stdout
+    # another gain: compared, different from the first step on; --strict fails it
+    cfg = tmp_path / "kd.toml"
+    cfg.write_text("[controller]\nkd = 0.3\n", encoding="utf-8")
+    changed = dualcan("replay", str(out / "can.log"), "--config", str(cfg), "--json")
+    assert changed.returncode == 0, changed.stderr
+    assert json.loads(changed.stdout)["first_mismatch"]["step"] == 0
+    strict = dualcan("replay", str(out / "can.log"), "--config", str(cfg), "--strict")
+    assert strict.returncode == 1 and MISMATCH.search(strict.stdout), strict.stdout
 
 
 # ------------------------------------------------------------------------ bad logs
@@ -331,6 +339,71 @@ def test_a_cycle_whose_torques_are_lost_is_not_a_step(tmp_path):
 def test_another_seed_mismatches_from_step_0(tmp_path):
     res = replay_frames(tmp_path, synthetic_frames(10), seed=1)
     assert res.mismatches and res.mismatches[0].k == 0
+
+
+def synthetic_realtime(seed: int = 0, lag_at=(3, 11), skip_after: int = 6) -> list[can.Message]:
+    """A realtime session: cyclic estimates every 10 ms, RTR requests at each deadline
+    and their answers, torques. The node uses the answers, except at ``lag_at``
+    cycles, where it had not read past the last estimate before its requests; the two
+    deadlines after ``skip_after`` are skipped (a stall)."""
+    st, _ = resolve_settings("/nonexistent/x.log", mode="dual", seed=seed)
+    ctrl = Controller(build_controller_config(st))
+    T, t0 = 0.05, 100.0
+    buf = bytearray(8)
+
+    def enc(side: int, t: float) -> can.Message:
+        vel = 0.5 + 0.3 * math.sin(3 * t + side)
+        pos = 0.5 * (t - t0) + 0.1 * side
+        return _msg((codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)[side],
+                    codec.encode_encoder_estimates(buf, pos, vel), t)  # fmt: skip
+
+    out = [
+        _msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
+        _msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
+        _msg(
+            codec.ID_SET_AXIS_STATE_RIGHT,
+            codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL),
+            t0 - 0.2,
+        ),
+    ]
+    out += [enc(s, t0 - 0.01 + 0.0001 * s) for s in (0, 1)]
+    ks = [k for k in range(20) if not skip_after < k <= skip_after + 2]
+    last = -1
+    for k in ks:
+        d = t0 + k * T
+        if last >= 0 and k > last + 1:
+            ctrl.skip(k - last - 1)
+        last = k
+        rtr = [can.Message(arbitration_id=a, is_extended_id=False, is_remote_frame=True,
+                           dlc=8, timestamp=d + 0.0010)
+               for a in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)]  # fmt: skip
+        answers = [enc(0, d + 0.0015), enc(1, d + 0.0017)]
+        before = [m for m in out if not m.is_remote_frame and m.arbitration_id in
+                  (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)]  # fmt: skip
+        used = before[-2:] if k in lag_at else answers
+        vals = {m.arbitration_id: codec.decode_encoder_estimates(m.data) for m in used}
+        (pr, vr), (pl, vl) = vals[codec.ID_ENCODER_RIGHT], vals[codec.ID_ENCODER_LEFT]
+        tau = ctrl.step(pr, pl, vr, vl)
+        out += rtr + answers
+        out.append(_msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), d + 0.003))
+        out.append(_msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), d + 0.0031))
+        for m in range(1, 5):  # the drives' cyclic estimates until the next deadline
+            out += [enc(s, d + 0.01 * m + 0.0001 * s) for s in (0, 1)]
+    return out
+
+
+def test_realtime_replay_identifies_what_the_node_had_read(tmp_path):
+    inp = load_log(write_log(tmp_path / "rt.log", synthetic_realtime()), max_speed=200.0)
+    st, _ = resolve_settings(tmp_path / "rt.log", mode="dual", seed=0)
+    cfg = build_controller_config(st)
+    res = replay(inp, cfg, "realtime")
+    assert len(res.steps) == 18 and not res.mismatches, [s.k for s in res.mismatches]
+    assert res.identified == 2 and res.skipped_deadlines == 2
+    assert [s.deadline for s in res.steps] == [k for k in range(20) if k not in (7, 8)]
+    # another firmware (here: another ŵ0) is different from the first step on
+    st1, _ = resolve_settings(tmp_path / "rt.log", mode="dual", seed=1)
+    other = replay(inp, build_controller_config(st1), "realtime")
+    assert other.mismatches and other.mismatches[0].k == 0
 
 
 def test_realtime_deadlines_from_timestamps():
