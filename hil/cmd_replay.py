@@ -113,8 +113,8 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({"ok": False, "exit_code": 2, "error": msg, "notes": notes}))
         else:
-            for n in notes:
-                _note(n)
+            for note in notes:
+                _note(note)
         print(f"{PROG}: error: {msg}", file=sys.stderr)
         return 2
 
