@@ -61,9 +61,29 @@ def _origin(sources: dict[str, str]) -> str:
     return ", ".join(f"{n} from {sources.get(n, 'default')}" for n in names)
 
 
+def _fail(args: argparse.Namespace, msg: str, notes: list[str] | None = None) -> int:
+    """Exit 2 with one line on stderr (and, with --json, a JSON object on stdout)."""
+    if args.json:
+        print(json.dumps({"ok": False, "exit_code": 2, "error": msg, "notes": notes or []}))
+    else:
+        for note in notes or []:
+            _note(note)
+    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    return 2
+
+
 def run(args: argparse.Namespace) -> int:
+    from hil.replay import ReplayError
+    from protocol.configtools import ConfigError
+
+    try:
+        return _run(args)
+    except (ReplayError, ConfigError) as exc:
+        return _fail(args, str(exc))
+
+
+def _run(args: argparse.Namespace) -> int:
     from hil.replay import (
-        ReplayError,
         build_controller_config,
         detect_clock,
         fmt_torque,
@@ -74,13 +94,9 @@ def run(args: argparse.Namespace) -> int:
         to_json,
     )
 
-    try:
-        # node ids and limits first (from the config the user names, else the run's)
-        pre, _ = resolve_settings(args.log, config=args.config)
-        inp = load_log(args.log, **node_limits(pre.config))
-    except ReplayError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+    # node ids and limits first (from the config the user names, else the run's)
+    pre, _ = resolve_settings(args.log, config=args.config)
+    inp = load_log(args.log, **node_limits(pre.config))
     st, notes = resolve_settings(
         args.log,
         mode=args.mode,
@@ -106,17 +122,12 @@ def run(args: argparse.Namespace) -> int:
         + (f" ({src['config']})" if st.config else "")
     )
     if not res.steps:
-        msg = (
+        return _fail(
+            args,
             f"{args.log}: nothing to compare: {inp.encoder_frames} encoder and "
-            f"{inp.torque_frames} torque frames, but no cycle has its torques in the log"
+            f"{inp.torque_frames} torque frames, but no cycle has its torques in the log",
+            notes,
         )
-        if args.json:
-            print(json.dumps({"ok": False, "exit_code": 2, "error": msg, "notes": notes}))
-        else:
-            for note in notes:
-                _note(note)
-        print(f"{PROG}: error: {msg}", file=sys.stderr)
-        return 2
 
     summary = to_json(res)
     mm = res.mismatches

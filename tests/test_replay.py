@@ -227,6 +227,9 @@ def test_unusable_logs_exit_2_with_one_line(tmp_path, capsys):
             w.on_message_received(msg)
     code, _, err = replay_main(str(hb), capsys=capsys)
     assert code == 2 and "no Get_Encoder_Estimates" in err, err
+    code, out, _ = replay_main(str(hb), "--json", capsys=capsys)
+    doc = json.loads(out)
+    assert code == 2 and doc["exit_code"] == 2 and "no Get_Encoder_Estimates" in doc["error"]
 
 
 def test_a_bad_config_is_a_usage_error(tmp_path, capsys):
