@@ -120,6 +120,11 @@ def _run(args: argparse.Namespace) -> int:
         f"seed {st.seed}, scenario {st.scenario}, T = {cfg.T * 1e3:g} ms "
         f"({_origin(src)}); firmware config: {st.config or 'defaults'}"
         + (f" ({src['config']})" if st.config else "")
+        + (
+            f"; torque limit {st.torque_limit:g} N·m ({src['torque_limit']})"
+            if st.torque_limit is not None
+            else ""
+        )
     )
     if not res.steps:
         return _fail(
