@@ -11,7 +11,8 @@ for good. Example, against a running ``dualcan run`` on the embedded default bus
 
 Config file: a ``[fuzz]`` table (keys of :class:`hil.fuzz.FuzzConfig`: kinds, rate,
 seconds, count, seed, right_node, left_node) and ``[faults] spec`` for the fuzzer's
-own bus; the other tables of a run configuration are allowed and ignored.
+own bus; the other tables of a run configuration are allowed (``[scenario]`` is checked,
+so that a shared file with a typo fails here too) and otherwise ignored.
 """
 
 from __future__ import annotations
@@ -81,7 +82,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:
     """(the raw ``[fuzz]`` table, ``[faults] spec``) of ``path``; tables are checked."""
+    from hil.nodeargs import check_faults_table
     from hil.runconfig import KNOWN_TABLES
+    from hil.scenario import get_scenario
     from protocol.configtools import ConfigError, load_toml
 
     if not path:
@@ -93,14 +96,10 @@ def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:
             raise ConfigError(f"{path}: {key}: unknown table; known: {', '.join(known)}")
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: {key}: expected a table, got {value!r}")
-    faults = dict(data.get("faults", {}))
-    unknown = sorted(set(faults) - {"spec"})
-    if unknown:
-        raise ConfigError(f"faults.{unknown[0]}: unknown key; known keys: spec")
-    spec = faults.get("spec")
-    if spec is not None and not isinstance(spec, str):
-        raise ConfigError(f"faults.spec: expected a string, got {spec!r}")
-    return dict(data.get("fuzz", {})), spec
+    # the run tables are not ours, but a typo in a shared file is found by every command
+    sc_over = dict(data.get("scenario", {}))
+    get_scenario(sc_over.pop("name", "paper"), **sc_over)
+    return dict(data.get("fuzz", {})), check_faults_table(path)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 from firmware.core.config import MODES
 from hil.nodeargs import duration, period
@@ -53,12 +54,35 @@ def _kill(text: str) -> tuple[str, int]:
     raise argparse.ArgumentTypeError(f"expected controller:CYCLE or emulator:CYCLE, got {text!r}")
 
 
+def _check_node_tables(args: argparse.Namespace, sc: Any, ctrl_over: dict[str, Any]) -> None:
+    """What the two nodes will read from the config file, checked before they start:
+    ``[controller]`` (with the mode and limit asked for), ``[node]``, ``[emulator]``,
+    ``[faults]``. Otherwise a typo there would surface as a failed run."""
+    from firmware.node import NodeConfig
+    from hil.faults import parse_faults
+    from hil.nodeargs import check_faults_table, check_table
+    from hil.runconfig import load_table
+    from hil.scenario import controller_config
+    from plant_emulator.node import EmulatorNodeConfig
+
+    over = dict(ctrl_over)
+    if args.torque_limit is not None:
+        over["torque_limit"] = args.torque_limit
+    controller_config(sc, args.mode, args.seed, **over)
+    check_table(NodeConfig, load_table(args.config, "node"), "node")
+    check_table(EmulatorNodeConfig, load_table(args.config, "emulator"), "emulator")
+    spec = check_faults_table(args.config)
+    if spec is not None:
+        parse_faults(spec)
+
+
 def run(args: argparse.Namespace) -> int:
     from hil.faults import parse_faults
     from hil.launcher import RunOptions, run_hil
     from hil.runconfig import load_run_config
 
-    load_run_config(args.config, args.scenario, args.seconds)  # fail fast on a bad file
+    sc, ctrl_over = load_run_config(args.config, args.scenario, args.seconds)
+    _check_node_tables(args, sc, ctrl_over)  # fail fast: a bad file is one line, here
     for spec in (args.faults, args.emulator_faults):
         if spec:
             parse_faults(spec)

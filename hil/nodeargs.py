@@ -57,16 +57,44 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def open_node_bus(args: argparse.Namespace, faults: str | None = None) -> can.BusABC:
-    """Open the bus the options name, wrapped in fault injection if asked for."""
-    bus = open_bus(args.interface, args.channel, args.bus_config)
-    spec = args.faults if args.faults is not None else faults
-    if spec:
-        from hil.faults import FaultyBus, parse_faults
+def check_faults_table(path: str | None) -> str | None:
+    """The ``[faults]`` table of a config file, checked: only ``spec``, a string."""
+    if not path:
+        return None
+    from protocol.configtools import load_toml
 
+    table = load_toml(path).get("faults", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: faults: expected a table, got {table!r}")
+    unknown = sorted(set(table) - {"spec"})
+    if unknown:
+        raise ConfigError(f"faults.{unknown[0]}: unknown key; known keys: spec")
+    spec = table.get("spec")
+    if spec is not None and not isinstance(spec, str):
+        raise ConfigError(f'faults.spec: expected a string like "drop=0.05,dir=recv", got {spec!r}')
+    return spec
+
+
+def open_node_bus(args: argparse.Namespace, faults: str | None = None) -> can.BusABC:
+    """Open the bus the options name, wrapped in fault injection if asked for.
+
+    The fault spec (``--faults``, else the config file's ``[faults] spec``) is checked
+    before the bus is opened: a bad spec is a user error, whatever the bus does.
+    """
+    check_faults_table(getattr(args, "config", None))
+    spec = args.faults if args.faults is not None else faults
+    parsed = None
+    if spec is not None:
+        from hil.faults import parse_faults
+
+        if not isinstance(spec, str):
+            raise ConfigError(f"faults.spec: expected a string, got {spec!r}")
         parsed = parse_faults(spec)
-        if not parsed.is_clean():
-            return FaultyBus(bus, parsed)
+    bus = open_bus(args.interface, args.channel, args.bus_config)
+    if parsed is not None and not parsed.is_clean():
+        from hil.faults import FaultyBus
+
+        return FaultyBus(bus, parsed)
     return bus
 
 
