@@ -117,6 +117,9 @@ class NodeConfig:
     cpu_affinity: tuple[int, ...] | None = None
     sched_fifo_priority: int | None = None
     record_capacity: int = 0
+    #: rows of the per-estimate receive records (None: derived from ``record_capacity``,
+    #: enough for both RTR replies per cycle plus cyclic estimates every 5 ms per axis)
+    rx_record_capacity: int | None = None
     request_feedback: bool = True  #: realtime: RTR both estimates at each deadline
     sample_timeout: float | None = None  #: wait for the replies (default min(T/4, 5 ms))
     inject_stall_at: int | None = None
@@ -228,6 +231,18 @@ class FirmwareNode:
         self.rec_age_ns = np.zeros(n, dtype=np.int64)
         self.rec_e2e_ns = np.full(n, -1, dtype=np.int64)
         self.rec_sample_ns = np.full(n, -1, dtype=np.int64)  # RTR → both replies
+        self.rec_tx_wall_ns = np.zeros(n, dtype=np.int64)  # wall time just before the send
+        self.rec_tx_count = np.zeros(n, dtype=np.int64)  # torque pairs sent so far
+        # every valid encoder estimate received: side, payload, bus and read time (wall)
+        m = cfg.rx_record_capacity
+        if m is None:
+            m = n * (2 + math.ceil(2 * self.T / 0.005)) if n else 0
+        self.rx_side = np.zeros(m, dtype=np.int8)
+        self.rx_data = np.zeros(m, dtype=np.uint64)
+        self.rx_bus_ns = np.zeros(m, dtype=np.int64)
+        self.rx_read_ns = np.zeros(m, dtype=np.int64)
+        self.rx_rows = 0
+        self.torques_sent = 0  # Set_Input_Torque pairs sent (start-up zero included)
         self._last_tx_wall = 0.0  # wall time of the last torque send
         self._e2e_open = -1  # record index waiting for its first reflected estimate
         # -- state -----------------------------------------------------------------
@@ -284,6 +299,13 @@ class FirmwareNode:
             self.enc_count[side] += 1
             self.consumed += 1
             self.t_last_feedback = time.monotonic()
+            j = self.rx_rows
+            if j < self.rx_side.shape[0]:
+                self.rx_side[j] = side
+                self.rx_data[j] = int.from_bytes(msg.data, "little")
+                self.rx_bus_ns[j] = int(self.enc_time[side] * 1e9)
+                self.rx_read_ns[j] = int(now_wall * 1e9)
+                self.rx_rows = j + 1
             i = self._e2e_open
             if i >= 0 and self.enc_time[side] >= self._last_tx_wall:
                 self.rec_e2e_ns[i] = int((self.enc_time[side] - self._last_tx_wall) * 1e9)
@@ -344,6 +366,7 @@ class FirmwareNode:
         codec.encode_input_torque(self.m_torque[1].data, tau_l)
         self._send(self.m_torque[0])
         self._send(self.m_torque[1])
+        self.torques_sent += 1
 
     def _send_status(self, quiet: bool = False) -> None:
         codec.encode_controller_status(
@@ -507,6 +530,7 @@ class FirmwareNode:
         t1 = time.perf_counter_ns()
         if ctrl.fault is not None:
             raise _StopError(Fault.NON_FINITE, f"core fault: {ctrl.fault}")
+        tx_wall_ns = time.time_ns()
         self._send_torques(tau[0], tau[1])
         self._last_tx_wall = time.time()
         t2 = time.perf_counter_ns()
@@ -518,6 +542,8 @@ class FirmwareNode:
             self.rec_core_ns[i] = t1 - t0
             self.rec_send_ns[i] = t2 - t1
             self.rec_age_ns[i] = age_ns
+            self.rec_tx_wall_ns[i] = tx_wall_ns
+            self.rec_tx_count[i] = self.torques_sent
             self._e2e_open = i
         self.cycles += 1
         if self.cycles % self.telemetry_every == 0:
@@ -694,7 +720,14 @@ class FirmwareNode:
         }
 
     def timing_arrays(self) -> dict[str, np.ndarray]:
-        """Per-cycle records [ns] (realtime): loop records plus core/send/age/e2e."""
+        """Per-cycle records [ns] (realtime): loop records plus core/send/age/e2e.
+
+        Also the torque sends (``tx_wall_ns``: wall time just before the pair was
+        sent; ``tx_count``: pairs sent so far, start-up zero included) and every valid
+        encoder estimate received (``rx_*``: side, payload as a little-endian u64,
+        bus timestamp and read time, wall ns), from which :mod:`hil.jitter` matches
+        each torque to the first estimate the emulator computed with it applied.
+        """
         n = min(self.cycles, self.cfg.record_capacity)
         out: dict[str, np.ndarray] = {
             "core_ns": self.rec_core_ns[:n].copy(),
@@ -702,6 +735,12 @@ class FirmwareNode:
             "feedback_age_ns": self.rec_age_ns[:n].copy(),
             "e2e_ns": self.rec_e2e_ns[:n].copy(),
             "sample_ns": self.rec_sample_ns[:n].copy(),
+            "tx_wall_ns": self.rec_tx_wall_ns[:n].copy(),
+            "tx_count": self.rec_tx_count[:n].copy(),
+            "rx_side": self.rx_side[: self.rx_rows].copy(),
+            "rx_data": self.rx_data[: self.rx_rows].copy(),
+            "rx_bus_ns": self.rx_bus_ns[: self.rx_rows].copy(),
+            "rx_read_ns": self.rx_read_ns[: self.rx_rows].copy(),
         }
         if self.loop is not None:
             r = self.loop.records()

@@ -31,6 +31,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--truth-out", metavar="PATH", help="write the float64 true pose per step (.npz)"
     )
+    p.add_argument(
+        "--timing-out",
+        metavar="PATH",
+        help="write per-estimate send records (.npz) for the e2e latency of dualcan jitter",
+    )
+    p.add_argument("--timing-seconds", type=float, default=120.0, help=argparse.SUPPRESS)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,6 +59,11 @@ def run(args: argparse.Namespace) -> int:
         **({"idle_exit": args.idle_exit} if args.idle_exit else {}),
         **({"max_sim_seconds": args.seconds} if args.seconds else {}),
     }
+    if args.timing_out:
+        # cyclic estimates of both axes plus the RTR replies at every T, with room
+        enc = args.encoder_period or ncfg.encoder_period or sc.T
+        per_s = 2 / enc + 2 / sc.T
+        changes["estimate_capacity"] = round(args.timing_seconds * per_s * 1.25) + 256
     ncfg = dataclasses.replace(ncfg, **changes)
     faults = load_table(args.config, "faults").get("spec")
     bus = open_node_bus(args, faults)
@@ -64,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if args.truth_out:
             np.savez(args.truth_out, T=sc.T, **node.truth_arrays())
+        if args.timing_out:
+            np.savez(args.timing_out, **node.estimate_arrays())
         if args.summary:
             Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
         bus.shutdown()

@@ -62,6 +62,7 @@ class EmulatorNodeConfig:
     torque_limit: float | None = None  #: the drives' own limit (None: as commanded)
     truth_capacity: int = 200_000  #: preallocated rows of the recorded truth
     overspeed: float = 300.0  #: wheel rate [rad/s] at which a drive trips (and stops)
+    estimate_capacity: int = 0  #: rows of the per-estimate send records (timing; 0: none)
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -141,6 +142,17 @@ class EmulatorNode:
         self._tick = 0
         enc_period = cfg.encoder_period or plant.cfg.T
         self._truth_every = max(1, round(cfg.truth_period / enc_period))
+        # Every estimate sent: side, payload (little-endian u64), wall time before the
+        # send, and how many torque commands of that axis the state it reports has
+        # integrated (the axis' command count at the last integration step): the
+        # firmware's "torque sent -> estimate that reflects it" latency (hil.jitter).
+        m = cfg.estimate_capacity
+        self.est_side = np.zeros(m, dtype=np.int8)
+        self.est_data = np.zeros(m, dtype=np.uint64)
+        self.est_wall_ns = np.zeros(m, dtype=np.int64)
+        self.est_applied = np.zeros(m, dtype=np.int64)
+        self.est_rows = 0
+        self._integrated = [0, 0]  # torque commands per axis integrated into the state
 
     # ------------------------------------------------------------------ control
     def stop(self, reason: str = "stopped") -> None:
@@ -310,6 +322,8 @@ class EmulatorNode:
                 tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
                 self._record_torque(tr, tl)
                 self.plant.advance(tr, tl)
+                self._integrated[0] = self.axes[0].torque_commands
+                self._integrated[1] = self.axes[1].torque_commands
                 self.sim_step += 1
                 self._guard_overspeed()
                 if self.sim_step % self._hb_steps == 0:
@@ -347,6 +361,8 @@ class EmulatorNode:
             self._tick += 1
             if self._tick % self._n_per_T == 0:
                 self.sim_step += 1
+        self._integrated[0] = self.axes[0].torque_commands
+        self._integrated[1] = self.axes[1].torque_commands
         self._guard_overspeed()
         return True
 
@@ -378,6 +394,7 @@ class EmulatorNode:
         pr, pl, vr, vl = self.plant.encoders()
         msg = self._enc[side]
         codec.encode_encoder_estimates(msg.data, pl if side else pr, vl if side else vr)
+        self._record_estimate(side, msg)
         self._send(msg)
         self.rtr_replies += 1
 
@@ -385,9 +402,20 @@ class EmulatorNode:
         pr, pl, vr, vl = self.plant.encoders()
         codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
         codec.encode_encoder_estimates(self._enc[1].data, pl, vl)
+        self._record_estimate(0, self._enc[0])
         self._send(self._enc[0])
+        self._record_estimate(1, self._enc[1])
         self._send(self._enc[1])
         self.published += 1
+
+    def _record_estimate(self, side: int, msg: can.Message) -> None:
+        i = self.est_rows
+        if i < self.est_side.shape[0]:
+            self.est_side[i] = side
+            self.est_data[i] = int.from_bytes(msg.data, "little")
+            self.est_wall_ns[i] = time.time_ns()
+            self.est_applied[i] = self._integrated[side]
+            self.est_rows = i + 1
 
     def _publish_truth_frames(self) -> None:
         x, y, phi = self.plant.true_pose
@@ -454,6 +482,16 @@ class EmulatorNode:
             "skipped_ticks": self.skipped_ticks,
             "watchdog_trips": [ax.watchdog_trip_time for ax in self.axes],
             "config": dataclasses.asdict(self.cfg),
+        }
+
+    def estimate_arrays(self) -> dict[str, np.ndarray]:
+        """Per-estimate send records (``estimate_capacity`` rows at most), oldest first."""
+        n = self.est_rows
+        return {
+            "est_side": self.est_side[:n].copy(),
+            "est_data": self.est_data[:n].copy(),
+            "est_wall_ns": self.est_wall_ns[:n].copy(),
+            "est_applied": self.est_applied[:n].copy(),
         }
 
     def truth_arrays(self) -> dict[str, np.ndarray]:
