@@ -111,6 +111,11 @@ class CyclictestResult:
     ``max_ns`` come from cyclictest's final ``T:`` line when present (``cycles`` can
     exceed the sample count: the last few samples of a run stopped by SIGINT are
     not printed). ``overflows`` counts histogram overflows (histogram input only).
+    ``cycle_index`` is cyclictest's own cycle number of each verbose sample (gaps:
+    samples it did not print), ``None`` for histogram input. ``started_ns`` and
+    ``stopped_ns`` are our monotonic clock just before the process was started and
+    when it was asked to stop (:class:`CyclictestRun`), to place its samples in time
+    (:func:`cyclictest_deadlines`).
     """
 
     period_ns: int
@@ -124,6 +129,9 @@ class CyclictestResult:
     command: tuple[str, ...] = ()
     returncode: int | None = None
     notes: tuple[str, ...] = ()
+    cycle_index: I64 | None = None
+    started_ns: int | None = None
+    stopped_ns: int | None = None
 
     @property
     def samples(self) -> int:
@@ -155,6 +163,7 @@ def parse_cyclictest(
     (in histogram mode the ``# Total/Min/Avg/Max Latencies`` lines stand in for it).
     """
     verbose: list[int] = []
+    verbose_cycle: list[int] = []
     hist_values: list[int] = []
     hist_counts: list[int] = []
     summary: dict[str, int] = {}
@@ -185,6 +194,7 @@ def parse_cyclictest(
         if m:
             if int(m.group(1)) == thread:
                 verbose.append(int(m.group(3)))
+                verbose_cycle.append(int(m.group(2)))
             continue
         if stripped.startswith("T:"):
             fields = dict(_FIELDS.findall(stripped))
@@ -230,6 +240,7 @@ def parse_cyclictest(
         priority=summary.get("P"),
         overflows=overflows,
         notes=tuple(notes),
+        cycle_index=np.asarray(verbose_cycle, dtype=np.int64) if verbose else None,
     )
 
 
@@ -284,6 +295,8 @@ class CyclictestRun:
         self._err = err_path
         self.notes = notes
         self._result: CyclictestResult | None = None
+        self.started_ns: int | None = None  #: monotonic, just before the process started
+        self.stopped_ns: int | None = None  #: monotonic, when it was asked to stop
 
     @classmethod
     def start(
@@ -312,6 +325,7 @@ class CyclictestRun:
         if cpu is not None:
             cmd += ["-a", str(cpu)]
         fd_out, out_name = tempfile.mkstemp(prefix="cyclictest-", suffix=".out")
+        started_ns = time.monotonic_ns()
         fd_err, err_name = tempfile.mkstemp(prefix="cyclictest-", suffix=".err")
         try:
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fd_out, stderr=fd_err)
@@ -322,7 +336,9 @@ class CyclictestRun:
         finally:
             os.close(fd_out)
             os.close(fd_err)
-        return cls(proc, interval_us * 1000, cmd, Path(out_name), Path(err_name), notes)
+        run = cls(proc, interval_us * 1000, cmd, Path(out_name), Path(err_name), notes)
+        run.started_ns = started_ns
+        return run
 
     @property
     def running(self) -> bool:
@@ -333,6 +349,7 @@ class CyclictestRun:
         if self._result is not None:
             return self._result
         if self._proc.poll() is None:
+            self.stopped_ns = time.monotonic_ns()
             self._proc.send_signal(signal.SIGINT)
             try:
                 self._proc.wait(timeout_s)
@@ -357,6 +374,8 @@ class CyclictestRun:
                 "command": self.command,
                 "returncode": rc,
                 "notes": tuple(notes),
+                "started_ns": self.started_ns,
+                "stopped_ns": self.stopped_ns,
             }
         )
         return self._result
@@ -380,6 +399,104 @@ def run_cyclictest(period_s: float, seconds: float, **kwargs: Any) -> Cyclictest
     finally:
         result = run.stop()
     return result
+
+
+# -- cyclictest on our clock ---------------------------------------------------------------
+
+
+def cyclictest_grid(result: CyclictestResult) -> I64:
+    """Grid index of each verbose sample's deadline, counted from its first deadline.
+
+    cyclictest (absolute ``clock_nanosleep``) sets the next deadline to ``next + I``
+    and, after a wake-up ``L`` late, advances it until it is not in the past: the
+    sample after one ``L`` late is ``max(1, ceil(L / I))`` deadlines on. Cycles it
+    did not print (gaps in ``cycle_index``) are taken as on time (one deadline each).
+    """
+    L = np.maximum(np.asarray(result.lateness_ns, np.int64), 0)
+    if L.size == 0:
+        return np.zeros(0, np.int64)
+    cyc = result.cycle_index
+    if cyc is None or cyc.size != L.size:
+        cyc = np.arange(L.size, dtype=np.int64)
+    interval = max(1, int(result.period_ns))
+    steps = np.maximum(1, -(-L // interval))  # ceil, at least one
+    gaps = np.diff(cyc) - 1
+    return int(cyc[0]) + np.concatenate([[0], np.cumsum(steps[:-1] + np.maximum(gaps, 0))])
+
+
+def cyclictest_deadlines(result: CyclictestResult) -> tuple[I64, dict[str, Any]] | None:
+    """Each verbose sample's deadline on our monotonic clock (ns), and how well it is known.
+
+    The first deadline is one interval after cyclictest's thread read the clock,
+    i.e. ``started_ns + I + delta`` with ``delta`` the (unknown, small) start-up
+    time of the process. The end of the run bounds it: the last counted wake-up's
+    deadline must lie within one interval before ``stopped_ns``. Returns the
+    deadlines (with ``delta`` estimated as the middle of what the stop allows,
+    never negative) and ``info``: ``anchor_ns``, ``delta_ns`` and its bounds
+    ``delta_min_ns``/``delta_max_ns``, ``residual_ns`` (stop minus the last deadline
+    at ``delta = 0``). None without samples or timestamps (parsed text).
+    """
+    if result.started_ns is None or result.lateness_ns.size == 0:
+        return None
+    interval = int(result.period_ns)
+    grid = cyclictest_grid(result)
+    anchor = int(result.started_ns) + interval
+    info: dict[str, Any] = {"anchor_ns": anchor, "interval_ns": interval}
+    delta = 0
+    if result.stopped_ns is not None:
+        last_c = int(result.cycle_index[-1]) if result.cycle_index is not None else grid.size - 1
+        unprinted = max(0, (result.cycles or 0) - 1 - last_c)
+        L_last = max(0, int(result.lateness_ns[-1]))
+        final = int(grid[-1]) + (max(1, -(-L_last // interval)) + unprinted - 1 if unprinted else 0)
+        residual = int(result.stopped_ns) - (anchor + final * interval)
+        lo, hi = max(0, residual - interval), max(0, residual)
+        delta = (lo + hi) // 2
+        info.update(residual_ns=residual, delta_min_ns=lo, delta_max_ns=hi, unprinted=unprinted)
+        if residual < 0:
+            info["warning"] = "cyclictest's samples end after it was stopped: timeline unsure"
+            delta = 0
+    info["delta_ns"] = delta
+    return anchor + delta + grid * interval, info
+
+
+def trim_cyclictest(
+    result: CyclictestResult, start_ns: int, end_ns: int
+) -> tuple[CyclictestResult, dict[str, Any]]:
+    """The samples whose deadline is in ``[start_ns, end_ns)`` (our monotonic clock).
+
+    Used to compare cyclictest with our loop over the same window: cyclictest runs
+    from before our processes start to after they end. Without a timeline (see
+    :func:`cyclictest_deadlines`) the result is returned whole, with a note.
+    """
+    placed = cyclictest_deadlines(result)
+    if placed is None:
+        return result, {"trimmed": False, "why": "no timeline for the samples"}
+    deadlines, info = placed
+    keep = (deadlines >= start_ns) & (deadlines < end_ns)
+    info.update(
+        trimmed=True,
+        samples_total=int(result.lateness_ns.size),
+        samples_kept=int(keep.sum()),
+        before=int((deadlines < start_ns).sum()),
+        after=int((deadlines >= end_ns).sum()),
+        window_ns=[int(start_ns), int(end_ns)],
+    )
+    cyc = result.cycle_index[keep] if result.cycle_index is not None else None
+    notes = (
+        *result.notes,
+        f"trimmed to our loop's window: {info['samples_kept']} of {info['samples_total']} "
+        f"samples (start-up offset {info['delta_ns'] / 1e6:.1f} ms, "
+        f"+-{(info.get('delta_max_ns', 0) - info.get('delta_min_ns', 0)) / 2e6:.1f} ms)",
+    )
+    trimmed = CyclictestResult(
+        **{
+            **{f: getattr(result, f) for f in result.__dataclass_fields__},
+            "lateness_ns": result.lateness_ns[keep],
+            "cycle_index": cyc,
+            "notes": notes,
+        }
+    )
+    return trimmed, info
 
 
 # -- comparison ---------------------------------------------------------------------------
