@@ -1,0 +1,156 @@
+"""``dualcan jitter``: realtime loop timing over CAN, compared with cyclictest.
+
+Runs the realtime dry run (emulator + controller processes, like ``dualcan run
+--clock realtime``) with cyclictest beside it at the same period, and reports per
+cycle: wake-up lateness, core compute, cycle work, bus send, feedback age, sample
+round trip and end-to-end latency (HdrHistogram p50/p90/p99/p99.9/max), deadline
+misses and the longest run of them, accounting and drift checks, and the ratio of
+our lateness to cyclictest's. Writes ``jitter.json`` and ``jitter.png`` to
+``--out`` and prints a table. See docs/timing.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from firmware.core.config import MODES
+from hil.nodeargs import period
+from hil.scenario import SCENARIOS
+
+
+def _margin(text: str) -> float:
+    from hil.timing import parse_duration
+
+    try:
+        value = parse_duration(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if value < 0 or value > 1.0:
+        raise argparse.ArgumentTypeError(f"spin margin must be between 0 and 1s, got {text!r}")
+    return value
+
+
+def _cpus(text: str) -> tuple[int, ...]:
+    try:
+        cpus = tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected CPU numbers like 1 or 0,1, got {text!r}"
+        ) from None
+    if not cpus or min(cpus) < 0:
+        raise argparse.ArgumentTypeError(f"expected CPU numbers like 1 or 0,1, got {text!r}")
+    return cpus
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"seconds must be > 0, got {text!r}")
+    return value
+
+
+def _prio(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a priority: {text!r}") from None
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"SCHED_FIFO priority must be 1..99, got {text!r}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--period", type=period, default=0.05, help="loop period T, 1ms..1s (default 50ms)"
+    )
+    p.add_argument("--seconds", type=_seconds, default=60.0, help="run length (default 60)")
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode (default dual)")
+    p.add_argument("--seed", type=int, default=0, help="trial seed")
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
+    p.add_argument("--channel", "-c", help="channel, e.g. vcan0 (with --interface socketcan)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<time>-jitter-...)")
+    p.add_argument("--faults", metavar="SPEC", help="faults on the controller's bus (hil.faults)")
+    p.add_argument(
+        "--torque-limit", type=float, metavar="NM", help="clip each wheel torque to +- this [N·m]"
+    )
+    g = p.add_argument_group("the controller's loop (passed to the controller process)")
+    g.add_argument(
+        "--spin-margin",
+        type=_margin,
+        help="busy-wait before each deadline (default 200us; 0 = sleep)",
+    )
+    g.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy (default freeze)")
+    g.add_argument("--affinity", type=_cpus, help="pin the loop to CPUs, e.g. 1 or 0,1")
+    g.add_argument(
+        "--fifo", type=_prio, metavar="PRIO", help="SCHED_FIFO priority (also for cyclictest)"
+    )
+    g.add_argument("--inject-stall", metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
+    c = p.add_argument_group("cyclictest")
+    c.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest")
+    c.add_argument(
+        "--cyclictest-binary", metavar="PATH", help="cyclictest to run (default: PATH, /usr/bin)"
+    )
+    c.add_argument("--cyclictest-cpu", type=int, metavar="CPU", help="pin cyclictest to a CPU")
+    p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.faults import parse_faults
+    from hil.jitter import JitterOptions, format_report, run_jitter
+
+    if args.faults:
+        parse_faults(args.faults)
+    if args.inject_stall:
+        from hil.cmd_controller import _stall
+
+        try:
+            _stall(args.inject_stall)
+        except argparse.ArgumentTypeError as exc:
+            print(f"dualcan jitter: error: --inject-stall: {exc}", file=sys.stderr)
+            return 2
+    if args.interface == "socketcan" and not args.channel:
+        print(
+            "dualcan jitter: error: --interface socketcan needs --channel (e.g. vcan0)",
+            file=sys.stderr,
+        )
+        return 2
+    opts = JitterOptions(
+        period=args.period,
+        seconds=args.seconds,
+        mode=args.mode,
+        seed=args.seed,
+        scenario=args.scenario,
+        interface=args.interface,
+        channel=args.channel,
+        out=args.out,
+        faults=args.faults,
+        torque_limit=args.torque_limit,
+        spin_margin=args.spin_margin,
+        gc=args.gc,
+        affinity=args.affinity,
+        fifo=args.fifo,
+        inject_stall=args.inject_stall,
+        cyclictest=not args.no_cyclictest,
+        cyclictest_binary=args.cyclictest_binary,
+        cyclictest_cpu=args.cyclictest_cpu,
+        plot=not args.no_plot,
+        progress=not args.no_progress,
+    )
+    code, report = run_jitter(opts, argv=["dualcan", *sys.argv[1:]])
+    print(format_report(report))
+    files = report["files"]
+    print(f"outputs: {files['json']}" + (f", {files['png']}" if files.get("png") else ""))
+    if code != 0:
+        proc = (report.get("run") or {}).get("controller") or {}
+        print(
+            f"dualcan jitter: the dry run failed (controller exit {proc.get('returncode')}: "
+            f"{proc.get('reason')})",
+            file=sys.stderr,
+        )
+    return code
