@@ -74,7 +74,7 @@ def test_reduced_campaign_robust_ordering(tmp_path: Path) -> None:
     assert s["dual"]["mean"] < s["cautious"]["mean"]
     assert s["cautious"]["paired_vs_dual"]["other_lower_in"] >= 5  # dual lower in >= 5 of 6
     for i in range(6):
-        assert by[(i, "hce")].max_torque >= by[(i, "dual")].max_torque
+        assert by[(i, "hce")].max_torque >= by[(i, "dual")].max_torque  # 99 of 100 at 180 s
     assert s["hce"]["max_torque_median"] > 2.0 * s["dual"]["max_torque_median"]
     for m in ("hce", "cautious", "dual", "tna"):
         assert s[m]["trials"] == 6 and s[m]["capped"] == 0
