@@ -112,6 +112,14 @@ def build_campaign(args: argparse.Namespace) -> tuple[Any, Path]:
     return camp, Path(args.out) if args.out else _default_out()
 
 
+def _cores() -> int:
+    """Cores this process may run on (its affinity mask, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def make_executor(args: argparse.Namespace) -> tuple[Any, Any, str]:
     """(executor, closer or None, description) for ``--workers`` / ``--scheduler``."""
     from hil.montecarlo import InlineExecutor, dask_executor, process_pool
@@ -119,7 +127,7 @@ def make_executor(args: argparse.Namespace) -> tuple[Any, Any, str]:
     if args.scheduler:
         ex, close = dask_executor(args.scheduler)
         return ex, close, f"dask scheduler {args.scheduler}"
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    workers = args.workers if args.workers is not None else _cores()
     if workers < 0:
         raise ConfigError(f"--workers: expected an integer >= 0, got {workers}")
     if workers == 0:
@@ -137,14 +145,27 @@ def write_outputs(camp: Any, out: Path, rows: list[dict[str, str]], plots: bool)
     summary["report"] = report.splitlines()
     if plots:
         summary["plots"] = make_plots(camp, out, rows, summary)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
+    (out / "summary.json").write_text(_dump(summary))
     return summary
 
 
 def _json(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
     return str(x)
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe: NaN and infinities become null (json.dumps would write NaN)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+def _dump(summary: dict[str, Any]) -> str:
+    return json.dumps(_clean(summary), indent=2, default=_json, allow_nan=False) + "\n"
 
 
 def make_plots(
@@ -269,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
 
         partial = summarise(camp, res.rows)
         partial["complete"] = False
-        (out / "summary.json").write_text(json.dumps(partial, indent=2, default=_json) + "\n")
+        (out / "summary.json").write_text(_dump(partial))
         return 130 if res.interrupted else 1
     summary = write_outputs(camp, out, res.rows, plots=not args.no_plots)
     summary["complete"] = True
@@ -279,11 +300,13 @@ def run(args: argparse.Namespace) -> int:
         "new_runs": res.new,
         "executor": how,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json) + "\n")
+    (out / "summary.json").write_text(_dump(summary))
     print("\n".join(summary["report"]))
     print(
         f"\n{res.new} new runs in {res.wall_time:.1f} s on {how}; wrote {out}/results.csv, "
         f"summary.json, table1.txt" + ("" if args.no_plots else ", " + ", ".join(summary["plots"]))
     )
-    return 1 if res.errors or any(":" in (r["fault"] or "") and r["fault"].startswith("exception")
-                                  for r in res.rows) else 0  # fmt: skip
+    from hil.montecarlo import Row
+
+    failed = res.errors or any(Row.parse(r).error for r in res.rows)
+    return 1 if failed else 0

@@ -76,6 +76,8 @@ COLUMNS: tuple[str, ...] = (
     "cpu_time",
     "fault",
 )
+#: The first layout (before ``cpu_time``), still read: its cpu_time reads as NaN.
+_COLUMNS_V1 = tuple(c for c in COLUMNS if c != "cpu_time")
 RESULTS = "results.csv"
 CAMPAIGN = "campaign.json"
 
@@ -432,7 +434,7 @@ class Row:
             final_error=float(r["final_error"]),
             max_torque=float(r["max_torque"]),
             wall_time=float(r["wall_time"]),
-            cpu_time=float(r["cpu_time"]),
+            cpu_time=float(r["cpu_time"] or "nan"),
             fault=r["fault"] or None,
         )
 
@@ -453,13 +455,14 @@ def read_results(path: Path) -> tuple[list[dict[str, str]], int]:
         header = next(reader, None)
         if header is None:
             return [], 0
-        if tuple(header) != COLUMNS:
+        cols = tuple(header)
+        if cols not in (COLUMNS, _COLUMNS_V1):
             raise ConfigError(f"{path}: not a dualcan montecarlo results file (header {header})")
         for rec in reader:
-            if len(rec) != len(COLUMNS):
+            if len(rec) != len(cols):
                 bad += 1
                 continue
-            row = dict(zip(COLUMNS, rec))
+            row = {c: "" for c in COLUMNS} | dict(zip(cols, rec))
             try:
                 Row.parse(row)
             except ValueError:
