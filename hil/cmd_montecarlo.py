@@ -14,10 +14,15 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
+from concurrent.futures import Executor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from protocol.configtools import ConfigError
+
+if TYPE_CHECKING:  # the heavy imports wait until the subcommand runs
+    from hil.montecarlo import Campaign
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -73,7 +78,7 @@ def _parse_modes(text: str) -> tuple[str, ...]:
     return tuple(m.strip().lower() for m in text.split(",") if m.strip())
 
 
-def build_campaign(args: argparse.Namespace) -> tuple[Any, Path]:
+def build_campaign(args: argparse.Namespace) -> tuple[Campaign, Path]:
     """The campaign of the command line (merged with the saved one on ``--resume``)."""
     from hil.montecarlo import CAMPAIGN, DEFAULT_MODES, Campaign, parse_sweep
     from hil.runconfig import load_run_config
@@ -120,7 +125,9 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-def make_executor(args: argparse.Namespace) -> tuple[Any, Any, str]:
+def make_executor(
+    args: argparse.Namespace,
+) -> tuple[Executor, Callable[[], None] | None, str]:
     """(executor, closer or None, description) for ``--workers`` / ``--scheduler``."""
     from hil.montecarlo import InlineExecutor, dask_executor, process_pool
 
@@ -135,7 +142,9 @@ def make_executor(args: argparse.Namespace) -> tuple[Any, Any, str]:
     return process_pool(workers), None, f"process pool, {workers} worker(s)"
 
 
-def write_outputs(camp: Any, out: Path, rows: list[dict[str, str]], plots: bool) -> dict[str, Any]:
+def write_outputs(
+    camp: Campaign, out: Path, rows: list[dict[str, str]], plots: bool
+) -> dict[str, Any]:
     """summary.json, table1.txt and (with ``plots``) the PNGs; returns the summary."""
     from hil.montecarlo import format_report, summarise
 
@@ -169,8 +178,9 @@ def _dump(summary: dict[str, Any]) -> str:
 
 
 def make_plots(
-    camp: Any, out: Path, rows: list[dict[str, str]], summary: dict[str, Any]
+    camp: Campaign, out: Path, rows: list[dict[str, str]], summary: dict[str, Any]
 ) -> list[str]:
+    """fig2.png and cost_per_mode.png (sweep.png and cost_per_mode.png for a sweep)."""
     import numpy as np
 
     from hil.montecarlo import Row, representative_trial
@@ -193,17 +203,18 @@ def make_plots(
         made.append("cost_per_mode.png")
         rep = representative_trial(camp, rows)
         if rep is not None:
-            series = {}
+            series: dict[str, dict[str, np.ndarray]] = {}
             for m in camp.modes:
                 res = run_trial(
-                    m,
+                    m,  # type: ignore[arg-type]
                     camp.seed + rep,
                     scenario=sc,
                     record=True,
                     controller_overrides=camp.overrides_for(m, None),
                 )
+                assert res.series is not None
                 series[m] = res.series
-            t = np.arange(sc.steps) * sc.T
+            t: np.ndarray = np.arange(sc.steps) * sc.T
             full = [s for s in series.values() if len(s["ref"]) == sc.steps]
             ref = (full or list(series.values()))[0]["ref"]
             plot_fig2(

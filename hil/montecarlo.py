@@ -126,7 +126,8 @@ def parse_sweep(text: str) -> Sweep:
 
 def scenario_mapping(sc: Scenario) -> dict[str, Any]:
     """The scenario as plain data (nested dicts, tuples as lists): JSON- and TOML-like."""
-    return json.loads(json.dumps(dataclasses.asdict(sc)))
+    out: dict[str, Any] = json.loads(json.dumps(dataclasses.asdict(sc)))
+    return out
 
 
 def scenario_from_mapping(data: Mapping[str, Any]) -> Scenario:
@@ -562,10 +563,10 @@ def dask_executor(address: str) -> tuple[Executor, Callable[[], None]]:
             "--scheduler: Dask is not installed; install the extra: pip install 'dualcan[dask]'"
         ) from None
     try:
-        client = Client(address, timeout="20s")
+        client = Client(address, timeout="20s")  # type: ignore[no-untyped-call]
     except (OSError, TimeoutError) as exc:
         raise ConfigError(f"--scheduler: cannot connect to {address}: {exc}") from None
-    return client.get_executor(pure=False), client.close
+    return client.get_executor(pure=False), client.close  # type: ignore[no-untyped-call]
 
 
 def shutdown_executor(ex: Executor, cancel: bool) -> None:
