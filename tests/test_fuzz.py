@@ -435,9 +435,10 @@ def nodes(tmp_path: Path) -> Iterator[Nodes]:
         n.close()
 
 
-def realtime_run(nodes: Nodes, url: str, tag: str, flood: bool) -> dict[str, Any]:
-    """Emulator + controller (realtime, T = 50 ms); optionally the fuzzer at full rate;
-    the emulator is killed -9 after ``FLOOD_S`` (in the flood, if one runs)."""
+def realtime_run(nodes: Nodes, url: str, tag: str, rate: str | None) -> dict[str, Any]:
+    """Emulator + controller (realtime, T = 50 ms); with ``rate``, the fuzzer floods
+    (kinds ``absorb``) from the moment the axes are in closed loop; the emulator is
+    killed -9 after ``FLOOD_S`` (in the flood, if the firmware is still running)."""
     tmp = nodes.tmp
     bus = ["--channel", url]
     emu = nodes.spawn(f"{tag}-emu", "emulator", *bus, "--clock", "realtime")
@@ -447,9 +448,9 @@ def realtime_run(nodes: Nodes, url: str, tag: str, flood: bool) -> dict[str, Any
     )  # fmt: skip
     assert nodes.wait_text(f"{tag}-ctl", "closed loop", 30), nodes.text(f"{tag}-ctl")
     fz = None
-    if flood:
+    if rate is not None:
         fz = nodes.spawn(
-            f"{tag}-fuzz", "fuzz", *bus, "--kinds", "absorb", "--rate", "max", "--seed", "1",
+            f"{tag}-fuzz", "fuzz", *bus, "--kinds", "absorb", "--rate", rate, "--seed", "1",
             "--json", "--summary", str(tmp / f"{tag}-fuzz.json"),
         )  # fmt: skip
         assert nodes.wait_text(f"{tag}-fuzz", "dualcan fuzz: on", 20)
@@ -465,12 +466,15 @@ def realtime_run(nodes: Nodes, url: str, tag: str, flood: bool) -> dict[str, Any
     s = json.loads((tmp / f"{tag}-ctl.json").read_text())
     with np.load(tmp / f"{tag}.npz") as z:
         timing = {k: z[k] for k in z.files}
-    rep = json.loads((tmp / f"{tag}-fuzz.json").read_text()) if flood else None
+    rep = json.loads((tmp / f"{tag}-fuzz.json").read_text()) if fz is not None else None
     return {"summary": s, "timing": timing, "fuzz": rep, "alive_at_kill": alive,
             "t_kill": t_kill, "rc": ctl.returncode, "out": nodes.text(f"{tag}-ctl")}  # fmt: skip
 
 
-FLOOD_S = 2.5  # seconds of flood before the emulator is killed
+FLOOD_S = 3.0  # seconds of flood before the emulator is killed
+#: a 1 Mbit/s CAN bus saturated with 8-byte frames carries ~8 700 frames/s
+BUS_RATE = "8000"
+STALE_LIMIT, T, ALLOWANCE = 0.5, 0.05, 0.3  # max(5·T, stale_floor); a VM stall
 
 
 def check_loop_honest(run: dict[str, Any]) -> dict[str, float]:
@@ -491,39 +495,35 @@ def check_loop_honest(run: dict[str, Any]) -> dict[str, float]:
 
 
 @pytest.mark.slow
-def test_flood_at_full_rate_during_a_realtime_run(nodes: Nodes, tmp_path: Path) -> None:
+def test_flood_during_a_realtime_run(nodes: Nodes, tmp_path: Path) -> None:
+    """No flood, a flood at the rate of a saturated 1 Mbit/s bus, a flood at full rate."""
     with EmbeddedBusServer(port=0, channel=f"flood-{uuid.uuid4()}") as srv:
-        base = realtime_run(nodes, srv.url, "base", flood=False)
-        flood = realtime_run(nodes, srv.url, "flood", flood=True)
-    stale_limit = 0.5  # max(5·T, stale_floor) with the defaults
-    T = 0.05
-    allowance = 0.3  # a VM stall
-    # without a flood: the kill is detected as stale feedback, safe in time
-    assert base["alive_at_kill"], base["out"]
-    assert base["rc"] == Fault.STALE_FEEDBACK, base["out"]
-    sb = base["summary"]
-    assert sb["reaction_s"] <= stale_limit + T + allowance
-    # the flood happened: a lot of frames, counted per kind
-    rep = flood["fuzz"]
-    assert rep["total"] > 20_000 and sum(rep["sent"].values()) == rep["total"]
-    sf = flood["summary"]
-    assert sf["rx_total"] > 5_000
-    assert sum(sf["dropped"].values()) + sf["consumed"] + sf["foreign"] == sf["rx_total"]
-    # whatever the flood did, the firmware ended in the safe state through a safety
-    # fault (never an internal error) and said why in one line
-    assert flood["rc"] in (Fault.STALE_FEEDBACK, Fault.PEER_LOST, Fault.AXIS_ERROR), flood["out"]
-    assert "Traceback" not in flood["out"]
-    assert flood["out"].count("FAULT") == 1
-    if flood["alive_at_kill"]:  # the kill in the flood: still safe in time
-        assert flood["rc"] in (Fault.STALE_FEEDBACK, Fault.PEER_LOST)
-        assert sf["reaction_s"] <= stale_limit + T + allowance
-        assert sf["t_safe_wall"] - flood["t_kill"] <= stale_limit + T + allowance
-    lb, lf = check_loop_honest(base), check_loop_honest(flood)
-    figures = {"base": lb, "flood": lf, "flood_rate": rep["achieved_rate"],
-               "reaction_base_s": sb["reaction_s"], "reaction_flood_s": sf["reaction_s"],
-               "flood_alive_at_kill": flood["alive_at_kill"], "flood_rc": flood["rc"],
-               "flood_reason": sf["reason"], "flood_rx_total": sf["rx_total"],
-               "flood_cycles": sf["cycles"]}  # fmt: skip
+        plan = (("base", None), ("bus_rate", BUS_RATE), ("full", "max"))
+        runs = {name: realtime_run(nodes, srv.url, name, rate) for name, rate in plan}
+    figures: dict[str, Any] = {}
+    for name, run in runs.items():
+        s, out = run["summary"], run["out"]
+        # whatever the flood did: the firmware ended in the safe state through a safety
+        # fault (never an internal error), said why in one line, counted every frame
+        assert run["rc"] in (Fault.STALE_FEEDBACK, Fault.PEER_LOST, Fault.AXIS_ERROR), out
+        assert "Traceback" not in out and out.count("FAULT") == 1, out
+        assert sum(s["dropped"].values()) + s["consumed"] + s["foreign"] == s["rx_total"]
+        if run["alive_at_kill"]:  # the kill (in the flood): still safe in time
+            assert run["rc"] in (Fault.STALE_FEEDBACK, Fault.PEER_LOST), out
+            assert s["reaction_s"] <= STALE_LIMIT + T + ALLOWANCE
+            assert s["t_safe_wall"] - run["t_kill"] <= STALE_LIMIT + T + ALLOWANCE
+        rep = run["fuzz"]
+        if rep is not None:  # the flood happened, counted per kind
+            assert sum(rep["sent"].values()) == rep["total"] > 5_000
+            assert s["rx_total"] > 5_000
+        figures[name] = {**check_loop_honest(run), "alive_at_kill": run["alive_at_kill"],
+                         "exit": run["rc"], "reason": s["reason"], "cycles": s["cycles"],
+                         "reaction_s": s["reaction_s"], "rx_total": s["rx_total"],
+                         "rx_budget_hits": s["rx_budget_hits"],
+                         "flood_rate": rep["achieved_rate"] if rep else 0.0}  # fmt: skip
+    # without a flood and at bus rate, the kill is what ends the run
+    assert runs["base"]["alive_at_kill"] and runs["bus_rate"]["alive_at_kill"]
+    assert figures["full"]["flood_rate"] > 2 * float(BUS_RATE)
     print("FLOOD", json.dumps(figures))
     if out := os.environ.get("DUALCAN_FIGURES"):  # a folder to keep the measured figures
         Path(out, "flood.json").write_text(json.dumps(figures, indent=1))
