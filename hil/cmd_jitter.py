@@ -97,13 +97,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     c.add_argument("--cyclictest-cpu", type=int, metavar="CPU", help="pin cyclictest to a CPU")
     p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
+    p.add_argument(
+        "--reanalyse",
+        metavar="DIR",
+        help="rebuild jitter.json/png of an earlier run in DIR from its records (runs nothing)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from hil.faults import parse_faults
-    from hil.jitter import JitterOptions, format_report, run_jitter
+    from hil.jitter import JitterOptions, format_report, reanalyse, run_jitter
 
+    if args.reanalyse:
+        try:
+            rep = reanalyse(args.reanalyse, plot=not args.no_plot)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"dualcan jitter: error: cannot re-analyse {args.reanalyse}: {exc}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        print(format_report(rep))
+        return 0 if not rep.get("error") else 1
     if args.faults:
         parse_faults(args.faults)
     if args.inject_stall:

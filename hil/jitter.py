@@ -230,6 +230,11 @@ def run_jitter(opts: JitterOptions, argv: list[str] | None = None) -> tuple[int,
         if ct_run is not None:
             ct = ct_run.stop()
     load_after = _loadavg()
+    if ct is not None:  # the raw samples, untrimmed, for a second look
+        np.savez(out / "cyclictest.npz", lateness_ns=ct.lateness_ns, period_ns=ct.period_ns,
+                 cycle_index=ct.cycle_index if ct.cycle_index is not None else np.zeros(0),
+                 started_ns=ct.started_ns or 0, stopped_ns=ct.stopped_ns or 0,
+                 cycles=ct.cycles or 0)  # fmt: skip
     report = build_report(
         opts,
         out,
@@ -242,10 +247,57 @@ def run_jitter(opts: JitterOptions, argv: list[str] | None = None) -> tuple[int,
     )
     if report.get("error"):
         code = code or 1
-    if opts.plot and report.get("_samples") is not None:
+    _write(report, out, opts.plot)
+    return code, report
+
+
+def _write(report: dict[str, Any], out: Path, plot: bool) -> None:
+    if plot and report.get("_samples") is not None:
         report["files"]["png"] = str(plot_report(report, out / "jitter.png"))
     (out / "jitter.json").write_text(json.dumps(to_json(report), indent=2) + "\n")
-    return code, report
+
+
+def reanalyse(out: str | Path, plot: bool = True) -> dict[str, Any]:
+    """Rebuild jitter.json (and the PNG) of an earlier run from the records in ``out``.
+
+    Uses the run's summary.json, timing.npz, emulator_timing.npz, cyclictest.npz and
+    the options of its jitter.json; nothing is run again.
+    """
+    out = Path(out)
+    old = json.loads((out / "jitter.json").read_text())
+    o = dict(old["options"])
+    if o.get("affinity") is not None:
+        o["affinity"] = tuple(o["affinity"])
+    opts = JitterOptions(**{k: v for k, v in o.items() if k in JitterOptions.__dataclass_fields__})
+    summary = json.loads((out / "summary.json").read_text())
+    ct_old = old.get("cyclictest") or {}
+    ct: CyclictestResult | None = None
+    raw = _load_npz(out / "cyclictest.npz")
+    if raw is not None:
+        ct = CyclictestResult(
+            period_ns=int(raw["period_ns"]),
+            lateness_ns=raw["lateness_ns"].astype(np.int64),
+            cycles=int(raw["cycles"]) or None,
+            cycle_index=raw["cycle_index"].astype(np.int64) if raw["cycle_index"].size else None,
+            started_ns=int(raw["started_ns"]) or None,
+            stopped_ns=int(raw["stopped_ns"]) or None,
+            priority=ct_old.get("priority"),
+            command=tuple(str(ct_old.get("command", "")).split()),
+            returncode=ct_old.get("returncode"),
+            notes=tuple(n for n in ct_old.get("notes", []) if not n.startswith("trimmed")),
+        )
+    status = "running" if ct is not None else ct_old.get("status", "missing")
+    notes = [n for n in old.get("notes") or [] if "cyclictest" in n and ct is None]
+    if ct is None and ct_old.get("present"):
+        status = "not saved"
+        notes.append("this run's cyclictest samples were not saved (cyclictest.npz): no comparison")
+    report = build_report(opts, out, summary, ct, status, notes=notes, argv=old.get("command"),
+                          host_extra={k: v for k, v in (old.get("host") or {}).items()
+                                      if k.startswith("loadavg")})  # fmt: skip
+    report["created"] = old.get("created", report["created"])
+    report["notes"].append("re-analysed from the run's records (dualcan jitter --reanalyse)")
+    _write(report, out, plot)
+    return report
 
 
 def to_json(report: dict[str, Any]) -> dict[str, Any]:
@@ -338,14 +390,6 @@ def reflecting_latency(
         found &= ok
         latest = np.maximum(latest, ts[np.minimum(idx, ts.size - 1)])
     return np.where(found, latest - tx, 0), found
-
-
-def _longest_true_run(flags: np.ndarray) -> int:
-    if not flags.size or not flags.any():
-        return 0
-    padded = np.concatenate([[0], flags.astype(np.int8), [0]])
-    d = np.diff(padded)
-    return int((np.flatnonzero(d == -1) - np.flatnonzero(d == 1)).max())
 
 
 def miss_runs_ours(missed: np.ndarray, skipped: np.ndarray, trailing: int = 0) -> int:
@@ -534,6 +578,7 @@ def build_report(
             "timing": str(out / "timing.npz"),
             "emulator_timing": str(out / "emulator_timing.npz"),
             "summary": str(out / "summary.json"),
+            "cyclictest": str(out / "cyclictest.npz") if ct is not None else None,
             "png": None,
         },
     }
@@ -664,6 +709,15 @@ def build_report(
         "late_wakeups": cmp["late_wakeups"],
         "missed_deadlines": cmp["missed_deadlines"],
         "miss_runs": {"ours": la["miss_runs"], "cyclictest": ct_runs},
+        # our misses split by cause: deadlines skipped because a start came >= T late
+        # (what cyclictest's equivalent counts for a loop without work) and executed
+        # cycles whose work ran past the next deadline (cyclictest has no work)
+        "decomposition": {
+            "skipped": int(loop["skipped"]),
+            "cyclictest_equivalent": cmp["missed_deadlines"]["cyclictest"],
+            "overrun_cycles": int(loop["missed_cycles"]),
+            "overrun_with_late_sample": _overrun_late_sample(z),
+        },
         "work_adjusted_missed_deadlines": {
             "ours": int(loop["misses"]),
             "cyclictest": ct_work,
@@ -682,6 +736,13 @@ def build_report(
     return report
 
 
+def _overrun_late_sample(z: dict[str, np.ndarray]) -> int:
+    """Overrun cycles whose RTR replies were late (the drive or the bus did not answer
+    within ``sample_timeout``: typically the machine stalled during the cycle)."""
+    n = z["core_ns"].size
+    return int((z["loop_missed"][:n].astype(bool) & (z["sample_ns"][:n] < 0)).sum())
+
+
 def _sched(rt: dict[str, Any] | None) -> str:
     if rt is None:
         return "SCHED_OTHER"
@@ -696,6 +757,7 @@ def _cyclictest_section(
         sec["message"] = {
             "missing": timing.CYCLICTEST_MISSING,
             "disabled": "cyclictest not run (--no-cyclictest)",
+            "not saved": "cyclictest ran, but its samples were not saved with the run",
         }.get(status, "cyclictest did not run")
         return sec
     sec.update(
@@ -846,6 +908,14 @@ def format_report(report: dict[str, Any]) -> str:
         else:
             lines.append(f"injected stall at cycle {inj['cycle']}: not reached")
     acc = report["acceptance"]
+    dec = report["comparison"]["decomposition"]
+    ct_eq = dec["cyclictest_equivalent"]
+    lines.append(
+        f"misses by cause: {dec['skipped']} skipped (starts >= T late; cyclictest's "
+        f"equivalent {'-' if ct_eq is None else ct_eq})"
+        f" + {dec['overrun_cycles']} overrun cycles (work past the next deadline; "
+        f"{dec['overrun_with_late_sample']} of them with late RTR replies)"
+    )
     lines.append("")
     lines.append("acceptance:")
     for key in ("issue_rule", "like_for_like", "events", "work_adjusted"):

@@ -404,6 +404,11 @@ def run_cyclictest(period_s: float, seconds: float, **kwargs: Any) -> Cyclictest
 # -- cyclictest on our clock ---------------------------------------------------------------
 
 
+#: Typical time from starting cyclictest to its thread's first clock reading here
+#: (measured at I = 1 ms, where the stop bounds it to within 1 ms: 0.7-1.7 ms).
+CYCLICTEST_STARTUP_NS = 2_000_000
+
+
 def cyclictest_grid(result: CyclictestResult) -> I64:
     """Grid index of each verbose sample's deadline, counted from its first deadline.
 
@@ -429,12 +434,13 @@ def cyclictest_deadlines(result: CyclictestResult) -> tuple[I64, dict[str, Any]]
 
     The first deadline is one interval after cyclictest's thread read the clock,
     i.e. ``started_ns + I + delta`` with ``delta`` the (unknown, small) start-up
-    time of the process. The end of the run bounds it: the last counted wake-up's
-    deadline must lie within one interval before ``stopped_ns``. Returns the
-    deadlines (with ``delta`` estimated as the middle of what the stop allows,
-    never negative) and ``info``: ``anchor_ns``, ``delta_ns`` and its bounds
-    ``delta_min_ns``/``delta_max_ns``, ``residual_ns`` (stop minus the last deadline
-    at ``delta = 0``). None without samples or timestamps (parsed text).
+    time of the process. The end of the run bounds it: the last wake-up cyclictest
+    counted has its deadline within one interval of ``stopped_ns`` (before it, or
+    the one it was sleeping toward when asked to stop). Returns the deadlines, with
+    ``delta`` = :data:`CYCLICTEST_STARTUP_NS` clipped into those bounds, and
+    ``info``: ``anchor_ns``, ``delta_ns``, its bounds ``delta_min_ns``/
+    ``delta_max_ns``, ``residual_ns`` (stop minus the last deadline at
+    ``delta = 0``). None without samples or timestamps (parsed text).
     """
     if result.started_ns is None or result.lateness_ns.size == 0:
         return None
@@ -449,10 +455,10 @@ def cyclictest_deadlines(result: CyclictestResult) -> tuple[I64, dict[str, Any]]
         L_last = max(0, int(result.lateness_ns[-1]))
         final = int(grid[-1]) + (max(1, -(-L_last // interval)) + unprinted - 1 if unprinted else 0)
         residual = int(result.stopped_ns) - (anchor + final * interval)
-        lo, hi = max(0, residual - interval), max(0, residual)
-        delta = (lo + hi) // 2
+        lo, hi = max(0, residual - interval), max(0, residual + interval)
+        delta = min(max(CYCLICTEST_STARTUP_NS, lo), hi)
         info.update(residual_ns=residual, delta_min_ns=lo, delta_max_ns=hi, unprinted=unprinted)
-        if residual < 0:
+        if residual + interval < 0:
             info["warning"] = "cyclictest's samples end after it was stopped: timeline unsure"
             delta = 0
     info["delta_ns"] = delta

@@ -56,7 +56,7 @@ def test_cyclictest_trimmed_to_our_window_on_our_clock() -> None:
     assert placed is not None
     d, info = placed
     assert info["residual_ns"] == 2 * MS and info["delta_min_ns"] == 0
-    assert 0 <= info["delta_ns"] <= 2 * MS
+    assert info["delta_max_ns"] == 12 * MS and info["delta_ns"] == timing.CYCLICTEST_STARTUP_NS
     assert np.all(np.diff(d) >= I) and d[41] - d[40] == 4 * I
     # our window: deadlines 10 .. 59 of cyclictest's grid (sample 40 skipped 3 of them)
     start = started + I + 10 * I - I // 2
@@ -227,6 +227,12 @@ def test_cli_jitter_10ms_3s_writes_the_documented_report(tmp_path: Path) -> None
     for rule in ("issue_rule", "like_for_like", "events", "work_adjusted"):
         assert rep["acceptance"][rule]["holds"] in (True, False)
     assert "ratio ours/cyclictest" in r.stdout
+    # the report can be rebuilt from the run's records alone, to the same figures
+    again = _dualcan("jitter", "--reanalyse", str(out), "--no-plot", timeout=60)
+    assert again.returncode == 0, again.stdout + again.stderr
+    rep2 = json.loads((out / "jitter.json").read_text())
+    assert rep2["metrics"] == rep["metrics"] and rep2["accounting"] == rep["accounting"]
+    assert rep2["comparison"] == rep["comparison"]
 
 
 def test_cli_injected_stall_shows_as_miss_and_compute_without_cyclictest(tmp_path: Path) -> None:
