@@ -247,6 +247,19 @@ class EmulatorNode:
         return all(ax.state == codec.CLOSED_LOOP_CONTROL for ax in self.axes)
 
     def _check_watchdogs(self, now: float) -> None:
+        wd = self.cfg.watchdog_timeout
+        if wd is not None and any(
+            ax.state == codec.CLOSED_LOOP_CONTROL and now - ax.last_torque_time > wd
+            for ax in self.axes
+        ):
+            # About to trip: torque commands that arrived in time may still be queued
+            # behind a stall of this process (a drive reads its CAN FIFO at once).
+            for _ in range(1000):
+                msg = self._recv(0.0)
+                if msg is None:
+                    break
+                self.handle(msg)
+            now = self.now()
         for ax in self.axes:
             if ax.check_watchdog(now):
                 self._drain_events()
