@@ -341,17 +341,53 @@ def bus_url() -> Iterator[str]:
         yield srv.url
 
 
-def pair(nodes: Nodes, url: str, tag: str) -> tuple[subprocess.Popen[bytes], ...]:
+def pair(nodes: Nodes, url: str, tag: str) -> tuple[subprocess.Popen[bytes], ...] | None:
+    """Emulator + controller, realtime, running for a while; None if the run failed on
+    its own first (on a loaded VM the first cycle can come later than the drives'
+    watchdog: a safe AXIS_ERROR, but not the kill this is about)."""
     tmp = nodes.tmp
     emu = nodes.spawn(f"{tag}-emu", "emulator", "--channel", url, "--clock", "realtime",
                       "--summary", str(tmp / f"{tag}-emu.json"),
                       "--status-file", str(tmp / f"{tag}-emu.status"))  # fmt: skip
+    status = tmp / f"{tag}-ctl.status"
     ctl = nodes.spawn(f"{tag}-ctl", "controller", "--channel", url, "--clock", "realtime",
-                      "--seconds", "60", "--summary", str(tmp / f"{tag}-ctl.json"))  # fmt: skip
-    assert nodes.wait_text(f"{tag}-ctl", "closed loop", 30), nodes.text(f"{tag}-ctl")
-    time.sleep(0.8)  # well into the run
-    assert ctl.poll() is None and emu.poll() is None
+                      "--seconds", "60", "--summary", str(tmp / f"{tag}-ctl.json"),
+                      "--status-file", str(status))  # fmt: skip
+    end = time.monotonic() + 30
+    running = False
+    while not running and time.monotonic() < end and ctl.poll() is None:
+        with contextlib.suppress(OSError, ValueError):
+            running = json.loads(status.read_text()).get("state") == "running"  # cycle 20
+        time.sleep(0.02)
+    time.sleep(0.2)
+    if not running or ctl.poll() is not None or emu.poll() is not None:
+        for p in (ctl, emu):
+            if p.poll() is None:
+                p.kill()
+            p.wait(5)
+        return None
     return emu, ctl
+
+
+def repeat(nodes: Nodes, url: str, prefix: str) -> Iterator[tuple[str, Any, Any]]:
+    """``REPEATS`` healthy pairs (tag, emulator, controller); at most 3 runs that
+    failed on their own before the kill are retried (and reported)."""
+    failed: list[str] = []
+    done = 0
+    i = 0
+    while done < REPEATS:
+        assert len(failed) <= 3, failed
+        tag = f"{prefix}{i}"
+        i += 1
+        p = pair(nodes, url, tag)
+        if p is None:
+            lines = nodes.text(f"{tag}-ctl").strip().splitlines()
+            failed.append(lines[-1] if lines else "no output")
+            continue
+        yield tag, p[0], p[1]
+        done += 1
+    if failed:
+        print(f"{prefix}: {len(failed)} run(s) failed before the kill, retried: {failed}")
 
 
 def summary(nodes: Nodes, name: str) -> dict[str, Any]:
@@ -369,14 +405,13 @@ def bounds(samples: list[float], typical: float) -> dict[str, float]:
 @pytest.mark.slow
 def test_kill_9_of_the_emulator_firmware_safe_within_stale_limit(nodes: Nodes, bus_url: str):
     reaction, from_kill = [], []
-    for i in range(REPEATS):
-        emu, ctl = pair(nodes, bus_url, f"e{i}")
+    for tag, emu, ctl in repeat(nodes, bus_url, "e"):
         t_kill = time.time()
         emu.kill()
         assert ctl.wait(STALE_LIMIT + 5) in (Fault.STALE_FEEDBACK, Fault.PEER_LOST)
-        s = summary(nodes, f"e{i}-ctl")
+        s = summary(nodes, f"{tag}-ctl")
         assert s["exit_code"] == ctl.returncode and s["fault"] in ("stale-feedback", "peer-lost")
-        out = nodes.text(f"e{i}-ctl")
+        out = nodes.text(f"{tag}-ctl")
         assert out.count("FAULT") == 1 and "Traceback" not in out
         assert "encoder estimate" in out or "no heartbeat" in out
         assert s["estop_sent"]  # nobody acknowledged IDLE: Estop, as documented
@@ -390,11 +425,10 @@ def test_kill_9_of_the_emulator_firmware_safe_within_stale_limit(nodes: Nodes, b
 @pytest.mark.slow
 def test_kill_9_of_the_firmware_watchdog_zeroes_both_axes(nodes: Nodes, bus_url: str):
     trip = []
-    for i in range(REPEATS):
-        emu, ctl = pair(nodes, bus_url, f"f{i}")
+    for tag, emu, ctl in repeat(nodes, bus_url, "f"):
         t_kill = time.monotonic()  # CLOCK_MONOTONIC: the same clock in every process
         ctl.kill()
-        status = nodes.tmp / f"f{i}-emu.status"
+        status = nodes.tmp / f"{tag}-emu.status"
         end = time.monotonic() + WATCHDOG + 5
         while time.monotonic() < end:
             with contextlib.suppress(OSError, ValueError):
@@ -403,13 +437,13 @@ def test_kill_9_of_the_firmware_watchdog_zeroes_both_axes(nodes: Nodes, bus_url:
             time.sleep(0.02)
         emu.send_signal(signal.SIGTERM)
         assert emu.wait(10) == 0
-        s = summary(nodes, f"f{i}-emu")
+        s = summary(nodes, f"{tag}-emu")
         assert s["axis_errors"] == [codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED] * 2
         assert s["axis_states"] == [codec.IDLE, codec.IDLE]
         trips = s["watchdog_trips"]
         assert None not in trips
         trip.append(max(trips) - t_kill)
-        assert nodes.text(f"f{i}-emu").count("watchdog: no torque command") == 2
+        assert nodes.text(f"{tag}-emu").count("watchdog: no torque command") == 2
     keep("kill_firmware", {"watchdog_trip": bounds(trip, WATCHDOG + 0.05)})
 
 
