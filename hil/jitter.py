@@ -44,6 +44,7 @@ import json
 import math
 import os
 import platform
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -598,7 +599,7 @@ def build_report(
         "applied": None
         if rt is None
         else {
-            "affinity": rt.get("applied_affinity"),
+            "affinity": _cpu_list(rt.get("applied_affinity")),
             "policy": rt.get("applied_policy"),
             "priority": rt.get("applied_priority"),
         },
@@ -741,6 +742,15 @@ def _overrun_late_sample(z: dict[str, np.ndarray]) -> int:
     within ``sample_timeout``: typically the machine stalled during the cycle)."""
     n = z["core_ns"].size
     return int((z["loop_missed"][:n].astype(bool) & (z["sample_ns"][:n] < 0)).sum())
+
+
+def _cpu_list(value: Any) -> list[int] | None:
+    """CPUs as a sorted list (the node's summary.json holds a frozenset as its str)."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        return sorted(int(c) for c in re.findall(r"\d+", value))
+    return sorted(int(c) for c in value)
 
 
 def _sched(rt: dict[str, Any] | None) -> str:
