@@ -847,6 +847,10 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
+def _ratio(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The stdout table: timing vs cyclictest, per-cycle metrics, counts, acceptance."""
     opts = report["options"]
@@ -935,9 +939,9 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"  {key:<14} {r['rule']}: {r['ours']} <= {r['bound']}: {verdict}{pref}")
     lines.append(
         f"  no drift: {'PASS' if acc['no_drift'] else 'FAIL'}; accounting: "
-        f"{'PASS' if acc['accounting_ok'] else 'FAIL'}; p99 ratio {_cell(acc['p99_ratio'])} "
+        f"{'PASS' if acc['accounting_ok'] else 'FAIL'}; p99 ratio {_ratio(acc['p99_ratio'])} "
         f"(target <= 2: {({True: 'PASS', False: 'FAIL', None: 'n/a'})[acc['p99_ratio_holds']]})"
-        f", p50 ratio {_cell(acc['p50_ratio'])}"
+        f", p50 ratio {_ratio(acc['p50_ratio'])}"
     )
     ct = report["cyclictest"]
     if not ct["present"]:
