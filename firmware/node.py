@@ -183,6 +183,7 @@ class FirmwareNode:
         c = codec
         self.n_cycles = None if cfg.seconds is None else round(cfg.seconds / self.T)
         self.telemetry_every = cfg.telemetry_every or max(1, round(0.1 / self.T))
+        self._status_every = max(1, round(0.5 / self.T))  # status file at ~2 Hz, any T
         if cfg.clock == "realtime":
             self.stale_limit = max(cfg.stale_periods * self.T, cfg.stale_floor)
         else:
@@ -548,7 +549,7 @@ class FirmwareNode:
         self.cycles += 1
         if self.cycles % self.telemetry_every == 0:
             self._send_telemetry(lateness_ns, t1 - t0)
-        if self.cycles % 20 == 0:
+        if self.cycles % self._status_every == 0:
             self.status.update(state="running", cycles=self.cycles, misses=self.misses)
 
     def _run_lockstep(self) -> None:

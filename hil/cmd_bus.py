@@ -10,18 +10,20 @@ measures the round-trip latency through it and exits.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
 from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, BusOpenError
+from protocol.configtools import ConfigError, from_mapping
+from protocol.status import write_status
 
 STATUS_PERIOD = 0.5  #: seconds between status-file writes (the contract: at least 1 Hz)
 
@@ -48,22 +50,25 @@ def _seconds(text: str) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
+        "--config", metavar="FILE", help="TOML with a [bus] table: host, port, channel"
+    )
+    parser.add_argument(
         "--host",
-        default=DEFAULT_HOST,
-        help="address to listen on (default %(default)s). WARNING: anything but a loopback "
+        default=None,
+        help=f"address to listen on (default {DEFAULT_HOST}). WARNING: anything but a loopback "
         "address exposes the bus, and so the robot's motors, to everyone who can reach "
         "the port: there is no authentication",
     )
     parser.add_argument(
         "--port",
         type=_port,
-        default=DEFAULT_PORT,
-        help="TCP port (default %(default)s; 0 = any free port, see the printed URL)",
+        default=None,
+        help=f"TCP port (default {DEFAULT_PORT}; 0 = any free port, see the printed URL)",
     )
     parser.add_argument(
         "--channel",
-        default=DEFAULT_CHANNEL,
-        help="name of the server's python-can virtual channel (default %(default)s)",
+        default=None,
+        help=f"name of the server's python-can virtual channel (default {DEFAULT_CHANNEL})",
     )
     parser.add_argument(
         "--status-file",
@@ -91,14 +96,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _write_status(path: Path, status: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(status) + "\n")
-    os.replace(tmp, path)  # atomic: a reader never sees a half-written file
+    write_status(path, **status)  # atomic: a reader never sees a half-written file
+
+
+@dataclass(frozen=True)
+class BusFileConfig:
+    """The ``[bus]`` table of ``--config``; command-line flags win over it."""
+
+    host: str = DEFAULT_HOST
+    port: int = DEFAULT_PORT
+    channel: str = DEFAULT_CHANNEL
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"port: expected 0..65535 (0 = a free port), got {self.port!r}")
+
+
+def _apply_config(args: argparse.Namespace) -> None:
+    """Fill options not given on the command line from the file's ``[bus]`` table."""
+    from hil.runconfig import load_run_config, load_table
+
+    load_run_config(args.config)  # every table of the file is checked
+    cfg = from_mapping(BusFileConfig, load_table(args.config, "bus"), "bus")
+    for name in ("host", "port", "channel"):
+        if getattr(args, name) is None:
+            setattr(args, name, getattr(cfg, name))
 
 
 def run(args: argparse.Namespace) -> int:
     from protocol.bus import EmbeddedBusServer
 
+    _apply_config(args)
     prog = "dualcan bus"
     if args.host not in ("127.0.0.1", "localhost", "::1") and not args.host.startswith("127."):
         print(

@@ -9,7 +9,14 @@ from pathlib import Path
 import numpy as np
 
 from firmware.core.config import MODES
-from hil.nodeargs import add_bus_arguments, check_table, duration, install_stop_handlers, period
+from hil.nodeargs import (
+    add_bus_arguments,
+    check_table,
+    duration,
+    duration_or_zero,
+    install_stop_handlers,
+    period,
+)
 from hil.scenario import SCENARIOS
 
 
@@ -38,7 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--torque-limit", type=float, help="clip each wheel torque to ± this [N·m]")
     p.add_argument("--stale-periods", type=int, help="realtime: feedback older than N·T is a fault")
-    p.add_argument("--spin-margin", type=duration, help="realtime: busy-wait before each deadline")
+    p.add_argument(
+        "--spin-margin", type=duration_or_zero, help="realtime: busy-wait before each deadline"
+    )
     p.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy in the loop")
     p.add_argument("--affinity", help="realtime: pin to CPUs, e.g. 1 or 0,1 (reported if refused)")
     p.add_argument(
@@ -56,13 +65,13 @@ def run(args: argparse.Namespace) -> int:
     from firmware.node import FirmwareNode, NodeConfig
     from hil.nodeargs import open_node_bus
     from hil.runconfig import load_run_config, load_table
-    from hil.scenario import controller_config, get_scenario
+    from hil.scenario import controller_config, with_fields
     from protocol.configtools import replace_checked
     from protocol.status import StatusWriter
 
     sc, ctrl_over = load_run_config(args.config, args.scenario)
     if args.period is not None:
-        sc = get_scenario(sc.name, T=args.period)
+        sc = with_fields(sc, T=args.period)
     if args.torque_limit is not None:
         ctrl_over["torque_limit"] = args.torque_limit
     ccfg: ControllerConfig = controller_config(sc, args.mode, args.seed, **ctrl_over)

@@ -42,14 +42,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from hil.nodeargs import open_node_bus
     from hil.runconfig import load_run_config, load_table
-    from hil.scenario import get_scenario, plant_config
+    from hil.scenario import plant_config, with_fields
     from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
     from plant_emulator.physics.plant import Plant
     from protocol.status import StatusWriter
 
     sc, _ = load_run_config(args.config, args.scenario)
     if args.period is not None:
-        sc = get_scenario(sc.name, T=args.period) if sc.name in SCENARIOS else sc
+        sc = with_fields(sc, T=args.period)
     node_over = load_table(args.config, "emulator")
     ncfg = check_table(EmulatorNodeConfig, node_over, "emulator")
     changes = {

@@ -90,7 +90,7 @@ def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:
     if not path:
         return {}, None
     data = load_toml(path)
-    known = (*KNOWN_TABLES, "fuzz")
+    known = KNOWN_TABLES
     for key, value in data.items():
         if key not in known:
             raise ConfigError(f"{path}: {key}: unknown table; known: {', '.join(known)}")

@@ -98,6 +98,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--cyclictest-cpu", type=int, metavar="CPU", help="pin cyclictest to a CPU")
     p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
     p.add_argument(
+        "--config", metavar="FILE", help="TOML run configuration for the dry run (as dualcan run)"
+    )
+    p.add_argument(
         "--reanalyse",
         metavar="DIR",
         help="rebuild jitter.json/png of an earlier run in DIR from its records (runs nothing)",
@@ -120,6 +123,10 @@ def run(args: argparse.Namespace) -> int:
         return 0 if not rep.get("error") else 1
     if args.faults:
         parse_faults(args.faults)
+    if args.config:  # every table the dry run's nodes read, checked before anything starts
+        from hil.cmd_run import check_run_config
+
+        check_run_config(args.config, args.scenario, args.mode, args.seed, args.torque_limit)
     if args.inject_stall:
         from hil.cmd_controller import _stall
 
@@ -144,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
         channel=args.channel,
         out=args.out,
         faults=args.faults,
+        config=args.config,
         torque_limit=args.torque_limit,
         spin_margin=args.spin_margin,
         gc=args.gc,

@@ -265,6 +265,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.montecarlo import run_campaign, shutdown_executor
 
     camp, out = build_campaign(args)
+    camp.check()
     ex, close, how = make_executor(args)
     sc = camp.scenario
     n = camp.trials * len(camp.variants())

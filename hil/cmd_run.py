@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
 
 from firmware.core.config import MODES
 from hil.nodeargs import duration, period
@@ -42,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inject-kill", type=_kill, metavar="NODE:CYCLE", help=argparse.SUPPRESS)
     p.add_argument("--config", metavar="FILE", help="TOML run configuration (docs/config.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--status-file", metavar="PATH", help="JSON status of the run (>= 1 Hz)")
 
 
 def _kill(text: str) -> tuple[str, int]:
@@ -54,24 +54,26 @@ def _kill(text: str) -> tuple[str, int]:
     raise argparse.ArgumentTypeError(f"expected controller:CYCLE or emulator:CYCLE, got {text!r}")
 
 
-def _check_node_tables(args: argparse.Namespace, sc: Any, ctrl_over: dict[str, Any]) -> None:
+def check_run_config(
+    path: str | None, scenario: str, mode: str, seed: int, torque_limit: float | None
+) -> None:
     """What the two nodes will read from the config file, checked before they start:
-    ``[controller]`` (with the mode and limit asked for), ``[node]``, ``[emulator]``,
-    ``[faults]``. Otherwise a typo there would surface as a failed run."""
+    ``[scenario]``, ``[controller]`` (with the mode and limit asked for), ``[node]``,
+    ``[emulator]``, ``[faults]``. Otherwise a typo there would surface as a failed run."""
     from firmware.node import NodeConfig
     from hil.faults import parse_faults
     from hil.nodeargs import check_faults_table, check_table
-    from hil.runconfig import load_table
+    from hil.runconfig import load_run_config, load_table
     from hil.scenario import controller_config
     from plant_emulator.node import EmulatorNodeConfig
 
-    over = dict(ctrl_over)
-    if args.torque_limit is not None:
-        over["torque_limit"] = args.torque_limit
-    controller_config(sc, args.mode, args.seed, **over)
-    check_table(NodeConfig, load_table(args.config, "node"), "node")
-    check_table(EmulatorNodeConfig, load_table(args.config, "emulator"), "emulator")
-    spec = check_faults_table(args.config)
+    sc, over = load_run_config(path, scenario)
+    if torque_limit is not None:
+        over["torque_limit"] = torque_limit
+    controller_config(sc, mode, seed, **over)  # type: ignore[arg-type]
+    check_table(NodeConfig, load_table(path, "node"), "node")
+    check_table(EmulatorNodeConfig, load_table(path, "emulator"), "emulator")
+    spec = check_faults_table(path)
     if spec is not None:
         parse_faults(spec)
 
@@ -81,8 +83,9 @@ def run(args: argparse.Namespace) -> int:
     from hil.launcher import RunOptions, run_hil
     from hil.runconfig import load_run_config
 
-    sc, ctrl_over = load_run_config(args.config, args.scenario, args.seconds)
-    _check_node_tables(args, sc, ctrl_over)  # fail fast: a bad file is one line, here
+    load_run_config(args.config, args.scenario, args.seconds)
+    # fail fast: a bad file is one line, here, not a failed run
+    check_run_config(args.config, args.scenario, args.mode, args.seed, args.torque_limit)
     for spec in (args.faults, args.emulator_faults):
         if spec:
             parse_faults(spec)
@@ -118,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         kill_child=args.inject_kill,
         config=args.config,
         progress=not args.no_progress,
+        status_file=args.status_file,
     )
     code, s = run_hil(opts)
     out = s["out"]

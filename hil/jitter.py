@@ -121,6 +121,7 @@ class JitterOptions:
     channel: str | None = None
     out: str | None = None
     faults: str | None = None
+    config: str | None = None  #: TOML run configuration (as dualcan run)
     torque_limit: float | None = None  #: the controller's --torque-limit [N·m]
     spin_margin: float | None = None  #: None: the controller's default (200 µs)
     gc: str | None = None  #: freeze | disable | off (None: the default, freeze)
@@ -164,17 +165,11 @@ def _start_cyclictest(opts: JitterOptions, notes: list[str]) -> tuple[Cyclictest
     return run, "running"
 
 
-def _controller_flags(opts: JitterOptions, out: Path) -> tuple[list[str], str | None]:
-    """Extra controller flags, and a TOML config path if one was needed."""
+def _controller_flags(opts: JitterOptions) -> list[str]:
+    """Extra flags for the controller process."""
     flags: list[str] = []
-    config: str | None = None
-    if opts.spin_margin is not None:
-        if opts.spin_margin > 0:
-            flags += ["--spin-margin", f"{opts.spin_margin!r}"]
-        else:  # the controller's --spin-margin must be > 0; 0 (pure sleep) goes by file
-            path = out / "jitter-node.toml"
-            path.write_text("[node]\nspin_margin = 0.0\n")
-            config = str(path)
+    if opts.spin_margin is not None:  # 0 = pure sleep
+        flags += ["--spin-margin", f"{opts.spin_margin!r}"]
     if opts.gc is not None:
         flags += ["--gc", opts.gc]
     if opts.affinity:
@@ -185,7 +180,7 @@ def _controller_flags(opts: JitterOptions, out: Path) -> tuple[list[str], str | 
         flags += ["--inject-stall", opts.inject_stall]
     if opts.torque_limit is not None:
         flags += ["--torque-limit", f"{opts.torque_limit!r}"]
-    return flags, config
+    return flags
 
 
 def run_jitter(opts: JitterOptions, argv: list[str] | None = None) -> tuple[int, dict[str, Any]]:
@@ -200,7 +195,7 @@ def run_jitter(opts: JitterOptions, argv: list[str] | None = None) -> tuple[int,
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
     load_before = _loadavg()
-    flags, config = _controller_flags(opts, out)
+    flags = _controller_flags(opts)
     emu_timing = out / "emulator_timing.npz"
     ropts = RunOptions(
         mode=opts.mode,
@@ -213,7 +208,7 @@ def run_jitter(opts: JitterOptions, argv: list[str] | None = None) -> tuple[int,
         channel=opts.channel,
         out=str(out),
         faults=opts.faults,
-        config=config,
+        config=opts.config,
         progress=opts.progress,
         extra_controller=tuple(flags),
         extra_emulator=(

@@ -17,9 +17,11 @@ folder:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -35,10 +37,12 @@ import numpy as np
 
 from firmware.core.reference import Reference
 from firmware.faults import Fault
-from hil.scenario import get_scenario
+from hil.runconfig import load_run_config
+from hil.scenario import with_fields
 from hil.trial import pose_error_norm
 from protocol import codec
 from protocol.bus import EmbeddedBusServer, open_bus
+from protocol.status import StatusWriter
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,6 +74,7 @@ class RunOptions:
     #: report that they left closed loop (their watchdog) before stopping the emulator
     safe_wait: float = 3.0
     bus_process: bool = True  #: run the embedded bus as its own process (else a thread here)
+    status_file: str | None = None  #: JSON status of the run (healthchecks), >= 1 Hz
 
 
 @dataclass
@@ -279,7 +284,14 @@ def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     """Run one HIL dry run; returns (exit code, summary)."""
     out = Path(opts.out) if opts.out else default_out(opts)
     out.mkdir(parents=True, exist_ok=True)
-    sc = get_scenario(opts.scenario, opts.seconds, **({"T": opts.period} if opts.period else {}))
+    sc, _ = load_run_config(opts.config, opts.scenario, opts.seconds)
+    if opts.config:  # a copy beside the log, by absolute path: replay finds it later
+        copy = (out / "config.toml").resolve()
+        if Path(opts.config).resolve() != copy:
+            shutil.copyfile(opts.config, copy)
+        opts = dataclasses.replace(opts, config=str(copy))
+    if opts.period:
+        sc = with_fields(sc, T=opts.period)
     t_wall0 = time.monotonic()
     interrupted: str | None = None
     old_int = signal.getsignal(signal.SIGINT)
@@ -304,6 +316,7 @@ def _run(
     opts: RunOptions, out: Path, sc: Any, t_wall0: float, signalled: Callable[[], str | None]
 ) -> tuple[int, dict[str, Any]]:
     n_steps = sc.steps
+    status = StatusWriter(opts.status_file, "run")
     server: EmbeddedBusServer | None = None
     bus_proc: subprocess.Popen[bytes] | None = None
     if opts.interface is None and opts.channel is None and opts.bus_process:
@@ -369,6 +382,7 @@ def _run(
             if bar is not None:
                 bar.n = min(progress.cycle, n_steps)
                 bar.refresh()
+            status.update(state="running", cycles=progress.cycle, steps=n_steps, out=str(out))
             if kill_child is not None and progress.cycle >= kill_child[1]:
                 victim = ctl if kill_child[0] == "controller" else emu
                 with contextlib.suppress(ProcessLookupError):
@@ -409,7 +423,12 @@ def _run(
         if bus_proc is not None:
             _terminate(bus_proc, 3.0)
     wall = time.monotonic() - t_wall0
-    return _finish(opts, out, sc, n_steps, ctl, emu, wall, interrupted, died_first, safety)
+    code, summary = _finish(opts, out, sc, n_steps, ctl, emu, wall, interrupted, died_first, safety)
+    status.update(
+        force=True, state="stopped" if summary["ok"] else "fault",
+        fault=None if summary["ok"] else f"exit-{code}", cycles=summary["cycles"],
+    )  # fmt: skip
+    return code, summary
 
 
 def _finish(

@@ -225,6 +225,16 @@ class Campaign:
             out[Q3_PARAM] = sweep_value
         return out
 
+    def check(self) -> None:
+        """Build every variant's controller configuration once, before any trial runs,
+        so a bad ``[controller]`` value is one :class:`ConfigError`, not N failed trials."""
+        from hil.scenario import controller_config
+
+        for mode, value in self.variants():
+            controller_config(
+                self.scenario_for(value), mode, self.seed, **self.overrides_for(mode, value)
+            )  # type: ignore[arg-type]
+
     def specs(self) -> list[TrialSpec]:
         """All trials, trial-major (every variant of trial 0 first)."""
         scen = {v: self.scenario_for(v) for _, v in self.variants()}

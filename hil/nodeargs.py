@@ -28,6 +28,14 @@ def duration(text: str) -> float:
     return value
 
 
+def duration_or_zero(text: str) -> float:
+    """A duration that may be 0 (e.g. a spin margin: 0 = pure sleep)."""
+    m = _DURATION.match(text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"not a duration: {text!r} (e.g. 200us, 0)")
+    return float(m.group(1)) * _UNIT[m.group(2)]
+
+
 def period(text: str) -> float:
     """A control period: a duration between 1 ms and 1 s."""
     value = duration(text)

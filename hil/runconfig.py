@@ -21,6 +21,12 @@ Example::
     [faults]             # fault injection on the node's bus (hil.faults grammar)
     spec = "drop=0.05,delay=2ms"
 
+    [bus]                # dualcan bus: host, port, channel
+    port = 54701
+
+    [fuzz]               # dualcan fuzz (hil.fuzz.FuzzConfig)
+    rate = "max"
+
 ``[scenario]`` keys are the fields of :class:`hil.scenario.Scenario`;
 ``[controller]`` keys are overrides of :class:`firmware.core.config.ControllerConfig`
 (checked when the controller is built). Unknown tables or keys are errors.
@@ -33,7 +39,7 @@ from typing import Any
 from hil.scenario import Scenario, get_scenario
 from protocol.configtools import ConfigError, load_toml
 
-KNOWN_TABLES = ("scenario", "controller", "node", "emulator", "faults")
+KNOWN_TABLES = ("scenario", "controller", "node", "emulator", "faults", "bus", "fuzz")
 
 
 def _read(path: str | None) -> dict[str, Any]:

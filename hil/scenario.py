@@ -97,9 +97,12 @@ def get_scenario(name: str, seconds: float | None = None, **overrides: Any) -> S
     sc = SCENARIOS[name]
     if seconds is not None:
         overrides["seconds"] = seconds
-    if overrides:
-        sc = from_mapping(Scenario, {**_as_mapping(sc), **overrides}, "scenario")
-    return sc
+    return with_fields(sc, **overrides) if overrides else sc
+
+
+def with_fields(sc: Scenario, **changes: Any) -> Scenario:
+    """``sc`` with some fields changed, checked like a TOML override (keeps the rest)."""
+    return from_mapping(Scenario, {**_as_mapping(sc), **changes}, "scenario")
 
 
 def _as_mapping(sc: Scenario) -> dict[str, Any]:

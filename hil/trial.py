@@ -20,7 +20,7 @@ from firmware.core.config import Mode
 from firmware.core.controller import Controller
 from firmware.core.kinematic import wrap_angle
 from firmware.core.reference import Reference
-from hil.scenario import Scenario, controller_config, get_scenario, plant_config
+from hil.scenario import Scenario, controller_config, get_scenario, plant_config, with_fields
 from plant_emulator.physics.plant import Plant
 
 F64 = npt.NDArray[np.float64]
@@ -76,9 +76,10 @@ def run_trial(
     (odometry x, y, φ), tau (τ_r, τ_l) [N·m], err (pose error norm), nu (ν_r, ν_l)
     [rad/s].
     """
-    sc = get_scenario(scenario, seconds) if isinstance(scenario, str) else scenario
-    if seconds is not None and not isinstance(scenario, str):
-        sc = get_scenario(sc.name, seconds) if sc.name in ("paper", "circle") else sc
+    if isinstance(scenario, str):
+        sc = get_scenario(scenario, seconds)
+    else:
+        sc = scenario if seconds is None else with_fields(scenario, seconds=seconds)
     ccfg = controller_config(sc, mode, seed, **(controller_overrides or {}))
     ctrl = Controller(ccfg)
     plant = Plant(plant_config(sc, seed))

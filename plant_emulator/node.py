@@ -58,7 +58,9 @@ class EmulatorNodeConfig:
     publish_truth: bool = True
     truth_period: float = 0.1  #: Sim_Pose frames every this much simulated time
     max_sim_seconds: float | None = None  #: stop when simulated time reaches this
-    idle_exit: float | None = 30.0  #: exit when no frame at all arrives for this long
+    #: exit when no frame at all arrives for this long: code 0 if the axes had been run
+    #: and left IDLE without error (the controller finished), else 1
+    idle_exit: float | None = 30.0
     torque_limit: float | None = None  #: the drives' own limit (None: as commanded)
     truth_capacity: int = 200_000  #: preallocated rows of the recorded truth
     overspeed: float = 300.0  #: wheel rate [rad/s] at which a drive trips (and stops)
@@ -132,6 +134,7 @@ class EmulatorNode:
         self.truth = np.zeros((n, 6))  # step, x, y, φ, τ_r, τ_l (τ applied after the pose)
         self.truth_rows = 0
         self._hb_steps = max(1, round(cfg.heartbeat_period / plant.cfg.T))
+        self.clean_idle = False  # idle exit after a controller left the axes IDLE, no error
         self.rtr_replies = 0
         self.rtr_ignored = 0
         self.skipped_ticks = 0
@@ -272,6 +275,10 @@ class EmulatorNode:
     def _idle(self, now: float) -> bool:
         ie = self.cfg.idle_exit
         if ie is not None and now - self._last_rx > ie:
+            # A clean end: the controller ran the axes and left them IDLE without error.
+            self.clean_idle = self.armed and all(
+                ax.state == codec.IDLE and not ax.error for ax in self.axes
+            )
             self.stop(f"no frame received for {ie:.1f} s")
             return True
         return False
@@ -297,7 +304,11 @@ class EmulatorNode:
         finally:
             self._drain_events()
             self.status.update(force=True, state="stopped", reason=self.exit_reason)
-        return 0 if not self.exit_reason.startswith(("no frame", "bus error")) else 1
+        if self.exit_reason.startswith("bus error"):
+            return 1
+        if self.exit_reason.startswith("no frame"):
+            return 0 if self.clean_idle else 1
+        return 0
 
     def _recv(self, timeout: float) -> can.Message | None:
         try:

@@ -309,12 +309,27 @@ def test_realtime_run_keeps_its_period_and_accounts_for_every_cycle(tmp_path: Pa
 
 def test_dualcan_run_end_to_end_from_the_cli(tmp_path: Path) -> None:
     out = tmp_path / "run"
+    cfg = tmp_path / "my.toml"
+    cfg.write_text("[scenario]\neps_sigma = 0.02\n")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     r = subprocess.run(
-        [sys.executable, "-m", "hil", "run", "--seconds", "5", "--out", str(out), "--no-progress"],
-        capture_output=True, text=True, env=env, timeout=120,
+        [sys.executable, "-m", "hil", "run", "--seconds", "5", "--out", "run", "--no-progress",
+         "--config", "my.toml", "--status-file", "run.status.json"],
+        capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
+    # the config travels with the run (absolute path to a copy), and the cost honours it
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert Path(summary["options"]["config"]) == (out / "config.toml").resolve()
+    assert (out / "config.toml").read_text() == cfg.read_text()
+    from hil.scenario import with_fields
+
+    quieter = with_fields(get_scenario("paper"), eps_sigma=0.02, seconds=5)
+    assert summary["cost"] == run_trial("dual", seed=0, scenario=quieter).cost
+    status = json.loads((tmp_path / "run.status.json").read_text())
+    assert status["node"] == "run" and status["state"] == "stopped" and status["cycles"] == 100
     assert "ok:" in r.stdout
     for name in ("can.log", "summary.json", "path.png"):
         assert (out / name).stat().st_size > 0, name

@@ -53,3 +53,16 @@ def test_common_random_numbers_same_robot_for_every_mode() -> None:
     assert a.series is not None and b.series is not None
     # identical robot and initial state: the first pose is the same
     assert np.array_equal(a.series["pose"][0], b.series["pose"][0])
+
+
+def test_a_custom_scenario_keeps_its_fields_when_the_duration_is_given() -> None:
+    """Regression: run_trial(scenario=<Scenario>, seconds=S) used to fall back to the
+    named defaults, silently dropping the scenario's own fields."""
+    from hil.scenario import get_scenario, with_fields
+
+    quiet = with_fields(get_scenario("paper"), eps_sigma=0.0)
+    a = run_trial("tna", seed=0, seconds=5, scenario=quiet)
+    b = run_trial("tna", seed=0, scenario=with_fields(quiet, seconds=5))
+    c = run_trial("tna", seed=0, seconds=5)
+    assert a.cost == b.cost and a.steps == 100
+    assert a.cost != c.cost

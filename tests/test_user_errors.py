@@ -124,10 +124,6 @@ TABLE_CASES = {
     "fuzz-range": ("fuzzr.toml", "[fuzz]\nrate = -5\n", ["fuzz.rate", "positive"], ("fuzz",)),
 }
 #: gaps in commands this issue does not own (reported), as expected failures
-KNOWN_GAPS = {
-    ("montecarlo", "controller"): "dualcan montecarlo checks [controller] inside each trial: "
-    "a bad value fails every trial (exit 1) instead of one line up front",
-}
 BUS_CASES = {
     "unknown-interface": (["--interface", "nosuchbus"], ["unknown CAN interface 'nosuchbus'"]),
     "missing-channel": (
@@ -156,8 +152,7 @@ def need(name: str, *opts: str) -> None:
     if not built(name):
         pytest.skip("not built yet")
     missing = [o for o in opts if o not in options(name)]
-    if missing:
-        pytest.xfail(f"dualcan {name} has no {', '.join(missing)} option yet")
+    assert not missing, f"dualcan {name} has no {', '.join(missing)} option"
 
 
 def call(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
@@ -219,8 +214,6 @@ BUS_PARAMS = [(n, c) for n in COMMANDS for c in sorted(BUS_CASES) if _has(n, "--
 def test_table_errors_where_the_table_is_read(name, case, tmp_path: Path, capsys, monkeypatch):
     fname, text, needles, _readers = TABLE_CASES[case]
     need(name, "--config")
-    if (name, case) in KNOWN_GAPS:
-        pytest.xfail(KNOWN_GAPS[name, case])
     path = write(tmp_path, fname, text)
     monkeypatch.chdir(tmp_path)
     code, err = call(argv_for(name, tmp_path, "--config", path), capsys)
