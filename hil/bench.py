@@ -12,6 +12,7 @@ import argparse
 import gc
 import json
 import time
+from typing import Any
 
 import numpy as np
 
@@ -123,9 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     report: dict[str, object] = {"step": {m: bench_step(m, args.steps) for m in MODES}}
     report["physics_interval"] = bench_physics(args.steps)
-    trial = {}
+    trial: dict[str, dict[str, Any]] = {}
     for m in ("dual", "tna"):
-        walls = [run_trial(m, 0, seconds=180).wall_time for _ in range(3)]  # type: ignore[arg-type]
+        walls = [run_trial(m, 0, seconds=180).wall_time for _ in range(3)]
         trial[m] = {"median_s": float(np.median(walls)), "runs": walls}
     report["trial_180s"] = trial
     if args.lockstep:

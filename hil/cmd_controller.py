@@ -6,8 +6,6 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from firmware.core.config import MODES
 from hil.nodeargs import (
     add_bus_arguments,
@@ -16,6 +14,7 @@ from hil.nodeargs import (
     duration_or_zero,
     install_stop_handlers,
     period,
+    save_npz,
 )
 from hil.scenario import SCENARIOS
 
@@ -105,6 +104,6 @@ def run(args: argparse.Namespace) -> int:
         if args.summary:
             Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
         if args.timing_out:
-            np.savez(args.timing_out, T=sc.T, **node.timing_arrays())
+            save_npz(args.timing_out, {"T": sc.T, **node.timing_arrays()})
         bus.shutdown()
     return int(fault)

@@ -7,9 +7,14 @@ import dataclasses
 import json
 from pathlib import Path
 
-import numpy as np
-
-from hil.nodeargs import add_bus_arguments, check_table, duration, install_stop_handlers, period
+from hil.nodeargs import (
+    add_bus_arguments,
+    check_table,
+    duration,
+    install_stop_handlers,
+    period,
+    save_npz,
+)
 from hil.scenario import SCENARIOS
 
 
@@ -74,9 +79,9 @@ def run(args: argparse.Namespace) -> int:
         code = node.run()
     finally:
         if args.truth_out:
-            np.savez(args.truth_out, T=sc.T, **node.truth_arrays())
+            save_npz(args.truth_out, {"T": sc.T, **node.truth_arrays()})
         if args.timing_out:
-            np.savez(args.timing_out, **node.estimate_arrays())
+            save_npz(args.timing_out, node.estimate_arrays())
         if args.summary:
             Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
         bus.shutdown()

@@ -7,9 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from firmware.core.config import MODES
+from hil.nodeargs import save_npz
 from hil.scenario import SCENARIOS
 
 
@@ -40,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         assert res.series is not None
-        np.savez_compressed(out / "series.npz", **res.series)
+        save_npz(str(out / "series.npz"), dict(res.series), compressed=True)
         from hil.plots import plot_path
 
         plot_path(

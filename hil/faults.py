@@ -597,7 +597,11 @@ class FaultyBus(can.BusABC):
         self._idle = Counter(dict.fromkeys(COUNTER_KEYS, 0))
         self.channel_info = f"faulty[{self.spec}]({inner.channel_info})"
         self._can_protocol = inner.protocol
-        super().__init__(channel=getattr(inner, "channel", None), can_filters=can_filters, **kwargs)
+        super().__init__(
+            channel=getattr(inner, "channel", None),  # type: ignore[arg-type]  # any inner bus
+            can_filters=can_filters,
+            **kwargs,
+        )
 
     # -- counters
 
@@ -792,12 +796,13 @@ class FaultyBus(can.BusABC):
 def _predicate(ids: frozenset[int] | None, match: Iterable[int] | Match | None) -> Match | None:
     tests: list[Match] = []
     if ids is not None:
-        tests.append(lambda m, s=ids: m.arbitration_id in s)
+        id_set: frozenset[int] = ids
+        tests.append(lambda m: m.arbitration_id in id_set)
     if callable(match):
         tests.append(match)
     elif match is not None:
-        extra = frozenset(match)
-        tests.append(lambda m, s=extra: m.arbitration_id in s)
+        extra: frozenset[int] = frozenset(match)
+        tests.append(lambda m: m.arbitration_id in extra)
     if not tests:
         return None
     if len(tests) == 1:

@@ -259,6 +259,17 @@ def log_frames(path: Path) -> dict[str, Any]:
     return {"total": n, "by_kind": counts, "torques": torques}
 
 
+def reference_path(sc: Any, n_steps: int) -> np.ndarray:
+    """(x_r, y_r) of the virtual vehicle at k·T, k = 0 … n−1, shape (n, 2) [m]."""
+    ref = Reference(sc.reference)
+    rk = np.zeros(5)
+    xy = np.empty((n_steps, 2))
+    for k in range(n_steps):
+        ref.sample(k * sc.T, rk)
+        xy[k] = rk[:2]
+    return xy
+
+
 def evaluate_truth(truth_path: Path, scenario: Any, n_steps: int) -> dict[str, Any] | None:
     """The paper's cost from the emulator's float64 truth, over steps 0 … n−1."""
     try:
@@ -492,9 +503,7 @@ def _finish(
     if truth is not None and len(truth["pose"]):
         from hil.plots import plot_path
 
-        ref = Reference(sc.reference)
-        rk = np.zeros(5)
-        ref_xy = np.array([(ref.sample(k * sc.T, rk), rk[:2].copy())[1] for k in range(n_steps)])
+        ref_xy = reference_path(sc, n_steps)
         plot_path(
             ref_xy,
             {f"robot ({opts.mode}, over CAN)": truth["pose"][:, :2]},

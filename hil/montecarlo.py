@@ -232,8 +232,11 @@ class Campaign:
 
         for mode, value in self.variants():
             controller_config(
-                self.scenario_for(value), mode, self.seed, **self.overrides_for(mode, value)
-            )  # type: ignore[arg-type]
+                self.scenario_for(value),
+                mode,  # type: ignore[arg-type]  # one of MODES, checked by the CLI
+                self.seed,
+                **self.overrides_for(mode, value),
+            )
 
     def specs(self) -> list[TrialSpec]:
         """All trials, trial-major (every variant of trial 0 first)."""

@@ -116,6 +116,14 @@ def install_stop_handlers(stop: Callable[[str], Any]) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
+def save_npz(path: str, arrays: dict[str, Any], compressed: bool = False) -> None:
+    """``numpy.savez`` of named arrays (one place for numpy's awkward ``**kwds`` typing)."""
+    import numpy as np
+
+    save = np.savez_compressed if compressed else np.savez
+    save(path, **arrays)
+
+
 def check_table(cls: type, data: dict[str, Any], where: str) -> Any:
     from protocol.configtools import from_mapping
 

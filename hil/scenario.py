@@ -109,7 +109,8 @@ def _as_mapping(sc: Scenario) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(sc):
         v = getattr(sc, f.name)
-        out[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+        is_instance = dataclasses.is_dataclass(v) and not isinstance(v, type)
+        out[f.name] = dataclasses.asdict(v) if is_instance else v
     return out
 
 
