@@ -30,7 +30,7 @@ def _stall(text: str) -> tuple[int, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_bus_arguments(p)
+    add_bus_arguments(p, filters=True)
     p.add_argument(
         "--config", metavar="FILE", help="TOML: [scenario], [controller], [node], [faults]"
     )
@@ -95,7 +95,13 @@ def run(args: argparse.Namespace) -> int:
         changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
     ncfg = replace_checked(ncfg, "node", **changes)
     faults = load_table(args.config, "faults").get("spec")
-    bus = open_node_bus(args, faults)
+    from protocol import codec
+
+    bus = open_node_bus(
+        args,
+        faults,
+        accept=codec.firmware_rx_ids(codec.FrameClassifier(ncfg.right_node, ncfg.left_node)),
+    )
     node = FirmwareNode(bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"))
     install_stop_handlers(node.stop)
     try:

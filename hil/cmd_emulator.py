@@ -19,7 +19,7 @@ from hil.scenario import SCENARIOS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_bus_arguments(p)
+    add_bus_arguments(p, filters=True)
     p.add_argument("--config", metavar="FILE", help="TOML: [scenario], [emulator], [faults]")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
@@ -71,7 +71,13 @@ def run(args: argparse.Namespace) -> int:
         changes["estimate_capacity"] = round(args.timing_seconds * per_s * 1.25) + 256
     ncfg = dataclasses.replace(ncfg, **changes)
     faults = load_table(args.config, "faults").get("spec")
-    bus = open_node_bus(args, faults)
+    from protocol import codec
+
+    bus = open_node_bus(
+        args,
+        faults,
+        accept=codec.emulator_rx_ids(codec.FrameClassifier(ncfg.right_node, ncfg.left_node)),
+    )
     plant = Plant(plant_config(sc, args.seed))
     node = EmulatorNode(bus, plant, ncfg, StatusWriter(args.status_file, "emulator"))
     install_stop_handlers(node.stop)

@@ -44,7 +44,7 @@ def period(text: str) -> float:
     return value
 
 
-def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None:
     g = p.add_argument_group(
         "bus",
         "Which CAN bus. Nothing given: python-can's own config/env (CAN_INTERFACE, ...), "
@@ -57,6 +57,13 @@ def add_bus_arguments(p: argparse.ArgumentParser) -> None:
         "--channel", "-c", help="channel: ws://HOST:PORT/ for remote, vcan0 for socketcan"
     )
     g.add_argument("--bus-config", metavar="FILE", help="python-can config file (can.ini style)")
+    if filters:
+        g.add_argument(
+            "--no-filters",
+            action="store_true",
+            help="receive every frame on the bus (default: acceptance filters for the ids "
+            "the node consumes, as a CAN controller's hardware filters)",
+        )
     g.add_argument(
         "--faults",
         metavar="SPEC",
@@ -83,8 +90,13 @@ def check_faults_table(path: str | None) -> str | None:
     return spec
 
 
-def open_node_bus(args: argparse.Namespace, faults: str | None = None) -> can.BusABC:
+def open_node_bus(
+    args: argparse.Namespace, faults: str | None = None, accept: list[int] | None = None
+) -> can.BusABC:
     """Open the bus the options name, wrapped in fault injection if asked for.
+
+    ``accept``: the ids the node consumes, installed as acceptance filters unless
+    ``--no-filters`` was given (then the node sees, counts and drops everything).
 
     The fault spec (``--faults``, else the config file's ``[faults] spec``) is checked
     before the bus is opened: a bad spec is a user error, whatever the bus does.
@@ -98,7 +110,12 @@ def open_node_bus(args: argparse.Namespace, faults: str | None = None) -> can.Bu
         if not isinstance(spec, str):
             raise ConfigError(f"faults.spec: expected a string, got {spec!r}")
         parsed = parse_faults(spec)
-    bus = open_bus(args.interface, args.channel, args.bus_config)
+    kw: dict[str, Any] = {}
+    if accept is not None and not getattr(args, "no_filters", False):
+        from protocol.codec import acceptance_filters
+
+        kw["can_filters"] = acceptance_filters(accept)
+    bus = open_bus(args.interface, args.channel, args.bus_config, **kw)
     if parsed is not None and not parsed.is_clean():
         from hil.faults import FaultyBus
 

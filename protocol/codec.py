@@ -527,6 +527,28 @@ class FrameClassifier:
         return arbitration_id(self.left if side else self.right, cmd)
 
 
+def acceptance_filters(ids: list[int] | tuple[int, ...]) -> list[dict[str, int | bool]]:
+    """python-can ``can_filters`` accepting exactly these standard ids (mask 0x7FF).
+
+    Like a CAN controller's hardware acceptance filters: a node opens its bus with the
+    ids it consumes, and the interface (the kernel for SocketCAN, the server for the
+    embedded bus) drops the rest before the node sees them.
+    """
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(ids))]
+
+
+def firmware_rx_ids(cls: FrameClassifier) -> list[int]:
+    """Ids the firmware consumes: both axes' heartbeats and encoder estimates."""
+    return [cls.ids[k] for k in (HEARTBEAT_RIGHT, HEARTBEAT_LEFT, ENCODER_RIGHT, ENCODER_LEFT)]
+
+
+def emulator_rx_ids(cls: FrameClassifier) -> list[int]:
+    """Ids the emulated axes consume: their commands, and (RTR) encoder requests."""
+    kinds = (ESTOP_RIGHT, SET_AXIS_STATE_RIGHT, SET_CONTROLLER_MODE_RIGHT, TORQUE_RIGHT,
+             CLEAR_ERRORS_RIGHT, ENCODER_RIGHT)  # fmt: skip
+    return [cls.ids[k + side] for k in kinds for side in (0, 1)]
+
+
 #: the default classifier (nodes 0/1/0x10/0x11) and its bound method
 DEFAULT_CLASSIFIER: Final = FrameClassifier()
 classify = DEFAULT_CLASSIFIER.classify

@@ -352,3 +352,43 @@ def test_socketcan_vcan0_lockstep_equals_sim(tmp_path: Path) -> None:
                                  out=str(tmp_path), progress=False))  # fmt: skip
     assert code == 0
     assert s["cost"] == run_trial("dual", seed=0, seconds=5).cost
+
+
+@pytest.mark.parametrize("no_filters", [False, True])
+def test_acceptance_filters_pass_only_what_the_node_consumes(no_filters: bool) -> None:
+    import argparse
+
+    from hil.nodeargs import open_node_bus
+
+    ch = f"t-{uuid.uuid4()}"
+    args = argparse.Namespace(interface="virtual", channel=ch, bus_config=None, faults=None,
+                              config=None, no_filters=no_filters)  # fmt: skip
+    cls = codec.FrameClassifier()
+    node_bus = open_node_bus(args, accept=codec.firmware_rx_ids(cls))
+    other = _vbus(ch)
+    try:
+        for arb in (
+            codec.ID_HEARTBEAT_LEFT,
+            codec.ID_TRACKING_ERROR,
+            0x123,
+            codec.ID_ENCODER_RIGHT,
+        ):
+            other.send(_msg(arb, bytes(8)))
+        got = []
+        while (m := node_bus.recv(0.2)) is not None:
+            got.append(m.arbitration_id)
+        if no_filters:
+            assert got == [
+                codec.ID_HEARTBEAT_LEFT,
+                codec.ID_TRACKING_ERROR,
+                0x123,
+                codec.ID_ENCODER_RIGHT,
+            ]
+        else:
+            assert got == [codec.ID_HEARTBEAT_LEFT, codec.ID_ENCODER_RIGHT]
+        assert set(codec.emulator_rx_ids(cls)) == {
+            codec.arbitration_id(n, c) for n in (0, 1) for c in (0x02, 0x07, 0x0B, 0x0E, 0x18, 0x09)
+        }
+    finally:
+        node_bus.shutdown()
+        other.shutdown()
