@@ -962,15 +962,14 @@ def format_table_i(
             + "".join(f"{modes[m]['faults']}/{modes[m]['errors']}".rjust(11) for m in cols)
         )
     if dual is not None:
-        zs = []
+        diffs, zs = [], []
         for m in cols:
             p = modes[m].get("paired_vs_dual")
-            zs.append(
-                "—".rjust(11)
-                if not p or p["z"] is None
-                else f"{p['mean_diff']:+.3g}({p['z']:+.1f})".rjust(11)
-            )
-        lines.append("Paired - dual (z)".ljust(w0) + "".join(zs))
+            ok = p and p["z"] is not None
+            diffs.append((f"{p['mean_diff']:+.3g}" if ok else "—").rjust(11))
+            zs.append((f"{p['z']:+.1f}" if ok else "—").rjust(11))
+        lines.append("Paired - dual".ljust(w0) + "".join(diffs))
+        lines.append("  z (paired)".ljust(w0) + "".join(zs))
         lines.append(
             "Dual lower in".ljust(w0)
             + "".join(
