@@ -14,6 +14,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from support import ROOT, Sniffer, msg, vbus
 
 from firmware.core.controller import Controller
 from firmware.faults import Fault
@@ -25,36 +26,10 @@ from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
 from protocol import codec
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _vbus(channel: str) -> can.BusABC:
-    return can.Bus(interface="virtual", channel=channel)
-
-
-def _msg(arb: int, data: bytes | bytearray = b"") -> can.Message:
-    return can.Message(arbitration_id=arb, is_extended_id=False, data=data)
-
-
-class Sniffer:
-    """A third node that records every frame on the bus."""
-
-    def __init__(self, channel: str) -> None:
-        self.bus = _vbus(channel)
-        self.frames: list[can.Message] = []
-        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
-
-    def close(self) -> None:
-        self.notifier.stop()
-        self.bus.shutdown()
-
-    def of(self, arb: int) -> list[can.Message]:
-        return [m for m in list(self.frames) if m.arbitration_id == arb]
-
 
 def _emulator(channel: str, seed: int = 0, **cfg: object) -> tuple[EmulatorNode, threading.Thread]:
     sc = get_scenario("paper")
-    node = EmulatorNode(_vbus(channel), Plant(plant_config(sc, seed)), EmulatorNodeConfig(**cfg),
+    node = EmulatorNode(vbus(channel), Plant(plant_config(sc, seed)), EmulatorNodeConfig(**cfg),
                         log=lambda s: None)  # fmt: skip
     t = threading.Thread(target=node.run, daemon=True)
     t.start()
@@ -79,7 +54,7 @@ def test_startup_handshake_through_real_frames() -> None:
     emu, et = _emulator(ch)
     try:
         sc = get_scenario("paper", seconds=1.0)
-        node = FirmwareNode(_vbus(ch), Controller(controller_config(sc, "dual", 0)),
+        node = FirmwareNode(vbus(ch), Controller(controller_config(sc, "dual", 0)),
                             NodeConfig(seconds=1.0), log=lambda s: None)  # fmt: skip
         assert node.run() == Fault.NONE
         assert node.cycles == 20 and node.acknowledged
@@ -106,7 +81,7 @@ def test_startup_handshake_through_real_frames() -> None:
 def test_watchdog_estop_and_clear_errors_through_real_frames() -> None:
     ch = f"t-{uuid.uuid4()}"
     emu, et = _emulator(ch, watchdog_timeout=0.2)
-    host = _vbus(ch)
+    host = vbus(ch)
     hb = codec.arbitration_id(0, codec.CMD_HEARTBEAT)
     try:
         buf = bytearray(8)
@@ -118,11 +93,11 @@ def test_watchdog_estop_and_clear_errors_through_real_frames() -> None:
                     got = codec.decode_heartbeat(m.data)
             return got
 
-        host.send(_msg(0x00B, codec.encode_set_controller_mode(bytearray(8), 1, 1)))
-        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        host.send(msg(0x00B, codec.encode_set_controller_mode(bytearray(8), 1, 1)))
+        host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
         assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
         t_last = time.monotonic()
-        host.send(_msg(0x00E, codec.encode_input_torque(bytearray(8), 1.5)))
+        host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), 1.5)))
         assert _wait_for(lambda: emu.axes[0].applied_torque() == 1.5, 1.0)
         # no more torque commands: the watchdog trips, torque 0, error, IDLE
         assert _wait_for(lambda: emu.axes[0].error & codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, 3.0)
@@ -130,23 +105,23 @@ def test_watchdog_estop_and_clear_errors_through_real_frames() -> None:
         assert emu.axes[0].applied_torque() == 0.0
         assert _wait_for(lambda: last_heartbeat() == (0x800, codec.IDLE), 2.0)
         # closed loop is refused while the error is latched ...
-        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
         time.sleep(0.1)
         assert emu.axes[0].state == codec.IDLE
         # ... until Clear_Errors
-        host.send(_msg(0x018))
+        host.send(msg(0x018))
         assert _wait_for(lambda: emu.axes[0].error == 0)
-        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
         assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
-        host.send(_msg(0x00E, codec.encode_input_torque(bytearray(8), 2.0)))
-        host.send(_msg(0x002))  # Estop
+        host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), 2.0)))
+        host.send(msg(0x002))  # Estop
         assert _wait_for(lambda: emu.axes[0].error & codec.AXIS_ERROR_ESTOP_REQUESTED)
         assert emu.axes[0].state == codec.IDLE and emu.axes[0].applied_torque() == 0.0
         # a non-finite torque is rejected as a drive would
-        host.send(_msg(0x018))
-        host.send(_msg(0x007, codec.encode_set_axis_state(buf, 8)))
+        host.send(msg(0x018))
+        host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
         assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
-        host.send(_msg(0x00E, codec.encode_input_torque(bytearray(8), math.nan)))
+        host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), math.nan)))
         assert _wait_for(lambda: emu.axes[0].error & 0x200)
         assert emu.axes[0].state == codec.IDLE
         assert emu.axes[1].state == codec.IDLE  # the other axis was never addressed
@@ -161,7 +136,7 @@ class FakeDrives:
     while ``feeding`` is set: the stale-feedback path."""
 
     def __init__(self, channel: str) -> None:
-        self.bus = _vbus(channel)
+        self.bus = vbus(channel)
         self.state = [1, 1]
         self.feeding = threading.Event()
         self.feeding.set()
@@ -178,13 +153,13 @@ class FakeDrives:
             if now >= next_hb:
                 for n in (0, 1):
                     self.bus.send(
-                        _msg(n << 5 | 1, codec.encode_heartbeat(bytearray(8), 0, self.state[n]))
+                        msg(n << 5 | 1, codec.encode_heartbeat(bytearray(8), 0, self.state[n]))
                     )
                 next_hb = now + 0.05
             if now >= next_enc and self.feeding.is_set():
                 for n in (0, 1):
                     self.bus.send(
-                        _msg(n << 5 | 9, codec.encode_encoder_estimates(bytearray(8), 0.0, 0.0))
+                        msg(n << 5 | 9, codec.encode_encoder_estimates(bytearray(8), 0.0, 0.0))
                     )
                 next_enc = now + 0.05
             m = self.bus.recv(0.005)
@@ -209,7 +184,7 @@ def test_stale_feedback_goes_safe_through_real_frames() -> None:
     try:
         sc = get_scenario("paper")
         cfg = NodeConfig(clock="realtime", seconds=30.0, stale_periods=3, stale_floor=0.15)
-        node = FirmwareNode(_vbus(ch), Controller(controller_config(sc, "tna", 0)), cfg,
+        node = FirmwareNode(vbus(ch), Controller(controller_config(sc, "tna", 0)), cfg,
                             log=lambda s: None)  # fmt: skip
         threading.Timer(1.0, drives.feeding.clear).start()  # the encoders fall silent
         t0 = time.monotonic()
@@ -230,7 +205,7 @@ def test_stale_feedback_goes_safe_through_real_frames() -> None:
 
 def test_startup_without_drives_is_a_startup_fault() -> None:
     ch = f"t-{uuid.uuid4()}"
-    node = FirmwareNode(_vbus(ch), Controller(controller_config(get_scenario("paper"), "dual", 0)),
+    node = FirmwareNode(vbus(ch), Controller(controller_config(get_scenario("paper"), "dual", 0)),
                         NodeConfig(startup_timeout=0.3), log=lambda s: None)  # fmt: skip
     assert node.run() == Fault.STARTUP
     assert "no heartbeat from axis 0 (right) and 1 (left)" in node.why
@@ -263,7 +238,7 @@ def test_lockstep_with_python_can_virtual_bus_in_one_process() -> None:
     emu, et = _emulator(ch, seed=1)
     try:
         sc = get_scenario("paper", seconds=5.0)
-        node = FirmwareNode(_vbus(ch), Controller(controller_config(sc, "hce", 1)),
+        node = FirmwareNode(vbus(ch), Controller(controller_config(sc, "hce", 1)),
                             NodeConfig(seconds=5.0), log=lambda s: None)  # fmt: skip
         assert node.run() == Fault.NONE
         tr = [codec.decode_input_torque(m.data) for m in sniff.of(codec.ID_TORQUE_RIGHT)]
@@ -335,8 +310,8 @@ def test_dualcan_run_end_to_end_from_the_cli(tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 0, name
     db = codec.load_dbc()
     decoded = 0
-    for msg in can.LogReader(str(out / "can.log")):
-        db.decode_message(msg.arbitration_id, msg.data)  # raises on an unknown frame
+    for frame in can.LogReader(str(out / "can.log")):
+        db.decode_message(frame.arbitration_id, frame.data)  # raises on an unknown frame
         decoded += 1
     assert decoded > 100
 
@@ -365,7 +340,7 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(no_filters: bool) -
                               config=None, no_filters=no_filters)  # fmt: skip
     cls = codec.FrameClassifier()
     node_bus = open_node_bus(args, accept=codec.firmware_rx_ids(cls))
-    other = _vbus(ch)
+    other = vbus(ch)
     try:
         for arb in (
             codec.ID_HEARTBEAT_LEFT,
@@ -373,7 +348,7 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(no_filters: bool) -
             0x123,
             codec.ID_ENCODER_RIGHT,
         ):
-            other.send(_msg(arb, bytes(8)))
+            other.send(msg(arb, bytes(8)))
         got = []
         while (m := node_bus.recv(0.2)) is not None:
             got.append(m.arbitration_id)

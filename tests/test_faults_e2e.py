@@ -33,8 +33,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import can
 import pytest
+from support import Nodes, Sniffer, child_env, vbus
 
 from firmware.core.controller import Controller
 from firmware.faults import Fault
@@ -60,10 +60,6 @@ def keep(name: str, data: object) -> None:
     print(name.upper(), json.dumps(data))
     if FIGURES:
         Path(FIGURES, f"{name}.json").write_text(json.dumps(data, indent=1))
-
-
-def env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
 
 
 def torques(out: Path) -> tuple[list[float], list[float]]:
@@ -119,7 +115,7 @@ def test_emulator_faults_from_the_cli_end_to_end(clean: dict[str, Any], tmp_path
         [sys.executable, "-m", "hil", "run", "--seconds", str(SECONDS), "--seed", "2",
          "--out", str(tmp_path), "--no-progress",
          "--emulator-faults", f"delay=uniform:0:2ms,dir=send,{ENCODERS},seed=3"],
-        capture_output=True, text=True, env=env(), timeout=90,
+        capture_output=True, text=True, env=child_env(), timeout=90,
     )  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
     assert (torques(tmp_path)) == (clean["tr"], clean["tl"])
@@ -156,34 +152,6 @@ def test_dropped_feedback_ends_in_a_safe_fault_never_a_hang(clean: dict[str, Any
 
 
 # ------------------------------------------------------ 2: safety reactions, in process
-
-
-def vbus(ch: str) -> can.BusABC:
-    return can.Bus(interface="virtual", channel=ch)
-
-
-class Sniffer:
-    def __init__(self, ch: str) -> None:
-        self.bus = vbus(ch)
-        self.frames: list[can.Message] = []
-        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
-
-    def close(self) -> None:
-        self.notifier.stop()
-        self.bus.shutdown()
-
-    def of(self, arb: int) -> list[can.Message]:
-        return [m for m in list(self.frames) if m.arbitration_id == arb]
-
-    def torques(self) -> list[float]:
-        ids = (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT)
-        return [codec.decode_input_torque(m.data) for m in list(self.frames)
-                if m.arbitration_id in ids]  # type: ignore[misc]  # fmt: skip
-
-    def last_status(self) -> tuple[int, int, int, int]:
-        st = codec.decode_controller_status(self.of(codec.ID_CONTROLLER_STATUS)[-1].data)
-        assert st is not None
-        return st
 
 
 @contextlib.contextmanager
@@ -289,50 +257,6 @@ def test_stale_feedback_with_live_drives_goes_idle_acknowledged() -> None:
 
 
 # ------------------------------------------------------------------- 3: kill -9
-
-
-class Nodes:
-    """Child processes of one test, killed at the end whatever happens."""
-
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.procs: list[subprocess.Popen[bytes]] = []
-
-    def spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
-        fh = open(self.tmp / f"{name}.out", "wb")  # noqa: SIM115 - the child holds it
-        p = subprocess.Popen([sys.executable, "-m", "hil", *args], stdout=fh,
-                             stderr=subprocess.STDOUT, env=env())  # fmt: skip
-        fh.close()
-        self.procs.append(p)
-        return p
-
-    def text(self, name: str) -> str:
-        return (self.tmp / f"{name}.out").read_text(errors="replace")
-
-    def wait_text(self, name: str, text: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if text in self.text(name):
-                return True
-            time.sleep(0.02)
-        return False
-
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    p.kill()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(5)
-
-
-@pytest.fixture
-def nodes(tmp_path: Path) -> Iterator[Nodes]:
-    n = Nodes(tmp_path)
-    try:
-        yield n
-    finally:
-        n.close()
 
 
 @pytest.fixture(scope="module")
@@ -475,7 +399,7 @@ def launch(tmp_path: Path) -> subprocess.Popen[str]:
     p = subprocess.Popen(
         [sys.executable, "-m", "hil", "run", "--seconds", "60", "--clock", "realtime",
          "--out", str(tmp_path), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(),
         start_new_session=True,  # its own group, as a shell job: a Ctrl-C goes to it
     )  # fmt: skip
     end = time.monotonic() + 30

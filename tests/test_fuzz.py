@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -21,7 +20,6 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +28,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import Nodes, child_env
 
 from firmware.core.controller import Controller
 from firmware.faults import Fault
@@ -346,17 +345,13 @@ def test_run_fuzzer_counts_per_kind_and_stops_on_count_seconds_or_event() -> Non
         rx.shutdown()
 
 
-def _env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
-
-
 def test_cli_reports_what_it_sent_per_kind(tmp_path: Path) -> None:
     summary = tmp_path / "fuzz.json"
     out = subprocess.run(
         [sys.executable, "-m", "hil", "fuzz", "--interface", "virtual", "--channel", "cli",
          "--kinds", "random,nan,flood,heartbeat", "--count", "3000", "--seed", "9", "--json",
          "--summary", str(summary)],
-        capture_output=True, text=True, env=_env(), timeout=60,
+        capture_output=True, text=True, env=child_env(), timeout=60,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     rep = json.loads(out.stdout)
@@ -373,7 +368,7 @@ def test_cli_stops_on_sigterm_and_still_reports(tmp_path: Path) -> None:
     p = subprocess.Popen(
         [sys.executable, "-m", "hil", "fuzz", "--interface", "virtual", "--channel", "sig",
          "--rate", "500", "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(),
     )  # fmt: skip
     try:
         time.sleep(1.5)
@@ -389,50 +384,6 @@ def test_cli_stops_on_sigterm_and_still_reports(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------- 3: the flood
-
-
-class Nodes:
-    """Child processes of one test, always killed at the end."""
-
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.procs: list[subprocess.Popen[bytes]] = []
-
-    def spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
-        fh = open(self.tmp / f"{name}.out", "wb")  # noqa: SIM115 - closed by the child's exit
-        p = subprocess.Popen([sys.executable, "-m", "hil", *args], stdout=fh,
-                             stderr=subprocess.STDOUT, env=_env())  # fmt: skip
-        fh.close()
-        self.procs.append(p)
-        return p
-
-    def text(self, name: str) -> str:
-        return (self.tmp / f"{name}.out").read_text(errors="replace")
-
-    def wait_text(self, name: str, text: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if text in self.text(name):
-                return True
-            time.sleep(0.02)
-        return False
-
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    p.kill()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(5)
-
-
-@pytest.fixture
-def nodes(tmp_path: Path) -> Iterator[Nodes]:
-    n = Nodes(tmp_path)
-    try:
-        yield n
-    finally:
-        n.close()
 
 
 def realtime_run(nodes: Nodes, url: str, tag: str, rate: str | None) -> dict[str, Any]:

@@ -1,0 +1,95 @@
+"""Helpers shared by the tests that drive nodes: buses, a sniffer, child processes."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from protocol import codec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def child_env() -> dict[str, str]:
+    """Environment for ``python -m hil ...`` children: this checkout, unbuffered output."""
+    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+
+
+def vbus(channel: str) -> can.BusABC:
+    """A python-can in-process ``virtual`` bus on ``channel``."""
+    return can.Bus(interface="virtual", channel=channel)
+
+
+def msg(arb: int, data: bytes | bytearray = b"") -> can.Message:
+    """A standard-id data frame."""
+    return can.Message(arbitration_id=arb, is_extended_id=False, data=data)
+
+
+class Sniffer:
+    """A third node that records every frame on the bus."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = vbus(channel)
+        self.frames: list[can.Message] = []
+        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.bus.shutdown()
+
+    def of(self, arb: int) -> list[can.Message]:
+        return [m for m in list(self.frames) if m.arbitration_id == arb]
+
+    def torques(self) -> list[float | None]:
+        """Every Set_Input_Torque value seen (both axes, in order)."""
+        ids = (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT)
+        return [codec.decode_input_torque(m.data) for m in list(self.frames)
+                if m.arbitration_id in ids]  # fmt: skip
+
+    def last_status(self) -> tuple[int, int, int, int]:
+        """The last Controller_Status frame: (state, mode, fault bits, cycle)."""
+        st = codec.decode_controller_status(self.of(codec.ID_CONTROLLER_STATUS)[-1].data)
+        assert st is not None
+        return st
+
+
+class Nodes:
+    """Child processes (``python -m hil ...``) of one test, killed at the end whatever
+    happens; each one's output goes to ``<tmp>/<name>.out``."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        fh = open(self.tmp / f"{name}.out", "wb")  # noqa: SIM115 - the child holds it
+        p = subprocess.Popen([sys.executable, "-m", "hil", *args], stdout=fh,
+                             stderr=subprocess.STDOUT, env=child_env())  # fmt: skip
+        fh.close()
+        self.procs.append(p)
+        return p
+
+    def text(self, name: str) -> str:
+        return (self.tmp / f"{name}.out").read_text(errors="replace")
+
+    def wait_text(self, name: str, text: str, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if text in self.text(name):
+                return True
+            time.sleep(0.02)
+        return False
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(5)
