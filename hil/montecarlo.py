@@ -965,9 +965,12 @@ def format_table_i(
         diffs, zs = [], []
         for m in cols:
             p = modes[m].get("paired_vs_dual")
-            ok = p and p["z"] is not None
-            diffs.append((f"{p['mean_diff']:+.3g}" if ok else "—").rjust(11))
-            zs.append((f"{p['z']:+.1f}" if ok else "—").rjust(11))
+            if p and p["z"] is not None:
+                diffs.append(f"{p['mean_diff']:+.3g}".rjust(11))
+                zs.append(f"{p['z']:+.1f}".rjust(11))
+            else:
+                diffs.append("—".rjust(11))
+                zs.append("—".rjust(11))
         lines.append("Paired - dual".ljust(w0) + "".join(diffs))
         lines.append("  z (paired)".ljust(w0) + "".join(zs))
         lines.append(
