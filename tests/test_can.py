@@ -261,19 +261,27 @@ def test_realtime_run_keeps_its_period_and_accounts_for_every_cycle(tmp_path: Pa
     ctl = s["controller"]
     loop = ctl["loop"]
     T_ns = loop["period_ns"]
-    # every grid deadline 0 … n−1 was either run or skipped (counted): nothing lost
-    assert loop["cycles"] + loop["skipped"] == 200
     with np.load(tmp_path / "timing.npz") as z:
         deadline = z["loop_deadline_ns"]
         k = z["loop_k"]
         lateness = z["loop_lateness_ns"]
         missed = z["loop_missed"]
         skipped = z["loop_skipped"]
+    # every grid deadline 0 … n−1 was either run or skipped (counted): nothing lost.
+    # Each record says how many deadlines were skipped just before it; a stall at the
+    # very end skips past the last deadline (counted by the loop, no record follows).
+    covered: set[int] = set()
+    for k_i, s_i in zip(k.tolist(), skipped.tolist()):
+        covered |= {k_i, *range(k_i - s_i, k_i)}
+    assert covered == set(range(int(k[-1]) + 1)) and k[-1] < 200
+    tail = loop["skipped"] - int(skipped.sum())
+    assert tail >= 0 and int(k[-1]) + 1 + tail >= 200
+    assert loop["cycles"] == len(k)
     # no drift: every deadline is on the original grid t0 + k·T
     assert np.array_equal(deadline - loop["t0_ns"], k * T_ns)
     assert np.all(lateness >= 0)
-    # accounting: the reported misses are exactly the recorded ones
-    assert loop["misses"] == int(missed.sum()) + int(skipped.sum())
+    # accounting: the reported misses are exactly the recorded ones (+ the tail's)
+    assert loop["misses"] == int(missed.sum()) + int(skipped.sum()) + tail
     assert ctl["misses"] == loop["misses"]
     # the stale-feedback check ran and passed on every cycle (no fault); ages recorded
     assert ctl["fault"] is None and ctl["dropped"]["non-finite"] == 0

@@ -66,8 +66,7 @@ class Controller:
         self.phi_k = np.zeros(L)  # φ_f(ν_k)
         self.phi_prev = np.zeros(L)  # φ_f(ν_k−1)
         self.e = [0.0, 0.0, 0.0]  # e_k
-        self.nu = (0.0, 0.0)  # ν_k
-        self.nu_prev = (0.0, 0.0)  # ν_k−1
+        self.nu = (0.0, 0.0)  # ν of the last step: ν_k−1 while step k runs
         self.nu_c = (0.0, 0.0)  # ν_c,k
         self.nu_c_next = (0.0, 0.0)  # ν_c,k+1
         self.f_hat = (0.0, 0.0)  # f̂_k
@@ -116,7 +115,7 @@ class Controller:
             tau = (f32(tau[0]), f32(tau[1]))
         if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
             return self._latch("torque overflows float32")
-        self.nu_prev, self.nu = nu, nu
+        self.nu = nu
         self.nu_c, self.nu_c_next = nu_c, nu_c_next
         self._resync = False
         self.tau = tau
@@ -133,8 +132,8 @@ class Controller:
                 self.phi_prev,
                 self.tau[0],
                 self.tau[1],
-                nu[0] - self.nu_prev[0],
-                nu[1] - self.nu_prev[1],
+                nu[0] - self.nu[0],
+                nu[1] - self.nu[1],
             )
             self.innovation = est.innovation()
         w, P = est.w, est.P
