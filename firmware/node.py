@@ -610,6 +610,7 @@ class FirmwareNode:
                     self.misses = loop.misses
                 if n is not None and k + 1 >= n:
                     break
+        self.misses = loop.misses  # a stall at the very end is counted by cancel_cycle
         if self._stop_reason is not None:
             raise _StopError(Fault.INTERRUPTED, self._stop_reason)
 
