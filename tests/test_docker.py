@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import os
@@ -402,22 +403,23 @@ def test_compose_command_shows_help(service, argv, tmp_path):
     assert "usage:" in result.stdout
 
 
+def _parse(argv: list[str], where: str) -> argparse.Namespace:
+    """Parse ``dualcan ARGV`` with the real CLI parser; an unknown flag or a bad value
+    fails the test (``--help`` alone would not tell)."""
+    from hil import cli
+
+    try:
+        return cli.build_parser(only=argv[0]).parse_args(argv)
+    except SystemExit as exc:
+        pytest.fail(f"{where}: dualcan {' '.join(argv)} does not parse (exit {exc.code})")
+
+
 @pytest.mark.parametrize(("service", "argv"), _compose_argvs())
 def test_compose_command_parses(service, argv, tmp_path):
     """The argv parses with no unknown flag or bad value (``--help`` alone would not tell)."""
     _require_subcommand(argv[0])
-    probe = (
-        "import sys\n"
-        "from hil import cli\n"
-        "if not hasattr(cli, 'build_parser'):\n"
-        "    sys.exit(77)\n"
-        "args = cli.build_parser(only=sys.argv[1]).parse_args(sys.argv[1:])\n"
-        "sys.exit(0 if getattr(args, '_run', None) else 3)\n"
-    )
-    result = run([sys.executable, "-c", probe, *argv], cwd=tmp_path)
-    if result.returncode == 77:
-        pytest.skip("hil.cli.build_parser is gone: only the --help check applies")
-    assert result.returncode == 0, f"{service}: {' '.join(argv)}\n{result.stderr}"
+    args = _parse(argv, service)
+    assert getattr(args, "_run", None) is not None, f"{service}: no subcommand chosen"
 
 
 # --------------------------------------------------------------------------- hil.health
@@ -622,14 +624,4 @@ def test_docs_exist_and_show_commands():
 @pytest.mark.parametrize(("doc", "argv"), _docs_argvs())
 def test_documented_commands_parse(doc, argv, tmp_path):
     _require_subcommand(argv[0])
-    probe = (
-        "import sys\n"
-        "from hil import cli\n"
-        "if not hasattr(cli, 'build_parser'):\n"
-        "    sys.exit(77)\n"
-        "cli.build_parser(only=sys.argv[1]).parse_args(sys.argv[1:])\n"
-    )
-    result = run([sys.executable, "-c", probe, *argv], cwd=tmp_path)
-    if result.returncode == 77:
-        pytest.skip("hil.cli.build_parser is gone")
-    assert result.returncode == 0, f"{doc}: dualcan {' '.join(argv)}\n{result.stderr}"
+    _parse(argv, doc)
