@@ -315,7 +315,9 @@ def test_real_injected_stall_is_a_miss_and_grid_holds() -> None:
     first = rec.deadline_ns[20] + T
     decided = first + rec.stall_lateness_ns[21]
     assert decided >= rec.wake_ns[20] + rec.compute_ns[20]
-    assert rec.deadline_ns[21] - T <= decided < rec.deadline_ns[21]
+    # the lower bound holds unless the machine stalls again before cycle 21 (then the
+    # skips add up and cycle 21 lands later); the fake-clock tests pin it exactly
+    assert decided < rec.deadline_ns[21]
     assert rec.deadline_ns[21] == first + rec.skipped[21] * T
 
 
@@ -328,7 +330,10 @@ def test_real_three_period_stall_skips_at_least_three() -> None:
     assert rec.skipped[21] >= 3
     T = loop.period_ns
     decided = rec.deadline_ns[20] + T + rec.stall_lateness_ns[21]
-    assert rec.skipped[21] == (decided - (rec.deadline_ns[20] + T)) // T + 1
+    # Exactly this many if the machine does not stall again before cycle 21 runs; a
+    # second stall adds its skips to the count (module docstring), never fewer. The
+    # grid check above pins where cycle 21 landed. (Seen once in CI: 6 against 5.)
+    assert rec.skipped[21] >= (decided - (rec.deadline_ns[20] + T)) // T + 1
 
 
 @pytest.mark.parametrize("margin", [200e-6, 0.0])
