@@ -135,12 +135,9 @@ def run(args: argparse.Namespace) -> int:
         except argparse.ArgumentTypeError as exc:
             print(f"dualcan jitter: error: --inject-stall: {exc}", file=sys.stderr)
             return 2
-    if args.interface == "socketcan" and not args.channel:
-        print(
-            "dualcan jitter: error: --interface socketcan needs --channel (e.g. vcan0)",
-            file=sys.stderr,
-        )
-        return 2
+    from hil.nodeargs import check_bus_arguments
+
+    check_bus_arguments(args)
     opts = JitterOptions(
         period=args.period,
         seconds=args.seconds,

@@ -96,12 +96,9 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    if args.interface == "socketcan" and not args.channel:
-        print(
-            "dualcan run: error: --interface socketcan needs --channel (e.g. vcan0)",
-            file=sys.stderr,
-        )
-        return 2
+    from hil.nodeargs import check_bus_arguments
+
+    check_bus_arguments(args)
     opts = RunOptions(
         mode=args.mode,
         seconds=args.seconds,

@@ -90,6 +90,12 @@ def check_faults_table(path: str | None) -> str | None:
     return spec
 
 
+def check_bus_arguments(args: argparse.Namespace) -> None:
+    """Fail fast, before anything starts, on a bus the options cannot name."""
+    if args.interface == "socketcan" and not args.channel:
+        raise ConfigError("--interface socketcan needs --channel (e.g. vcan0)")
+
+
 def open_node_bus(
     args: argparse.Namespace, faults: str | None = None, accept: list[int] | None = None
 ) -> can.BusABC:
