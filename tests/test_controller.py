@@ -137,6 +137,7 @@ def test_estimator_equals_textbook_kalman_12_over_500_steps() -> None:
     np.testing.assert_allclose(est.P, P, rtol=1e-6, atol=1e-12)
 
 
+@pytest.mark.timeout(1800)  # CPU-bound: minutes on a loaded 2-core machine
 def test_P_stays_symmetric_positive_definite_over_1e5_steps() -> None:
     L = 49
     cfg = EstimatorConfig(R_eps=4e-4)
@@ -264,6 +265,7 @@ def test_estimator_blow_up_gives_zero_torque_not_nan() -> None:
     assert ctrl.fault is not None and "non-finite" in ctrl.fault
 
 
+@pytest.mark.timeout(1800)  # CPU-bound: minutes on a loaded 2-core machine
 def test_steady_state_step_does_not_grow_memory() -> None:
     ctrl = Controller(ControllerConfig(mode="dual"))
     pos = 0.0

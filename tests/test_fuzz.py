@@ -371,7 +371,11 @@ def test_cli_stops_on_sigterm_and_still_reports(tmp_path: Path) -> None:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(),
     )  # fmt: skip
     try:
-        time.sleep(1.5)
+        # the start line is printed once the stop handlers are in place (start-up takes
+        # seconds on a loaded machine: a fixed sleep would signal a process still importing)
+        assert p.stderr is not None
+        assert "kinds" in p.stderr.readline()
+        time.sleep(1.0)
         p.send_signal(signal.SIGTERM)
         stdout, stderr = p.communicate(timeout=10)
     finally:
