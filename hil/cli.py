@@ -33,6 +33,32 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in its help, the cantools way.
+
+    argparse's formatter appends ``(default: %(default)s)``; this one leaves alone a
+    help text that already says what the default is (an option whose default is
+    computed, ``None`` in argparse, must say it in words) and flags that are off
+    unless given.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.nargs == 0 or action.default is None:
+            return text
+        return super()._get_help_string(action) or text
+
+
+def package_version() -> str:
+    """The installed distribution's version (the package metadata), else 'unknown'."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dualcan")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare source tree
+        return "unknown"
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
         self.print_usage(sys.stderr)
@@ -47,9 +73,10 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         epilog="Run 'dualcan COMMAND --help' for a command's options. "
         "Exit codes: 0 ok, 1 run failed, 2 usage/config error, 3+ firmware fault class.",
     )
+    parser.add_argument("--version", action="version", version=f"dualcan {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
         if only is None or name == only:
             mod = importlib.import_module(module)
             mod.add_arguments(p)

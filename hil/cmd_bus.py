@@ -50,12 +50,14 @@ def _seconds(text: str) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--config", metavar="FILE", help="TOML with a [bus] table: host, port, channel"
+        "--config",
+        metavar="FILE",
+        help="TOML with a [bus] table: host, port, channel (docs/config.md; default: none)",
     )
     parser.add_argument(
         "--host",
         default=None,
-        help=f"address to listen on (default {DEFAULT_HOST}). WARNING: anything but a loopback "
+        help=f"address to listen on (default: {DEFAULT_HOST}). WARNING: anything but a loopback "
         "address exposes the bus, and so the robot's motors, to everyone who can reach "
         "the port: there is no authentication",
     )
@@ -63,26 +65,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--port",
         type=_port,
         default=None,
-        help=f"TCP port (default {DEFAULT_PORT}; 0 = any free port, see the printed URL)",
+        help=f"TCP port (default: {DEFAULT_PORT}; 0 = any free port, see the printed URL)",
     )
     parser.add_argument(
         "--channel",
         default=None,
-        help=f"name of the server's python-can virtual channel (default {DEFAULT_CHANNEL})",
+        help=f"name of the server's python-can virtual channel (default: {DEFAULT_CHANNEL})",
     )
     parser.add_argument(
         "--status-file",
         type=Path,
         metavar="PATH",
         help="write JSON {node, state, url, clients, time} here at least once per second "
-        "(for healthchecks); state 'stopped' on exit",
+        "(for healthchecks); state 'stopped' on exit (default: none)",
     )
     parser.add_argument(
         "--measure",
         type=_seconds,
         metavar="SECONDS",
         help="measure round-trip latency through the bus for SECONDS (two client "
-        "processes ping-pong frames), print median/p99/max in µs, then exit",
+        "processes ping-pong frames), print median/p99/max in µs, then exit (default: serve "
+        "until stopped)",
     )
     parser.add_argument(
         "--burst",
@@ -91,7 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         metavar="N",
         help="with --measure: frames per ping and per pong (2 = one lockstep cycle: two "
-        "torque frames out, two encoder frames back; default %(default)s)",
+        "torque frames out, two encoder frames back; default: %(default)s)",
     )
 
 

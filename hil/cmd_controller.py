@@ -32,29 +32,69 @@ def _stall(text: str) -> tuple[int, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p, filters=True)
     p.add_argument(
-        "--config", metavar="FILE", help="TOML: [scenario], [controller], [node], [faults]"
+        "--config",
+        metavar="FILE",
+        help="TOML: [scenario], [controller], [node], [faults] (docs/config.md; default: none)",
     )
-    p.add_argument("--mode", choices=MODES, default="dual")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: a step per estimate pair, as fast as possible; realtime: deadlines every T",
+    )
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario (docs/reproduction.md)",
+    )
     p.add_argument("--seed", type=int, default=0, help="trial seed (initial weights ŵ0)")
-    p.add_argument("--period", type=period, help="sampling interval T, 1ms..1s (default 50ms)")
+    p.add_argument("--period", type=period, help="sampling interval T, 1ms..1s (default: 50ms)")
     p.add_argument(
-        "--seconds", type=float, help="run this long, then stop safely (default: forever)"
+        "--seconds", type=float, help="run this long [s], then stop safely (default: forever)"
     )
-    p.add_argument("--torque-limit", type=float, help="clip each wheel torque to ± this [N·m]")
-    p.add_argument("--stale-periods", type=int, help="realtime: feedback older than N·T is a fault")
     p.add_argument(
-        "--spin-margin", type=duration_or_zero, help="realtime: busy-wait before each deadline"
+        "--torque-limit",
+        type=float,
+        help="clip each wheel torque to ± this [N·m] (default: no limit)",
     )
-    p.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy in the loop")
-    p.add_argument("--affinity", help="realtime: pin to CPUs, e.g. 1 or 0,1 (reported if refused)")
     p.add_argument(
-        "--fifo", type=int, metavar="PRIO", help="realtime: SCHED_FIFO priority if permitted"
+        "--stale-periods",
+        type=int,
+        help="realtime: feedback older than N·T is a fault (default: [node] stale_periods, 5)",
     )
-    p.add_argument("--status-file", metavar="PATH", help="JSON status for healthchecks (>= 1 Hz)")
-    p.add_argument("--summary", metavar="PATH", help="write a JSON summary here on exit")
-    p.add_argument("--timing-out", metavar="PATH", help="write per-cycle timing records (.npz)")
+    p.add_argument(
+        "--spin-margin",
+        type=duration_or_zero,
+        help="realtime: busy-wait before each deadline (default: [node] spin_margin, 200us)",
+    )
+    p.add_argument(
+        "--gc",
+        choices=("freeze", "disable", "off"),
+        help="GC policy in the loop (default: [node] gc_policy, freeze)",
+    )
+    p.add_argument(
+        "--affinity",
+        help="realtime: pin to CPUs, e.g. 1 or 0,1, reported if refused (default: not pinned)",
+    )
+    p.add_argument(
+        "--fifo",
+        type=int,
+        metavar="PRIO",
+        help="realtime: SCHED_FIFO priority if permitted (default: not asked for)",
+    )
+    p.add_argument(
+        "--status-file",
+        metavar="PATH",
+        help="JSON status for healthchecks, >= 1 Hz (default: none)",
+    )
+    p.add_argument(
+        "--summary", metavar="PATH", help="write a JSON summary here on exit (default: none)"
+    )
+    p.add_argument(
+        "--timing-out", metavar="PATH", help="write per-cycle timing records, .npz (default: none)"
+    )
     p.add_argument("--inject-stall", type=_stall, metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
 
 

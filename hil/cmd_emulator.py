@@ -20,26 +20,53 @@ from hil.scenario import SCENARIOS
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p, filters=True)
-    p.add_argument("--config", metavar="FILE", help="TOML: [scenario], [emulator], [faults]")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML: [scenario], [emulator], [faults] (docs/config.md; default: none)",
+    )
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: one step per torque pair; realtime: the wall clock",
+    )
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario (docs/reproduction.md)",
+    )
     p.add_argument("--seed", type=int, default=0, help="trial seed (robot and noise)")
     p.add_argument("--period", type=period, help="sampling interval T (default: scenario's, 50ms)")
-    p.add_argument("--seconds", type=float, help="stop after this much simulated time")
-    p.add_argument("--watchdog", type=duration, help="axis torque watchdog (default 0.5s)")
-    p.add_argument("--encoder-period", type=duration, help="realtime: estimate period (default T)")
     p.add_argument(
-        "--idle-exit", type=duration, help="exit if no frame for this long (default 30s)"
+        "--seconds",
+        type=float,
+        help="stop after this much simulated time [s] (default: when the controller ends)",
     )
-    p.add_argument("--status-file", metavar="PATH", help="JSON status for healthchecks (>= 1 Hz)")
-    p.add_argument("--summary", metavar="PATH", help="write a JSON summary here on exit")
+    p.add_argument("--watchdog", type=duration, help="axis torque watchdog (default: 0.5s)")
+    p.add_argument("--encoder-period", type=duration, help="realtime: estimate period (default: T)")
     p.add_argument(
-        "--truth-out", metavar="PATH", help="write the float64 true pose per step (.npz)"
+        "--idle-exit", type=duration, help="exit if no frame for this long (default: 30s)"
+    )
+    p.add_argument(
+        "--status-file",
+        metavar="PATH",
+        help="JSON status for healthchecks, >= 1 Hz (default: none)",
+    )
+    p.add_argument(
+        "--summary", metavar="PATH", help="write a JSON summary here on exit (default: none)"
+    )
+    p.add_argument(
+        "--truth-out",
+        metavar="PATH",
+        help="write the float64 true pose per step, .npz (default: none)",
     )
     p.add_argument(
         "--timing-out",
         metavar="PATH",
-        help="write per-estimate send records (.npz) for the e2e latency of dualcan jitter",
+        help="write per-estimate send records (.npz) for the e2e latency of dualcan jitter "
+        "(default: none)",
     )
     p.add_argument("--timing-seconds", type=float, default=120.0, help=argparse.SUPPRESS)
 

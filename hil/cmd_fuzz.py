@@ -62,22 +62,30 @@ def _count(text: str) -> int:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
-    p.add_argument("--config", metavar="FILE", help="TOML: [fuzz] (and [faults] for this bus)")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML: [fuzz] and [faults] for this bus (docs/config.md; default: none)",
+    )
     p.add_argument(
         "--kinds",
-        help="comma-separated kinds or groups (default all): random, badlen, flood, encoder, "
+        help="comma-separated kinds or groups (default: all): random, badlen, flood, encoder, "
         "torque, heartbeat, state, estop, foreign, rtr; groups all, nan, absorb, disrupt",
     )
     p.add_argument(
         "--rate", type=_rate, help="frames per second, or 'max' (default) as fast as possible"
     )
-    p.add_argument("--seconds", type=_positive, help="stop after this long (default: on a signal)")
-    p.add_argument("--count", type=_count, help="stop after this many frames")
-    p.add_argument("--seed", type=int, help="seed of the frame sequence (default 0)")
-    p.add_argument("--right-node", type=int, help="node ID of the right axis (default 0)")
-    p.add_argument("--left-node", type=int, help="node ID of the left axis (default 1)")
+    p.add_argument(
+        "--seconds", type=_positive, help="stop after this long [s] (default: on a signal)"
+    )
+    p.add_argument("--count", type=_count, help="stop after this many frames (default: no count)")
+    p.add_argument("--seed", type=int, help="seed of the frame sequence (default: 0)")
+    p.add_argument("--right-node", type=int, help="node ID of the right axis (default: 0)")
+    p.add_argument("--left-node", type=int, help="node ID of the left axis (default: 1)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
-    p.add_argument("--summary", metavar="PATH", help="write the report as JSON here on exit")
+    p.add_argument(
+        "--summary", metavar="PATH", help="write the report as JSON here on exit (default: none)"
+    )
 
 
 def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:

@@ -64,30 +64,49 @@ def _prio(text: str) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--period", type=period, default=0.05, help="loop period T, 1ms..1s (default 50ms)"
-    )
-    p.add_argument("--seconds", type=_seconds, default=60.0, help="run length (default 60)")
-    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode (default dual)")
+    p.add_argument("--period", type=period, default="50ms", help="loop period T, 1ms..1s")
+    p.add_argument("--seconds", type=_seconds, default=60.0, help="run length [s]")
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
     p.add_argument("--seed", type=int, default=0, help="trial seed")
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
-    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
-    p.add_argument("--channel", "-c", help="channel, e.g. vcan0 (with --interface socketcan)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<time>-jitter-...)")
-    p.add_argument("--faults", metavar="SPEC", help="faults on the controller's bus (hil.faults)")
     p.add_argument(
-        "--torque-limit", type=float, metavar="NM", help="clip each wheel torque to +- this [N·m]"
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario (docs/reproduction.md)",
+    )
+    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
+    p.add_argument(
+        "--channel",
+        "-c",
+        help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
+    )
+    p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-jitter-...)")
+    p.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help="faults on the controller's bus (docs/faults.md; default: none)",
+    )
+    p.add_argument(
+        "--torque-limit",
+        type=float,
+        metavar="NM",
+        help="clip each wheel torque to ± this [N·m] (default: no limit)",
     )
     g = p.add_argument_group("the controller's loop (passed to the controller process)")
     g.add_argument(
         "--spin-margin",
         type=_margin,
-        help="busy-wait before each deadline (default 200us; 0 = sleep)",
+        help="busy-wait before each deadline (default: 200us; 0 = sleep)",
     )
-    g.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy (default freeze)")
-    g.add_argument("--affinity", type=_cpus, help="pin the loop to CPUs, e.g. 1 or 0,1")
+    g.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy (default: freeze)")
     g.add_argument(
-        "--fifo", type=_prio, metavar="PRIO", help="SCHED_FIFO priority (also for cyclictest)"
+        "--affinity", type=_cpus, help="pin the loop to CPUs, e.g. 1 or 0,1 (default: not pinned)"
+    )
+    g.add_argument(
+        "--fifo",
+        type=_prio,
+        metavar="PRIO",
+        help="SCHED_FIFO priority, also for cyclictest (default: not asked for)",
     )
     g.add_argument("--inject-stall", metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
     c = p.add_argument_group("cyclictest")
@@ -95,15 +114,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument(
         "--cyclictest-binary", metavar="PATH", help="cyclictest to run (default: PATH, /usr/bin)"
     )
-    c.add_argument("--cyclictest-cpu", type=int, metavar="CPU", help="pin cyclictest to a CPU")
+    c.add_argument(
+        "--cyclictest-cpu",
+        type=int,
+        metavar="CPU",
+        help="pin cyclictest to a CPU (default: not pinned)",
+    )
     p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
     p.add_argument(
-        "--config", metavar="FILE", help="TOML run configuration for the dry run (as dualcan run)"
+        "--config",
+        metavar="FILE",
+        help="TOML run configuration for the dry run, as dualcan run (default: none)",
     )
     p.add_argument(
         "--reanalyse",
         metavar="DIR",
-        help="rebuild jitter.json/png of an earlier run in DIR from its records (runs nothing)",
+        help="rebuild jitter.json/png of an earlier run in DIR from its records, runs nothing "
+        "(default: measure a new run)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

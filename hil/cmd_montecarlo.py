@@ -26,25 +26,36 @@ if TYPE_CHECKING:  # the heavy imports wait until the subcommand runs
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trials", type=int, default=None, help="number of trials (default 100)")
+    from hil.scenario import SCENARIOS
+
+    p.add_argument("--trials", type=int, default=None, help="number of trials (default: 100)")
     p.add_argument(
-        "--seconds", type=float, default=None, help="duration of a trial [s] (default 180)"
+        "--seconds", type=float, default=None, help="duration of a trial [s] (default: 180)"
     )
     p.add_argument(
         "--modes",
         default=None,
-        help="comma-separated modes (default hce,cautious,dual,tna)",
+        help="comma-separated modes (default: hce,cautious,dual,tna)",
     )
     p.add_argument(
-        "--seed", type=int, default=None, help="seed of trial 0; trial i has seed+i (default 0)"
+        "--seed", type=int, default=None, help="seed of trial 0; trial i has seed+i (default: 0)"
     )
-    p.add_argument("--scenario", default=None, help="named scenario (default paper)")
-    p.add_argument("--config", metavar="FILE", help="TOML with [scenario] and [controller] tables")
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default=None,
+        help="named scenario (default: paper, or the campaign's with --resume)",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML with [scenario] and [controller] tables (docs/config.md; default: none)",
+    )
     p.add_argument(
         "--sweep",
         metavar="NAME=V1,V2,...",
         help="q3_scale=-1,-0.8,0 (dual mode, Q3 = value·Q1) or a scalar scenario field, "
-        "e.g. eps_sigma=0.005,0.01,0.02 or spread.friction=0.2,0.5 (every mode)",
+        "e.g. eps_sigma=0.005,0.01,0.02 or spread.friction=0.2,0.5 (every mode; default: no sweep)",
     )
     p.add_argument(
         "--workers",
@@ -55,7 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scheduler",
         metavar="ADDRESS",
-        help="run on this Dask scheduler (e.g. tcp://127.0.0.1:8786) instead of a local pool",
+        help="run on this Dask scheduler (e.g. tcp://127.0.0.1:8786) instead of a local pool "
+        "(default: a local pool)",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new one under runs/)")
     p.add_argument(

@@ -11,37 +11,56 @@ from hil.scenario import SCENARIOS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode (default dual)")
-    p.add_argument("--seconds", type=float, default=180.0, help="run length [s] (default 180)")
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
+    p.add_argument("--seconds", type=float, default=180.0, help="run length [s]")
     p.add_argument("--seed", type=int, default=0, help="trial seed: robot, noise, ŵ0")
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario (docs/reproduction.md)",
+    )
     p.add_argument(
         "--clock",
         choices=("lockstep", "realtime"),
         default="lockstep",
         help="lockstep: deterministic, as fast as possible; realtime: wall clock",
     )
-    p.add_argument("--period", type=period, help="sampling interval T (default 50ms)")
+    p.add_argument(
+        "--period", type=period, help="sampling interval T, 1ms..1s (default: the scenario's, 50ms)"
+    )
     p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
-    p.add_argument("--channel", "-c", help="channel, e.g. vcan0 (with --interface socketcan)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default runs/<time>-...)")
+    p.add_argument(
+        "--channel",
+        "-c",
+        help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
+    )
+    p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-...)")
     p.add_argument(
         "--faults",
         metavar="SPEC",
         help="faults on the controller's bus, e.g. drop=0.05,delay=2ms,dir=recv "
-        "(grammar: docs/faults.md)",
+        "(grammar: docs/faults.md; default: none, or the config's [faults])",
     )
     p.add_argument(
         "--emulator-faults",
         metavar="SPEC",
-        help="faults on the emulator's bus, same grammar, e.g. drop=0.01,dir=send",
+        help="faults on the emulator's bus, same grammar, e.g. drop=0.01,dir=send (default: none)",
     )
-    p.add_argument("--torque-limit", type=float, help="clip each wheel torque to ± this [N·m]")
-    p.add_argument("--watchdog", type=duration, help="the axes' torque watchdog (default 0.5s)")
+    p.add_argument(
+        "--torque-limit",
+        type=float,
+        help="clip each wheel torque to ± this [N·m] (default: no limit)",
+    )
+    p.add_argument("--watchdog", type=duration, help="the axes' torque watchdog (default: 0.5s)")
     p.add_argument("--inject-kill", type=_kill, metavar="NODE:CYCLE", help=argparse.SUPPRESS)
-    p.add_argument("--config", metavar="FILE", help="TOML run configuration (docs/config.md)")
+    p.add_argument(
+        "--config", metavar="FILE", help="TOML run configuration (docs/config.md; default: none)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--status-file", metavar="PATH", help="JSON status of the run (>= 1 Hz)")
+    p.add_argument(
+        "--status-file", metavar="PATH", help="JSON status of the run (>= 1 Hz; default: none)"
+    )
 
 
 def _kill(text: str) -> tuple[str, int]:

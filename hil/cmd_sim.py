@@ -13,17 +13,30 @@ from hil.scenario import SCENARIOS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode (default dual)")
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
     p.add_argument(
-        "--seconds", type=float, default=None, help="duration [s] (default: scenario's, 180)"
+        "--seconds", type=float, default=None, help="duration [s] (default: the scenario's, 180)"
     )
     p.add_argument(
         "--seed", type=int, default=0, help="trial seed: robot, noise and initial weights"
     )
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
-    p.add_argument("--config", metavar="FILE", help="TOML with [scenario] and [controller] tables")
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario (docs/reproduction.md)",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML with [scenario] and [controller] tables (docs/config.md; default: none)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    p.add_argument("--out", metavar="DIR", help="save summary.json, series.npz and path.png here")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="save summary.json, series.npz and path.png here (default: nothing saved)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -40,6 +40,11 @@ def period(text: str) -> float:
     """A control period: a duration between 1 ms and 1 s."""
     value = duration(text)
     if not 1e-3 - 1e-12 <= value <= 1.0:
+        m = _DURATION.match(text)
+        if m is not None and m.group(2) is None and value > 1.0:  # 50 meant 50ms?
+            raise argparse.ArgumentTypeError(
+                f"{text.strip()}: a period needs a unit (50ms) or seconds (0.05)"
+            )
         raise argparse.ArgumentTypeError(f"period must be between 1ms and 1s, got {text!r}")
     return value
 
@@ -51,12 +56,20 @@ def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None
         "else the embedded default (ws://127.0.0.1:54701/, started by 'dualcan bus').",
     )
     g.add_argument(
-        "--interface", "-i", help="python-can interface: remote, socketcan, virtual, ..."
+        "--interface",
+        "-i",
+        help="python-can interface: remote, socketcan, virtual, ... (default: as above)",
     )
     g.add_argument(
-        "--channel", "-c", help="channel: ws://HOST:PORT/ for remote, vcan0 for socketcan"
+        "--channel",
+        "-c",
+        help="channel: ws://HOST:PORT/ for remote, vcan0 for socketcan (default: as above)",
     )
-    g.add_argument("--bus-config", metavar="FILE", help="python-can config file (can.ini style)")
+    g.add_argument(
+        "--bus-config",
+        metavar="FILE",
+        help="python-can config file, can.ini style (default: python-can's search)",
+    )
     if filters:
         g.add_argument(
             "--no-filters",
@@ -68,7 +81,7 @@ def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None
         "--faults",
         metavar="SPEC",
         help="inject faults on this node's bus, e.g. drop=0.05,delay=2ms,dir=recv,seed=1 "
-        "(see docs/faults.md)",
+        "(see docs/faults.md; default: none, or the config's [faults])",
     )
 
 
