@@ -98,13 +98,11 @@ def run(args: argparse.Namespace) -> int:
         changes["estimate_capacity"] = round(args.timing_seconds * per_s * 1.25) + 256
     ncfg = dataclasses.replace(ncfg, **changes)
     faults = load_table(args.config, "faults").get("spec")
-    from protocol import codec
 
-    bus = open_node_bus(
-        args,
-        faults,
-        accept=codec.emulator_rx_ids(codec.FrameClassifier(ncfg.right_node, ncfg.left_node)),
-    )
+    from plant_emulator.cansimple import odrive_filters
+
+    # ODrive's own subscription: every command id of both nodes (mask 0x7E0)
+    bus = open_node_bus(args, faults, filters=odrive_filters(ncfg.right_node, ncfg.left_node))
     plant = Plant(plant_config(sc, args.seed))
     node = EmulatorNode(bus, plant, ncfg, StatusWriter(args.status_file, "emulator"))
     install_stop_handlers(node.stop)

@@ -51,6 +51,7 @@ from typing import Any
 
 import can
 
+from plant_emulator.cansimple import acted_on, refused_lengths
 from protocol import codec
 from protocol.configtools import ConfigError
 
@@ -268,7 +269,9 @@ class FrameFuzzer:
         while True:
             arb, dlc = rng.getrandbits(11), rng.randint(0, 8)
             kind = cls.classify(arb, dlc)
-            if not codec.AXIS_KIND_FIRST <= kind <= codec.AXIS_KIND_LAST:
+            if not codec.AXIS_KIND_FIRST <= kind <= codec.AXIS_KIND_LAST and not acted_on(
+                arb, dlc, *self._axis_nodes
+            ):
                 break
         if r < 0.0625 + 0.06 + 0.03:
             return can.Message(arbitration_id=arb, is_extended_id=False,
@@ -277,6 +280,8 @@ class FrameFuzzer:
 
     def _badlen(self, rng: random.Random) -> can.Message:
         arb = rng.choice(self._dlc8_ids)
+        if arb >> 5 in self._axis_nodes:  # an ODrive takes a setter whose DLC covers it
+            return _std(arb, rng.randbytes(rng.choice(refused_lengths(arb & 0x1F))))
         return _std(arb, rng.randbytes(rng.randint(0, 7)))
 
     def _flood(self, rng: random.Random) -> can.Message:

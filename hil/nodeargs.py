@@ -110,12 +110,16 @@ def check_bus_arguments(args: argparse.Namespace) -> None:
 
 
 def open_node_bus(
-    args: argparse.Namespace, faults: str | None = None, accept: list[int] | None = None
+    args: argparse.Namespace,
+    faults: str | None = None,
+    accept: list[int] | None = None,
+    filters: list[dict[str, int | bool]] | None = None,
 ) -> can.BusABC:
     """Open the bus the options name, wrapped in fault injection if asked for.
 
     ``accept``: the ids the node consumes, installed as acceptance filters unless
-    ``--no-filters`` was given (then the node sees, counts and drops everything).
+    ``--no-filters`` was given (then the node sees, counts and drops everything);
+    ``filters``: python-can ``can_filters`` to install instead (same rule).
 
     The fault spec (``--faults``, else the config file's ``[faults] spec``) is checked
     before the bus is opened: a bad spec is a user error, whatever the bus does.
@@ -130,10 +134,10 @@ def open_node_bus(
             raise ConfigError(f"faults.spec: expected a string, got {spec!r}")
         parsed = parse_faults(spec)
     kw: dict[str, Any] = {}
-    if accept is not None and not getattr(args, "no_filters", False):
+    if (accept is not None or filters is not None) and not getattr(args, "no_filters", False):
         from protocol.codec import acceptance_filters
 
-        kw["can_filters"] = acceptance_filters(accept)
+        kw["can_filters"] = filters if filters is not None else acceptance_filters(accept or [])
     bus = open_bus(args.interface, args.channel, args.bus_config, **kw)
     if parsed is not None and not parsed.is_clean():
         from hil.faults import FaultyBus

@@ -36,6 +36,7 @@ from typing import Literal
 import can
 import numpy as np
 
+from plant_emulator import cansimple
 from plant_emulator.axis import EmulatedAxis
 from plant_emulator.physics.plant import Plant
 from protocol import codec
@@ -112,6 +113,9 @@ class EmulatorNode:
         self._hb = (_msg(ids[c.HEARTBEAT_RIGHT]), _msg(ids[c.HEARTBEAT_LEFT]))
         self._enc = (_msg(ids[c.ENCODER_RIGHT]), _msg(ids[c.ENCODER_LEFT]))
         self._rtr_side = {ids[c.ENCODER_RIGHT]: 0, ids[c.ENCODER_LEFT]: 1}
+        self._node_side = {cfg.right_node: 0, cfg.left_node: 1}
+        #: CANSimple commands received that the emulator does not emulate, by ODrive name
+        self.not_emulated: dict[str, int] = {}
         self._pose_xy = _msg(codec.ID_SIM_POSE_XY)
         self._pose_phi = _msg(codec.ID_SIM_POSE_PHI)
         self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)  # frames received per kind
@@ -176,6 +180,11 @@ class EmulatorNode:
                 self.reply_rtr(side)
                 return
         kind = self.classifier.classify_message(msg)
+        data = msg.data
+        if kind < codec.AXIS_KIND_FIRST and not (msg.is_extended_id or msg.is_error_frame):
+            kind, data = self._as_odrive(msg, kind)
+            if kind < 0:  # answered or counted by name
+                return
         self.counts[kind] += 1
         if kind < codec.AXIS_KIND_FIRST:  # UNKNOWN or BAD_LENGTH
             self.dropped[0 if kind == codec.BAD_LENGTH else 1] += 1
@@ -183,7 +192,6 @@ class EmulatorNode:
         side = kind & 1
         base = kind & ~1
         axis = self.axes[side] if base <= codec.CLEAR_ERRORS_RIGHT else None
-        data = msg.data
         if axis is not None and base != codec.HEARTBEAT_RIGHT and base != codec.ENCODER_RIGHT:
             self.consumed += 1  # a command to one of our axes (the classifier checked the DLC)
         if base == codec.TORQUE_RIGHT and axis is not None:
@@ -207,6 +215,29 @@ class EmulatorNode:
         else:  # heartbeats/encoders from someone else, telemetry, truth: not ours
             self.foreign += 1
         self._drain_events()
+
+    def _as_odrive(self, msg: can.Message, kind: int) -> tuple[int, bytes | bytearray]:
+        """A frame to one of our axes the DBC does not describe, taken as an ODrive would
+        (plant_emulator.cansimple): (kind, payload), or kind -1 once it is answered or
+        counted by name."""
+        side = self._node_side.get(msg.arbitration_id >> 5)
+        if side is None or msg.is_remote_frame:
+            return kind, msg.data
+        cmd = msg.arbitration_id & 0x1F
+        verdict = cansimple.odrive_frame(cmd, len(msg.data))
+        if verdict == cansimple.ACCEPT:
+            return cansimple.kind_of(cmd, side), cansimple.padded(msg.data)
+        if verdict == cansimple.REQUEST:
+            self.counts[codec.ENCODER_RIGHT + side] += 1
+            self.consumed += 1
+            self.reply_rtr(side)
+            return -1, msg.data
+        if verdict == cansimple.NOT_EMULATED:
+            name = cansimple.ODRIVE_COMMANDS[cmd]
+            self.not_emulated[name] = self.not_emulated.get(name, 0) + 1
+            self.foreign += 1  # well-formed, not a command this emulator acts on
+            return -1, msg.data
+        return kind, msg.data
 
     def _drain_events(self) -> None:
         for ax in self.axes:
@@ -493,10 +524,14 @@ class EmulatorNode:
             "sim_steps": self.sim_step,
             "published": self.published,
             "rx_total": self.rx_total,
-            "rx_by_kind": {codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
+            "rx_by_kind": {
+                **{codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
+                **{f"{name} (not emulated)": n for name, n in self.not_emulated.items()},
+            },
             "dropped": {"bad-length": int(self.dropped[0]), "unknown-id": int(self.dropped[1])},
             "consumed": self.consumed,
             "foreign": self.foreign,
+            "not_emulated": dict(self.not_emulated),
             "tx_errors": self.tx_errors,
             "axis_errors": [ax.error for ax in self.axes],
             "axis_states": [ax.state for ax in self.axes],

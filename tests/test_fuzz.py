@@ -82,7 +82,7 @@ def assert_firmware_accounts(node: FirmwareNode, n: int) -> None:
 
 def assert_emulator_accounts(node: EmulatorNode, n: int) -> None:
     assert node.rx_total == n
-    assert int(node.counts.sum()) == n
+    assert int(node.counts.sum()) + sum(node.not_emulated.values()) == n  # one kind per frame
     assert int(node.dropped.sum()) + node.consumed + node.foreign == n
     s = node.summary()
     assert sum(s["rx_by_kind"].values()) == n
