@@ -106,9 +106,9 @@ def _write_status(path: Path, status: dict[str, Any]) -> None:
 class BusFileConfig:
     """The ``[bus]`` table of ``--config``; command-line flags win over it."""
 
-    host: str = DEFAULT_HOST
-    port: int = DEFAULT_PORT
-    channel: str = DEFAULT_CHANNEL
+    host: str = DEFAULT_HOST  #: address to listen on (anything but loopback exposes the robot)
+    port: int = DEFAULT_PORT  #: TCP port (0: any free port, printed)
+    channel: str = DEFAULT_CHANNEL  #: name of the server's python-can virtual channel
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:

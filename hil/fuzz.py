@@ -136,13 +136,13 @@ def parse_rate(value: str | float | int) -> float | None:
 class FuzzConfig:
     """The ``[fuzz]`` table of a config file (every key optional; CLI options win)."""
 
-    kinds: str = "all"
-    rate: float | str = "max"
-    seconds: float | None = None
-    count: int | None = None
-    seed: int = 0
-    right_node: int = codec.AXIS_RIGHT
-    left_node: int = codec.AXIS_LEFT
+    kinds: str = "all"  #: comma-separated kinds or groups (docs/faults.md, section 2)
+    rate: float | str = "max"  #: frames per second, or "max"
+    seconds: float | None = None  #: stop after this long [s]; unset: on a signal
+    count: int | None = None  #: stop after this many frames; unset: no count
+    seed: int = 0  #: seed of the frame sequence
+    right_node: int = codec.AXIS_RIGHT  #: node ID of the right axis to attack
+    left_node: int = codec.AXIS_LEFT  #: node ID of the left axis to attack
 
     def __post_init__(self) -> None:
         parse_kinds(self.kinds)

@@ -6,6 +6,7 @@ import argparse
 import re
 import signal
 from collections.abc import Callable
+from dataclasses import dataclass, fields
 from typing import Any
 
 import can
@@ -85,6 +86,14 @@ def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None
     )
 
 
+@dataclass(frozen=True)
+class FaultsTable:
+    """Fault injection on the node's bus; ``--faults`` on the command line wins."""
+
+    #: a fault spec, e.g. "drop=0.05,delay=2ms,dir=recv,seed=1" (grammar: docs/faults.md)
+    spec: str | None = None
+
+
 def check_faults_table(path: str | None) -> str | None:
     """The ``[faults]`` table of a config file, checked: only ``spec``, a string."""
     if not path:
@@ -94,7 +103,7 @@ def check_faults_table(path: str | None) -> str | None:
     table = load_toml(path).get("faults", {})
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: faults: expected a table, got {table!r}")
-    unknown = sorted(set(table) - {"spec"})
+    unknown = sorted(set(table) - {f.name for f in fields(FaultsTable)})
     if unknown:
         raise ConfigError(f"faults.{unknown[0]}: unknown key; known keys: spec")
     spec = table.get("spec")

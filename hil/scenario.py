@@ -38,10 +38,11 @@ TWO_PI = 2.0 * np.pi
 class Scenario:
     """A documented experimental setting (docs/reproduction.md explains each choice)."""
 
-    name: str = "paper"
-    seconds: float = 180.0
-    T: float = 0.05
+    name: str = "paper"  #: the named scenario these values start from (paper, circle)
+    seconds: float = 180.0  #: duration of a trial [s]
+    T: float = 0.05  #: sampling interval T [s] (the paper's 50 ms)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    #: the robot's known start pose (x, y, φ) [m, m, rad]
     initial_pose: tuple[float, float, float] = (-0.5, -0.5, 0.0)
     spread: ParameterSpread = field(default_factory=ParameterSpread)
     #: ε_k of (5) [rad/s per step]: 0.05 is a disturbance torque of ~0.5 N·m RMS per
@@ -52,15 +53,15 @@ class Scenario:
     #: read at 20 Hz (docs/reproduction.md, "Noise"). (Was 0.002 turns/s.)
     encoder: EncoderConfig = field(default_factory=lambda: EncoderConfig(vel_noise=0.01))
     gains: KinematicGains = field(default_factory=KinematicGains)
-    kd: float = 0.0
-    q1: tuple[float, float] = (1.0, 1.0)
-    q2: tuple[float, float] = (1e-4, 1e-4)
+    kd: float = 0.0  #: k_d of law (7), in (-1, 1): checked as [controller] kd
+    q1: tuple[float, float] = (1.0, 1.0)  #: diagonal of Q1 (Def. 3.10), > 0: [controller] q1
+    q2: tuple[float, float] = (1e-4, 1e-4)  #: diagonal of Q2 (Def. 3.10), >= 0: [controller] q2
     rbf: RBFConfig = field(default_factory=RBFConfig)
-    p0_f: float = 0.01
-    p0_g: float = 0.0125
-    w0_sigma_f: float = 0.02
-    w0_sigma_g: float = 0.05
-    torque_limit: float | None = None
+    p0_f: float = 0.01  #: prior variance of each RBF weight (P_0): [controller.estimator]
+    p0_g: float = 0.0125  #: prior variance of ĝ1, ĝ2 (P_0): [controller.estimator]
+    w0_sigma_f: float = 0.02  #: std of the random initial RBF weights ŵ0 (§IV)
+    w0_sigma_g: float = 0.05  #: std of the random initial ĝ1, ĝ2 in ŵ0 (§IV)
+    torque_limit: float | None = None  #: clip each wheel torque to ± this [N·m]; unset: none
 
     def __post_init__(self) -> None:
         if not self.seconds > 0.0:

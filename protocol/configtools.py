@@ -50,6 +50,11 @@ def _type_name(tp: Any) -> str:
     )
 
 
+def type_name(tp: Any) -> str:
+    """How an error message (and docs/config.md) names type ``tp``: "a number", ..."""
+    return _type_name(tp)
+
+
 def _convert(value: Any, tp: Any, where: str) -> Any:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
