@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from firmware.core.config import MODES
 from hil.nodeargs import duration, period
@@ -154,5 +155,6 @@ def run(args: argparse.Namespace) -> int:
             f"FAILED ({why}); controller exit {procs['controller']['returncode']}, "
             f"emulator exit {procs['emulator']['returncode']}"
         )
-    print(f"outputs: {out}/can.log, summary.json, path.png")
+    written = [f for f in ("can.log", "summary.json", "path.png") if (Path(out) / f).exists()]
+    print(f"outputs: {out}/{', '.join(written)}")
     return code

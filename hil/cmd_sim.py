@@ -53,13 +53,16 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         assert res.series is not None
         save_npz(str(out / "series.npz"), dict(res.series), compressed=True)
-        from hil.plots import plot_path
+        from hil.plots import path_title, plot_path
 
+        failed = res.fault or (f"diverged at step {res.diverged_at}" if res.diverged else None)
         plot_path(
             res.series["ref"][:, :2],
             {f"robot ({args.mode})": res.series["pose"][:, :2]},
             out / "path.png",
-            title=f"{sc.name}: {args.mode}, seed {args.seed}, cost {res.cost:.1f}",
+            title=path_title("sim", sc.name, args.mode, args.seed, res.cost, failed),
+            failed=failed is not None,
+            T=sc.T,
         )
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         summary["out"] = str(out)

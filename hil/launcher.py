@@ -7,9 +7,12 @@ everything on success, failure, a dead process or Ctrl-C, and leaves in the outp
 folder:
 
 * ``can.log``: every frame, candump format (python-can's ``CanutilsLogWriter``),
-  flushed every half second, so it is parseable up to the moment anything died;
-* ``summary.json``: cost, errors, timing, frame counts, exit codes and reasons;
-* ``path.png``: reference vs robot path;
+  flushed every half second, so it is parseable up to the moment anything died; the
+  channel field is the bus the run used (the embedded bus's ``ws://`` URL, ``vcan0``);
+* ``summary.json``: cost, errors, timing, frame counts by kind (the firmware's RTR
+  requests as ``RTR_GET_ENCODER_ESTIMATES_RIGHT``/``_LEFT``), exit codes and reasons;
+* ``path.png``: reference (dashed, on top) vs robot path, start, end and the worst
+  distance marked, ``FAILED (why)`` in the title of a failed run;
 * the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true
   pose per step, from which the cost is computed) and, in realtime, ``timing.npz``.
 """
@@ -37,6 +40,7 @@ import numpy as np
 
 from firmware.core.reference import Reference
 from firmware.faults import Fault
+from hil.framenames import frame_name, log_channel
 from hil.runconfig import load_run_config
 from hil.scenario import with_fields
 from hil.trial import pose_error_norm
@@ -250,7 +254,7 @@ def log_frames(path: Path) -> dict[str, Any]:
     for msg in can.LogReader(str(path)):
         n += 1
         kind = codec.classify_message(msg)
-        name = codec.kind_name(kind)
+        name = frame_name(msg)
         counts[name] = counts.get(name, 0) + 1
         if kind in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT):
             t = codec.decode_input_torque(msg.data)
@@ -344,7 +348,7 @@ def _run(
         chan = opts.channel or ""
         log_bus = open_bus(opts.interface, opts.channel)
     log_path = out / "can.log"
-    writer = can.CanutilsLogWriter(str(log_path))
+    writer = can.CanutilsLogWriter(str(log_path), channel=log_channel(iface, chan))
     progress = _Progress()
     notifier = can.Notifier(log_bus, [writer, progress], timeout=0.1)
     stop_flush = threading.Event()
@@ -501,15 +505,19 @@ def _finish(
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     if truth is not None and len(truth["pose"]):
-        from hil.plots import plot_path
+        from hil.plots import path_title, plot_path
 
-        ref_xy = reference_path(sc, n_steps)
+        fault = (c.summary or {}).get("fault") or f"controller exit {c.returncode}"
+        why = None if ok else (interrupted or (died_first and f"{died_first} died") or fault)
         plot_path(
-            ref_xy,
+            reference_path(sc, n_steps),
             {f"robot ({opts.mode}, over CAN)": truth["pose"][:, :2]},
             out / "path.png",
-            title=f"{opts.clock} {opts.mode} seed {opts.seed}: cost {summary['cost']:.1f}",
-        )
+            title=path_title(f"run {opts.clock}", sc.name, opts.mode, opts.seed,
+                             summary["cost"], why, (truth["steps_evaluated"], n_steps)),
+            failed=not ok,
+            T=sc.T,
+        )  # fmt: skip
     if ok:
         code = 0
     elif c.returncode not in (None, 0) and c.signal is None:

@@ -23,25 +23,74 @@ def _save(fig: Any, out: str | Path) -> Path:
     return path
 
 
+def path_title(
+    source: str,
+    scenario: str,
+    mode: str,
+    seed: int,
+    cost: float,
+    failed: str | None = None,
+    steps: tuple[int, int] | None = None,
+) -> str:
+    """The one title of every path plot: ``run lockstep · paper · dual · seed 0: cost 34.5``,
+    prefixed ``FAILED (why):`` when the run failed; ``steps`` = (evaluated, planned) says
+    what a partial cost covers."""
+    text = f"{source} · {scenario} · {mode} · seed {seed}: cost {cost:.1f}"
+    if steps is not None and steps[0] != steps[1]:
+        text += f" over {steps[0]} of {steps[1]} steps"
+    return f"FAILED ({failed}): {text}" if failed else text
+
+
+def worst_error(ref_xy: npt.NDArray[np.float64], xy: npt.NDArray[np.float64]) -> tuple[int, float]:
+    """(step k, distance [m]) of the largest ‖robot − reference‖ over the common steps
+    (both shape (n, 2) [m], row k at t = k·T)."""
+    n = min(len(ref_xy), len(xy))
+    if n == 0:
+        return -1, float("nan")
+    d = np.hypot(*(xy[:n] - ref_xy[:n]).T)
+    d = np.where(np.isfinite(d), d, -1.0)
+    k = int(np.argmax(d))
+    return k, float(d[k])
+
+
 def plot_path(
     ref_xy: npt.NDArray[np.float64],
     paths: Mapping[str, npt.NDArray[np.float64]],
     out: str | Path,
     title: str = "Reference vs robot path",
+    failed: bool = False,
+    T: float | None = None,
 ) -> Path:
-    """Reference path (shape (n, 2) [m]) and one or more robot paths on one axis."""
+    """Reference path (shape (n, 2) [m], row k at t = k·T) and robot paths (same rows).
+
+    The reference is drawn dashed *above* the robots (a good run still shows two
+    curves); each robot's start (circle), end (square) and worst distance from the
+    reference (a red segment to the reference point of the same step) are marked; a
+    failed run's title is red.
+    """
     fig, ax = plt.subplots(figsize=(6.5, 6))
-    ax.plot(ref_xy[:, 0], ref_xy[:, 1], "k--", lw=1.2, label="reference (virtual vehicle)")
     for label, xy in paths.items():
-        ax.plot(xy[:, 0], xy[:, 1], lw=1.0, label=label)
-        if len(xy):
-            ax.plot(xy[0, 0], xy[0, 1], "o", ms=4, color=ax.lines[-1].get_color())
+        (line,) = ax.plot(xy[:, 0], xy[:, 1], lw=2.2, alpha=0.55, label=label, zorder=2)
+        if not len(xy):
+            continue
+        color = line.get_color()
+        ax.plot(*xy[0], "o", ms=7, color=color, zorder=4, label="start")
+        ax.plot(*xy[-1], "s", ms=7, color=color, mfc="white", mew=1.5, zorder=4, label="end")
+        k, dist = worst_error(ref_xy, xy)
+        if k >= 0:
+            when = f" at t = {k * T:.1f} s" if T else f" at step {k}"
+            seg = np.array([ref_xy[k], xy[k]])
+            ax.plot(seg[:, 0], seg[:, 1], "-", color="red", lw=1.5, zorder=5)
+            ax.plot(*xy[k], "x", ms=9, mew=2, color="red", zorder=5,
+                    label=f"worst distance {dist:.2f} m{when}")  # fmt: skip
+    ax.plot(ref_xy[:, 0], ref_xy[:, 1], "--", color="black", lw=1.1, zorder=3,
+            label="reference (virtual vehicle)")  # fmt: skip
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
+    ax.set_title(title, color="red" if failed else "black", fontsize=10)
     return _save(fig, out)
 
 
