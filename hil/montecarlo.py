@@ -33,6 +33,7 @@ import math
 import os
 import subprocess
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Executor, Future, as_completed, wait
@@ -43,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from firmware.core.config import MODES
+from hil.mcprotocol import caveat
 from hil.scenario import Scenario
 from hil.trial import DIVERGENCE_NORM, run_trial
 from protocol.configtools import ConfigError, from_mapping
@@ -928,7 +930,9 @@ def format_table_i(
         f"T = {sc.T * 1000:g} ms, scenario '{sc.name}')"
     )
     w0 = 22
-    lines = [head, "", " " * w0 + "".join(m.upper().rjust(11) for m in cols)]
+    note = caveat(campaign) if title is None else None
+    lines = [head, *(textwrap.wrap(note, 88) if note else []), ""]
+    lines.append(" " * w0 + "".join(m.upper().rjust(11) for m in cols))
 
     def row(label: str, vals: Iterable[float | None]) -> str:
         return label.ljust(w0) + "".join(_num(v) for v in vals)
@@ -1066,6 +1070,10 @@ def format_field_sweep(summary: Mapping[str, Any], campaign: Campaign) -> str:
 
 
 def format_report(summary: Mapping[str, Any], campaign: Campaign) -> str:
+    if campaign.sweep is not None and not campaign.sweep.is_q3:
+        note = caveat(campaign)
+        assert note is not None  # a sweep is never the paper's protocol
+        return "\n".join(textwrap.wrap(note, 88)) + "\n\n" + format_field_sweep(summary, campaign)
     if campaign.sweep is None:
         text = format_table_i(summary["modes"], campaign)
         checks = summary["checks"]
