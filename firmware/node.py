@@ -673,10 +673,10 @@ class FirmwareNode:
         self.t_end_loop = time.monotonic()
         self.safe_stop(fault, why)
         if fault == Fault.NONE:
-            self.log(f"dualcan controller: done: {why}; torques 0, axes IDLE")
+            self.log(f"dualcan controller: done: {why}; torques 0, axes IDLE; {self._cost_text()}")
         else:
             extra = "" if self.acknowledged else "; axes did not acknowledge IDLE: Estop sent"
-            self.log(f"dualcan controller: FAULT {fault.label}: {why}{extra}")
+            self.log(f"dualcan controller: FAULT {fault.label}: {why}{extra}; {self._cost_text()}")
         self.status.update(
             force=True, state="fault" if fault else "stopped", fault=fault.label if fault else None,
             reason=why, cycles=self.cycles,
@@ -684,6 +684,10 @@ class FirmwareNode:
         return fault
 
     # ================================================================ results
+    def _cost_text(self) -> str:
+        c = self.ctrl.cost_estimate
+        return f"cost {c:.1f} over {self.cycles} cycles (the controller's own estimate, odometry)"
+
     def summary(self) -> dict[str, object]:
         loop = self.loop
         st = loop.stats() if loop is not None else None
@@ -698,6 +702,7 @@ class FirmwareNode:
             "misses": self.misses,
             "late_samples": self.late_samples,
             "max_abs_torque": self.max_abs_torque,
+            "cost_estimate": self.ctrl.cost_estimate,  # Σ‖e_k‖ on odometry, not the truth
             "startup_s": (self.t_running - self.t_start) if self.t_running else None,
             "loop_s": (self.t_end_loop - self.t_running) if self.t_running else None,
             # from the bus time of the newest estimate of the axis that fell silent first

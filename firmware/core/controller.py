@@ -66,6 +66,9 @@ class Controller:
         self.phi_k = np.zeros(L)  # φ_f(ν_k)
         self.phi_prev = np.zeros(L)  # φ_f(ν_k−1)
         self.e = [0.0, 0.0, 0.0]  # e_k
+        #: Σ_k ‖e_k‖: the paper's cost (§IV) on the controller's own pose estimate
+        #: (odometry), not the true pose; the emulator's truth gives the real one
+        self.cost_estimate = 0.0
         self.nu = (0.0, 0.0)  # ν of the last step: ν_k−1 while step k runs
         self.nu_c = (0.0, 0.0)  # ν_c,k
         self.nu_c_next = (0.0, 0.0)  # ν_c,k+1
@@ -95,6 +98,7 @@ class Controller:
         gn = cfg.gains
         e1, e2, e3 = tracking_error(rk[0], rk[1], rk[2], x, y, phi)
         self.e[0], self.e[1], self.e[2] = e1, e2, e3
+        self.cost_estimate += math.sqrt(e1 * e1 + e2 * e2 + e3 * e3)
         nu_c = kinematic_law(e1, e2, e3, rk[3], rk[4], gn.k1, gn.k2, gn.k3, self.r, self.b)
         xp, yp, php = first_order_hold(x, y, phi, nu[0], nu[1], T, self.r, self.b)
         f1, f2, f3 = tracking_error(rk1[0], rk1[1], rk1[2], xp, yp, php)
