@@ -180,7 +180,7 @@ class EmulatorNode:
                 self.reply_rtr(side)
                 return
         kind = self.classifier.classify_message(msg)
-        data = msg.data
+        data: bytes | bytearray = msg.data
         if kind < codec.AXIS_KIND_FIRST and not (msg.is_extended_id or msg.is_error_frame):
             kind, data = self._as_odrive(msg, kind)
             if kind < 0:  # answered or counted by name
