@@ -11,7 +11,7 @@ folder:
   channel field is the bus the run used (the embedded bus's ``ws://`` URL, ``vcan0``);
 * ``summary.json``: cost, errors, timing, frame counts by kind (the firmware's RTR
   requests as ``RTR_GET_ENCODER_ESTIMATES_RIGHT``/``_LEFT``), exit codes and reasons;
-* ``path.png``: reference (dashed, on top) vs robot path, start, end and the worst
+* ``path.png``: reference (thin, on top) vs robot path, start, end and the worst
   distance marked, ``FAILED (why)`` in the title of a failed run;
 * the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true
   pose per step, from which the cost is computed) and, in realtime, ``timing.npz``.

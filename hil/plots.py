@@ -41,16 +41,23 @@ def path_title(
     return f"FAILED ({failed}): {text}" if failed else text
 
 
-def worst_error(ref_xy: npt.NDArray[np.float64], xy: npt.NDArray[np.float64]) -> tuple[int, float]:
+#: the start transient [s] left out of the worst distance on long runs (the paper's Fig. 2
+#: shows the first 10 s apart); runs shorter than twice this are taken whole
+TRANSIENT_S = 10.0
+
+
+def worst_error(
+    ref_xy: npt.NDArray[np.float64], xy: npt.NDArray[np.float64], first: int = 0
+) -> tuple[int, float]:
     """(step k, distance [m]) of the largest ‖robot − reference‖ over the common steps
-    (both shape (n, 2) [m], row k at t = k·T)."""
+    from ``first`` on (both shape (n, 2) [m], row k at t = k·T); (-1, nan) if none."""
     n = min(len(ref_xy), len(xy))
-    if n == 0:
+    if n <= first:
         return -1, float("nan")
-    d = np.hypot(*(xy[:n] - ref_xy[:n]).T)
+    d = np.hypot(*(xy[first:n] - ref_xy[first:n]).T)
     d = np.where(np.isfinite(d), d, -1.0)
     k = int(np.argmax(d))
-    return k, float(d[k])
+    return first + k, float(d[k])
 
 
 def plot_path(
@@ -63,27 +70,32 @@ def plot_path(
 ) -> Path:
     """Reference path (shape (n, 2) [m], row k at t = k·T) and robot paths (same rows).
 
-    The reference is drawn dashed *above* the robots (a good run still shows two
-    curves); each robot's start (circle), end (square) and worst distance from the
-    reference (a red segment to the reference point of the same step) are marked; a
+    The reference is a thin black line drawn *above* each robot's wide translucent band
+    (a good run still shows both); each robot's start (circle), end (square) and worst
+    distance from the reference (a red segment to the reference point of the same step;
+    after the first :data:`TRANSIENT_S` on runs long enough, given ``T``) are marked; a
     failed run's title is red.
     """
     fig, ax = plt.subplots(figsize=(6.5, 6))
+    first = 0
+    if T and len(ref_xy) * T >= 2 * TRANSIENT_S:
+        first = round(TRANSIENT_S / T)
     for label, xy in paths.items():
-        (line,) = ax.plot(xy[:, 0], xy[:, 1], lw=2.2, alpha=0.55, label=label, zorder=2)
+        (line,) = ax.plot(xy[:, 0], xy[:, 1], lw=4.0, alpha=0.45, label=label, zorder=2)
         if not len(xy):
             continue
         color = line.get_color()
         ax.plot(*xy[0], "o", ms=7, color=color, zorder=4, label="start")
         ax.plot(*xy[-1], "s", ms=7, color=color, mfc="white", mew=1.5, zorder=4, label="end")
-        k, dist = worst_error(ref_xy, xy)
+        k, dist = worst_error(ref_xy, xy, first)
         if k >= 0:
             when = f" at t = {k * T:.1f} s" if T else f" at step {k}"
+            when += f" (after the first {TRANSIENT_S:g} s)" if first else ""
             seg = np.array([ref_xy[k], xy[k]])
             ax.plot(seg[:, 0], seg[:, 1], "-", color="red", lw=1.5, zorder=5)
             ax.plot(*xy[k], "x", ms=9, mew=2, color="red", zorder=5,
                     label=f"worst distance {dist:.2f} m{when}")  # fmt: skip
-    ax.plot(ref_xy[:, 0], ref_xy[:, 1], "--", color="black", lw=1.1, zorder=3,
+    ax.plot(ref_xy[:, 0], ref_xy[:, 1], "-", color="black", lw=0.7, zorder=3,
             label="reference (virtual vehicle)")  # fmt: skip
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")

@@ -61,6 +61,23 @@ def test_worst_error_is_the_largest_distance() -> None:
     assert worst_error(ref, xy[:0])[0] == -1
 
 
+def test_worst_distance_on_a_long_run_leaves_out_the_start_transient(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    figs: list[Any] = []
+    real_save = hil.plots._save
+    monkeypatch.setattr(
+        hil.plots, "_save", lambda fig, out: (figs.append(fig), real_save(fig, out))[1]
+    )
+    ref = np.zeros((600, 2))  # 30 s at T = 50 ms
+    robot = np.zeros((600, 2))
+    robot[0] = (0.7, 0.0)  # the start offset
+    robot[400] = (0.0, 0.2)  # a later excursion at t = 20 s
+    plot_path(ref, {"robot": robot}, tmp_path / "p.png", T=0.05)
+    labels = [line.get_label() for line in figs[0].axes[0].lines]
+    assert "worst distance 0.20 m at t = 20.0 s (after the first 10 s)" in labels
+
+
 def test_path_plot_draws_the_reference_above_and_marks_what_matters(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -79,7 +96,8 @@ def test_path_plot_draws_the_reference_above_and_marks_what_matters(
     by_label = {line.get_label(): line for line in ax.lines}
     reference = by_label["reference (virtual vehicle)"]
     assert reference.get_zorder() > by_label["robot"].get_zorder()
-    assert reference.get_linestyle() == "--"
+    robot_line = by_label["robot"]
+    assert reference.get_linewidth() < robot_line.get_linewidth() and robot_line.get_alpha() < 1
     assert {"start", "end"} <= set(by_label)
     worst = next(k for k in by_label if k.startswith("worst distance"))
     assert worst == "worst distance 0.72 m at t = 1.0 s"  # |(0.51, 0.51)|
