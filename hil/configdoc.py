@@ -2,8 +2,9 @@
 
 ``python -m hil.configdoc > docs/config.md``; ``tests/test_configdoc.py`` checks that
 the committed file is what this prints. Every table of a ``--config`` file is one
-entry of :data:`CONFIG_TABLES` (to document a new table, add one line there); its
-sub-tables (fields whose type is a dataclass) follow it. Per key:
+entry of the list in :func:`_tables` (to document a new table, add one line there:
+``ConfigTable("name", TheDataclass, "commands that read it")``); its sub-tables
+(fields whose type is a dataclass) follow it. Per key:
 
 * **type**, from the annotation (:func:`protocol.configtools.type_name`);
 * **default**, from the instance the commands start from;
@@ -48,6 +49,7 @@ RUNS = "run, sim, montecarlo, jitter"
 
 
 def _tables() -> list[ConfigTable]:
+    """Every table of a config file, in the order documented (imports wait till here)."""
     from firmware.core.config import ControllerConfig
     from firmware.node import NodeConfig
     from hil.cmd_bus import BusFileConfig
@@ -76,7 +78,7 @@ def _tables() -> list[ConfigTable]:
     ]  # fmt: skip
 
 
-#: every table of a config file, in the order documented (add a new table here)
+#: the registered tables (the list in :func:`_tables`)
 CONFIG_TABLES: Callable[[], list[ConfigTable]] = _tables
 
 
