@@ -47,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--scenario",
         choices=sorted(SCENARIOS),
         default="paper",
-        help="named scenario (docs/reproduction.md)",
+        help="named scenario, see docs/reproduction.md",
     )
     p.add_argument("--seed", type=int, default=0, help="trial seed (initial weights ŵ0)")
     p.add_argument("--period", type=period, help="sampling interval T, 1ms..1s (default: 50ms)")

@@ -72,7 +72,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--scenario",
         choices=sorted(SCENARIOS),
         default="paper",
-        help="named scenario (docs/reproduction.md)",
+        help="named scenario, see docs/reproduction.md",
     )
     p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
     p.add_argument(

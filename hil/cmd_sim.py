@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--scenario",
         choices=sorted(SCENARIOS),
         default="paper",
-        help="named scenario (docs/reproduction.md)",
+        help="named scenario, see docs/reproduction.md",
     )
     p.add_argument(
         "--config",
