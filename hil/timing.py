@@ -492,7 +492,7 @@ def trim_cyclictest(
         *result.notes,
         f"trimmed to our loop's window: {info['samples_kept']} of {info['samples_total']} "
         f"samples (start-up offset {info['delta_ns'] / 1e6:.1f} ms, "
-        f"+-{(info.get('delta_max_ns', 0) - info.get('delta_min_ns', 0)) / 2e6:.1f} ms)",
+        f"±{(info.get('delta_max_ns', 0) - info.get('delta_min_ns', 0)) / 2e6:.1f} ms)",
     )
     trimmed = CyclictestResult(
         **{
