@@ -11,9 +11,11 @@ Kinds (``--kinds``, comma-separated; groups expand):
 kind         frames
 ===========  ==========================================================================
 random       random 11-bit ID (1/16 extended 29-bit, 1/32 remote), random DLC 0..8,
-             random payload; never a well-formed axis frame (a random command or
-             estimate would be a forgery, not noise: those are the other kinds)
-badlen       an ID dualcan uses, with a DLC its frame never has
+             random payload; never a well-formed axis frame, nor one an ODrive acts
+             on (a random command or estimate would be a forgery, not noise: those
+             are the other kinds)
+badlen       an ID dualcan uses, with a DLC its frame never has (for an axis
+             setter, too short for its signal: an ODrive takes a longer one)
 flood        ID 0x000 (the highest priority: a babbling node wins every arbitration)
 encoder      Get_Encoder_Estimates of the axes with NaN, ±inf, NaN payloads, float32
              max, or finite values far beyond any plausible wheel (``|pos| >= 1e8``
