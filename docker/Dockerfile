@@ -10,7 +10,10 @@
 # dry run. Outputs go to /data (a volume). Nodes started with
 # `--status-file /run/dualcan/status.json` are checked by the HEALTHCHECK below.
 
-FROM python:3.11-slim-bookworm
+# The base: the official Python image. Where the registry cannot be reached, a local
+# stand-in with the same Python minor version is built by docker/build-standin.sh.
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
 
 LABEL org.opencontainers.image.title="dualcan" \
       org.opencontainers.image.description="Dual adaptive control of a differential-drive robot (Bugeja & Fabri) as CAN firmware, with a plant emulator and HIL tools" \

@@ -45,6 +45,7 @@ services:
       - /run/dualcan/status.json
     expose: ["54701"]
     networks: [canbus]
+    tmpfs: [/data]  # writes nothing there: no anonymous volume for the image's VOLUME
     healthcheck:
       <<: *node-health
       test: ["CMD", "python", "-m", "hil.health", "/run/dualcan/status.json", "--node", "bus"]
@@ -66,6 +67,7 @@ services:
       - --status-file
       - /run/dualcan/status.json
     networks: [canbus]
+    tmpfs: [/data]
     depends_on:
       bus:
         condition: service_healthy
@@ -143,6 +145,7 @@ services:
       - --status-file
       - /run/dualcan/status.json
     network_mode: host
+    tmpfs: [/data]
     healthcheck:
       <<: *node-health
       test: ["CMD", "python", "-m", "hil.health", "/run/dualcan/status.json", "--node", "emulator"]

@@ -102,10 +102,29 @@ def test_hadolint_is_clean():
 
 
 def test_base_image_is_a_pinned_python_slim_tag(dockerfile):
+    """The base is the official image by default; a build-arg may name a local stand-in
+    (docker/build-standin.sh) without changing the Dockerfile."""
     froms = only(dockerfile, "FROM")
     assert froms, "no FROM"
     image = froms[-1].split()[0]
+    defaults = dict(a.split("=", 1) for a in only(dockerfile, "ARG") if "=" in a)
+    match = re.fullmatch(r"\$\{?(\w+)\}?", image)
+    if match:
+        image = defaults.get(match.group(1), "")
     assert image == "python:3.11-slim-bookworm", image
+
+
+def installed_packages(pyproject: dict[str, Any]) -> list[str]:
+    """The top-level packages pyproject installs: an explicit list, or the roots of the
+    package discovery's include patterns (``firmware*`` -> ``firmware``)."""
+    setuptools = pyproject["tool"]["setuptools"]
+    packages = setuptools.get("packages")
+    if isinstance(packages, list):
+        return packages
+    include = packages["find"]["include"]
+    roots = {pattern.split(".")[0].rstrip("*") for pattern in include}
+    assert all(r.isidentifier() for r in roots), include
+    return sorted(roots)
 
 
 def test_runs_as_a_non_root_user(dockerfile):
@@ -140,7 +159,7 @@ def test_entrypoint_cmd_and_healthcheck(dockerfile):
 
 def test_every_installed_package_is_copied(dockerfile):
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
-    packages = pyproject["tool"]["setuptools"]["packages"]
+    packages = installed_packages(pyproject)
     copied = {args.split()[0].rstrip("/") for args in only(dockerfile, "COPY")}
     copied |= {part.rstrip("/") for args in only(dockerfile, "COPY") for part in args.split()}
     for needed in [*packages, "pyproject.toml", pyproject["project"]["readme"]]:
@@ -194,7 +213,7 @@ def test_dockerignore_lets_through_exactly_what_the_image_needs():
     lines = (REPO / ".dockerignore").read_text(encoding="utf-8").splitlines()
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
     needed = ["pyproject.toml", "README.md"]
-    for pkg in pyproject["tool"]["setuptools"]["packages"]:
+    for pkg in installed_packages(pyproject):
         for f in (REPO / pkg).rglob("*"):
             if f.is_file() and "__pycache__" not in f.parts and f.suffix != ".pyc":
                 needed.append(f.relative_to(REPO).as_posix())
