@@ -7,7 +7,8 @@
   profile uses the host network and socketcan, healthchecks match the status files.
 - ``python -m hil.health``: healthy on a fresh status file, unhealthy (exit 1) on a
   stale, faulted or missing one.
-- docker/setup-vcan.sh: bash -n, shellcheck, the documented dry run.
+- docker/*.sh: bash -n, shellcheck; setup-vcan.sh's documented dry run, build-standin.sh's
+  usage errors.
 """
 
 from __future__ import annotations
@@ -572,24 +573,37 @@ def test_the_dockerfile_and_compose_healthcheck_commands_work(dockerfile, compos
         assert run(argv).returncode == 1, f"{argv}: healthy on a faulted node"
 
 
-# --------------------------------------------------------------------------- setup-vcan.sh
+# --------------------------------------------------------------------------- scripts
 
 
-def test_setup_vcan_is_valid_bash_and_strict():
-    text = SETUP_VCAN.read_text(encoding="utf-8")
+SCRIPTS = sorted(DOCKER.glob("*.sh"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=[s.name for s in SCRIPTS])
+def test_scripts_are_valid_bash_and_strict(script):
+    text = script.read_text(encoding="utf-8")
     assert text.startswith("#!/usr/bin/env bash\n")
     assert "set -euo pipefail" in text
-    assert os.access(SETUP_VCAN, os.X_OK), "setup-vcan.sh must be executable (git add --chmod=+x)"
-    result = run(["bash", "-n", str(SETUP_VCAN)])
+    assert os.access(script, os.X_OK), f"{script.name} must be executable (git add --chmod=+x)"
+    result = run(["bash", "-n", str(script)])
     assert result.returncode == 0, result.stderr
 
 
-def test_setup_vcan_is_shellcheck_clean():
+@pytest.mark.parametrize("script", SCRIPTS, ids=[s.name for s in SCRIPTS])
+def test_scripts_are_shellcheck_clean(script):
     shellcheck = shutil.which("shellcheck")
     if shellcheck is None:
         pytest.skip("shellcheck not installed (apt-get install shellcheck)")
-    result = run([shellcheck, "--severity=style", str(SETUP_VCAN)])
+    result = run([shellcheck, "--severity=style", str(script)])
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_build_standin_usage_errors_exit_2():
+    script = DOCKER / "build-standin.sh"
+    assert run(["bash", str(script), "--help"]).returncode == 0
+    for argv in (["--frobnicate"], ["--tag"]):
+        bad = run(["bash", str(script), *argv])
+        assert bad.returncode == 2 and "build-standin.sh:" in bad.stderr, bad.stderr
 
 
 def test_setup_vcan_dry_run_shows_the_commands_and_changes_nothing():
