@@ -24,6 +24,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 ROOMS = ("firmware", "plant_emulator", "protocol", "hil")
+PROBE = "package-data-probe.toml"
 COPY_IGNORE = shutil.ignore_patterns(
     ".git", ".venv", "build", "runs", "*.egg-info", "__pycache__", "*.pyc", ".*_cache"
 )
@@ -62,6 +63,8 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     src = base / "src"
     shutil.copytree(REPO, src, ignore=COPY_IGNORE)
     assert (src / "tests" / "test_wheel.py").exists()
+    # a hardware profile as a later one would sit beside the DBC: package data too
+    (src / "protocol" / PROBE).write_text("# not a real profile\n", encoding="utf-8")
     out = base / "dist"
     run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", out, src],
@@ -94,10 +97,10 @@ def test_the_wheel_holds_every_package_its_data_and_no_tests(wheel: Path) -> Non
     assert {"firmware/core", "plant_emulator/physics"} <= packages  # what once was left out
     for pkg in packages:
         assert f"{pkg}/__init__.py" in names, f"the wheel lacks the package {pkg}"
-    data = [p for p in (REPO / "protocol").glob("*") if p.suffix in (".dbc", ".toml")]
-    assert any(p.name == "wmr.dbc" for p in data)
-    for p in data:
-        assert f"protocol/{p.name}" in names, f"the wheel lacks the package data protocol/{p.name}"
+    data = {p.name for p in (REPO / "protocol").glob("*") if p.suffix in (".dbc", ".toml")}
+    assert "wmr.dbc" in data
+    for name in data | {PROBE}:
+        assert f"protocol/{name}" in names, f"the wheel lacks the package data protocol/{name}"
     tops = {n.split("/")[0] for n in names}
     assert tops - {"dualcan-0.1.0.dist-info"} == set(ROOMS), tops
     assert not any(n.startswith(("tests/", "docs/", "docker/")) for n in names)
