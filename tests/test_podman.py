@@ -17,11 +17,13 @@ Skips (naming what is missing) only where podman, mmdebstrap or podman-compose c
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import re
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -38,6 +40,13 @@ PROJECT = "dualcan-ci"  # never the user's own `dualcan` stack
 UID = 10001
 SERVICES = ("bus", "emulator", "controller")  # in the order their depends_on asks
 CONTROLLER_SECONDS = 20
+
+# this interpreter's podman-compose (the test extras), else the one on PATH
+PODMAN_COMPOSE: list[str] = (
+    [sys.executable, "-m", "podman_compose"]
+    if importlib.util.find_spec("podman_compose")
+    else [p for p in [shutil.which("podman-compose")] if p]
+)
 
 pytestmark = pytest.mark.slow
 
@@ -77,7 +86,9 @@ def names(env: dict[str, str], *what: str) -> set[str]:
 @pytest.fixture(scope="session")
 def engine() -> Iterator[dict[str, str]]:
     """The image, built once per session (layer cache kept between sessions)."""
-    missing = [t for t in ("podman", "mmdebstrap", "podman-compose") if not shutil.which(t)]
+    missing = [t for t in ("podman", "mmdebstrap") if not shutil.which(t)]
+    if not PODMAN_COMPOSE:
+        missing.append("podman-compose")
     if missing:
         pytest.skip(f"{', '.join(missing)} not installed (.ci/run installs them)")
     env = podman_env()
@@ -125,7 +136,7 @@ def test_docker_run_equivalent_writes_a_dry_run_to_data(engine: dict[str, str]) 
 
 def compose(env: dict[str, str], override: Path, *args: str, timeout: float = 120) -> None:
     sh(
-        "podman-compose", "-p", PROJECT, "-f", DOCKER / "compose.yaml", "-f", override, *args,
+        *PODMAN_COMPOSE, "-p", PROJECT, "-f", DOCKER / "compose.yaml", "-f", override, *args,
         env=env, timeout=timeout,
     )  # fmt: skip
 
