@@ -7,7 +7,8 @@
   unprivileged user and writes its outputs to /data (a named volume);
 - the compose stack (bus, emulator, controller on the internal network) under
   podman-compose: the controller's run completes, every HEALTHCHECK passes while it runs,
-  and ``down -v`` leaves no container, network or volume behind.
+  and ``down -v`` leaves no container, network or volume behind (a short run, with the
+  wall-clock limits widened for a loaded machine: see WIDE_LIMITS).
 
 podman 4.3 without systemd runs no health check on its own and podman-compose cannot wait
 for ``condition: service_healthy`` on it, so the test does what that condition means: it
@@ -99,6 +100,22 @@ def engine() -> Iterator[dict[str, str]]:
     sh("podman", "image", "prune", "--force", env=env, check=False)  # our storage only
 
 
+# A loaded 2-core CI machine stalls a process for more than half a second now and then:
+# the test widens the limits that guard the wall clock (the axes' torque watchdog, the
+# controller's stale-feedback floor, heartbeat and lockstep timeouts) so that it sees the
+# plumbing, not the load. The defaults are the robot's (docs/faults.md).
+WIDE_LIMITS = "[node]\nstale_floor = 2.0\nheartbeat_timeout = 2.0\nlockstep_timeout = 2.0\n"
+WIDE_WATCHDOG = "2s"
+NODE_CONFIG = "/etc/dualcan/ci-node.toml"
+
+
+def wide_limits(tmp_path: Path) -> Path:
+    path = tmp_path / "ci-node.toml"
+    path.write_text(WIDE_LIMITS, encoding="utf-8")
+    path.chmod(0o644)  # read by uid 10001
+    return path
+
+
 def test_the_image_runs_python_3_11_as_the_unprivileged_user(engine: dict[str, str]) -> None:
     out = sh(
         "podman", "run", "--rm", "--no-healthcheck", "--network", "none", "--entrypoint",
@@ -111,13 +128,16 @@ def test_the_image_runs_python_3_11_as_the_unprivileged_user(engine: dict[str, s
     assert check[:4] == ["CMD", "python", "-m", "hil.health"], check
 
 
-def test_docker_run_equivalent_writes_a_dry_run_to_data(engine: dict[str, str]) -> None:
+def test_docker_run_equivalent_writes_a_dry_run_to_data(
+    engine: dict[str, str], tmp_path: Path
+) -> None:
     volume = f"dualcan-test-{os.getpid()}"
     try:
         run = sh(
             "podman", "run", "--rm", "--no-healthcheck", "--network", "none",
-            "-v", f"{volume}:/data", IMAGE,
+            "-v", f"{volume}:/data", "-v", f"{wide_limits(tmp_path)}:{NODE_CONFIG}:ro", IMAGE,
             "run", "--seconds", "10", "--no-progress", "--out", "/data/run1",
+            "--config", NODE_CONFIG, "--watchdog", WIDE_WATCHDOG,
             env=engine, timeout=300,
         )  # fmt: skip
         assert run.stdout.startswith("ok: 200 steps"), run.stdout  # 10 s at T = 50 ms
@@ -166,13 +186,26 @@ def wait_healthy(env: dict[str, str], service: str, limit: float = 120) -> None:
         time.sleep(0.5)
 
 
-def short_controller(tmp_path: Path) -> Path:
-    """An override file: the compose controller's command with a short run."""
+def ci_override(tmp_path: Path) -> Path:
+    """An override file: a short controller run, with the wide limits."""
     spec = yaml.safe_load((DOCKER / "compose.yaml").read_text(encoding="utf-8"))
-    argv: list[str] = list(spec["services"]["controller"]["command"])
-    argv[argv.index("--seconds") + 1] = str(CONTROLLER_SECONDS)
-    path = tmp_path / "short.yaml"
-    path.write_text(yaml.safe_dump({"services": {"controller": {"command": argv}}}), "utf-8")
+    services = spec["services"]
+    controller: list[str] = list(services["controller"]["command"])
+    controller[controller.index("--seconds") + 1] = str(CONTROLLER_SECONDS)
+    node_config = wide_limits(tmp_path)
+    override = {
+        "services": {
+            "emulator": {
+                "command": [*services["emulator"]["command"], "--watchdog", WIDE_WATCHDOG]
+            },
+            "controller": {
+                "command": [*controller, "--config", NODE_CONFIG],
+                "volumes": [f"{node_config}:{NODE_CONFIG}:ro"],
+            },
+        }
+    }
+    path = tmp_path / "ci.yaml"
+    path.write_text(yaml.safe_dump(override), encoding="utf-8")
     return path
 
 
@@ -208,7 +241,7 @@ def test_compose_stack_runs_healthy_and_leaves_nothing(
     engine: dict[str, str], tmp_path: Path
 ) -> None:
     before = {w: names(engine, *w.split()) for w in ("ps -a", "network ls", "volume ls")}
-    override = short_controller(tmp_path)
+    override = ci_override(tmp_path)
     start = time.monotonic()
     try:
         for service in SERVICES:
