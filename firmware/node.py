@@ -52,6 +52,7 @@ import numpy as np
 from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.scheduler import FixedRateLoop, GcPolicy
+from firmware.steplog import StepLog
 from protocol import codec
 from protocol.configtools import ConfigError
 from protocol.status import StatusWriter
@@ -265,6 +266,7 @@ class FirmwareNode:
         self.t_end_loop = 0.0  # monotonic: the loop ended (fault or done)
         self.acknowledged = False
         self.estop_sent = False
+        self.steps: StepLog | None = None  #: per-step record of the core, if set
 
     # ================================================================== control
     def stop(self, reason: str = "interrupted") -> None:
@@ -546,6 +548,8 @@ class FirmwareNode:
             self.rec_tx_wall_ns[i] = tx_wall_ns
             self.rec_tx_count[i] = self.torques_sent
             self._e2e_open = i
+        if self.steps is not None:
+            self.steps.record(ctrl, lateness_ns, self.misses)
         self.cycles += 1
         if self.cycles % self.telemetry_every == 0:
             self._send_telemetry(lateness_ns, t1 - t0)

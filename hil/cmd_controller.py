@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 from firmware.core.config import MODES
@@ -95,6 +97,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--timing-out", metavar="PATH", help="write per-cycle timing records, .npz (default: none)"
     )
+    p.add_argument(
+        "--steps-out", metavar="PATH", help="write the per-step record, .npz (default: none)"
+    )
+    p.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=0,
+        metavar="PORT",
+        help="serve a live Foxglove WebSocket view on 127.0.0.1:PORT (PORT default: any free "
+        "port; needs the viz extra; docs/visualising.md; default: off)",
+    )
     p.add_argument("--inject-stall", type=_stall, metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
 
 
@@ -143,6 +157,11 @@ def run(args: argparse.Namespace) -> int:
         accept=codec.firmware_rx_ids(codec.FrameClassifier(ncfg.right_node, ncfg.left_node)),
     )
     node = FirmwareNode(bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"))
+    if args.steps_out:
+        from firmware.steplog import StepLog
+
+        node.steps = StepLog(round((args.seconds or 600.0) / sc.T) + 16)
+    live = _start_live(args, sc.T)
     install_stop_handlers(node.stop)
     try:
         fault = node.run()
@@ -151,5 +170,36 @@ def run(args: argparse.Namespace) -> int:
             Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
         if args.timing_out:
             save_npz(args.timing_out, {"T": sc.T, **node.timing_arrays()})
+        if node.steps is not None:
+            t0 = node.loop.t0_ns if node.loop is not None else 0
+            save_npz(args.steps_out, node.steps.arrays(sc.T, t0))
         bus.shutdown()
+        if live is not None:
+            live.terminate()
+            live.wait(5)
     return int(fault)
+
+
+def _start_live(args: argparse.Namespace, T: float) -> subprocess.Popen[bytes] | None:
+    """``--live``: the live view as its own process on the same bus (never in the loop)."""
+    if args.live is None:
+        return None
+    from hil.cmd_run import _live_port
+    from hil.live import start_live
+
+    port = _live_port(args.live)
+    assert port is not None
+    if not args.interface or not args.channel or args.interface == "virtual":
+        raise SystemExit(
+            "dualcan: error: --live needs a bus another process can open "
+            "(--interface and --channel, not virtual)"
+        )
+    extra = ["--clock", args.clock, "--scenario", args.scenario, "--period", f"{T}"]
+    if args.seconds:
+        extra += ["--seconds", f"{args.seconds}"]
+    if args.config:
+        extra += ["--config", args.config]
+    log = Path(args.steps_out or args.summary or "controller").with_suffix(".live.out")
+    p, url = start_live(args.interface, args.channel, port, extra, log)
+    print(f"live view: {url}", file=sys.stderr, flush=True)
+    return p

@@ -62,6 +62,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--status-file", metavar="PATH", help="JSON status of the run (>= 1 Hz; default: none)"
     )
+    p.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=0,
+        metavar="PORT",
+        help="serve a live Foxglove WebSocket view on 127.0.0.1:PORT (PORT default: any free "
+        "port; needs the viz extra; docs/visualising.md; default: off)",
+    )
 
 
 def _kill(text: str) -> tuple[str, int]:
@@ -139,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
         config=args.config,
         progress=not args.no_progress,
         status_file=args.status_file,
+        live=_live_port(args.live),
     )
     code, s = run_hil(opts)
     out = s["out"]
@@ -155,6 +165,24 @@ def run(args: argparse.Namespace) -> int:
             f"FAILED ({why}); controller exit {procs['controller']['returncode']}, "
             f"emulator exit {procs['emulator']['returncode']}"
         )
-    written = [f for f in ("can.log", "summary.json", "path.png") if (Path(out) / f).exists()]
+    files = ("can.log", "summary.json", "path.png", "run.mcap")
+    written = [f for f in files if (Path(out) / f).exists()]
     print(f"outputs: {out}/{', '.join(written)}")
+    rec = s.get("recording") or {}
+    if not rec.get("written"):
+        print(f"run.mcap not written: {rec.get('reason', 'no recording')}")
     return code
+
+
+def _live_port(port: int | None) -> int | None:
+    """``--live [PORT]`` checked: a port 0..65535 and the viz extra installed (exit 2)."""
+    if port is None:
+        return None
+    from hil.recording import viz_available
+
+    if not 0 <= port <= 65535:
+        raise SystemExit(f"dualcan: error: --live: expected a port 0..65535, got {port}")
+    why = viz_available()
+    if why is not None:
+        raise SystemExit(f"dualcan: error: --live: {why}")
+    return port

@@ -64,6 +64,10 @@ def run(args: argparse.Namespace) -> int:
             failed=failed is not None,
             T=sc.T,
         )
+        from hil.recording import write_sim_recording
+
+        rec = write_sim_recording(out, dict(res.series), sc.T)
+        summary["recording"] = rec
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         summary["out"] = str(out)
     if args.json:
@@ -77,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
             + (f"  FAULT: {res.fault}" if res.fault else "")
         )
         if args.out:
-            print(f"wrote {args.out}/summary.json, series.npz, path.png")
+            rec = summary["recording"]
+            print(f"wrote {args.out}/summary.json, series.npz, path.png"
+                  + (", run.mcap" if rec["written"] else ""))  # fmt: skip
+            if not rec["written"]:
+                print(f"run.mcap not written: {rec['reason']}")
     sys.stdout.flush()
     return 1 if res.fault else 0

@@ -79,6 +79,7 @@ class RunOptions:
     safe_wait: float = 3.0
     bus_process: bool = True  #: run the embedded bus as its own process (else a thread here)
     status_file: str | None = None  #: JSON status of the run (healthchecks), >= 1 Hz
+    live: int | None = None  #: serve the live view on this port (0: any), hil.live
 
 
 @dataclass
@@ -148,6 +149,7 @@ def _node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> 
         cmd += list(opts.extra_emulator)
     else:
         cmd += ["--mode", opts.mode, "--seconds", f"{opts.seconds}"]
+        cmd += ["--steps-out", str(out / "steps.npz")]
         if opts.clock == "realtime":
             cmd += ["--timing-out", str(out / "timing.npz")]
         if opts.faults:
@@ -209,6 +211,28 @@ def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Pop
 
     threading.Thread(target=drain, name="bus-stdout", daemon=True).start()
     return p, line.decode().strip()
+
+
+def _start_live(
+    opts: RunOptions, iface: str, chan: str, out: Path
+) -> subprocess.Popen[bytes] | None:
+    """The live view (``--live``) on the run's bus, before the nodes start."""
+    if opts.live is None:
+        return None
+    from hil.live import start_live
+
+    args = ["--clock", opts.clock, "--scenario", opts.scenario, "--seconds", f"{opts.seconds}"]
+    if opts.period is not None:
+        args += ["--period", f"{opts.period}"]
+    if opts.config:
+        args += ["--config", opts.config]
+    try:
+        p, url = start_live(iface, chan, opts.live, args, out / "live.out")
+    except (RuntimeError, OSError) as exc:  # the run goes on without it
+        print(f"dualcan run: no live view: {exc}", file=sys.stderr, flush=True)
+        return None
+    print(f"live view: {url} (Foxglove: open connection, Foxglove WebSocket)", flush=True)
+    return p
 
 
 def _describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
@@ -359,6 +383,7 @@ def _run(
                 writer.file.flush()
 
     threading.Thread(target=flusher, name="can-log-flush", daemon=True).start()
+    live = _start_live(opts, iface, chan, out)
     emu = _spawn(_node_cmd("emulator", opts, iface, chan, out), out / "emulator.out")
     ctl = _spawn(_node_cmd("controller", opts, iface, chan, out), out / "controller.out")
     limit = opts.timeout or (
@@ -433,6 +458,8 @@ def _run(
         stop_flush.set()
         writer.stop()
         log_bus.shutdown()
+        if live is not None:
+            _terminate(live, 3.0)
         if server is not None:
             server.stop()
         if bus_proc is not None:
@@ -503,6 +530,9 @@ def _finish(
         "controller": c.summary,
         "emulator": procs["emulator"].summary,
     }
+    from hil.recording import write_run_recording
+
+    summary["recording"] = write_run_recording(out, sc, opts.clock, n_steps)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     if truth is not None and len(truth["pose"]):
         from hil.plots import path_title, plot_path
