@@ -24,7 +24,9 @@ PROG = "dualcan replay"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", help="a CAN log python-can reads: .log (candump), .blf, .asc, .csv")
+    p.add_argument(
+        "log", help="a CAN log python-can reads (.log candump, .blf, .asc, .csv) or a run.mcap"
+    )
     p.add_argument(
         "--config",
         metavar="FILE",

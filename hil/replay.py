@@ -4,7 +4,8 @@ The regression tool for firmware changes: the encoder estimates in a log are fed
 a fresh :class:`firmware.core.controller.Controller`, cycle by cycle as the firmware
 node saw them, and the torques it computes are compared with the ``Set_Input_Torque``
 frames that were actually sent. Any log :class:`can.LogReader` reads works (candump
-``.log``, ``.blf``, ``.asc``, ``.csv``, ...).
+``.log``, ``.blf``, ``.asc``, ``.csv``, ...), and a ``run.mcap`` recording (its
+``/can/frames`` channel, :mod:`hil.mcapread`).
 
 Pairing (what a "step" is)
 --------------------------
@@ -130,7 +131,7 @@ def load_log(
     cls = codec.FrameClassifier(right=right_node, left=left_node)
     out = ReplayInput()
     try:
-        reader = can.LogReader(str(p))
+        reader: Any = _reader(p)
     except ValueError as exc:  # unknown suffix
         raise ReplayError(f"{p}: cannot read: {exc}") from None
     except Exception as exc:  # a reader that fails on its header
@@ -197,6 +198,15 @@ def load_log(
             f"in {out.frames} frames: nothing to replay (wrong node ids? set them in [node])"
         )
     return out
+
+
+def _reader(p: Path) -> Any:
+    """python-can's LogReader, or the raw-frame channel of a ``.mcap`` recording."""
+    if p.suffix.lower() == ".mcap":
+        from hil.mcapread import McapFrameReader
+
+        return McapFrameReader(p)
+    return can.LogReader(str(p))
 
 
 # ============================================================================ settings
