@@ -63,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--status-file", metavar="PATH", help="JSON status of the run (>= 1 Hz; default: none)"
     )
     p.add_argument(
+        "--no-mcap", action="store_true", help="no per-step record and no run.mcap recording"
+    )
+    p.add_argument(
         "--live",
         type=int,
         nargs="?",
@@ -149,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         status_file=args.status_file,
         live=_live_port(args.live),
+        recording=not args.no_mcap,
     )
     code, s = run_hil(opts)
     out = s["out"]

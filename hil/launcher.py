@@ -15,6 +15,9 @@ folder:
   distance marked, ``FAILED (why)`` in the title of a failed run;
 * the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true
   pose per step, from which the cost is computed) and, in realtime, ``timing.npz``.
+* ``run.mcap``: the recording of all of it for Foxglove (:mod:`hil.recording`,
+  written after the run from ``can.log``, ``truth.npz`` and the firmware's per-step
+  record ``steps.npz``), unless ``recording`` is off or the viz extra is missing.
 """
 
 from __future__ import annotations
@@ -80,6 +83,7 @@ class RunOptions:
     bus_process: bool = True  #: run the embedded bus as its own process (else a thread here)
     status_file: str | None = None  #: JSON status of the run (healthchecks), >= 1 Hz
     live: int | None = None  #: serve the live view on this port (0: any), hil.live
+    recording: bool = True  #: the per-step record and run.mcap (hil.recording)
 
 
 @dataclass
@@ -149,7 +153,8 @@ def _node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> 
         cmd += list(opts.extra_emulator)
     else:
         cmd += ["--mode", opts.mode, "--seconds", f"{opts.seconds}"]
-        cmd += ["--steps-out", str(out / "steps.npz")]
+        if opts.recording:
+            cmd += ["--steps-out", str(out / "steps.npz")]
         if opts.clock == "realtime":
             cmd += ["--timing-out", str(out / "timing.npz")]
         if opts.faults:
@@ -532,7 +537,11 @@ def _finish(
     }
     from hil.recording import write_run_recording
 
-    summary["recording"] = write_run_recording(out, sc, opts.clock, n_steps)
+    summary["recording"] = (
+        write_run_recording(out, sc, opts.clock, n_steps)
+        if opts.recording
+        else {"written": False, "reason": "--no-mcap"}
+    )
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     if truth is not None and len(truth["pose"]):
         from hil.plots import path_title, plot_path

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -147,6 +148,8 @@ def write_run_recording(out: Path, sc: Any, clock: str, n_steps: int) -> dict[st
         return {"written": False, "reason": why}
     from hil.launcher import reference_path
 
+    t_start = time.perf_counter()
+
     ctl = (
         json.loads((out / "controller.json").read_text())
         if (out / "controller.json").is_file()
@@ -179,7 +182,8 @@ def write_run_recording(out: Path, sc: Any, clock: str, n_steps: int) -> dict[st
     writer.close()
     os.replace(part, path)
     return {"written": True, "path": str(path), "frames": n_frames, "bytes": path.stat().st_size,
-            "steps": 0 if steps is None else len(steps["k"]), "read_error": read_error}  # fmt: skip
+            "steps": 0 if steps is None else len(steps["k"]), "read_error": read_error,
+            "write_s": time.perf_counter() - t_start}  # fmt: skip
 
 
 def write_sim_recording(out: Path, series: dict[str, np.ndarray], T: float) -> dict[str, Any]:

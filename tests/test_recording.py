@@ -179,3 +179,41 @@ def test_without_the_extra_the_run_says_why(
 
     with pytest.raises(SystemExit, match="--live: foxglove-sdk is not installed"):
         _live_port(0)
+
+
+def test_sim_out_writes_a_recording_too(tmp_path: Path) -> None:
+    p = subprocess.run([sys.executable, "-m", "hil", "sim", "--seconds", "2", "--out",
+                        str(tmp_path)], capture_output=True, text=True, env=child_env(),
+                       timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "run.mcap" in p.stdout
+    by_topic: dict[str, list[Any]] = {}
+    for _s, c, m in _messages(tmp_path / "run.mcap"):
+        by_topic.setdefault(c.topic, []).append(m)
+    series = np.load(tmp_path / "series.npz")
+    n = len(series["t"])
+    assert n == 40
+    for topic in (vc.T_TRUE, vc.T_REF, vc.T_ODOM, vc.T_STEP, vc.T_TRUTH):
+        assert [m.log_time for m in by_topic[topic]] == [k * T_NS for k in range(n)]
+    assert [json.loads(m.data)["tau"] for m in by_topic[vc.T_STEP]] == series["tau"].tolist()
+
+
+def test_step_log_is_preallocated_and_counts_what_it_cannot_hold() -> None:
+    from firmware.core.config import ControllerConfig
+    from firmware.core.controller import Controller
+    from firmware.steplog import StepLog
+
+    ctrl = Controller(ControllerConfig(mode="dual"))
+    log = StepLog(3)
+    buffers = [log.tau, log.nu_c, log.G_hat, log.k]
+    taus = []
+    for i in range(5):
+        taus.append(list(ctrl.step(0.01 * i, 0.01 * i, 0.1, 0.1)))
+        log.record(ctrl, lateness_ns=7, misses=1)
+    assert (log.rows, log.overflow) == (3, 2)
+    assert all(a is b for a, b in zip(buffers, [log.tau, log.nu_c, log.G_hat, log.k]))
+    z = log.arrays(0.05, 123)
+    assert z["k"].tolist() == [0, 1, 2] and z["tau"].shape == (3, 2)
+    assert z["tau"].tolist() == taus[:3]
+    assert int(z["t0_ns"]) == 123 and int(z["overflow"]) == 2
+    assert z["lateness_ns"].tolist() == [7, 7, 7] and z["trace_P"].min() > 0

@@ -1,0 +1,133 @@
+"""What the recording and the live view cost: ``python -m hil.vizbench``.
+
+Runs ``dualcan run`` configurations in turn (A B C A B C ...: the machine's drift
+hits all alike) and prints medians:
+
+* lockstep: the controller's loop steps/s and the whole run's wall time without
+  recording (``--no-mcap``), with ``run.mcap`` (the default) and with ``--live``;
+  the time to write run.mcap and its size per simulated minute;
+* realtime (``--realtime SECONDS``): the cycle work p99 (wake-up to end of the
+  cycle) and the wake-up lateness p99, without and with ``--live``.
+
+The machine is shared: quote medians, compare within one call, say the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from typing import Any
+
+from hil.launcher import RunOptions, run_hil
+
+CONFIGS: dict[str, dict[str, Any]] = {
+    "no recording": {"recording": False},
+    "run.mcap": {},
+    "run.mcap + live": {"live": 0},
+}
+
+
+def _one(opts: RunOptions) -> dict[str, Any] | None:
+    """One run's figures; None (and one line saying why) if the run failed."""
+    t = time.monotonic()
+    code, s = run_hil(opts)
+    if code != 0:
+        why = s["interrupted"] or s["processes"]["controller"]["reason"]
+        print(f"vizbench: a run failed (exit {code}: {why}); left out", file=sys.stderr)
+        return None
+    rec = s.get("recording") or {}
+    loop = (s.get("controller") or {}).get("loop") or {}
+    return {
+        "steps_per_s": s["steps_per_second"],
+        "wall_s": time.monotonic() - t,
+        "write_s": rec.get("write_s"),
+        "bytes": rec.get("bytes"),
+        "compute_p99_us": loop.get("compute_p99_ns", 0) / 1e3 if loop else None,
+        "lateness_p99_us": loop.get("lateness_p99_ns", 0) / 1e3 if loop else None,
+    }
+
+
+def _median(rows: list[dict[str, Any]], key: str) -> float | None:
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return statistics.median(vals) if vals else None
+
+
+def bench(seconds: float, repeat: int, realtime: float | None, tmp: str) -> dict[str, Any]:
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONFIGS}
+    for i in range(repeat):
+        for name, extra in CONFIGS.items():
+            out = os.path.join(tmp, f"lockstep-{i}-{name.replace(' ', '_')}")
+            row = _one(RunOptions(seconds=seconds, out=out, progress=False, **extra))
+            if row is not None:
+                runs[name].append(row)
+    res: dict[str, Any] = {"lockstep": {}, "seconds": seconds, "repeat": repeat}
+    for name, rows in runs.items():
+        b = _median(rows, "bytes")
+        res["lockstep"][name] = {
+            "runs": len(rows),
+            "steps_per_s": _median(rows, "steps_per_s"),
+            "wall_s": _median(rows, "wall_s"),
+            "write_s": _median(rows, "write_s"),
+            "mib_per_sim_minute": b / 2**20 * 60 / seconds if b else None,
+        }
+    if realtime:
+        rt: dict[str, list[dict[str, Any]]] = {"without live": [], "with live": []}
+        for i in range(repeat):
+            for name, live in (("without live", None), ("with live", 0)):
+                out = os.path.join(tmp, f"realtime-{i}-{name.replace(' ', '_')}")
+                opts = RunOptions(seconds=realtime, clock="realtime", out=out, progress=False,
+                                  live=live)  # fmt: skip
+                row = _one(opts)
+                if row is not None:
+                    rt[name].append(row)
+        res["realtime"] = {
+            name: {
+                "runs": len(rows),
+                **{k: _median(rows, k) for k in ("compute_p99_us", "lateness_p99_us")},
+            }
+            for name, rows in rt.items()
+        }
+        res["realtime_seconds"] = realtime
+    res["load_average"] = os.getloadavg()
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m hil.vizbench", description=__doc__)
+    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per lockstep run")
+    p.add_argument("--repeat", type=int, default=3, help="runs per configuration")
+    p.add_argument("--realtime", type=float, help="also realtime runs of this length [s]")
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="vizbench-") as tmp:
+        res = bench(a.seconds, a.repeat, a.realtime, tmp)
+    if a.json:
+        print(json.dumps(res))
+        return 0
+    print(f"lockstep, {a.seconds:g} s simulated, medians of the runs that passed:")
+    for name, r in res["lockstep"].items():
+        extra = ""
+        if r["mib_per_sim_minute"]:
+            extra = f"; write {r['write_s']:.2f} s, {r['mib_per_sim_minute']:.2f} MiB/sim-min"
+        if not r["runs"]:
+            print(f"  {name:16s} no run passed")
+            continue
+        print(f"  {name:16s} {r['steps_per_s']:7.0f} steps/s, wall {r['wall_s']:.1f} s{extra} "
+              f"({r['runs']} runs)")  # fmt: skip
+    for name, r in res.get("realtime", {}).items():
+        if not r["runs"]:
+            print(f"realtime {name:13s} no run passed")
+            continue
+        print(f"realtime {name:13s} cycle work p99 {r['compute_p99_us']:.0f} µs, "
+              f"lateness p99 {r['lateness_p99_us']:.0f} µs ({r['runs']} runs)")  # fmt: skip
+    print("load average: " + " ".join(f"{x:.2f}" for x in res["load_average"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
