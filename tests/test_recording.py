@@ -217,3 +217,36 @@ def test_step_log_is_preallocated_and_counts_what_it_cannot_hold() -> None:
     assert z["tau"].tolist() == taus[:3]
     assert int(z["t0_ns"]) == 123 and int(z["overflow"]) == 2
     assert z["lateness_ns"].tolist() == [7, 7, 7] and z["trace_P"].min() > 0
+
+
+def test_layout_panels_name_only_channels_and_fields_the_recording_has(
+    lockstep_run: Path,
+) -> None:
+    layout = json.loads((ROOT / "docs" / "dualcan-layout.json").read_text())
+    with open(lockstep_run / "run.mcap", "rb") as fh:
+        summ = mcap_reader.make_reader(fh).get_summary()
+    assert summ is not None
+    fields: dict[str, set[str] | None] = {}
+    for c in summ.channels.values():
+        sch = summ.schemas[c.schema_id]
+        props = json.loads(sch.data)["properties"] if sch.encoding == "jsonschema" else None
+        fields[c.topic] = set(props) if props is not None else None
+    panels = layout["configById"]
+    plotted = 0
+    for pid, cfg in panels.items():
+        if pid.startswith("Plot!"):
+            for series in cfg["paths"]:
+                topic, _, field = series["value"].partition(".")
+                known = fields[topic]
+                assert known is not None and field.split("[")[0] in known, series["value"]
+                plotted += 1
+        elif pid.startswith("3D!"):
+            assert set(cfg["topics"]) <= set(fields)
+        elif pid.startswith("RawMessages!"):
+            assert cfg["topicPath"] in fields
+
+    def leaves(node: Any) -> list[str]:
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+    assert plotted >= 15
