@@ -152,9 +152,12 @@ def start_live(
     env["PYTHONUNBUFFERED"] = "1"
     cmd = [sys.executable, "-m", "hil.live", "--interface", iface, "--channel", chan,
            "--port", str(port), *node_args]  # fmt: skip
+    from hil.launcher import _die_with_parent  # no orphan server if we are killed
+
     p = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=open(log_path, "wb"),  # noqa: SIM115
         env=env, process_group=0,
+        preexec_fn=_die_with_parent if sys.platform == "linux" else None,
     )  # fmt: skip
     assert p.stdout is not None
     t_end = time.monotonic() + timeout

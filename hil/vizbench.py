@@ -9,17 +9,23 @@ hits all alike) and prints medians:
 * realtime (``--realtime SECONDS``): the cycle work p99 (wake-up to end of the
   cycle) and the wake-up lateness p99, without and with ``--live``.
 
+With ``--live`` a WebSocket client (``websockets``, the test extra) subscribes to
+every channel, so the figure includes serving one viewer.
+
 The machine is shared: quote medians, compare within one call, say the load.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
+import socket
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from typing import Any
 
@@ -32,10 +38,65 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 
 
+class Watcher(threading.Thread):
+    """A Foxglove WebSocket client subscribed to every channel of the live view (so
+    the figures include the work of serving one viewer); counts what it receives."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(name="vizbench-watcher", daemon=True)
+        self.port, self.received = port, 0
+        self.stopped = threading.Event()
+
+    def run(self) -> None:
+        from websockets.sync.client import connect
+
+        while not self.stopped.is_set():
+            try:
+                url = f"ws://127.0.0.1:{self.port}"
+                with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=2) as ws:
+                    self._watch(ws)
+            except (OSError, TimeoutError, ValueError):
+                time.sleep(0.05)
+            except Exception:  # the server went away at the end of the run
+                time.sleep(0.05)
+
+    def _watch(self, ws: Any) -> None:
+        while not self.stopped.is_set():
+            try:
+                m = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            if isinstance(m, str):
+                d = json.loads(m)
+                if d.get("op") == "advertise":
+                    subs = [{"id": c["id"], "channelId": c["id"]} for c in d["channels"]]
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            else:
+                self.received += 1
+
+
+def _free_port() -> int:
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port: int = sk.getsockname()[1]
+        return port
+
+
 def _one(opts: RunOptions) -> dict[str, Any] | None:
-    """One run's figures; None (and one line saying why) if the run failed."""
+    """One run's figures; None (and one line saying why) if the run failed. With
+    ``live``, a :class:`Watcher` subscribes to everything during the run."""
+    watcher = None
+    if opts.live is not None:
+        opts = dataclasses.replace(opts, live=_free_port())
+        assert opts.live is not None
+        watcher = Watcher(opts.live)
+        watcher.start()
     t = time.monotonic()
     code, s = run_hil(opts)
+    if watcher is not None:
+        watcher.stopped.set()
+        watcher.join(5)
+        print(f"vizbench: the watcher received {watcher.received} messages", file=sys.stderr)
     if code != 0:
         why = s["interrupted"] or s["processes"]["controller"]["reason"]
         print(f"vizbench: a run failed (exit {code}: {why}); left out", file=sys.stderr)

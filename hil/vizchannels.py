@@ -182,10 +182,14 @@ class VizChannels:
 
     # ---------------------------------------------------------------- logging
     def log_frame(self, msg: can.Message, step: int, t_ns: int) -> None:
-        """The raw frame and, when wmr.dbc knows it, its decoded signals."""
-        self.frames.log(frame_message(msg, step), log_time=t_ns)
+        """The raw frame and, when wmr.dbc knows it, its decoded signals. A channel
+        nobody listens to (a live view without subscribers) costs nothing."""
+        if self.frames.has_sinks():
+            self.frames.log(frame_message(msg, step), log_time=t_ns)
         ch = self.decoded.get(msg.arbitration_id)
-        if ch is not None and not msg.is_remote_frame and not msg.is_extended_id:
+        if ch is None or not ch.has_sinks():
+            return
+        if not msg.is_remote_frame and not msg.is_extended_id:
             try:
                 sig = self.dbc.decode_message(msg.arbitration_id, bytes(msg.data),
                                               decode_choices=False)  # fmt: skip
