@@ -30,27 +30,26 @@ import numpy as np
 
 from firmware.core.controller import Controller
 
+#: columns of a row and their widths, in order (see the module doc)
+COLUMNS = (("k", 1), ("tau", 2), ("nu", 2), ("nu_c", 2), ("G_hat", 2), ("trace_P", 1),
+           ("innovation", 2), ("e", 3), ("odom", 3), ("lateness_ns", 1), ("misses", 1),
+           ("saturated", 1))  # fmt: skip
+WIDTH = sum(w for _, w in COLUMNS)
+_INTS = {"k": np.int64, "lateness_ns": np.int64, "misses": np.int64, "saturated": bool}
+
 
 class StepLog:
-    """Preallocated per-step rows of the controller core (see the module doc)."""
+    """Preallocated per-step rows of the controller core (see the module doc).
+
+    One float64 row per cycle, written by one slice assignment (integers up to 2^53
+    are exact in float64); :meth:`arrays` splits the columns."""
 
     def __init__(self, capacity: int) -> None:
         n = max(0, int(capacity))
         self.capacity = n
         self.rows = 0
         self.overflow = 0  #: cycles not stored (capacity reached)
-        self.k = np.zeros(n, dtype=np.int64)
-        self.tau = np.zeros((n, 2))
-        self.nu = np.zeros((n, 2))
-        self.nu_c = np.zeros((n, 2))
-        self.G_hat = np.zeros((n, 2))
-        self.trace_P = np.zeros(n)
-        self.innovation = np.zeros((n, 2))
-        self.e = np.zeros((n, 3))
-        self.odom = np.zeros((n, 3))
-        self.lateness_ns = np.zeros(n, dtype=np.int64)
-        self.misses = np.zeros(n, dtype=np.int64)
-        self.saturated = np.zeros(n, dtype=bool)
+        self.table = np.zeros((n, WIDTH))
         #: wall minus monotonic clock [ns], taken at the first row: maps frame
         #: timestamps (wall) onto the loop's monotonic grid
         self.clock_offset_ns = 0
@@ -63,32 +62,30 @@ class StepLog:
             return
         if i == 0:
             self.clock_offset_ns = time.time_ns() - time.monotonic_ns()
-        self.k[i] = ctrl.k - 1
-        tau = ctrl.tau
-        self.tau[i, 0], self.tau[i, 1] = tau
-        self.nu[i, 0], self.nu[i, 1] = ctrl.nu
-        self.nu_c[i, 0], self.nu_c[i, 1] = ctrl.nu_c
+        tau, nu, nu_c, e, pose = ctrl.tau, ctrl.nu, ctrl.nu_c, ctrl.e, ctrl.pose
         if ctrl.adaptive:
-            self.G_hat[i, 0], self.G_hat[i, 1] = ctrl.G_hat()
-            self.trace_P[i] = ctrl.trace_P()
-            self.innovation[i, 0], self.innovation[i, 1] = ctrl.innovation
-        e = ctrl.e
-        self.e[i, 0], self.e[i, 1], self.e[i, 2] = e[0], e[1], e[2]
-        self.odom[i, 0], self.odom[i, 1], self.odom[i, 2] = ctrl.pose
-        self.lateness_ns[i] = lateness_ns
-        self.misses[i] = misses
+            g, tr, inn = ctrl.G_hat(), ctrl.trace_P(), ctrl.innovation
+        else:
+            g, tr, inn = (0.0, 0.0), 0.0, (0.0, 0.0)
         lim = ctrl.cfg.torque_limit
-        self.saturated[i] = lim is not None and max(abs(tau[0]), abs(tau[1])) >= lim
+        sat = lim is not None and max(abs(tau[0]), abs(tau[1])) >= lim
+        self.table[i] = (ctrl.k - 1, tau[0], tau[1], nu[0], nu[1], nu_c[0], nu_c[1],
+                         g[0], g[1], tr, inn[0], inn[1], e[0], e[1], e[2],
+                         pose[0], pose[1], pose[2], lateness_ns, misses, sat)  # fmt: skip
         self.rows = i + 1
 
     def arrays(self, T: float, t0_ns: int) -> dict[str, np.ndarray]:
-        """The stored rows, with the grid (``T`` [s], ``t0_ns``) and the clock offset."""
-        n = self.rows
-        names = ("k", "tau", "nu", "nu_c", "G_hat", "trace_P", "innovation", "e", "odom",
-                 "lateness_ns", "misses", "saturated")  # fmt: skip
-        out = {name: getattr(self, name)[:n].copy() for name in names}
-        out["T"] = np.float64(T)
-        out["t0_ns"] = np.int64(t0_ns)
-        out["clock_offset_ns"] = np.int64(self.clock_offset_ns)
-        out["overflow"] = np.int64(self.overflow)
+        """The stored rows by column, with the grid (``T`` [s], ``t0_ns``) and the
+        clock offset. Shapes (n,) for width-1 columns, else (n, width)."""
+        t = self.table[: self.rows]
+        out: dict[str, np.ndarray] = {}
+        j = 0
+        for name, w in COLUMNS:
+            col = t[:, j] if w == 1 else t[:, j : j + w]
+            out[name] = col.astype(_INTS[name]) if name in _INTS else col.copy()
+            j += w
+        out["T"] = np.array(T, dtype=np.float64)
+        out["t0_ns"] = np.array(t0_ns, dtype=np.int64)
+        out["clock_offset_ns"] = np.array(self.clock_offset_ns, dtype=np.int64)
+        out["overflow"] = np.array(self.overflow, dtype=np.int64)
         return out

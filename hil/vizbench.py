@@ -158,13 +158,65 @@ def bench(seconds: float, repeat: int, realtime: float | None, tmp: str) -> dict
     return res
 
 
+def cpu_costs(log: str, steps: int = 3000) -> dict[str, float]:
+    """CPU time (``time.process_time``, less load-sensitive than wall time) of the
+    controller core's step beside the per-step record, and of the live view per frame
+    of ``log`` with a WebSocket client subscribed to every channel."""
+    import can
+    import foxglove
+
+    from firmware.core.config import ControllerConfig
+    from firmware.core.controller import Controller
+    from firmware.steplog import StepLog
+    from hil.live import HOST, LivePublisher
+    from hil.scenario import get_scenario
+    from hil.vizchannels import VizChannels
+
+    ctrl, rec = Controller(ControllerConfig(mode="dual")), StepLog(steps)
+    t_step = t_rec = 0.0
+    for i in range(steps):
+        t0 = time.process_time()
+        ctrl.step(0.01 * i, 0.011 * i, 0.1, 0.11)
+        t1 = time.process_time()
+        rec.record(ctrl, 0, 0)
+        t_step, t_rec = t_step + t1 - t0, t_rec + time.process_time() - t1
+    frames = list(can.LogReader(log))
+    ctx = foxglove.Context()
+    server = foxglove.start_server(name="vizbench", host=HOST, port=0, context=ctx)
+    pub = LivePublisher(VizChannels(ctx), get_scenario("paper"), "lockstep")
+    watcher = Watcher(server.port)
+    watcher.start()
+    time.sleep(2.0)  # connected and subscribed
+    t0 = time.process_time()
+    for m in frames:
+        pub.on_message(m)
+    t_live = time.process_time() - t0
+    time.sleep(1.0)
+    watcher.stopped.set()
+    server.stop()
+    return {"step_us": t_step / steps * 1e6, "record_us": t_rec / steps * 1e6,
+            "live_us_per_frame": t_live / len(frames) * 1e6,
+            "frames_per_step": len(frames) / (pub.k + 1),
+            "watcher_received": watcher.received}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m hil.vizbench", description=__doc__)
     p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per lockstep run")
     p.add_argument("--repeat", type=int, default=3, help="runs per configuration")
     p.add_argument("--realtime", type=float, help="also realtime runs of this length [s]")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--cpu", metavar="CAN_LOG", help="only the CPU costs, on this run's can.log")
     a = p.parse_args(argv)
+    if a.cpu:
+        c = cpu_costs(a.cpu)
+        print(json.dumps(c) if a.json else (
+            f"CPU per step: core {c['step_us']:.0f} µs, per-step record {c['record_us']:.1f} µs; "
+            f"live view {c['live_us_per_frame']:.0f} µs per frame × "
+            f"{c['frames_per_step']:.1f} frames per step (a client got "
+            f"{c['watcher_received']} messages)"))  # fmt: skip
+        print("load average: " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+        return 0
     with tempfile.TemporaryDirectory(prefix="vizbench-") as tmp:
         res = bench(a.seconds, a.repeat, a.realtime, tmp)
     if a.json:

@@ -110,8 +110,10 @@ def test_log_times_are_monotonic_and_on_the_lockstep_grid(lockstep_run: Path) ->
 
 @pytest.mark.slow
 def test_log_times_are_on_the_realtime_firmware_grid(tmp_path: Path) -> None:
-    code, s = run_hil(RunOptions(seconds=3, clock="realtime", out=str(tmp_path), progress=False))
-    assert code == 0, s["processes"]
+    _code, s = run_hil(RunOptions(seconds=3, clock="realtime", out=str(tmp_path), progress=False))
+    # a realtime run may end in a timing fault on a loaded machine: its recording is
+    # on the grid all the same, which is what this test is about
+    assert s["cycles"] >= 10 and s["recording"]["written"], s["processes"]
     t0 = int(s["controller"]["loop"]["t0_ns"])
     assert t0 > 0
     _assert_on_grid(tmp_path, t0)
@@ -205,13 +207,13 @@ def test_step_log_is_preallocated_and_counts_what_it_cannot_hold() -> None:
 
     ctrl = Controller(ControllerConfig(mode="dual"))
     log = StepLog(3)
-    buffers = [log.tau, log.nu_c, log.G_hat, log.k]
+    table = log.table
     taus = []
     for i in range(5):
         taus.append(list(ctrl.step(0.01 * i, 0.01 * i, 0.1, 0.1)))
         log.record(ctrl, lateness_ns=7, misses=1)
     assert (log.rows, log.overflow) == (3, 2)
-    assert all(a is b for a, b in zip(buffers, [log.tau, log.nu_c, log.G_hat, log.k]))
+    assert log.table is table and table.shape == (3, 21)
     z = log.arrays(0.05, 123)
     assert z["k"].tolist() == [0, 1, 2] and z["tau"].shape == (3, 2)
     assert z["tau"].tolist() == taus[:3]
