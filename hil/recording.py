@@ -141,11 +141,31 @@ def _open(path: Path) -> tuple[Any, Any, vc.VizChannels]:
     return ctx, writer, vc.VizChannels(ctx)
 
 
-def write_run_recording(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
-    """Write ``out/run.mcap`` from the run's files; returns what was written (or why not)."""
+def _guarded(out: Path, write: Any, *args: Any) -> dict[str, Any]:
+    """Run a writer; a failure is reported (one line), never raised: the run's
+    verdict does not depend on its recording."""
     why = viz_available()
     if why is not None:
         return {"written": False, "reason": why}
+    try:
+        result: dict[str, Any] = write(out, *args)
+        return result
+    except Exception as exc:
+        (out / (RECORDING + ".part")).unlink(missing_ok=True)
+        return {"written": False, "reason": f"{type(exc).__name__}: {exc}"}
+
+
+def write_run_recording(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
+    """Write ``out/run.mcap`` from the run's files; returns what was written (or why not)."""
+    return _guarded(out, _write_run, sc, clock, n_steps)
+
+
+def write_sim_recording(out: Path, series: dict[str, np.ndarray], T: float) -> dict[str, Any]:
+    """``out/run.mcap`` of ``dualcan sim``: poses, paths, τ, ν, error per step (no CAN)."""
+    return _guarded(out, _write_sim, series, T)
+
+
+def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
     from hil.launcher import reference_path
 
     t_start = time.perf_counter()
@@ -186,11 +206,7 @@ def write_run_recording(out: Path, sc: Any, clock: str, n_steps: int) -> dict[st
             "write_s": time.perf_counter() - t_start}  # fmt: skip
 
 
-def write_sim_recording(out: Path, series: dict[str, np.ndarray], T: float) -> dict[str, Any]:
-    """``out/run.mcap`` of ``dualcan sim``: poses, paths, τ, ν, error per step (no CAN)."""
-    why = viz_available()
-    if why is not None:
-        return {"written": False, "reason": why}
+def _write_sim(out: Path, series: dict[str, np.ndarray], T: float) -> dict[str, Any]:
     path, part = out / RECORDING, out / (RECORDING + ".part")
     _, writer, ch = _open(part)
     ch.log_paths({"reference": series["ref"][:, :2], "driven": series["pose"][:, :2]}, 0)

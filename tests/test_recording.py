@@ -252,3 +252,12 @@ def test_layout_panels_name_only_channels_and_fields_the_recording_has(
 
     assert sorted(leaves(layout["layout"])) == sorted(panels)
     assert plotted >= 15
+
+
+def test_a_run_folder_without_its_log_gets_a_reason_not_a_traceback(tmp_path: Path) -> None:
+    from hil.recording import write_run_recording
+    from hil.scenario import get_scenario
+
+    rec = write_run_recording(tmp_path, get_scenario("paper", 5), "lockstep", 100)
+    assert rec["written"] is False and "can.log" in rec["reason"]
+    assert list(tmp_path.iterdir()) == []
