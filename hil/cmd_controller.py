@@ -149,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
         changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
     ncfg = replace_checked(ncfg, "node", **changes)
     faults = load_table(args.config, "faults").get("spec")
+    live_port = _live_checked(args)
     from protocol import codec
 
     bus = open_node_bus(
@@ -161,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
         from firmware.steplog import StepLog
 
         node.steps = StepLog(round((args.seconds or 600.0) / sc.T) + 16)
-    live = _start_live(args, sc.T)
+    live = _start_live(args, live_port, sc.T)
     install_stop_handlers(node.stop)
     try:
         fault = node.run()
@@ -180,26 +181,41 @@ def run(args: argparse.Namespace) -> int:
     return int(fault)
 
 
-def _start_live(args: argparse.Namespace, T: float) -> subprocess.Popen[bytes] | None:
-    """``--live``: the live view as its own process on the same bus (never in the loop)."""
+def _live_checked(args: argparse.Namespace) -> int | None:
+    """``--live`` checked before the bus opens: a port, the extra, a shareable bus."""
     if args.live is None:
         return None
     from hil.cmd_run import _live_port
-    from hil.live import start_live
 
     port = _live_port(args.live)
-    assert port is not None
     if not args.interface or not args.channel or args.interface == "virtual":
-        raise SystemExit(
+        print(
             "dualcan: error: --live needs a bus another process can open "
-            "(--interface and --channel, not virtual)"
+            "(--interface and --channel, not virtual)",
+            file=sys.stderr,
         )
+        raise SystemExit(2)
+    return port
+
+
+def _start_live(
+    args: argparse.Namespace, port: int | None, T: float
+) -> subprocess.Popen[bytes] | None:
+    """``--live``: the live view as its own process on the same bus (never in the loop)."""
+    if port is None:
+        return None
+    from hil.live import start_live
+
     extra = ["--clock", args.clock, "--scenario", args.scenario, "--period", f"{T}"]
     if args.seconds:
         extra += ["--seconds", f"{args.seconds}"]
     if args.config:
         extra += ["--config", args.config]
     log = Path(args.steps_out or args.summary or "controller").with_suffix(".live.out")
-    p, url = start_live(args.interface, args.channel, port, extra, log)
+    try:
+        p, url = start_live(args.interface, args.channel, port, extra, log)
+    except (RuntimeError, OSError) as exc:  # the firmware runs on without it
+        print(f"dualcan controller: no live view: {exc}", file=sys.stderr, flush=True)
+        return None
     print(f"live view: {url}", file=sys.stderr, flush=True)
     return p

@@ -184,9 +184,9 @@ def _live_port(port: int | None) -> int | None:
         return None
     from hil.recording import viz_available
 
-    if not 0 <= port <= 65535:
-        raise SystemExit(f"dualcan: error: --live: expected a port 0..65535, got {port}")
-    why = viz_available()
+    why = None if 0 <= port <= 65535 else f"expected a port 0..65535, got {port}"
+    why = why or viz_available()
     if why is not None:
-        raise SystemExit(f"dualcan: error: --live: {why}")
+        print(f"dualcan: error: --live: {why}", file=sys.stderr)
+        raise SystemExit(2)
     return port

@@ -179,8 +179,9 @@ def test_without_the_extra_the_run_says_why(
     assert not (tmp_path / "run.mcap").exists()
     from hil.cmd_run import _live_port
 
-    with pytest.raises(SystemExit, match="--live: foxglove-sdk is not installed"):
+    with pytest.raises(SystemExit) as exc:
         _live_port(0)
+    assert exc.value.code == 2
 
 
 def test_sim_out_writes_a_recording_too(tmp_path: Path) -> None:
@@ -261,3 +262,18 @@ def test_a_run_folder_without_its_log_gets_a_reason_not_a_traceback(tmp_path: Pa
     rec = write_run_recording(tmp_path, get_scenario("paper", 5), "lockstep", 100)
     assert rec["written"] is False and "can.log" in rec["reason"]
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["run", "--live", "70000"], "--live: expected a port 0..65535, got 70000"),
+        (["controller", "--live", "--interface", "virtual", "--channel", "x"],
+         "--live needs a bus another process can open (--interface and --channel, not virtual)"),
+    ],
+)  # fmt: skip
+def test_live_usage_errors_are_one_line_and_exit_2(argv: list[str], says: str) -> None:
+    p = subprocess.run([sys.executable, "-m", "hil", *argv], capture_output=True, text=True,
+                       env=child_env(), timeout=120)  # fmt: skip
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines() == [f"dualcan: error: {says}"]
