@@ -6,7 +6,9 @@ axes requested IDLE, Estop if they do not acknowledge) and reports exactly one
 in the ``Fault_Bits`` signal of the controller-status frame.
 
 Exit codes 0 (success), 1 (run failed, see the message) and 2 (user error: bad
-arguments or configuration) are shared by every ``dualcan`` subcommand.
+arguments or configuration) are shared by every ``dualcan`` subcommand; only the
+firmware node (``dualcan controller``) exits with its fault class 3-10. The commands
+that orchestrate a run (``run``, ``jitter``) exit 1 and name the class.
 """
 
 from __future__ import annotations

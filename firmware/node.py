@@ -53,7 +53,7 @@ from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.scheduler import FixedRateLoop, GcPolicy
 from protocol import codec
-from protocol.configtools import ConfigError
+from protocol.configtools import MAX_SECONDS, ConfigError
 from protocol.status import StatusWriter
 
 Clock = Literal["lockstep", "realtime"]
@@ -128,8 +128,10 @@ class NodeConfig:
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
             raise ConfigError(f"clock: expected 'lockstep' or 'realtime', got {self.clock!r}")
-        if self.seconds is not None and not self.seconds > 0:
-            raise ConfigError(f"seconds: expected a positive number, got {self.seconds!r}")
+        if self.seconds is not None and not 0 < self.seconds <= MAX_SECONDS:
+            raise ConfigError(
+                f"seconds: expected 0 < seconds <= 86400 (24 h), got {self.seconds!r}"
+            )
         for name in ("startup_timeout", "lockstep_timeout", "heartbeat_timeout", "ack_timeout"):
             if not getattr(self, name) > 0:
                 raise ConfigError(

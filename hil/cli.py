@@ -4,9 +4,10 @@ Each subcommand lives in its own module ``hil.cmd_<name>`` exposing
 ``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when
 their subcommand is chosen, so ``dualcan --help`` is instant.
 
-Exit codes: 0 success, 1 the run failed (the message says why), 2 user error (bad
-arguments or configuration: one line naming the problem, never a traceback), and
-for ``controller``/``run`` the firmware's fault classes (:class:`firmware.faults.Fault`).
+Exit codes (the README's table): 0 success, 1 the run failed (the message names the
+fault class), 2 user error (bad arguments or configuration: one line naming the
+problem, never a traceback), 130 stopped by SIGINT/SIGTERM, and for ``controller``
+alone the firmware's fault classes 3-10 (:class:`firmware.faults.Fault`).
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         description="Dual adaptive control of a differential-drive robot over CAN "
         "(Bugeja & Fabri). Firmware, plant emulator, HIL dry runs, timing, Monte Carlo.",
         epilog="Run 'dualcan COMMAND --help' for a command's options. "
-        "Exit codes: 0 ok, 1 run failed, 2 usage/config error, 3+ firmware fault class.",
+        "Exit codes: 0 ok, 1 run failed, 2 usage/config error, 130 interrupted; "
+        "controller: 3-10 its fault class.",
     )
     parser.add_argument("--version", action="version", version=f"dualcan {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)

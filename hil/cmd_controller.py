@@ -105,10 +105,10 @@ def run(args: argparse.Namespace) -> int:
     from hil.nodeargs import open_node_bus
     from hil.runconfig import load_run_config, load_table
     from hil.scenario import controller_config, with_fields
-    from protocol.configtools import replace_checked
+    from protocol.configtools import check_seconds, replace_checked
     from protocol.status import StatusWriter
 
-    sc, ctrl_over = load_run_config(args.config, args.scenario)
+    sc, ctrl_over = load_run_config(args.config, args.scenario, period=args.period)
     if args.period is not None:
         sc = with_fields(sc, T=args.period)
     if args.torque_limit is not None:
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     ncfg = check_table(NodeConfig, load_table(args.config, "node"), "node")
     changes: dict[str, object] = {"clock": args.clock}
     if args.seconds is not None:
-        changes["seconds"] = args.seconds
+        changes["seconds"] = check_seconds(args.seconds, sc.T, "--seconds")
     if args.stale_periods is not None:
         changes["stale_periods"] = args.stale_periods
     if args.spin_margin is not None:
@@ -135,6 +135,9 @@ def run(args: argparse.Namespace) -> int:
         changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
     ncfg = replace_checked(ncfg, "node", **changes)
     faults = load_table(args.config, "faults").get("spec")
+    from hil.outdir import check_status_file
+
+    check_status_file(args.status_file, "controller")
     from protocol import codec
 
     bus = open_node_bus(

@@ -77,13 +77,16 @@ def run(args: argparse.Namespace) -> int:
     from hil.scenario import plant_config, with_fields
     from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
     from plant_emulator.physics.plant import Plant
+    from protocol.configtools import check_seconds
     from protocol.status import StatusWriter
 
-    sc, _ = load_run_config(args.config, args.scenario)
+    sc, _ = load_run_config(args.config, args.scenario, period=args.period)
     if args.period is not None:
         sc = with_fields(sc, T=args.period)
     node_over = load_table(args.config, "emulator")
     ncfg = check_table(EmulatorNodeConfig, node_over, "emulator")
+    if args.seconds is not None:
+        check_seconds(args.seconds, sc.T, "--seconds")
     changes = {
         "clock": args.clock,
         **({"watchdog_timeout": args.watchdog} if args.watchdog else {}),
@@ -98,6 +101,9 @@ def run(args: argparse.Namespace) -> int:
         changes["estimate_capacity"] = round(args.timing_seconds * per_s * 1.25) + 256
     ncfg = dataclasses.replace(ncfg, **changes)
     faults = load_table(args.config, "faults").get("spec")
+    from hil.outdir import check_status_file
+
+    check_status_file(args.status_file, "emulator")
 
     from plant_emulator.cansimple import odrive_filters
 

@@ -12,6 +12,7 @@ our lateness to cyclictest's. Writes ``jitter.json`` and ``jitter.png`` to
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from firmware.core.config import MODES
@@ -82,6 +83,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-jitter-...)")
     p.add_argument(
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
+    )
+    p.add_argument(
         "--faults",
         metavar="SPEC",
         help="faults on the controller's bus (docs/faults.md; default: none)",
@@ -150,6 +154,9 @@ def run(args: argparse.Namespace) -> int:
         return 0 if not rep.get("error") else 1
     if args.faults:
         parse_faults(args.faults)
+    from protocol.configtools import check_seconds
+
+    check_seconds(args.seconds, args.period, "--seconds")
     if args.config:  # every table the dry run's nodes read, checked before anything starts
         from hil.cmd_run import check_run_config
 
@@ -188,6 +195,11 @@ def run(args: argparse.Namespace) -> int:
         plot=not args.no_plot,
         progress=not args.no_progress,
     )
+    from hil.jitter import default_out
+    from hil.outdir import prepare_out
+
+    out = prepare_out(args.out, default_out(opts), force=args.force)
+    opts = dataclasses.replace(opts, out=str(out))
     code, report = run_jitter(opts, argv=["dualcan", *sys.argv[1:]])
     print(format_report(report))
     files = report["files"]

@@ -78,12 +78,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _default_out() -> Path:
-    base = Path("runs") / time.strftime("montecarlo-%Y%m%d-%H%M%S")
-    out, i = base, 1
-    while out.exists():
-        i += 1
-        out = Path(f"{base}-{i}")
-    return out
+    """The default folder's name; :func:`hil.outdir.new_run_dir` makes it unique."""
+    return Path("runs") / time.strftime("montecarlo-%Y%m%d-%H%M%S")
 
 
 def _parse_modes(text: str) -> tuple[str, ...]:
@@ -275,9 +271,12 @@ def make_plots(
 
 def run(args: argparse.Namespace) -> int:
     from hil.montecarlo import run_campaign, shutdown_executor
+    from hil.outdir import prepare_out
 
     camp, out = build_campaign(args)
     camp.check()
+    # created (a new folder by default), checked writable and free, before any worker
+    out = prepare_out(args.out, out, force=args.resume, flag="--resume")
     ex, close, how = make_executor(args)
     sc = camp.scenario
     n = camp.trials * len(camp.variants())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -37,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-...)")
+    p.add_argument(
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
+    )
     p.add_argument(
         "--faults",
         metavar="SPEC",
@@ -100,10 +104,11 @@ def check_run_config(
 
 def run(args: argparse.Namespace) -> int:
     from hil.faults import parse_faults
-    from hil.launcher import RunOptions, run_hil
+    from hil.launcher import RunOptions, default_out, run_hil
+    from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import load_run_config
 
-    load_run_config(args.config, args.scenario, args.seconds)
+    load_run_config(args.config, args.scenario, args.seconds, args.period)
     # fail fast: a bad file is one line, here, not a failed run
     check_run_config(args.config, args.scenario, args.mode, args.seed, args.torque_limit)
     for spec in (args.faults, args.emulator_faults):
@@ -119,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.nodeargs import check_bus_arguments
 
     check_bus_arguments(args)
+    check_status_file(args.status_file, "run")
     opts = RunOptions(
         mode=args.mode,
         seconds=args.seconds,
@@ -140,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         status_file=args.status_file,
     )
-    code, s = run_hil(opts)
+    out = prepare_out(args.out, default_out(opts), force=args.force)
+    code, s = run_hil(dataclasses.replace(opts, out=str(out)))
     out = s["out"]
     procs = s["processes"]
     if s["ok"]:
@@ -151,8 +158,9 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         why = s["interrupted"] or procs["controller"]["reason"] or "see summary.json"
+        what = f"{s['fault']} ({why})" if s["fault"] != why else why
         print(
-            f"FAILED ({why}); controller exit {procs['controller']['returncode']}, "
+            f"FAILED: {what}; controller exit {procs['controller']['returncode']}, "
             f"emulator exit {procs['emulator']['returncode']}"
         )
     written = [f for f in ("can.log", "summary.json", "path.png") if (Path(out) / f).exists()]

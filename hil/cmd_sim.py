@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="save summary.json, series.npz and path.png here (default: nothing saved)",
     )
+    p.add_argument(
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,13 +47,16 @@ def run(args: argparse.Namespace) -> int:
     from hil.trial import run_trial
 
     sc, overrides = load_run_config(args.config, args.scenario, args.seconds)
+    if args.out:  # checked (free, writable) before the trial runs
+        from hil.outdir import prepare_out
+
+        prepare_out(args.out, None, force=args.force)
     res = run_trial(
         args.mode, args.seed, scenario=sc, record=bool(args.out), controller_overrides=overrides
     )
     summary = res.summary()
     if args.out:
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
         assert res.series is not None
         save_npz(str(out / "series.npz"), dict(res.series), compressed=True)
         from hil.plots import path_title, plot_path

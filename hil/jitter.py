@@ -190,8 +190,9 @@ def run_jitter(opts: JitterOptions, argv: list[str] | None = None) -> tuple[int,
     1 when no timing records were written.
     """
     from hil.launcher import RunOptions, run_hil
+    from hil.outdir import new_run_dir
 
-    out = Path(opts.out) if opts.out else default_out(opts)
+    out = Path(opts.out) if opts.out else new_run_dir(default_out(opts))
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
     load_before = _loadavg()

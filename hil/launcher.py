@@ -41,6 +41,7 @@ import numpy as np
 from firmware.core.reference import Reference
 from firmware.faults import Fault
 from hil.framenames import frame_name, log_channel
+from hil.outdir import new_run_dir
 from hil.runconfig import load_run_config
 from hil.scenario import with_fields
 from hil.trial import pose_error_norm
@@ -49,6 +50,8 @@ from protocol.bus import EmbeddedBusServer, open_bus
 from protocol.status import StatusWriter
 
 ROOT = Path(__file__).resolve().parents[1]
+#: exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT, as a shell reports it)
+INTERRUPTED_EXIT = 130
 
 
 @dataclass(frozen=True)
@@ -297,9 +300,9 @@ def evaluate_truth(truth_path: Path, scenario: Any, n_steps: int) -> dict[str, A
 
 def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     """Run one HIL dry run; returns (exit code, summary)."""
-    out = Path(opts.out) if opts.out else default_out(opts)
+    out = Path(opts.out) if opts.out else new_run_dir(default_out(opts))
     out.mkdir(parents=True, exist_ok=True)
-    sc, _ = load_run_config(opts.config, opts.scenario, opts.seconds)
+    sc, _ = load_run_config(opts.config, opts.scenario, opts.seconds, opts.period)
     if opts.config:  # a copy beside the log, by absolute path: replay finds it later
         copy = (out / "config.toml").resolve()
         if Path(opts.config).resolve() != copy:
@@ -472,9 +475,11 @@ def _finish(
     cycles = (c.summary or {}).get("cycles", 0)
     loop_s = (c.summary or {}).get("loop_s")
     ok = c.returncode == 0 and interrupted is None and died_first is None
+    fault = None if ok else (c.summary or {}).get("fault") or c.reason or interrupted
     tr, tl = frames["torques"]
     summary: dict[str, Any] = {
         "ok": ok,
+        "fault": fault,  #: the controller's fault class, else what ended the run
         "options": asdict(opts),
         "out": str(out),
         "scenario": sc.name,
@@ -518,10 +523,13 @@ def _finish(
             failed=not ok,
             T=sc.T,
         )  # fmt: skip
+    return run_exit_code(ok, interrupted), summary
+
+
+def run_exit_code(ok: bool, interrupted: str | None) -> int:
+    """The one contract of the orchestrating commands: 0 ok, 130 stopped by SIGINT or
+    SIGTERM, 1 any other failed run (its fault class is in the message and in
+    ``summary.json``'s ``fault``; the controller's own exit code is under ``processes``)."""
     if ok:
-        code = 0
-    elif c.returncode not in (None, 0) and c.signal is None:
-        code = c.returncode
-    else:
-        code = int(Fault.RUN_FAILED)
-    return code, summary
+        return 0
+    return INTERRUPTED_EXIT if interrupted in ("SIGINT", "SIGTERM") else int(Fault.RUN_FAILED)

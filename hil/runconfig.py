@@ -37,7 +37,7 @@ from __future__ import annotations
 from typing import Any
 
 from hil.scenario import Scenario, get_scenario
-from protocol.configtools import ConfigError, load_toml
+from protocol.configtools import ConfigError, check_seconds, load_toml
 
 KNOWN_TABLES = ("scenario", "controller", "node", "emulator", "faults", "bus", "fuzz")
 
@@ -60,13 +60,21 @@ def load_table(path: str | None, table: str) -> dict[str, Any]:
 
 
 def load_run_config(
-    path: str | None, scenario: str = "paper", seconds: float | None = None
+    path: str | None,
+    scenario: str = "paper",
+    seconds: float | None = None,
+    period: float | None = None,
 ) -> tuple[Scenario, dict[str, Any]]:
-    """(scenario with the file's overrides, controller overrides) from ``path``."""
+    """(scenario with the file's overrides, controller overrides) from ``path``;
+    ``seconds`` and ``period`` (T) from the command line win over the file."""
     data = _read(path)
     sc_over = dict(data.get("scenario", {}))
     name = sc_over.pop("name", scenario)
-    if seconds is not None:
+    if period is not None:
+        sc_over["T"] = period
+    if seconds is not None:  # the command line's, named as such if out of range
+        rest = {k: v for k, v in sc_over.items() if k != "seconds"}
+        check_seconds(seconds, get_scenario(name, **rest).T, "--seconds")
         sc_over["seconds"] = seconds
     sc = get_scenario(name, **sc_over)
     ctrl = dict(data.get("controller", {}))

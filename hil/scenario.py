@@ -29,7 +29,7 @@ from firmware.core.config import (
 from plant_emulator.physics.params import ParameterSpread, RobotParams
 from plant_emulator.physics.plant import DEFAULT_H, PlantConfig
 from plant_emulator.physics.sensors import EncoderConfig
-from protocol.configtools import ConfigError, from_mapping
+from protocol.configtools import ConfigError, check_seconds, from_mapping
 
 TWO_PI = 2.0 * np.pi
 
@@ -68,6 +68,7 @@ class Scenario:
             raise ConfigError(f"seconds: expected a positive number, got {self.seconds!r}")
         if not self.T > 0.0:
             raise ConfigError(f"T: expected a positive number, got {self.T!r}")
+        check_seconds(self.seconds, self.T)  # one period .. 24 h
 
     @property
     def steps(self) -> int:

@@ -40,7 +40,7 @@ from plant_emulator import cansimple
 from plant_emulator.axis import EmulatedAxis
 from plant_emulator.physics.plant import Plant
 from protocol import codec
-from protocol.configtools import ConfigError
+from protocol.configtools import MAX_SECONDS, ConfigError
 from protocol.status import StatusWriter
 
 Clock = Literal["lockstep", "realtime"]
@@ -82,6 +82,9 @@ class EmulatorNodeConfig:
             raise ConfigError(
                 f"encoder_period: expected a positive number, got {self.encoder_period!r}"
             )
+        m = self.max_sim_seconds
+        if m is not None and not 0 < m <= MAX_SECONDS:
+            raise ConfigError(f"max_sim_seconds: expected 0 < seconds <= 86400 (24 h), got {m!r}")
 
 
 def _msg(arb_id: int, dlc: int = 8) -> can.Message:

@@ -161,3 +161,20 @@ def replace_checked(obj: T, where: str = "", **changes: Any) -> T:
         return dataclasses.replace(obj, **conv)  # type: ignore[type-var]
     except ConfigError as exc:
         raise ConfigError(f"{prefix}{exc}") from None
+
+
+#: the longest run any command accepts: 24 h of (simulated or wall) time [s]
+MAX_SECONDS = 86400.0
+
+
+def check_seconds(seconds: float, T: float, where: str = "seconds") -> float:
+    """A run length [s]: at least one period ``T`` [s], at most :data:`MAX_SECONDS`.
+
+    Shorter runs have no control step to report (cost and final error undefined);
+    longer ones overflow the step counts and the preallocated records.
+    """
+    if not math.isfinite(seconds) or seconds > MAX_SECONDS:
+        raise ConfigError(f"{where}: expected at most {MAX_SECONDS:g} s (24 h), got {seconds!r}")
+    if not seconds >= T * (1.0 - 1e-9):
+        raise ConfigError(f"{where}: expected at least one period (T = {T:g} s), got {seconds!r}")
+    return seconds

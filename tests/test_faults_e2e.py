@@ -134,9 +134,10 @@ def test_dropped_feedback_ends_in_a_safe_fault_never_a_hang(clean: dict[str, Any
     ctl = s["controller"]
     # the drives' watchdog (0.5 s) trips before the lockstep timeout (1 s): either way
     # it is a fault of its own class, with a message that says what happened
-    assert code in (Fault.STALE_FEEDBACK, Fault.AXIS_ERROR), s["processes"]
-    assert code == ctl["exit_code"]
-    if code == Fault.AXIS_ERROR:
+    assert code == Fault.RUN_FAILED, s["processes"]  # the run failed; the class is named
+    assert ctl["exit_code"] in (Fault.STALE_FEEDBACK, Fault.AXIS_ERROR), s["processes"]
+    assert s["fault"] == ctl["fault"] == Fault(ctl["exit_code"]).label
+    if ctl["exit_code"] == Fault.AXIS_ERROR:
         assert "WATCHDOG_TIMER_EXPIRED" in ctl["reason"] and "while waiting" in ctl["reason"]
     else:
         assert "no encoder estimate" in ctl["reason"]
@@ -426,7 +427,7 @@ def test_ctrl_c_and_sigterm_stop_everything_in_order(tmp_path: Path, how: str) -
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait(5)
-    assert p.returncode == Fault.INTERRUPTED, stdout + stderr
+    assert p.returncode == 130, stdout + stderr  # interrupted: the README's contract
     assert "Traceback" not in stderr
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["interrupted"] == ("SIGINT" if how == "ctrl-c" else "SIGTERM")
