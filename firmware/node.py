@@ -267,6 +267,8 @@ class FirmwareNode:
         self.t_end_loop = 0.0  # monotonic: the loop ended (fault or done)
         self.acknowledged = False
         self.estop_sent = False
+        self.estop_failed = False  #: Estop was needed but the bus refused it
+        self.safe_frames_failed = 0  #: of the safe stop's zero-torque + IDLE frames
 
     # ================================================================== control
     def stop(self, reason: str = "interrupted") -> None:
@@ -625,12 +627,14 @@ class FirmwareNode:
         if min(self.enc_count) > 0:
             self.feedback_at_stop = min(self.enc_time)
         self.state = codec.STATE_STOPPED if fault == Fault.NONE else codec.STATE_FAULT
+        tx_before = self.tx_errors
         for s in (0, 1):
             codec.encode_input_torque(self.m_torque[s].data, 0.0)
             self._send_quiet(self.m_torque[s])
         for s in (0, 1):
             codec.encode_set_axis_state(self.m_state[s].data, codec.IDLE)
             self._send_quiet(self.m_state[s])
+        self.safe_frames_failed = self.tx_errors - tx_before  # of the 4 zero-torque + IDLE
         self.t_safe = time.monotonic()
         self.t_safe_wall = time.time()
         self._send_status(quiet=True)
@@ -651,10 +655,32 @@ class FirmwareNode:
         except Exception:  # a broken bus cannot acknowledge: Estop below
             pass
         if not self.acknowledged:
+            tx_before = self.tx_errors
             for s in (0, 1):
                 self._send_quiet(self.m_estop[s])
-            self.estop_sent = True
+            self.estop_sent = self.tx_errors == tx_before
+            self.estop_failed = not self.estop_sent
         self._send_status(quiet=True)
+
+    def safe_state_note(self) -> str:
+        """What of the safe stop reached the bus, for the one-line message."""
+        if self.safe_frames_failed == 4:
+            also = " and Estop" if self.estop_failed else ""
+            return (
+                f"; the bus connection was lost: zero torques, IDLE{also} could not be "
+                "sent (the drives' watchdogs must stop them)"
+            )
+        if self.safe_frames_failed or self.estop_failed:
+            return (
+                f"; {self.safe_frames_failed} of 4 zero-torque/IDLE frames"
+                + (" and the Estop" if self.estop_failed else "")
+                + " could not be sent"
+            )
+        return (
+            ""
+            if self.acknowledged or not self.estop_sent
+            else ("; axes did not acknowledge IDLE: Estop sent")
+        )
 
     def run(self) -> Fault:
         """Start up, run the loop, always end in the safe state. Returns the fault."""
@@ -677,8 +703,8 @@ class FirmwareNode:
         if fault == Fault.NONE:
             self.log(f"dualcan controller: done: {why}; torques 0, axes IDLE; {self._cost_text()}")
         else:
-            extra = "" if self.acknowledged else "; axes did not acknowledge IDLE: Estop sent"
-            self.log(f"dualcan controller: FAULT {fault.label}: {why}{extra}; {self._cost_text()}")
+            note = self.safe_state_note()
+            self.log(f"dualcan controller: FAULT {fault.label}: {why}{note}; {self._cost_text()}")
         self.status.update(
             force=True, state="fault" if fault else "stopped", fault=fault.label if fault else None,
             reason=why, cycles=self.cycles,
@@ -716,6 +742,8 @@ class FirmwareNode:
             "feedback_at_stop_wall": self.feedback_at_stop or None,
             "acknowledged": self.acknowledged,
             "estop_sent": self.estop_sent,
+            "estop_failed": self.estop_failed,
+            "safe_frames_failed": self.safe_frames_failed,
             "rx_total": self.rx_total,
             "rx_by_kind": {codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
             "dropped": {r: int(n) for r, n in zip(DROP_REASONS, self.dropped)},

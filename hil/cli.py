@@ -17,6 +17,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from hil import lifeline
 from protocol.bus import BusOpenError
 from protocol.configtools import ConfigError
 
@@ -87,6 +88,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    lifeline.from_env()  # a child of a dualcan command dies with it (hil.lifeline)
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if not a.startswith("-")), None)
     only = chosen if chosen in COMMANDS else "__none__"

@@ -40,6 +40,7 @@ import numpy as np
 
 from firmware.core.reference import Reference
 from firmware.faults import Fault
+from hil import lifeline
 from hil.framenames import frame_name, log_channel
 from hil.outdir import new_run_dir
 from hil.runconfig import load_run_config
@@ -159,12 +160,19 @@ def _node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> 
     return cmd
 
 
-def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+def _child_env() -> dict[str, str]:
+    """This checkout first on the path, unbuffered output, and tied to this process:
+    SIGTERM (a node's safe stop) when the launcher dies, even by SIGKILL."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (
         os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
     )
     env["PYTHONUNBUFFERED"] = "1"
+    return lifeline.child_env(env, signal.SIGTERM)
+
+
+def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    env = _child_env()
     fh = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed by the OS
     # Own process group: a Ctrl-C at the terminal reaches the launcher only, which then
     # stops the nodes in order (the controller first, while the drives can still
@@ -174,25 +182,12 @@ def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
     )
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    """Linux: SIGTERM this child when the launcher dies, even by SIGKILL (no orphan bus)."""
-    with contextlib.suppress(Exception):
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-
-
 def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Popen[bytes], str]:
     """``dualcan bus --port 0`` as a child; returns it and the URL it printed."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (
-        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
-    )
-    env["PYTHONUNBUFFERED"] = "1"
     p = subprocess.Popen(
         [sys.executable, "-m", "hil", "bus", "--port", "0"],
-        stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"), env=env,  # noqa: SIM115
-        process_group=0, preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"),  # noqa: SIM115
+        env=_child_env(), process_group=0,
     )  # fmt: skip
     assert p.stdout is not None
     t_end = time.monotonic() + timeout

@@ -330,10 +330,14 @@ def limit_blas_threads(n: int = 1) -> bool:
     return found
 
 
-def worker_init() -> None:
-    """Process-pool initializer: Ctrl-C is the parent's business; one BLAS thread."""
+def worker_init(parent: int | None = None) -> None:
+    """Process-pool initializer: Ctrl-C is the parent's business; one BLAS thread; the
+    worker dies with its parent ``parent`` (SIGKILL, whatever killed the parent)."""
     import signal
 
+    from hil.lifeline import die_with_parent
+
+    die_with_parent(signal.SIGKILL, parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     global _blas_limited
     limit_blas_threads(1)
@@ -562,6 +566,7 @@ def process_pool(workers: int) -> Executor:
         max_workers=workers,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=worker_init,
+        initargs=(os.getpid(),),
     )
 
 

@@ -41,6 +41,7 @@ import numpy.typing as npt
 from hdrh.histogram import HdrHistogram
 
 from firmware.scheduler import FixedRateLoop, GcPolicy
+from hil.lifeline import preexec
 
 I64 = npt.NDArray[np.int64]
 
@@ -328,7 +329,10 @@ class CyclictestRun:
         started_ns = time.monotonic_ns()
         fd_err, err_name = tempfile.mkstemp(prefix="cyclictest-", suffix=".err")
         try:
-            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fd_out, stderr=fd_err)
+            proc = subprocess.Popen(
+                cmd, stdin=subprocess.DEVNULL, stdout=fd_out, stderr=fd_err,
+                preexec_fn=preexec(),  # dies with us (hil.lifeline)
+            )  # fmt: skip
         except OSError:
             Path(out_name).unlink(missing_ok=True)
             Path(err_name).unlink(missing_ok=True)

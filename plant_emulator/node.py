@@ -339,6 +339,7 @@ class EmulatorNode:
             self._drain_events()
             self.status.update(force=True, state="stopped", reason=self.exit_reason)
         if self.exit_reason.startswith("bus error"):
+            self._bus_lost()
             return 1
         if self.exit_reason.startswith("no frame"):
             return 0 if self.clean_idle else 1
@@ -350,6 +351,27 @@ class EmulatorNode:
         except (can.CanError, OSError, ValueError) as exc:
             self.stop(f"bus error: {exc}")
             return None
+
+    def _bus_lost(self) -> None:
+        """The bus failed: both axes IDLE (torque 0), as a drive that loses its bus would
+        under its watchdog; one last heartbeat saying so, and one line saying whether
+        it could be sent."""
+        now = self.now()
+        for ax in self.axes:
+            ax.set_axis_state(codec.IDLE, now)
+        self._drain_events()
+        before = self.tx_errors
+        for ax, msg in zip(self.axes, self._hb):
+            codec.encode_heartbeat(msg.data, ax.error, ax.state)
+            try:
+                self.bus.send(msg)
+            except Exception:  # the bus is gone: counted, said below
+                self.tx_errors += 1
+        sent = "sent" if self.tx_errors == before else "could not be sent"
+        self.log(
+            f"dualcan emulator: {self.exit_reason.removeprefix('bus error: ')}: the bus "
+            f"connection was lost; axes IDLE, torque 0; their IDLE heartbeats {sent}"
+        )
 
     def _run_lockstep(self) -> None:
         now = self.now()
