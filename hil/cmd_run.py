@@ -14,7 +14,7 @@ from hil.scenario import SCENARIOS
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
-    p.add_argument("--seconds", type=float, default=180.0, help="run length [s]")
+    p.add_argument("--seconds", type=float, help="run length [s] (default: the scenario's, 180)")
     p.add_argument("--seed", type=int, default=0, help="trial seed: robot, noise, ŵ0")
     p.add_argument(
         "--scenario",
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import load_run_config
 
-    load_run_config(args.config, args.scenario, args.seconds, args.period)
+    sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)
     # fail fast: a bad file is one line, here, not a failed run
     check_run_config(args.config, args.scenario, args.mode, args.seed, args.torque_limit)
     for spec in (args.faults, args.emulator_faults):
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     check_status_file(args.status_file, "run")
     opts = RunOptions(
         mode=args.mode,
-        seconds=args.seconds,
+        seconds=sc.seconds,  # --seconds, else the config file's [scenario] seconds
         seed=args.seed,
         scenario=args.scenario,
         clock=args.clock,
