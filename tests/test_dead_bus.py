@@ -1,0 +1,61 @@
+"""A dead bus under a running pair of nodes: each says what happened.
+
+The bus server is killed (SIGKILL) while the emulator and the controller run a
+realtime loop over it. The emulator must exit 1 with one line saying the bus
+connection was lost and whether its last (IDLE) heartbeats could be sent; the
+controller must exit with its bus-error class (9), saying the connection was lost
+and that its safe-state frames could not be sent, never "Estop sent" (nothing can be
+sent on a bus that is gone). Both summaries count what failed.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import time
+from pathlib import Path
+
+from firmware.faults import Fault
+from tests.support import Nodes
+
+
+def _url(nodes: Nodes, timeout: float = 60.0) -> str:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        m = re.search(r"ws://127\.0\.0\.1:\d+/", nodes.text("bus"))
+        if m:
+            return m.group(0)
+        time.sleep(0.05)
+    raise AssertionError(f"the bus did not start: {nodes.text('bus')}")
+
+
+def test_killing_the_bus_under_both_nodes(nodes: Nodes, tmp_path: Path) -> None:
+    bus = nodes.spawn("bus", "bus", "--port", "0")
+    url = _url(nodes)
+    common = ("--interface", "remote", "--channel", url, "--clock", "realtime")
+    emu = nodes.spawn("emulator", "emulator", *common, "--summary", str(tmp_path / "emu.json"))
+    ctl = nodes.spawn("controller", "controller", *common, "--seconds", "600",
+                      "--summary", str(tmp_path / "ctl.json"))  # fmt: skip
+    assert nodes.wait_text("controller", "realtime loop", 60.0), nodes.text("controller")
+    time.sleep(0.5)
+    bus.send_signal(signal.SIGKILL)
+    assert emu.wait(60) == 1, nodes.text("emulator")
+    assert ctl.wait(60) == Fault.BUS_ERROR, nodes.text("controller")
+
+    emu_lines = [ln for ln in nodes.text("emulator").splitlines() if "bus" in ln]
+    assert len(emu_lines) == 1, nodes.text("emulator")
+    assert "the bus connection was lost" in emu_lines[0]
+    assert "axes IDLE, torque 0" in emu_lines[0]
+    assert "heartbeats could not be sent" in emu_lines[0]
+    e = json.loads((tmp_path / "emu.json").read_text())
+    assert e["exit_reason"].startswith("bus error") and e["tx_errors"] >= 2
+    assert e["axis_states"] == [1, 1]  # IDLE
+
+    fault = [ln for ln in nodes.text("controller").splitlines() if "FAULT" in ln]
+    assert len(fault) == 1, nodes.text("controller")
+    assert "FAULT bus-error" in fault[0] and "the bus connection was lost" in fault[0]
+    assert "could not be sent" in fault[0] and "Estop sent" not in fault[0]
+    c = json.loads((tmp_path / "ctl.json").read_text())
+    assert c["safe_frames_failed"] == 4 and c["estop_failed"] and not c["estop_sent"]
+    assert c["fault"] == "bus-error" and c["exit_code"] == Fault.BUS_ERROR
