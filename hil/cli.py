@@ -13,7 +13,9 @@ alone the firmware's fault classes 3-10 (:class:`firmware.faults.Fault`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -87,10 +89,43 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _handled_interrupt() -> None:
+    """CPython (3.11) may keep a flag that a KeyboardInterrupt went unhandled (seen
+    when it lands while the command's modules are imported) and then end the process
+    by SIGINT, whatever exit code was asked for; this one was handled: clear the flag."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 0
+
+
+def _terminated(_signum: int, _frame: object) -> None:
+    """SIGTERM, for a command that does not handle it itself: as Ctrl-C."""
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     lifeline.from_env()  # a child of a dualcan command dies with it (hil.lifeline)
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if not a.startswith("-")), None)
+    old_term = signal.getsignal(signal.SIGTERM)
+    if old_term is signal.SIG_DFL:  # as Ctrl-C: exit 130, outputs written
+        signal.signal(signal.SIGTERM, _terminated)
+    try:
+        code = _main(argv, chosen)
+        if code == 130:  # the command handled an interrupt itself
+            _handled_interrupt()
+        return code
+    except KeyboardInterrupt:  # also while the command's modules are imported
+        print(f"dualcan {chosen if chosen in COMMANDS else ''}: interrupted", file=sys.stderr)
+        _handled_interrupt()
+        return 130
+    finally:
+        if old_term is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _main(argv: list[str], chosen: str | None) -> int:
     only = chosen if chosen in COMMANDS else "__none__"
     parser = build_parser(only=only)
     args = parser.parse_args(argv)
@@ -102,9 +137,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, BusOpenError) as exc:
         print(f"dualcan {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"dualcan {args.command}: interrupted", file=sys.stderr)
-        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -206,9 +206,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"outputs: {files['json']}" + (f", {files['png']}" if files.get("png") else ""))
     if code != 0:
         proc = (report.get("run") or {}).get("controller") or {}
+        fault = (report.get("run") or {}).get("fault") or "failed"
         print(
-            f"dualcan jitter: the dry run failed (controller exit {proc.get('returncode')}: "
-            f"{proc.get('reason')})",
+            f"dualcan jitter: the dry run failed: {fault} (controller exit "
+            f"{proc.get('returncode')}: {proc.get('reason')})",
             file=sys.stderr,
         )
     return code

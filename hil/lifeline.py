@@ -41,7 +41,7 @@ def die_with_parent(sig: int = signal.SIGTERM, parent: int | None = None) -> boo
 
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        ok = libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
+        ok = bool(libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0)
     except (OSError, AttributeError):
         return False
     if ok and parent is not None and os.getppid() != parent:
