@@ -39,7 +39,7 @@ class Scenario:
     """A documented experimental setting (docs/reproduction.md explains each choice)."""
 
     name: str = "paper"  #: the named scenario these values start from (paper, circle)
-    seconds: float = 180.0  #: duration of a trial [s]
+    seconds: float = 180.0  #: duration of a trial [s], at least one period T
     T: float = 0.05  #: sampling interval T [s] (the paper's 50 ms)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     #: the robot's known start pose (x, y, φ) [m, m, rad]
