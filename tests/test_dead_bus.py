@@ -43,11 +43,12 @@ def test_killing_the_bus_under_both_nodes(nodes: Nodes, tmp_path: Path) -> None:
     assert emu.wait(60) == 1, nodes.text("emulator")
     assert ctl.wait(60) == Fault.BUS_ERROR, nodes.text("controller")
 
-    emu_lines = [ln for ln in nodes.text("emulator").splitlines() if "bus" in ln]
-    assert len(emu_lines) == 1, nodes.text("emulator")
-    assert "the bus connection was lost" in emu_lines[0]
-    assert "axes IDLE, torque 0" in emu_lines[0]
-    assert "heartbeats could not be sent" in emu_lines[0]
+    # (a "send failed" line may come first, if a send noticed before a receive did)
+    emu_lines = nodes.text("emulator").splitlines()
+    lost = [ln for ln in emu_lines if "the bus connection was lost" in ln]
+    assert len(lost) == 1 and lost[0] == emu_lines[-1], nodes.text("emulator")
+    assert "axes IDLE, torque 0" in lost[0]
+    assert "heartbeats could not be sent" in lost[0]
     e = json.loads((tmp_path / "emu.json").read_text())
     assert e["exit_reason"].startswith("bus error") and e["tx_errors"] >= 2
     assert e["axis_states"] == [1, 1]  # IDLE
