@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from hil.scenario import SCENARIOS
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
-    p.add_argument("--seconds", type=float, default=180.0, help="run length [s]")
+    p.add_argument("--seconds", type=float, help="run length [s] (default: the scenario's, 180)")
     p.add_argument("--seed", type=int, default=0, help="trial seed: robot, noise, ŵ0")
     p.add_argument(
         "--scenario",
@@ -37,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-...)")
+    p.add_argument(
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
+    )
     p.add_argument(
         "--faults",
         metavar="SPEC",
@@ -112,10 +116,11 @@ def check_run_config(
 
 def run(args: argparse.Namespace) -> int:
     from hil.faults import parse_faults
-    from hil.launcher import RunOptions, run_hil
+    from hil.launcher import RunOptions, default_out, run_hil
+    from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import load_run_config
 
-    load_run_config(args.config, args.scenario, args.seconds)
+    sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)
     # fail fast: a bad file is one line, here, not a failed run
     check_run_config(args.config, args.scenario, args.mode, args.seed, args.torque_limit)
     for spec in (args.faults, args.emulator_faults):
@@ -131,9 +136,10 @@ def run(args: argparse.Namespace) -> int:
     from hil.nodeargs import check_bus_arguments
 
     check_bus_arguments(args)
+    check_status_file(args.status_file, "run")
     opts = RunOptions(
         mode=args.mode,
-        seconds=args.seconds,
+        seconds=sc.seconds,  # --seconds, else the config file's [scenario] seconds
         seed=args.seed,
         scenario=args.scenario,
         clock=args.clock,
@@ -154,7 +160,8 @@ def run(args: argparse.Namespace) -> int:
         live=_live_port(args.live),
         recording=not args.no_mcap,
     )
-    code, s = run_hil(opts)
+    out = prepare_out(args.out, default_out(opts), force=args.force)
+    code, s = run_hil(dataclasses.replace(opts, out=str(out)))
     out = s["out"]
     procs = s["processes"]
     if s["ok"]:
@@ -165,8 +172,9 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         why = s["interrupted"] or procs["controller"]["reason"] or "see summary.json"
+        what = f"{s['fault']} ({why})" if s["fault"] != why else why
         print(
-            f"FAILED ({why}); controller exit {procs['controller']['returncode']}, "
+            f"FAILED: {what}; controller exit {procs['controller']['returncode']}, "
             f"emulator exit {procs['emulator']['returncode']}"
         )
     files = ("can.log", "summary.json", "path.png", "run.mcap")

@@ -43,7 +43,9 @@ import numpy as np
 
 from firmware.core.reference import Reference
 from firmware.faults import Fault
+from hil import lifeline
 from hil.framenames import frame_name, log_channel
+from hil.outdir import new_run_dir
 from hil.runconfig import load_run_config
 from hil.scenario import with_fields
 from hil.trial import pose_error_norm
@@ -52,6 +54,8 @@ from protocol.bus import EmbeddedBusServer, open_bus
 from protocol.status import StatusWriter
 
 ROOT = Path(__file__).resolve().parents[1]
+#: exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT, as a shell reports it)
+INTERRUPTED_EXIT = 130
 
 
 @dataclass(frozen=True)
@@ -163,12 +167,19 @@ def _node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> 
     return cmd
 
 
-def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+def _child_env() -> dict[str, str]:
+    """This checkout first on the path, unbuffered output, and tied to this process:
+    SIGTERM (a node's safe stop) when the launcher dies, even by SIGKILL."""
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (
         os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
     )
     env["PYTHONUNBUFFERED"] = "1"
+    return lifeline.child_env(env, signal.SIGTERM)
+
+
+def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    env = _child_env()
     fh = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed by the OS
     # Own process group: a Ctrl-C at the terminal reaches the launcher only, which then
     # stops the nodes in order (the controller first, while the drives can still
@@ -178,25 +189,12 @@ def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
     )
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
-    """Linux: SIGTERM this child when the launcher dies, even by SIGKILL (no orphan bus)."""
-    with contextlib.suppress(Exception):
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-
-
 def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Popen[bytes], str]:
     """``dualcan bus --port 0`` as a child; returns it and the URL it printed."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (
-        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
-    )
-    env["PYTHONUNBUFFERED"] = "1"
     p = subprocess.Popen(
         [sys.executable, "-m", "hil", "bus", "--port", "0"],
-        stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"), env=env,  # noqa: SIM115
-        process_group=0, preexec_fn=_die_with_parent if sys.platform == "linux" else None,
+        stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"),  # noqa: SIM115
+        env=_child_env(), process_group=0,
     )  # fmt: skip
     assert p.stdout is not None
     t_end = time.monotonic() + timeout
@@ -326,9 +324,9 @@ def evaluate_truth(truth_path: Path, scenario: Any, n_steps: int) -> dict[str, A
 
 def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     """Run one HIL dry run; returns (exit code, summary)."""
-    out = Path(opts.out) if opts.out else default_out(opts)
+    out = Path(opts.out) if opts.out else new_run_dir(default_out(opts))
     out.mkdir(parents=True, exist_ok=True)
-    sc, _ = load_run_config(opts.config, opts.scenario, opts.seconds)
+    sc, _ = load_run_config(opts.config, opts.scenario, opts.seconds, opts.period)
     if opts.config:  # a copy beside the log, by absolute path: replay finds it later
         copy = (out / "config.toml").resolve()
         if Path(opts.config).resolve() != copy:
@@ -504,9 +502,11 @@ def _finish(
     cycles = (c.summary or {}).get("cycles", 0)
     loop_s = (c.summary or {}).get("loop_s")
     ok = c.returncode == 0 and interrupted is None and died_first is None
+    fault = None if ok else (c.summary or {}).get("fault") or c.reason or interrupted
     tr, tl = frames["torques"]
     summary: dict[str, Any] = {
         "ok": ok,
+        "fault": fault,  #: the controller's fault class, else what ended the run
         "options": asdict(opts),
         "out": str(out),
         "scenario": sc.name,
@@ -557,10 +557,13 @@ def _finish(
             failed=not ok,
             T=sc.T,
         )  # fmt: skip
+    return run_exit_code(ok, interrupted), summary
+
+
+def run_exit_code(ok: bool, interrupted: str | None) -> int:
+    """The one contract of the orchestrating commands: 0 ok, 130 stopped by SIGINT or
+    SIGTERM, 1 any other failed run (its fault class is in the message and in
+    ``summary.json``'s ``fault``; the controller's own exit code is under ``processes``)."""
     if ok:
-        code = 0
-    elif c.returncode not in (None, 0) and c.signal is None:
-        code = c.returncode
-    else:
-        code = int(Fault.RUN_FAILED)
-    return code, summary
+        return 0
+    return INTERRUPTED_EXIT if interrupted in ("SIGINT", "SIGTERM") else int(Fault.RUN_FAILED)

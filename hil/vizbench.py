@@ -49,11 +49,14 @@ class Watcher(threading.Thread):
 
     def run(self) -> None:
         from websockets.sync.client import connect
+        from websockets.typing import Subprotocol
 
         while not self.stopped.is_set():
             try:
                 url = f"ws://127.0.0.1:{self.port}"
-                with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=2) as ws:
+                with connect(
+                    url, subprotocols=[Subprotocol("foxglove.sdk.v1")], open_timeout=2
+                ) as ws:
                     self._watch(ws)
             except (OSError, TimeoutError, ValueError):
                 time.sleep(0.05)
