@@ -55,6 +55,7 @@ from firmware.scheduler import FixedRateLoop, GcPolicy
 from firmware.steplog import StepLog
 from protocol import codec
 from protocol.configtools import MAX_SECONDS, ConfigError
+from protocol.hardware import CEILINGS, STALE_PERIODS_MAX, check_timeout
 from protocol.status import StatusWriter
 
 Clock = Literal["lockstep", "realtime"]
@@ -66,6 +67,7 @@ MODE_CODE = {name: i for i, name in enumerate(codec.MODE_NAMES)}
 #: ODrive axis error bits and states, for messages
 AXIS_ERROR_NAMES = {
     0x1: "INVALID_STATE",
+    0x40: "MOTOR_FAILED",
     0x200: "CONTROLLER_FAILED",
     0x800: "WATCHDOG_TIMER_EXPIRED",
     0x4000: "ESTOP_REQUESTED",
@@ -133,15 +135,7 @@ class NodeConfig:
             raise ConfigError(
                 f"seconds: expected 0 < seconds <= 86400 (24 h), got {self.seconds!r}"
             )
-        for name in ("startup_timeout", "lockstep_timeout", "heartbeat_timeout", "ack_timeout"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(
-                    f"{name}: expected a positive number, got {getattr(self, name)!r}"
-                )
-        if self.stale_periods < 1:
-            raise ConfigError(
-                f"stale_periods: expected an integer >= 1, got {self.stale_periods!r}"
-            )
+        check_node_timeouts(self)
         if not 0.0 < self.rx_budget <= 1.0:
             raise ConfigError(
                 f"rx_budget: expected a fraction of T in (0, 1], got {self.rx_budget!r}"
@@ -152,6 +146,38 @@ class NodeConfig:
             )
         if self.gc_policy not in ("freeze", "disable", "off"):
             raise ConfigError(f"gc_policy: expected freeze, disable or off, got {self.gc_policy!r}")
+
+
+def check_node_timeouts(cfg: NodeConfig) -> None:
+    """Every safety timeout positive, finite and under its ceiling (protocol.hardware);
+    ``stale_floor`` may be 0 (no floor: the limit is then stale_periods·T alone)."""
+    for name in ("startup_timeout", "lockstep_timeout", "heartbeat_timeout", "ack_timeout"):
+        check_timeout(name, getattr(cfg, name))
+    sp = cfg.stale_periods
+    if isinstance(sp, bool) or not isinstance(sp, int) or not 1 <= sp <= STALE_PERIODS_MAX:
+        raise ConfigError(
+            f"stale_periods: expected an integer in [1, {STALE_PERIODS_MAX}], got {sp!r}"
+        )
+    if cfg.stale_floor != 0:
+        check_timeout("stale_floor", cfg.stale_floor)
+    if cfg.sample_timeout is not None:
+        check_timeout("sample_timeout", cfg.sample_timeout)
+
+
+def check_period_timeouts(cfg: NodeConfig, T: float) -> float:
+    """The stale limit max(stale_periods·T, stale_floor) [s], checked against its
+    ceiling, and ``sample_timeout`` <= T/2; returns the realtime stale limit."""
+    limit = max(cfg.stale_periods * T, cfg.stale_floor)
+    if limit > CEILINGS["stale_limit"]:
+        raise ConfigError(
+            f"stale_periods: the stale limit max(stale_periods·T, stale_floor) = "
+            f"{limit:g} s is above its safety ceiling of {CEILINGS['stale_limit']:g} s "
+            "(docs/hardware.md)"
+        )
+    st = cfg.sample_timeout
+    if st is not None and st > T / 2:
+        raise ConfigError(f"sample_timeout: {st:g} s is more than half the period T = {T:g} s")
+    return limit
 
 
 class _StopError(Exception):
@@ -187,8 +213,9 @@ class FirmwareNode:
         self.n_cycles = None if cfg.seconds is None else round(cfg.seconds / self.T)
         self.telemetry_every = cfg.telemetry_every or max(1, round(0.1 / self.T))
         self._status_every = max(1, round(0.5 / self.T))  # status file at ~2 Hz, any T
+        rt_stale_limit = check_period_timeouts(cfg, self.T)
         if cfg.clock == "realtime":
-            self.stale_limit = max(cfg.stale_periods * self.T, cfg.stale_floor)
+            self.stale_limit = rt_stale_limit
         else:
             self.stale_limit = cfg.lockstep_timeout
         # -- preallocated frames ---------------------------------------------------
@@ -735,6 +762,9 @@ class FirmwareNode:
             "late_samples": self.late_samples,
             "max_abs_torque": self.max_abs_torque,
             "cost_estimate": self.ctrl.cost_estimate,  # Σ‖e_k‖ on odometry, not the truth
+            "torque_limit": self.ctrl.cfg.torque_limit,
+            "saturated_steps": list(self.ctrl.saturated),
+            "max_abs_law_torque": self.ctrl.max_abs_law,
             "startup_s": (self.t_running - self.t_start) if self.t_running else None,
             "loop_s": (self.t_end_loop - self.t_running) if self.t_running else None,
             # from the bus time of the newest estimate of the axis that fell silent first

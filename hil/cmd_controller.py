@@ -11,6 +11,7 @@ from pathlib import Path
 from firmware.core.config import MODES
 from hil.nodeargs import (
     add_bus_arguments,
+    add_hardware_argument,
     check_table,
     duration,
     duration_or_zero,
@@ -59,8 +60,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--torque-limit",
         type=float,
-        help="clip each wheel torque to ± this [N·m] (default: no limit)",
+        help="saturate each wheel torque at ± this [N·m], at most the drives' "
+        "(default: the hardware profile's)",
     )
+    add_hardware_argument(p, drive_facing=True)
     p.add_argument(
         "--stale-periods",
         type=int,
@@ -115,8 +118,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from firmware.core.config import ControllerConfig
     from firmware.core.controller import Controller
-    from firmware.node import FirmwareNode, NodeConfig
-    from hil.nodeargs import open_node_bus
+    from firmware.node import FirmwareNode, NodeConfig, check_period_timeouts
+    from hil.nodeargs import (
+        drive_limits_line,
+        firmware_torque_limit,
+        hardware_profile,
+        open_node_bus,
+    )
     from hil.runconfig import load_run_config, load_table
     from hil.scenario import controller_config, with_fields
     from protocol.configtools import check_seconds, replace_checked
@@ -125,8 +133,9 @@ def run(args: argparse.Namespace) -> int:
     sc, ctrl_over = load_run_config(args.config, args.scenario, period=args.period)
     if args.period is not None:
         sc = with_fields(sc, T=args.period)
-    if args.torque_limit is not None:
-        ctrl_over["torque_limit"] = args.torque_limit
+    hw = hardware_profile(args, drive_facing=True)
+    asked = args.torque_limit if args.torque_limit is not None else ctrl_over.get("torque_limit")
+    ctrl_over["torque_limit"] = firmware_torque_limit(hw, asked)
     ccfg: ControllerConfig = controller_config(sc, args.mode, args.seed, **ctrl_over)
     ncfg = check_table(NodeConfig, load_table(args.config, "node"), "node")
     changes: dict[str, object] = {"clock": args.clock}
@@ -148,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
     if args.inject_stall:
         changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
     ncfg = replace_checked(ncfg, "node", **changes)
+    check_period_timeouts(ncfg, sc.T)
     faults = load_table(args.config, "faults").get("spec")
     live_port = _live_checked(args)
     from hil.outdir import check_status_file
@@ -166,6 +176,10 @@ def run(args: argparse.Namespace) -> int:
 
         node.steps = StepLog(round((args.seconds or 600.0) / sc.T) + 16)
     live = _start_live(args, live_port, sc.T)
+    node.log(
+        f"dualcan controller: {drive_limits_line(hw)}; torque saturation "
+        + (f"±{ccfg.torque_limit:g} N·m" if ccfg.torque_limit is not None else "none")
+    )
     install_stop_handlers(node.stop)
     try:
         fault = node.run()

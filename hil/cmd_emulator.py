@@ -9,6 +9,7 @@ from pathlib import Path
 
 from hil.nodeargs import (
     add_bus_arguments,
+    add_hardware_argument,
     check_table,
     duration,
     install_stop_handlers,
@@ -44,7 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         help="stop after this much simulated time [s] (default: when the controller ends)",
     )
-    p.add_argument("--watchdog", type=duration, help="axis torque watchdog (default: 0.5s)")
+    p.add_argument(
+        "--watchdog",
+        type=duration,
+        help="axis torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
+    )
+    add_hardware_argument(p, drive_facing=True)
     p.add_argument("--encoder-period", type=duration, help="realtime: estimate period (default: T)")
     p.add_argument(
         "--idle-exit", type=duration, help="exit if no frame for this long (default: 30s)"
@@ -72,7 +78,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.nodeargs import open_node_bus
+    from hil.nodeargs import drive_limits_line, hardware_profile, open_node_bus
     from hil.runconfig import load_run_config, load_table
     from hil.scenario import plant_config, with_fields
     from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
@@ -99,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
         enc = args.encoder_period or ncfg.encoder_period or sc.T
         per_s = 2 / enc + 2 / sc.T
         changes["estimate_capacity"] = round(args.timing_seconds * per_s * 1.25) + 256
+    hw = hardware_profile(args, drive_facing=True)
     ncfg = dataclasses.replace(ncfg, **changes)
     faults = load_table(args.config, "faults").get("spec")
     from hil.outdir import check_status_file
@@ -110,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
     # ODrive's own subscription: every command id of both nodes (mask 0x7E0)
     bus = open_node_bus(args, faults, filters=odrive_filters(ncfg.right_node, ncfg.left_node))
     plant = Plant(plant_config(sc, args.seed))
-    node = EmulatorNode(bus, plant, ncfg, StatusWriter(args.status_file, "emulator"))
+    node = EmulatorNode(bus, plant, ncfg, StatusWriter(args.status_file, "emulator"), hardware=hw)
+    node.log(f"dualcan emulator: {drive_limits_line(hw)}; watchdog {node.watchdog_timeout:g} s")
     install_stop_handlers(node.stop)
     try:
         code = node.run()

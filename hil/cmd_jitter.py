@@ -94,8 +94,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--torque-limit",
         type=float,
         metavar="NM",
-        help="clip each wheel torque to ± this [N·m] (default: no limit)",
+        help="saturate each wheel torque at ± this [N·m], at most the drives' "
+        "(default: the hardware profile's)",
     )
+    from hil.nodeargs import add_hardware_argument
+
+    add_hardware_argument(p, drive_facing=True)
     g = p.add_argument_group("the controller's loop (passed to the controller process)")
     g.add_argument(
         "--spin-margin",
@@ -157,10 +161,16 @@ def run(args: argparse.Namespace) -> int:
     from protocol.configtools import check_seconds
 
     check_seconds(args.seconds, args.period, "--seconds")
-    if args.config:  # every table the dry run's nodes read, checked before anything starts
-        from hil.cmd_run import check_run_config
+    # every table the dry run's nodes read, and the limits, checked before anything starts
+    from hil.cmd_run import check_run_config
+    from hil.nodeargs import drive_limits_line, hardware_profile
 
-        check_run_config(args.config, args.scenario, args.mode, args.seed, args.torque_limit)
+    args.clock = "realtime"
+    hw = hardware_profile(args, drive_facing=True)
+    check_run_config(
+        args.config, args.scenario, args.mode, args.seed, args.torque_limit, hw, args.period
+    )
+    print(drive_limits_line(hw))
     if args.inject_stall:
         from hil.cmd_controller import _stall
 
@@ -184,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
         faults=args.faults,
         config=args.config,
         torque_limit=args.torque_limit,
+        hardware=args.hardware,
         spin_margin=args.spin_margin,
         gc=args.gc,
         affinity=args.affinity,

@@ -19,6 +19,7 @@ from concurrent.futures import Executor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hil.nodeargs import add_hardware_argument
 from protocol.configtools import ConfigError
 
 if TYPE_CHECKING:  # the heavy imports wait until the subcommand runs
@@ -73,6 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--resume", action="store_true", help="continue the campaign in --out from its results"
     )
+    add_hardware_argument(p, drive_facing=False)
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
@@ -89,6 +91,7 @@ def _parse_modes(text: str) -> tuple[str, ...]:
 def build_campaign(args: argparse.Namespace) -> tuple[Campaign, Path]:
     """The campaign of the command line (merged with the saved one on ``--resume``)."""
     from hil.montecarlo import CAMPAIGN, DEFAULT_MODES, Campaign, parse_sweep
+    from hil.nodeargs import hardware_profile
     from hil.runconfig import load_run_config
 
     if args.resume:
@@ -111,6 +114,9 @@ def build_campaign(args: argparse.Namespace) -> tuple[Campaign, Path]:
             seed=args.seed if args.seed is not None else saved.seed,
             controller_overrides=overrides,
             sweep=parse_sweep(args.sweep) if args.sweep else saved.sweep,
+            hardware=hardware_profile(args, drive_facing=False)
+            if args.hardware
+            else saved.hardware,
         )
         return camp, out
     sc, overrides = load_run_config(args.config, args.scenario or "paper", args.seconds)
@@ -121,6 +127,7 @@ def build_campaign(args: argparse.Namespace) -> tuple[Campaign, Path]:
         seed=args.seed if args.seed is not None else 0,
         controller_overrides=overrides,
         sweep=parse_sweep(args.sweep) if args.sweep else None,
+        hardware=hardware_profile(args, drive_facing=False),
     )
     return camp, Path(args.out) if args.out else _default_out()
 
@@ -280,6 +287,9 @@ def run(args: argparse.Namespace) -> int:
     ex, close, how = make_executor(args)
     sc = camp.scenario
     n = camp.trials * len(camp.variants())
+    from hil.nodeargs import drive_limits_line
+
+    print(drive_limits_line(camp.hardware))
     print(
         f"dualcan montecarlo: {camp.trials} trials x {len(camp.variants())} variants "
         f"({n} runs of {sc.seconds:g} s, scenario '{sc.name}') on {how} -> {out}",

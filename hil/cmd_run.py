@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from firmware.core.config import MODES
-from hil.nodeargs import duration, period
+from hil.nodeargs import add_hardware_argument, duration, period
 from hil.scenario import SCENARIOS
 
 
@@ -55,9 +55,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--torque-limit",
         type=float,
-        help="clip each wheel torque to ± this [N·m] (default: no limit)",
+        help="saturate each wheel torque at ± this [N·m], at most the drives' "
+        "(default: the hardware profile's)",
     )
-    p.add_argument("--watchdog", type=duration, help="the axes' torque watchdog (default: 0.5s)")
+    p.add_argument(
+        "--watchdog",
+        type=duration,
+        help="the axes' torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
+    )
+    add_hardware_argument(p, drive_facing=True)
     p.add_argument("--inject-kill", type=_kill, metavar="NODE:CYCLE", help=argparse.SUPPRESS)
     p.add_argument(
         "--config", metavar="FILE", help="TOML run configuration (docs/config.md; default: none)"
@@ -80,6 +86,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _saturation_line(s: dict[str, object]) -> str:
+    """``saturation: ±12 N·m, 3/2 steps (right/left), law peak 33.1 N·m``."""
+    sat = s.get("saturation")
+    if not isinstance(sat, dict) or sat.get("torque_limit") is None:
+        return "saturation: none (no torque limit)"
+    steps = sat.get("saturated_steps") or [0, 0]
+    return (
+        f"saturation: ±{sat['torque_limit']:g} N·m, {steps[0]}/{steps[1]} steps "
+        f"(right/left), law peak {sat.get('max_abs_law_torque') or 0.0:.2f} N·m; "
+        f"drives clamped {sat.get('clamped_commands')} commands"
+    )
+
+
 def _kill(text: str) -> tuple[str, int]:
     name, _, cycle = text.partition(":")
     try:
@@ -91,48 +110,61 @@ def _kill(text: str) -> tuple[str, int]:
 
 
 def check_run_config(
-    path: str | None, scenario: str, mode: str, seed: int, torque_limit: float | None
-) -> None:
+    path: str | None,
+    scenario: str,
+    mode: str,
+    seed: int,
+    torque_limit: float | None,
+    hardware: object = None,
+    period: float | None = None,
+) -> float | None:
     """What the two nodes will read from the config file, checked before they start:
-    ``[scenario]``, ``[controller]`` (with the mode and limit asked for), ``[node]``,
-    ``[emulator]``, ``[faults]``. Otherwise a typo there would surface as a failed run."""
-    from firmware.node import NodeConfig
+    ``[scenario]``, ``[controller]`` (with the mode and limit asked for, against the
+    ``hardware`` profile), ``[node]`` (its timeouts at the period), ``[emulator]``,
+    ``[faults]``. Otherwise a typo there would surface as a failed run. Returns the
+    firmware's torque saturation [N·m] (None: none)."""
+    from firmware.node import NodeConfig, check_period_timeouts
     from hil.faults import parse_faults
-    from hil.nodeargs import check_faults_table, check_table
+    from hil.nodeargs import check_faults_table, check_table, firmware_torque_limit
     from hil.runconfig import load_run_config, load_table
-    from hil.scenario import controller_config
+    from hil.scenario import controller_config, with_fields
     from plant_emulator.node import EmulatorNodeConfig
 
     sc, over = load_run_config(path, scenario)
-    if torque_limit is not None:
-        over["torque_limit"] = torque_limit
+    if period is not None:
+        sc = with_fields(sc, T=period)
+    asked = torque_limit if torque_limit is not None else over.get("torque_limit")
+    over["torque_limit"] = firmware_torque_limit(hardware, asked)
     controller_config(sc, mode, seed, **over)  # type: ignore[arg-type]
-    check_table(NodeConfig, load_table(path, "node"), "node")
+    ncfg = check_table(NodeConfig, load_table(path, "node"), "node")
+    check_period_timeouts(ncfg, sc.T)
     check_table(EmulatorNodeConfig, load_table(path, "emulator"), "emulator")
     spec = check_faults_table(path)
     if spec is not None:
         parse_faults(spec)
+    limit: float | None = over["torque_limit"]
+    return limit
 
 
 def run(args: argparse.Namespace) -> int:
     from hil.faults import parse_faults
     from hil.launcher import RunOptions, default_out, run_hil
+    from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import load_run_config
+    from protocol.hardware import check_timeout
 
     sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)
-    # fail fast: a bad file is one line, here, not a failed run
-    check_run_config(args.config, args.scenario, args.mode, args.seed, args.torque_limit)
+    # fail fast: a bad file or flag is one line, here, not a failed run
+    hw = hardware_profile(args, drive_facing=True)
+    limit = check_run_config(
+        args.config, args.scenario, args.mode, args.seed, args.torque_limit, hw, args.period
+    )
+    if args.watchdog is not None:
+        check_timeout("watchdog_timeout", args.watchdog)
     for spec in (args.faults, args.emulator_faults):
         if spec:
             parse_faults(spec)
-    if args.torque_limit is not None and not 0 < args.torque_limit < float("inf"):
-        print(
-            f"dualcan run: error: --torque-limit: expected a positive number, "
-            f"got {args.torque_limit!r}",
-            file=sys.stderr,
-        )
-        return 2
     from hil.nodeargs import check_bus_arguments
 
     check_bus_arguments(args)
@@ -150,9 +182,13 @@ def run(args: argparse.Namespace) -> int:
         faults=args.faults,
         emulator_faults=args.emulator_faults,
         extra_controller=(
-            ("--torque-limit", repr(args.torque_limit)) if args.torque_limit is not None else ()
+            *(("--torque-limit", repr(limit)) if limit is not None else ()),
+            *(("--hardware", args.hardware) if args.hardware else ()),
         ),
-        extra_emulator=(("--watchdog", repr(args.watchdog)) if args.watchdog else ()),
+        extra_emulator=(
+            *(("--watchdog", repr(args.watchdog)) if args.watchdog else ()),
+            *(("--hardware", args.hardware) if args.hardware else ()),
+        ),
         kill_child=args.inject_kill,
         config=args.config,
         progress=not args.no_progress,
@@ -160,6 +196,7 @@ def run(args: argparse.Namespace) -> int:
         live=_live_port(args.live),
         recording=not args.no_mcap,
     )
+    print(drive_limits_line(hw))
     out = prepare_out(args.out, default_out(opts), force=args.force)
     code, s = run_hil(dataclasses.replace(opts, out=str(out)))
     out = s["out"]
@@ -177,6 +214,7 @@ def run(args: argparse.Namespace) -> int:
             f"FAILED: {what}; controller exit {procs['controller']['returncode']}, "
             f"emulator exit {procs['emulator']['returncode']}"
         )
+    print(_saturation_line(s))
     files = ("can.log", "summary.json", "path.png", "run.mcap")
     written = [f for f in files if (Path(out) / f).exists()]
     print(f"outputs: {out}/{', '.join(written)}")

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from firmware.core.config import MODES
-from hil.nodeargs import save_npz
+from hil.nodeargs import add_hardware_argument, save_npz
 from hil.scenario import SCENARIOS
 
 
@@ -31,6 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="TOML with [scenario] and [controller] tables (docs/config.md; default: none)",
     )
+    add_hardware_argument(p, drive_facing=False)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument(
         "--out",
@@ -43,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.runconfig import load_run_config
     from hil.trial import run_trial
 
@@ -51,8 +53,14 @@ def run(args: argparse.Namespace) -> int:
         from hil.outdir import prepare_out
 
         prepare_out(args.out, None, force=args.force)
+    hw = hardware_profile(args, drive_facing=False)
     res = run_trial(
-        args.mode, args.seed, scenario=sc, record=bool(args.out), controller_overrides=overrides
+        args.mode,
+        args.seed,
+        scenario=sc,
+        record=bool(args.out),
+        controller_overrides=overrides,
+        hardware=hw,
     )
     summary = res.summary()
     if args.out:
@@ -79,10 +87,18 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
+        print(drive_limits_line(hw))
+        sat = res.saturated_steps
         print(
             f"{args.mode} seed {args.seed} on {sc.name}, {summary['seconds']:.0f} s: "
             f"cost {res.cost:.2f}  final error {res.final_error:.4f}  "
             f"max |tau| {res.max_torque:.2f} N·m  wall {res.wall_time:.2f} s"
+            + (
+                f"  saturated {sat[0]}/{sat[1]} steps at ±{res.torque_limit:g} N·m"
+                f" (law peak {res.max_abs_law_torque:.2f})"
+                if res.torque_limit is not None
+                else ""
+            )
             + (f"  DIVERGED at step {res.diverged_at}" if res.diverged else "")
             + (f"  FAULT: {res.fault}" if res.fault else "")
         )

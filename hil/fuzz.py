@@ -21,7 +21,7 @@ encoder      Get_Encoder_Estimates of the axes with NaN, ±inf, NaN payloads, fl
              max, or finite values far beyond any plausible wheel (``|pos| >= 1e8``
              turns, ``|vel| >= 1e3`` turns/s): the firmware must drop every one
 torque       Set_Input_Torque to the axes: NaN/±inf (an axis latches
-             CONTROLLER_FAILED 0x200 and goes IDLE) or huge finite values
+             MOTOR_FAILED 0x40 and goes IDLE, as ODrive does) or huge finite values
 heartbeat    forged axis heartbeats: random error bits and states (also the
              plausible "closed loop, no error")
 state        out-of-order axis commands: Set_Axis_State (IDLE, CLOSED_LOOP, undefined

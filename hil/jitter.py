@@ -123,6 +123,7 @@ class JitterOptions:
     faults: str | None = None
     config: str | None = None  #: TOML run configuration (as dualcan run)
     torque_limit: float | None = None  #: the controller's --torque-limit [N·m]
+    hardware: str | None = None  #: both nodes' --hardware profile (None: the packaged one)
     spin_margin: float | None = None  #: None: the controller's default (200 µs)
     gc: str | None = None  #: freeze | disable | off (None: the default, freeze)
     affinity: tuple[int, ...] | None = None
@@ -180,6 +181,8 @@ def _controller_flags(opts: JitterOptions) -> list[str]:
         flags += ["--inject-stall", opts.inject_stall]
     if opts.torque_limit is not None:
         flags += ["--torque-limit", f"{opts.torque_limit!r}"]
+    if opts.hardware is not None:
+        flags += ["--hardware", opts.hardware]
     return flags
 
 
@@ -217,6 +220,7 @@ def run_jitter(opts: JitterOptions, argv: list[str] | None = None) -> tuple[int,
             str(emu_timing),
             "--timing-seconds",
             f"{opts.seconds + 60:g}",
+            *(("--hardware", opts.hardware) if opts.hardware is not None else ()),
         ),
     )
     ct_run, ct_status = _start_cyclictest(opts, notes)

@@ -476,6 +476,19 @@ def _run(
     return code, summary
 
 
+def saturation_summary(ctl: dict[str, Any] | None, emu: dict[str, Any] | None) -> dict[str, Any]:
+    """The firmware's saturation and the drives' clamping, from the nodes' summaries."""
+    c, e = ctl or {}, emu or {}
+    return {
+        "torque_limit": c.get("torque_limit"),
+        "saturated_steps": c.get("saturated_steps"),
+        "max_abs_law_torque": c.get("max_abs_law_torque"),
+        "drive_limits": e.get("drive_limits"),
+        "clamped_commands": e.get("clamped_commands"),
+        "vel_limited_steps": e.get("vel_limited_steps"),
+    }
+
+
 def _finish(
     opts: RunOptions,
     out: Path,
@@ -518,6 +531,7 @@ def _finish(
         "cost_source": "truth.npz (float64 true pose)" if truth else None,
         "final_error": truth["final_error"] if truth else None,
         "max_torque": max((abs(t) for t in tr + tl), default=0.0),
+        "saturation": saturation_summary(c.summary, procs["emulator"].summary),
         "interrupted": interrupted,
         "died_first": died_first,
         "safety": safety or {},

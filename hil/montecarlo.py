@@ -48,6 +48,7 @@ from hil.mcprotocol import caveat
 from hil.scenario import Scenario
 from hil.trial import DIVERGENCE_NORM, run_trial
 from protocol.configtools import ConfigError, from_mapping
+from protocol.hardware import HardwareProfile
 
 #: Table I of the paper (100 trials, 3 min): mode -> (mean cost, variance).
 PAPER_TABLE_I: dict[str, tuple[float, float]] = {
@@ -168,6 +169,7 @@ class TrialSpec:
     sweep_value: float | None
     scenario: Scenario
     overrides: dict[str, Any] = field(default_factory=dict)
+    hardware: HardwareProfile | None = None  #: drive limits (None: the paper's, none)
 
     @property
     def key(self) -> tuple[str, int, str]:
@@ -184,6 +186,7 @@ class Campaign:
     seed: int = 0
     controller_overrides: dict[str, Any] = field(default_factory=dict)
     sweep: Sweep | None = None
+    hardware: HardwareProfile | None = None  #: drive limits (None: the paper's, none)
 
     def __post_init__(self) -> None:
         if self.trials < 1:
@@ -230,14 +233,20 @@ class Campaign:
     def check(self) -> None:
         """Build every variant's controller configuration once, before any trial runs,
         so a bad ``[controller]`` value is one :class:`ConfigError`, not N failed trials."""
+        from hil.nodeargs import firmware_torque_limit
         from hil.scenario import controller_config
 
         for mode, value in self.variants():
+            over = self.overrides_for(mode, value)
+            if self.hardware is not None:
+                over["torque_limit"] = firmware_torque_limit(
+                    self.hardware, over.get("torque_limit")
+                )
             controller_config(
                 self.scenario_for(value),
                 mode,  # type: ignore[arg-type]  # one of MODES, checked by the CLI
                 self.seed,
-                **self.overrides_for(mode, value),
+                **over,
             )
 
     def specs(self) -> list[TrialSpec]:
@@ -253,6 +262,7 @@ class Campaign:
                 sweep_value=value,
                 scenario=scen[value],
                 overrides=self.overrides_for(mode, value),
+                hardware=self.hardware,
             )
             for i in range(self.trials)
             for mode, value in self.variants()
@@ -271,6 +281,7 @@ class Campaign:
             else {"param": self.sweep.param, "values": list(self.sweep.values)},
             "controller_overrides": json.loads(json.dumps(self.controller_overrides)),
             "scenario": scenario_mapping(self.scenario),
+            "hardware": None if self.hardware is None else dataclasses.asdict(self.hardware),
         }
 
     @classmethod
@@ -283,6 +294,9 @@ class Campaign:
             seed=int(data["seed"]),
             controller_overrides=dict(data.get("controller_overrides") or {}),
             sweep=None if sw is None else Sweep(sw["param"], tuple(float(v) for v in sw["values"])),
+            hardware=None
+            if data.get("hardware") is None
+            else from_mapping(HardwareProfile, data["hardware"], "hardware"),
         )
 
     def identity(self) -> dict[str, Any]:
@@ -361,6 +375,7 @@ def run_one(spec: TrialSpec) -> dict[str, str]:
             spec.seed,
             scenario=spec.scenario,
             controller_overrides=spec.overrides,
+            hardware=spec.hardware,
         )
     except Exception as exc:  # a bug, not a divergence: keep it visible
         return format_row(

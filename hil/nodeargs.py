@@ -179,3 +179,62 @@ def check_table(cls: type, data: dict[str, Any], where: str) -> Any:
     if not isinstance(data, dict):  # pragma: no cover - load_table checked it
         raise ConfigError(f"{where}: expected a table")
     return from_mapping(cls, data, where)
+
+
+def add_hardware_argument(p: argparse.ArgumentParser, drive_facing: bool) -> None:
+    """``--hardware FILE|default|none``: the drives' hardware profile (docs/hardware.md)."""
+    if drive_facing:
+        text = (
+            "hardware profile TOML of the drives (default: the packaged one, "
+            "protocol/hardware.toml); 'none': no drive limits, lockstep dry runs only"
+        )
+    else:
+        text = (
+            "apply a hardware profile's drive limits: FILE, or 'default' for the packaged "
+            "one (default: none, as in the paper's simulation)"
+        )
+    p.add_argument("--hardware", metavar="FILE|default|none", help=text)
+
+
+def hardware_profile(args: argparse.Namespace, drive_facing: bool) -> Any:
+    """The :class:`protocol.hardware.HardwareProfile` the options choose, or None.
+
+    Drive-facing commands have the limits on by default; 'none' is refused with the
+    realtime clock (a realtime run is what talks to real drives)."""
+    from protocol.hardware import NO_LIMITS, resolve_profile
+
+    choice = getattr(args, "hardware", None)
+    if drive_facing and choice == NO_LIMITS and getattr(args, "clock", "realtime") != "lockstep":
+        raise ConfigError(
+            "--hardware none: the drive limits stay on with --clock realtime "
+            "(no limits is for lockstep dry runs against the paper's simulation)"
+        )
+    return resolve_profile(choice, default_on=drive_facing)
+
+
+def firmware_torque_limit(profile: Any, asked: Any) -> float | None:
+    """The firmware's saturation [N·m]: ``asked`` (--torque-limit or [controller]
+    torque_limit) if given, checked not to exceed the drives' limit, else the
+    profile's; None only without a profile and without a request."""
+    import math
+
+    if asked is None:
+        return None if profile is None else float(profile.torque_limit)
+    if isinstance(asked, bool) or not isinstance(asked, int | float):
+        raise ConfigError(f"torque_limit: expected a number of N·m, got {asked!r}")
+    if not (math.isfinite(asked) and asked > 0):
+        raise ConfigError(f"torque_limit: expected a positive, finite number, got {asked!r}")
+    if profile is not None and asked > profile.torque_limit:
+        raise ConfigError(
+            f"torque_limit: {asked:g} N·m is above the drives' limit of "
+            f"{profile.torque_limit:g} N·m (hardware profile {profile.name!r}; "
+            "choose another with --hardware)"
+        )
+    return float(asked)
+
+
+def drive_limits_line(profile: Any) -> str:
+    """``drive limits: ...`` for outputs (none: the paper's simulation has none)."""
+    from protocol.hardware import NO_LIMITS_LINE
+
+    return NO_LIMITS_LINE if profile is None else str(profile.describe())

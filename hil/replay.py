@@ -221,6 +221,9 @@ class Settings:
     clock: str | None = None  #: None: detect from the log
     config: str | None = None
     torque_limit: float | None = None
+    #: the run's --hardware ('none': no limits); None: the packaged profile, as the
+    #: controller defaults to
+    hardware: str | None = None
     sources: dict[str, str] = field(default_factory=dict)  #: field -> where it came from
 
 
@@ -248,6 +251,15 @@ def _extra_float(argv: Any, flag: str) -> float | None:
                 return float(a.split("=", 1)[1])
         except ValueError:
             return None
+    return None
+
+
+def _extra_str(argv: Any, flag: str) -> str | None:
+    if not isinstance(argv, list | tuple):
+        return None
+    for i, a in enumerate(argv):
+        if a == flag and i + 1 < len(argv):
+            return str(argv[i + 1])
     return None
 
 
@@ -310,6 +322,7 @@ def resolve_settings(
     tl = _extra_float(opts.get("extra_controller"), "--torque-limit")
     if tl is not None:
         sources["torque_limit"] = "summary.json (extra_controller)"
+    hw = _extra_str(opts.get("extra_controller"), "--hardware")
     if log_mode is not None and m != log_mode and sources["mode"] != "command line":
         notes.append(f"mode {m} ({sources['mode']}), but the log's status frames say {log_mode}")
     return (
@@ -321,6 +334,7 @@ def resolve_settings(
             clock=clk,
             config=cfg,
             torque_limit=tl,
+            hardware=hw,
             sources=sources,
         ),
         notes,
@@ -338,6 +352,11 @@ def build_controller_config(st: Settings) -> ControllerConfig:
         sc = dataclasses.replace(sc, T=st.period)
     if st.torque_limit is not None:
         ctrl_over["torque_limit"] = st.torque_limit
+    elif "torque_limit" not in ctrl_over:  # the controller's default: the drives' limit
+        from protocol.hardware import resolve_profile
+
+        hw = resolve_profile(st.hardware, default_on=True)
+        ctrl_over["torque_limit"] = hw.torque_limit if hw is not None else None
     return controller_config(sc, st.mode, st.seed, **ctrl_over)  # type: ignore[arg-type]
 
 

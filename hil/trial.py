@@ -2,7 +2,12 @@
 
 The loop is exactly what the two nodes do over CAN in lockstep: at each k the
 plant reports its encoders, the core computes τ_k, the plant integrates T with
-τ_k held. The cost is the paper's: the accumulated Euclidean norm of the pose
+τ_k held. With a hardware profile (``hardware``) the firmware saturates at the
+profile's torque limit and the plant is driven, internal step by internal step,
+through the drives' limits exactly as the emulated axes apply them
+(:meth:`protocol.hardware.HardwareProfile.applied_torque`); a drive's overspeed
+trip ends the trial with a fault. Without one (the default, the paper's setting)
+nothing is limited. The cost is the paper's: the accumulated Euclidean norm of the pose
 error p_r,k − p_k over the run, from the *true* pose, heading error wrapped.
 """
 
@@ -22,8 +27,10 @@ from firmware.core.kinematic import wrap_angle
 from firmware.core.reference import Reference
 from hil.scenario import Scenario, controller_config, get_scenario, plant_config, with_fields
 from plant_emulator.physics.plant import Plant
+from protocol.hardware import HardwareProfile
 
 F64 = npt.NDArray[np.float64]
+TWO_PI = 2.0 * math.pi
 
 #: A trial whose pose-error norm exceeds this [m] (or turns non-finite) has diverged;
 #: it is stopped there and its cost is accumulated with this norm for the remaining
@@ -55,6 +62,10 @@ class TrialResult:
     fault: str | None
     wall_time: float
     series: dict[str, F64] | None = None
+    torque_limit: float | None = None  #: the firmware's saturation [N·m] (None: none)
+    saturated_steps: tuple[int, int] = (0, 0)  #: per wheel (right, left)
+    max_abs_law_torque: float = 0.0  #: largest |τ| the law asked for [N·m]
+    drive_limits: str | None = None  #: the hardware profile's name (None: no limits)
 
     def summary(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k != "series"}
@@ -69,6 +80,7 @@ def run_trial(
     scenario: str | Scenario = "paper",
     record: bool = False,
     controller_overrides: dict[str, Any] | None = None,
+    hardware: HardwareProfile | None = None,
 ) -> TrialResult:
     """Run one trial and return its cost (and, with ``record``, its time series).
 
@@ -80,7 +92,10 @@ def run_trial(
         sc = get_scenario(scenario, seconds)
     else:
         sc = scenario if seconds is None else with_fields(scenario, seconds=seconds)
-    ccfg = controller_config(sc, mode, seed, **(controller_overrides or {}))
+    over = dict(controller_overrides or {})
+    if hardware is not None:
+        over["torque_limit"] = _limit_under(hardware, over.get("torque_limit"))
+    ccfg = controller_config(sc, mode, seed, **over)
     ctrl = Controller(ccfg)
     plant = Plant(plant_config(sc, seed))
     ref = Reference(sc.reference)
@@ -98,6 +113,7 @@ def run_trial(
         }
     cost, max_tau, err = 0.0, 0.0, 0.0
     diverged_at: int | None = None
+    drive_fault: str | None = None
     t0 = time.perf_counter()
     for k in range(n):
         ref.sample(k * sc.T, rk)
@@ -120,7 +136,14 @@ def run_trial(
             S["tau"][k] = tau
             S["err"][k] = err
             S["nu"][k] = plant.nu
-        plant.advance(tau[0], tau[1])
+        if hardware is None:
+            plant.advance(tau[0], tau[1])
+        else:
+            drive_fault = advance_through_drives(plant, hardware, tau)
+            if drive_fault is not None:
+                diverged_at = k + 1
+                cost += DIVERGENCE_NORM * (n - k - 1)
+                break
     wall = time.perf_counter() - t0
     if record and diverged_at is not None:
         S = {key: v[:diverged_at] for key, v in S.items()}
@@ -135,7 +158,40 @@ def run_trial(
         max_torque=max_tau,
         diverged=diverged_at is not None,
         diverged_at=diverged_at,
-        fault=ctrl.fault,
+        fault=ctrl.fault or drive_fault,
         wall_time=wall,
         series=S if record else None,
+        torque_limit=ccfg.torque_limit,
+        saturated_steps=(ctrl.saturated[0], ctrl.saturated[1]),
+        max_abs_law_torque=ctrl.max_abs_law,
+        drive_limits=hardware.name if hardware is not None else None,
     )
+
+
+def _limit_under(hw: HardwareProfile, asked: Any) -> float:
+    """The firmware's saturation under profile ``hw`` (asked, if not above the drives')."""
+    from hil.nodeargs import firmware_torque_limit
+
+    limit = firmware_torque_limit(hw, asked)
+    assert limit is not None
+    return limit
+
+
+def advance_through_drives(
+    plant: Plant, hw: HardwareProfile, tau: tuple[float, float]
+) -> str | None:
+    """One interval T with setpoints ``tau`` held, internal step by internal step,
+    through the drives' limits as the emulated axes apply them (the same arithmetic,
+    the same order, so lockstep runs match bit for bit). Returns the overspeed trip,
+    if any: the drive disarms there, and a trial stops."""
+    trip = hw.overspeed
+    for _ in range(round(plant.cfg.T / plant.cfg.h)):
+        nr, nl = plant.nu
+        plant.advance(
+            hw.applied_torque(tau[0], nr / TWO_PI), hw.applied_torque(tau[1], nl / TWO_PI), 1
+        )
+        if trip is not None:
+            for side, nu in enumerate(plant.nu):
+                if not abs(nu / TWO_PI) <= trip:
+                    return f"drive {side}: overspeed ({abs(nu) / TWO_PI:.2f} turns/s)"
+    return None

@@ -9,13 +9,25 @@ State machine, as a real drive behaves for the commands dualcan uses:
 * ``Set_Controller_Mode``: Control_Mode 1 (torque) with Input_Mode 1 (passthrough)
   selects torque control; anything else leaves the torque input unused;
 * ``Set_Input_Torque``: the setpoint, applied by zero-order hold while in closed
-  loop and torque mode, and it feeds the watchdog. A non-finite torque is rejected:
-  CONTROLLER_FAILED is latched and the axis drops to IDLE;
-* the watchdog: in closed loop, no ``Set_Input_Torque`` for ``watchdog_timeout`` s →
-  WATCHDOG_TIMER_EXPIRED, IDLE, zero torque;
+  loop and torque mode, and it feeds the watchdog. With a hardware profile the
+  applied torque is what ODrive's ``Controller::update`` makes of it
+  (:meth:`protocol.hardware.HardwareProfile.applied_torque`: clamp at
+  ±torque_limit, the torque-mode velocity limiter, clamp again); setpoints beyond
+  the limit are counted (``clamped_commands``). ±inf is clamped like any other
+  value (``std::clamp`` does so on the drive). NaN passes ODrive's clamps and makes
+  the FOC modulation NaN: the motor error MODULATION_IS_NAN disarms the axis, axis
+  error MOTOR_FAILED, IDLE, torque 0 (Firmware/MotorControl/foc.cpp). Without a
+  profile any non-finite setpoint is latched the same way;
+* the watchdog: in closed loop, no command to the axis for ``watchdog_timeout`` s →
+  WATCHDOG_TIMER_EXPIRED, IDLE, zero torque. As on ODrive, every CANSimple command
+  addressed to the axis feeds it (``CANSimple::do_command`` calls
+  ``watchdog_feed()`` first), the remote requests for its estimates included;
 * ``Estop``: ESTOP_REQUESTED latched, IDLE, zero torque;
 * ``Clear_Errors``: clears the latched error (the axis stays IDLE);
-* overspeed (reported by the node): CONTROLLER_FAILED, IDLE.
+* overspeed (checked by the node after every internal step): with the profile's
+  ``enable_overspeed_error``, |vel| > vel_limit_tolerance·vel_limit sets the
+  controller error OVERSPEED and the axis error CONTROLLER_FAILED, IDLE: the
+  motor is disarmed and the wheel coasts (controller.cpp, main.cpp).
 
 Time is passed in (monotonic seconds): the axis owns no clock.
 """
@@ -25,37 +37,48 @@ from __future__ import annotations
 import math
 
 from protocol import codec
+from protocol.hardware import HardwareProfile
 
-#: ODrive 0.5 axis error bit for a controller fault (here: a non-finite torque input).
+#: ODrive 0.5 axis error bits: the motor disarmed (here: NaN torque, MODULATION_IS_NAN)
+AXIS_ERROR_MOTOR_FAILED = 0x40
+#: ... and the controller failed (here: OVERSPEED)
 AXIS_ERROR_CONTROLLER_FAILED = 0x200
+#: ODrive 0.5 controller error bit: |vel| > vel_limit_tolerance·vel_limit
+CONTROLLER_ERROR_OVERSPEED = 0x1
 
 
 class EmulatedAxis:
     """One wheel's motor controller."""
 
     __slots__ = (
+        "clamped_commands",
         "control_mode",
+        "controller_error",
         "error",
         "events",
         "input_mode",
         "input_torque",
         "last_torque_time",
+        "limits",
         "name",
         "state",
         "torque_commands",
-        "torque_limit",
+        "vel_limited_steps",
         "watchdog_timeout",
         "watchdog_trip_time",
     )
 
     def __init__(
-        self, name: str, watchdog_timeout: float | None, torque_limit: float | None = None
+        self, name: str, watchdog_timeout: float, limits: HardwareProfile | None = None
     ) -> None:
         self.name = name
         self.watchdog_timeout = watchdog_timeout
-        self.torque_limit = torque_limit
+        self.limits = limits
         self.state = codec.IDLE
         self.error = codec.AXIS_ERROR_NONE
+        self.controller_error = 0
+        self.clamped_commands = 0  # setpoints beyond ±torque_limit
+        self.vel_limited_steps = 0  # internal steps where the velocity limiter cut torque
         self.control_mode = 0
         self.input_mode = 0
         self.input_torque = 0.0
@@ -88,18 +111,32 @@ class EmulatedAxis:
 
     def set_input_torque(self, torque: float, now: float) -> None:
         self.torque_commands += 1
-        if not math.isfinite(torque):
-            self._latch(AXIS_ERROR_CONTROLLER_FAILED, f"non-finite torque {torque!r} rejected")
+        self.feed(now)
+        lim = self.limits
+        if math.isnan(torque) or (lim is None and not math.isfinite(torque)):
+            self._latch(AXIS_ERROR_MOTOR_FAILED, f"torque {torque!r}: modulation NaN, disarmed")
             return
-        lim = self.torque_limit
-        if lim is not None:
-            torque = min(max(torque, -lim), lim)
+        if lim is not None and abs(torque) > lim.torque_limit:
+            self.clamped_commands += 1
         self.input_torque = torque
+
+    def feed(self, now: float) -> None:
+        """A command addressed to this axis arrived: feed the watchdog."""
         self.last_torque_time = now
 
     def overspeed(self, rate: float) -> None:
         """The wheel exceeds the drive's speed limit: the drive faults and disarms."""
-        self._latch(AXIS_ERROR_CONTROLLER_FAILED, f"overspeed ({rate:.1f} rad/s)")
+        self.controller_error |= CONTROLLER_ERROR_OVERSPEED
+        self._latch(AXIS_ERROR_CONTROLLER_FAILED, f"overspeed ({rate:.2f} turns/s)")
+
+    def check_overspeed(self, vel: float) -> bool:
+        """Trip on the profile's overspeed limit at wheel rate ``vel`` [turns/s]."""
+        lim = self.limits
+        trip = lim.overspeed if lim is not None else None
+        if trip is not None and self.state == codec.CLOSED_LOOP_CONTROL and abs(vel) > trip:
+            self.overspeed(vel)
+            return True
+        return False
 
     def estop(self) -> None:
         self._latch(codec.AXIS_ERROR_ESTOP_REQUESTED, "Estop")
@@ -113,11 +150,7 @@ class EmulatedAxis:
     def check_watchdog(self, now: float) -> bool:
         """Trip the watchdog if due; True if it tripped now."""
         wd = self.watchdog_timeout
-        if (
-            wd is not None
-            and self.state == codec.CLOSED_LOOP_CONTROL
-            and now - self.last_torque_time > wd
-        ):
+        if self.state == codec.CLOSED_LOOP_CONTROL and now - self.last_torque_time > wd:
             if self.watchdog_trip_time is None:
                 self.watchdog_trip_time = now
             self._latch(
@@ -134,11 +167,23 @@ class EmulatedAxis:
             and self.input_mode == codec.INPUT_MODE_PASSTHROUGH
         )
 
-    def applied_torque(self) -> float:
-        """Torque on the wheel now [N·m]: the setpoint in closed-loop torque mode, else 0."""
+    def applied_torque(self, vel: float = 0.0) -> float:
+        """Torque on the wheel now [N·m] at wheel rate ``vel`` [turns/s]: in closed-loop
+        torque mode the setpoint through the profile's limits, else 0."""
         if self.state == codec.CLOSED_LOOP_CONTROL and self.torque_mode:
-            return self.input_torque
+            lim = self.limits
+            if lim is None:
+                return self.input_torque
+            return lim.applied_torque(self.input_torque, vel)
         return 0.0
+
+    def applied_torque_counted(self, vel: float) -> float:
+        """:meth:`applied_torque`, counting the steps the velocity limiter cut it."""
+        t = self.applied_torque(vel)
+        lim = self.limits
+        if lim is not None and abs(t) < abs(self.input_torque) and abs(t) < lim.torque_limit:
+            self.vel_limited_steps += 1
+        return t
 
     def _latch(self, bit: int, why: str) -> None:
         self.error |= bit

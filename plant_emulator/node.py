@@ -41,7 +41,10 @@ from plant_emulator.axis import EmulatedAxis
 from plant_emulator.physics.plant import Plant
 from protocol import codec
 from protocol.configtools import MAX_SECONDS, ConfigError
+from protocol.hardware import HardwareProfile, check_timeout, load_profile
 from protocol.status import StatusWriter
+
+TWO_PI = 2.0 * math.pi
 
 Clock = Literal["lockstep", "realtime"]
 
@@ -51,7 +54,8 @@ class EmulatorNodeConfig:
     """Behaviour of the emulator node (times in seconds)."""
 
     clock: Clock = "lockstep"
-    watchdog_timeout: float | None = 0.5
+    #: the drives' torque watchdog [s]; None: the hardware profile's (never off)
+    watchdog_timeout: float | None = None
     heartbeat_period: float = 0.1
     encoder_period: float | None = 0.01  #: realtime cyclic estimates (ODrive default 10 ms)
     right_node: int = codec.AXIS_RIGHT
@@ -62,18 +66,18 @@ class EmulatorNodeConfig:
     #: exit when no frame at all arrives for this long: code 0 if the axes had been run
     #: and left IDLE without error (the controller finished), else 1
     idle_exit: float | None = 30.0
-    torque_limit: float | None = None  #: the drives' own limit (None: as commanded)
     truth_capacity: int = 200_000  #: preallocated rows of the recorded truth
-    overspeed: float = 300.0  #: wheel rate [rad/s] at which a drive trips (and stops)
+    #: divergence guard [rad/s]: a wheel faster than this (or a non-finite state) trips
+    #: both drives and stops the wheels, with or without a hardware profile (the
+    #: profile's own overspeed trip is ODrive's, per axis, and much lower)
+    overspeed: float = 300.0
     estimate_capacity: int = 0  #: rows of the per-estimate send records (timing; 0: none)
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
             raise ConfigError(f"clock: expected 'lockstep' or 'realtime', got {self.clock!r}")
-        if self.watchdog_timeout is not None and not self.watchdog_timeout > 0:
-            raise ConfigError(
-                f"watchdog_timeout: expected a positive number, got {self.watchdog_timeout!r}"
-            )
+        if self.watchdog_timeout is not None:
+            check_timeout("watchdog_timeout", self.watchdog_timeout)
         if not self.heartbeat_period > 0:
             raise ConfigError(
                 f"heartbeat_period: expected a positive number, got {self.heartbeat_period!r}"
@@ -102,15 +106,20 @@ class EmulatorNode:
         status: StatusWriter | None = None,
         log: Callable[[str], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        hardware: HardwareProfile | None = None,
     ) -> None:
         self.bus, self.plant, self.cfg = bus, plant, cfg
+        self.hardware = hardware  # None: no drive limits (the paper's simulation)
         self.status = status or StatusWriter(None, "emulator")
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.now = clock
         self.classifier = codec.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
         wd = cfg.watchdog_timeout
-        self.axes = (EmulatedAxis("0 (right)", wd, cfg.torque_limit),
-                     EmulatedAxis("1 (left)", wd, cfg.torque_limit))  # fmt: skip
+        if wd is None:
+            wd = (hardware or load_profile()).watchdog_timeout
+        self.watchdog_timeout = wd
+        self.axes = (EmulatedAxis("0 (right)", wd, hardware),
+                     EmulatedAxis("1 (left)", wd, hardware))  # fmt: skip
         ids = self.classifier.ids
         c = codec
         self._hb = (_msg(ids[c.HEARTBEAT_RIGHT]), _msg(ids[c.HEARTBEAT_LEFT]))
@@ -180,6 +189,7 @@ class EmulatorNode:
             if side is not None:
                 self.counts[codec.ENCODER_RIGHT + side] += 1
                 self.consumed += 1
+                self.axes[side].feed(self._last_rx)
                 self.reply_rtr(side)
                 return
         kind = self.classifier.classify_message(msg)
@@ -197,6 +207,7 @@ class EmulatorNode:
         axis = self.axes[side] if base <= codec.CLEAR_ERRORS_RIGHT else None
         if axis is not None and base != codec.HEARTBEAT_RIGHT and base != codec.ENCODER_RIGHT:
             self.consumed += 1  # a command to one of our axes (the classifier checked the DLC)
+            axis.feed(self._last_rx)
         if base == codec.TORQUE_RIGHT and axis is not None:
             t = codec.decode_input_torque(data)
             if t is not None:
@@ -284,8 +295,8 @@ class EmulatorNode:
         return all(ax.state == codec.CLOSED_LOOP_CONTROL for ax in self.axes)
 
     def _check_watchdogs(self, now: float) -> None:
-        wd = self.cfg.watchdog_timeout
-        if wd is not None and any(
+        wd = self.watchdog_timeout
+        if any(
             ax.state == codec.CLOSED_LOOP_CONTROL and now - ax.last_torque_time > wd
             for ax in self.axes
         ):
@@ -385,8 +396,7 @@ class EmulatorNode:
             if now >= next_hb:
                 self.send_heartbeats()
                 next_hb = now + hb
-            wd = self.cfg.watchdog_timeout
-            timeout = min(next_hb - now, wd / 4 if wd else 0.25)
+            timeout = min(next_hb - now, self.watchdog_timeout / 4)
             msg = self._recv(timeout)
             if msg is not None:
                 self.handle(msg)
@@ -399,13 +409,10 @@ class EmulatorNode:
                 next_hb = now + hb
                 self.publish()
             elif self.armed and self.closed_loop and self.fresh[0] and self.fresh[1]:
-                tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
-                self._record_torque(tr, tl)
-                self.plant.advance(tr, tl)
+                self._advance_T()
                 self._integrated[0] = self.axes[0].torque_commands
                 self._integrated[1] = self.axes[1].torque_commands
                 self.sim_step += 1
-                self._guard_overspeed()
                 if self.sim_step % self._hb_steps == 0:
                     self.send_heartbeats()
                 next_hb = now + hb
@@ -424,7 +431,6 @@ class EmulatorNode:
         at most one second of them (a longer stall skips the rest, counted).
         Returns True if at least one step was integrated.
         """
-        plant = self.plant
         due = int((now - self._t0) / self._h) - self._tick
         if due <= 0:
             return False
@@ -433,26 +439,50 @@ class EmulatorNode:
             self._tick += due - self._max_catchup
             due = self._max_catchup
         for _ in range(due):
-            tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
             if self._tick % self._n_per_T == 0:
                 self._record_truth()
-                self._record_torque(tr, tl)
-            plant.advance(tr, tl, n_steps=1)
+            self._substep(self._tick % self._n_per_T == 0)
             self._tick += 1
             if self._tick % self._n_per_T == 0:
                 self.sim_step += 1
         self._integrated[0] = self.axes[0].torque_commands
         self._integrated[1] = self.axes[1].torque_commands
-        self._guard_overspeed()
         return True
 
+    def _advance_T(self) -> None:
+        """Lockstep: one interval T, internal step by internal step (the drives limit
+        and check every step); without a profile in one call (the same arithmetic)."""
+        if self.hardware is None:
+            tr, tl = self.axes[0].applied_torque(), self.axes[1].applied_torque()
+            self._record_torque(tr, tl)
+            self.plant.advance(tr, tl)
+            self._guard_overspeed()
+            return
+        for i in range(self._n_per_T):
+            self._substep(i == 0)
+
+    def _substep(self, record: bool) -> None:
+        """One internal step h with the torques the drives apply at the wheels' rates."""
+        nr, nl = self.plant.nu
+        ax = self.axes
+        tr = ax[0].applied_torque_counted(nr / TWO_PI)
+        tl = ax[1].applied_torque_counted(nl / TWO_PI)
+        if record:
+            self._record_torque(tr, tl)
+        self.plant.advance(tr, tl, n_steps=1)
+        nr, nl = self.plant.nu
+        if ax[0].check_overspeed(nr / TWO_PI) | ax[1].check_overspeed(nl / TWO_PI):
+            self._drain_events()
+            self.send_heartbeats()  # report the error promptly, as the drive would
+        self._guard_overspeed()
+
     def _guard_overspeed(self) -> None:
-        """A drive trips on overspeed (and a numerically exploding robot is stopped)."""
+        """Divergence guard: a numerically exploding robot trips both drives, stopped."""
         nr, nl = self.plant.nu
         lim = self.cfg.overspeed
         if not (abs(nr) <= lim and abs(nl) <= lim):  # also catches NaN
             for ax in self.axes:
-                ax.overspeed(max(abs(nr), abs(nl)))
+                ax.overspeed(max(abs(nr), abs(nl)) / TWO_PI)
             self.plant.stop_wheels()
             self._drain_events()
 
@@ -561,6 +591,11 @@ class EmulatorNode:
             "axis_errors": [ax.error for ax in self.axes],
             "axis_states": [ax.state for ax in self.axes],
             "torque_commands": [ax.torque_commands for ax in self.axes],
+            "controller_errors": [ax.controller_error for ax in self.axes],
+            "drive_limits": dataclasses.asdict(self.hardware) if self.hardware else None,
+            "watchdog_timeout": self.watchdog_timeout,
+            "clamped_commands": [ax.clamped_commands for ax in self.axes],
+            "vel_limited_steps": [ax.vel_limited_steps for ax in self.axes],
             "rtr_replies": self.rtr_replies,
             "rtr_ignored": self.rtr_ignored,
             "skipped_ticks": self.skipped_ticks,

@@ -117,12 +117,12 @@ def test_watchdog_estop_and_clear_errors_through_real_frames() -> None:
         host.send(msg(0x002))  # Estop
         assert _wait_for(lambda: emu.axes[0].error & codec.AXIS_ERROR_ESTOP_REQUESTED)
         assert emu.axes[0].state == codec.IDLE and emu.axes[0].applied_torque() == 0.0
-        # a non-finite torque is rejected as a drive would
+        # a NaN torque disarms the axis as ODrive does (MODULATION_IS_NAN: MOTOR_FAILED)
         host.send(msg(0x018))
         host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
         assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
         host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), math.nan)))
-        assert _wait_for(lambda: emu.axes[0].error & 0x200)
+        assert _wait_for(lambda: emu.axes[0].error & 0x40)
         assert emu.axes[0].state == codec.IDLE
         assert emu.axes[1].state == codec.IDLE  # the other axis was never addressed
     finally:

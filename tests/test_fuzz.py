@@ -35,7 +35,7 @@ from firmware.faults import Fault
 from firmware.node import FirmwareNode, NodeConfig
 from hil.fuzz import GROUPS, KINDS, FrameFuzzer, parse_kinds, parse_rate, run_fuzzer
 from hil.scenario import controller_config, get_scenario, plant_config
-from plant_emulator.axis import AXIS_ERROR_CONTROLLER_FAILED
+from plant_emulator.axis import AXIS_ERROR_MOTOR_FAILED
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
 from protocol import codec
@@ -131,8 +131,8 @@ def test_emulator_receive_path_survives_1e5_hostile_frames(clock: str) -> None:
     assert_emulator_accounts(node, N_FUZZ)
     for ax in node.axes:
         assert math.isfinite(ax.input_torque) and math.isfinite(ax.applied_torque())
-    # NaN torques were rejected and latched as CONTROLLER_FAILED
-    assert all(ax.error & AXIS_ERROR_CONTROLLER_FAILED for ax in node.axes)
+    # NaN torques disarmed the axes as on ODrive (MODULATION_IS_NAN: MOTOR_FAILED)
+    assert all(ax.error & AXIS_ERROR_MOTOR_FAILED for ax in node.axes)
     # RTR requests for the estimates: answered (realtime) or counted as ignored (lockstep)
     rtr = node.rtr_replies + node.rtr_ignored
     assert 0 < rtr <= sent["rtr"]
@@ -197,7 +197,7 @@ def test_firmware_rejects_bad_estimates_at_decode() -> None:
     assert node.enc_count == [1, 0] and node.enc_pos[0] == 1.5 and node.enc_vel[0] == -2.0
 
 
-def test_emulator_non_finite_torque_latches_controller_failed_and_idle() -> None:
+def test_emulator_nan_torque_latches_motor_failed_and_idle() -> None:
     node = emulator_node()
     for side in (0, 1):
         node.axes[side].set_controller_mode(codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH)
@@ -209,7 +209,7 @@ def test_emulator_non_finite_torque_latches_controller_failed_and_idle() -> None
     nan = bytearray(b"\x00\x00\xc0\x7f") + bytearray(4)
     node.handle(can.Message(arbitration_id=tq, is_extended_id=False, data=nan))
     left, right = node.axes[1], node.axes[0]
-    assert left.error & AXIS_ERROR_CONTROLLER_FAILED and left.state == codec.IDLE
+    assert left.error & AXIS_ERROR_MOTOR_FAILED and left.state == codec.IDLE
     assert left.applied_torque() == 0.0
     assert right.state == codec.CLOSED_LOOP_CONTROL and right.error == 0  # only that axis
     # the latched error refuses closed loop until cleared (by a person)

@@ -177,7 +177,9 @@ class ControllerConfig:
 
     ``yd``: "consistent" (DESIGN.md point 2, y_d = ν_c,k+1 − ν_k + k_d(ν_c,k − ν_k))
     or "printed" (Definition 3.9 as printed, y_d = ν_c,k+1 − ν_c,k).
-    ``torque_limit`` [N·m] clips each wheel torque; None = no limit (the paper).
+    ``torque_limit`` [N·m] saturates each wheel torque (the drives' limit of the
+    hardware profile, by default, on every drive-facing command); None = no limit
+    (the paper's simulation).
     ``initial_pose`` (x, y, φ) [m, m, rad] is the robot's known start pose.
     ``wire_float32`` rounds output torques to float32, as the CAN frame carries them
     (off only to check closed-loop algebra to float64 precision).
@@ -239,6 +241,10 @@ class ControllerConfig:
                     )
         if self.torque_limit is not None:
             _positive("torque_limit", self.torque_limit)
+            if not math.isfinite(self.torque_limit):
+                raise ConfigError(
+                    f"torque_limit: expected a finite number, got {self.torque_limit!r}"
+                )
         if not all(math.isfinite(v) for v in self.initial_pose):
             raise ConfigError(f"initial_pose: expected finite numbers, got {self.initial_pose!r}")
 

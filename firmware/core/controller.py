@@ -14,8 +14,12 @@ Per step (symbols of the paper):
 3. TNA: τ_k by (7) with the nominal model. Adaptive modes: the Kalman update (12)
    with y_k = ν_k − ν_k−1 and H_k−1 = [Φ_k−1 Γ_k−1]; f̂_k by (9), Ĝ_k by (10);
    y_d,k+1 (Def. 3.9 or DESIGN.md point 2); τ_k by (14).
-4. Torque limit; a non-finite torque or estimate is never output: the core
-   latches ``fault`` and returns zeros from then on.
+4. Saturation at ±torque_limit (the drives' limit, from the hardware profile),
+   rounded to float32 inside the limit; the core counts the saturated steps per
+   wheel and the largest |τ| the law asked for. The estimator's Γ_k of the next
+   update is built from this τ_k, the torque actually commanded. A non-finite
+   torque or estimate is never output: the core latches ``fault`` and returns
+   zeros from then on.
 """
 
 from __future__ import annotations
@@ -41,6 +45,14 @@ _F32 = np.float32
 def f32(x: float) -> float:
     """x rounded to IEEE-754 binary32, as a Python float (what CAN carries)."""
     return float(_F32(x))
+
+
+def f32_at_most(x: float) -> float:
+    """The largest float32 value <= x (x > 0), as a Python float."""
+    y = _F32(x)
+    if float(y) > x:
+        y = np.nextafter(y, _F32(0.0))
+    return float(y)
 
 
 class Controller:
@@ -76,6 +88,11 @@ class Controller:
         self.tau = (0.0, 0.0)  # τ_k (as output)
         self.innovation = (0.0, 0.0)  # i_k
         self.fault: str | None = None
+        lim = cfg.torque_limit
+        #: the limit as the largest float32 <= torque_limit (rounding never exceeds it)
+        self.lim32 = None if lim is None else f32_at_most(lim)
+        self.saturated = [0, 0]  #: steps whose law output exceeded the limit, per wheel
+        self.max_abs_law = 0.0  #: largest |τ| the law asked for (before saturation)
         self._resync = False  # after skipped instants: y_k would span several T
 
     # ------------------------------------------------------------------ step
@@ -112,9 +129,7 @@ class Controller:
 
         if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
             return self._latch("non-finite torque from the control law")
-        lim = cfg.torque_limit
-        if lim is not None:
-            tau = (min(max(tau[0], -lim), lim), min(max(tau[1], -lim), lim))
+        tau = self._saturate(tau)
         if cfg.wire_float32:
             tau = (f32(tau[0]), f32(tau[1]))
         if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
@@ -125,6 +140,23 @@ class Controller:
         self.tau = tau
         self.k += 1
         return tau
+
+    def _saturate(self, tau: tuple[float, float]) -> tuple[float, float]:
+        """τ_k clipped to ±lim32, counted per wheel; the law's |τ| peak kept."""
+        a = max(abs(tau[0]), abs(tau[1]))
+        if a > self.max_abs_law:
+            self.max_abs_law = a
+        lim = self.lim32
+        if lim is None:
+            return tau
+        r, l_ = tau
+        if abs(r) > lim:
+            self.saturated[0] += 1
+            r = lim if r > 0 else -lim
+        if abs(l_) > lim:
+            self.saturated[1] += 1
+            l_ = lim if l_ > 0 else -lim
+        return r, l_
 
     def _adaptive(
         self, nu: tuple[float, float], nu_c: tuple[float, float], nu_c_next: tuple[float, float]
