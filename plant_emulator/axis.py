@@ -127,7 +127,7 @@ class EmulatedAxis:
     def overspeed(self, rate: float) -> None:
         """The wheel exceeds the drive's speed limit: the drive faults and disarms."""
         self.controller_error |= CONTROLLER_ERROR_OVERSPEED
-        self._latch(AXIS_ERROR_CONTROLLER_FAILED, f"overspeed ({rate:.2f} turns/s)")
+        self._latch(AXIS_ERROR_CONTROLLER_FAILED, f"overspeed ({rate:.3f} turns/s)")
 
     def check_overspeed(self, vel: float) -> bool:
         """Trip on the profile's overspeed limit at wheel rate ``vel`` [turns/s]."""

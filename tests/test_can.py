@@ -25,6 +25,7 @@ from hil.trial import run_trial
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
 from protocol import codec
+from protocol.hardware import load_profile
 
 
 def _emulator(channel: str, seed: int = 0, **cfg: object) -> tuple[EmulatorNode, threading.Thread]:
@@ -214,21 +215,44 @@ def test_startup_without_drives_is_a_startup_fault() -> None:
 # ------------------------------------------------------------- 2: lockstep equality
 
 
-def test_lockstep_over_the_default_bus_equals_the_in_process_trial(tmp_path: Path) -> None:
-    """Two real processes over python-can-remote: torques and cost bit for bit."""
+@pytest.mark.parametrize("limits", ["profile", "none", "tight"])
+def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
+    tmp_path: Path, limits: str
+) -> None:
+    """Two real processes over python-can-remote: torques, cost and saturation counts
+    bit for bit against the in-process trial with the same drive limits: the packaged
+    profile (the run's default), none (the paper's simulation), and a profile whose
+    limits bind often (its torque limit, velocity limiter and all)."""
+    hw_file = tmp_path / "tight.toml"
+    hw_file.write_text('name = "tight"\ntorque_limit = 4.0\nvel_limit = 2.2\nvel_gain = 10.0\n')
+    flag = {"profile": (), "none": ("--hardware", "none"), "tight": ("--hardware", str(hw_file))}
+    hw = {"profile": load_profile(), "none": None, "tight": load_profile(hw_file)}[limits]
+    out = tmp_path / "run"
+    extra_c = (*flag[limits], *(("--torque-limit", "4.0") if limits == "tight" else ()))
     code, s = run_hil(
-        RunOptions(mode="dual", seconds=20, seed=3, out=str(tmp_path), progress=False)
-    )
+        RunOptions(mode="dual", seconds=20, seed=3, out=str(out), progress=False,
+                   extra_controller=extra_c, extra_emulator=flag[limits])
+    )  # fmt: skip
     assert code == 0, s["processes"]
-    trial = run_trial("dual", seed=3, seconds=20, record=True)
+    trial = run_trial("dual", seed=3, seconds=20, record=True, hardware=hw)
     assert trial.series is not None
     assert s["cost"] == trial.cost
-    tr, tl = log_frames(tmp_path / "can.log")["torques"]
+    tr, tl = log_frames(out / "can.log")["torques"]
     n = trial.steps
     # start-up zero, the n commanded torques, the safe-stop zero
     assert len(tr) == len(tl) == n + 2
     assert np.array_equal(np.array([tr[1 : n + 1], tl[1 : n + 1]]).T, trial.series["tau"])
     assert s["cycles"] == n
+    sat = s["saturation"]
+    assert sat["torque_limit"] == trial.torque_limit
+    assert sat["saturated_steps"] == list(trial.saturated_steps)
+    # the law's unsaturated peak never goes on the wire (float64, the core's own)
+    assert sat["max_abs_law_torque"] == pytest.approx(trial.max_abs_law_torque, rel=1e-12)
+    if limits == "tight":  # the case is not vacuous: the limits did bind
+        assert min(trial.saturated_steps) > 0 and max(sat["vel_limited_steps"]) > 0
+        assert max(abs(t) for t in tr + tl) <= 4.0
+    if limits == "none":
+        assert sat["torque_limit"] is None and sat["drive_limits"] is None
 
 
 def test_lockstep_with_python_can_virtual_bus_in_one_process() -> None:
@@ -310,7 +334,10 @@ def test_dualcan_run_end_to_end_from_the_cli(tmp_path: Path) -> None:
     from hil.scenario import with_fields
 
     quieter = with_fields(get_scenario("paper"), eps_sigma=0.02, seconds=5)
-    assert summary["cost"] == run_trial("dual", seed=0, scenario=quieter).cost
+    # the run's default is the packaged hardware profile: the trial with the same limits
+    assert summary["cost"] == run_trial("dual", seed=0, scenario=quieter,
+                                        hardware=load_profile()).cost  # fmt: skip
+    assert "drive limits: odrive-d5065-10to1" in r.stdout
     status = json.loads((tmp_path / "run.status.json").read_text())
     assert status["node"] == "run" and status["state"] == "stopped" and status["cycles"] == 100
     assert "ok:" in r.stdout
@@ -334,7 +361,7 @@ def test_socketcan_vcan0_lockstep_equals_sim(tmp_path: Path) -> None:
     code, s = run_hil(RunOptions(seconds=5, interface="socketcan", channel="vcan0",
                                  out=str(tmp_path), progress=False))  # fmt: skip
     assert code == 0
-    assert s["cost"] == run_trial("dual", seed=0, seconds=5).cost
+    assert s["cost"] == run_trial("dual", seed=0, seconds=5, hardware=load_profile()).cost
 
 
 @pytest.mark.parametrize("no_filters", [False, True])
