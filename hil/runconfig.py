@@ -10,7 +10,7 @@ Example::
 
     [controller]
     q3_scale = -0.5      # only with mode = "dual"
-    torque_limit = 20.0
+    torque_limit = 10.0   # at most the hardware profile's (12 N·m) where drives are involved
 
     [node]               # the firmware node (firmware.node.NodeConfig)
     stale_periods = 5

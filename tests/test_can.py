@@ -224,7 +224,7 @@ def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
     profile (the run's default), none (the paper's simulation), and a profile whose
     limits bind often (its torque limit, velocity limiter and all)."""
     hw_file = tmp_path / "tight.toml"
-    hw_file.write_text('name = "tight"\ntorque_limit = 4.0\nvel_limit = 2.2\nvel_gain = 10.0\n')
+    hw_file.write_text('name = "tight"\ntorque_limit = 4.0\nvel_limit = 2.0\nvel_gain = 10.0\n')
     flag = {"profile": (), "none": ("--hardware", "none"), "tight": ("--hardware", str(hw_file))}
     hw = {"profile": load_profile(), "none": None, "tight": load_profile(hw_file)}[limits]
     out = tmp_path / "run"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -365,3 +366,25 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
     assert s["complete"] and set(s["modes"]) == {"hce", "cautious", "dual", "tna"}
     assert s["modes"]["dual"]["trials"] == 2
     assert main(["montecarlo", "--out", str(out), "--trials", "2"]) == 2  # exists: usage error
+
+
+def test_same_trial_same_cost_as_sim_with_the_drive_limits(tmp_path: Path) -> None:
+    """With the hardware profile on both sides, trial i of a campaign is still
+    ``dualcan sim --seed i --hardware default``, bit for bit, saturation included;
+    the output says which limits applied."""
+    from protocol.hardware import load_profile
+
+    hw = load_profile()
+    camp = dataclasses.replace(_campaign(trials=2, seconds=10.0, modes=("hce",)), hardware=hw)
+    run_campaign(camp, tmp_path / "mc", InlineExecutor(), progress=False)
+    costs = _costs(tmp_path / "mc" / "results.csv")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "hil", "sim", "--json", "--mode", "hce", "--seed", "1"]
+    out = subprocess.run([*cmd, "--seconds", "10", "--hardware", "default"], cwd=ROOT, env=env,
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    s = json.loads(out.stdout)
+    assert s["cost"] == costs[(1, "hce", "")] and s["drive_limits"] == hw.name
+    assert s["torque_limit"] == hw.torque_limit and max(s["saturated_steps"]) > 0
+    plain = subprocess.run([*cmd[:4], "--seconds", "1"], cwd=ROOT, env=env,
+                           capture_output=True, text=True, check=True)  # fmt: skip
+    assert "drive limits: none (the paper's simulation has none)" in plain.stdout
