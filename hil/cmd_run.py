@@ -95,7 +95,8 @@ def _saturation_line(s: dict[str, object]) -> str:
     return (
         f"saturation: ±{sat['torque_limit']:g} N·m, {steps[0]}/{steps[1]} steps "
         f"(right/left), law peak {sat.get('max_abs_law_torque') or 0.0:.2f} N·m; "
-        f"drives clamped {sat.get('clamped_commands')} commands"
+        f"drives clamped {sat.get('clamped_commands')} commands, velocity limiter "
+        f"{sat.get('vel_limited_steps')} internal steps"
     )
 
 
