@@ -156,7 +156,7 @@ def check_node_timeouts(cfg: NodeConfig) -> None:
     sp = cfg.stale_periods
     if isinstance(sp, bool) or not isinstance(sp, int) or not 1 <= sp <= STALE_PERIODS_MAX:
         raise ConfigError(
-            f"stale_periods: expected an integer in [1, {STALE_PERIODS_MAX}], got {sp!r}"
+            f"stale_periods: expected an integer >= 1 and <= {STALE_PERIODS_MAX}, got {sp!r}"
         )
     if cfg.stale_floor != 0:
         check_timeout("stale_floor", cfg.stale_floor)

@@ -30,6 +30,7 @@ from firmware.core.controller import Controller
 from hil import cli
 from hil.replay import (
     ReplayInput,
+    Settings,
     build_controller_config,
     infer_deadlines,
     load_log,
@@ -174,8 +175,12 @@ def test_every_log_format_python_can_reads(lockstep_run, tmp_path, suffix):
 @pytest.mark.slow
 def test_a_realtime_run_is_compared_not_matched(tmp_path):
     out = tmp_path / "rt"
+    # limits too wide to bind: a changed gain must show from the first step on (a
+    # saturated torque is the same for both gains)
+    wide = tmp_path / "wide.toml"
+    wide.write_text("torque_limit = 1000.0\nvel_limit = 100.0\n", encoding="utf-8")
     r = dualcan("run", "--seconds", "3", "--clock", "realtime", "--out", str(out),
-                "--no-progress")  # fmt: skip
+                "--no-progress", "--hardware", str(wide))  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     rep = dualcan("replay", str(out / "can.log"))
     assert rep.returncode == 0, rep.stdout + rep.stderr
@@ -345,13 +350,21 @@ def test_another_seed_mismatches_from_step_0(tmp_path):
     assert res.mismatches and res.mismatches[0].k == 0
 
 
+def _unlimited(st: Settings) -> Settings:
+    """``st`` as a run with ``--hardware none`` (no torque saturation)."""
+    import dataclasses
+
+    return dataclasses.replace(st, hardware="none")
+
+
 def synthetic_realtime(seed: int = 0, lag_at=(3, 11), skip_after: int = 6) -> list[can.Message]:
     """A realtime session: cyclic estimates every 10 ms, RTR requests at each deadline
     and their answers, torques. The node uses the answers, except at ``lag_at``
     cycles, where it had not read past the last estimate before its requests; the two
-    deadlines after ``skip_after`` are skipped (a stall)."""
+    deadlines after ``skip_after`` are skipped (a stall). No drive limits: saturated
+    torques cannot identify their inputs (docs/hardware.md)."""
     st, _ = resolve_settings("/nonexistent/x.log", mode="dual", seed=seed)
-    ctrl = Controller(build_controller_config(st))
+    ctrl = Controller(build_controller_config(_unlimited(st)))
     T, t0 = 0.05, 100.0
     buf = bytearray(8)
 
@@ -399,14 +412,14 @@ def synthetic_realtime(seed: int = 0, lag_at=(3, 11), skip_after: int = 6) -> li
 def test_realtime_replay_identifies_what_the_node_had_read(tmp_path):
     inp = load_log(write_log(tmp_path / "rt.log", synthetic_realtime()), max_speed=200.0)
     st, _ = resolve_settings(tmp_path / "rt.log", mode="dual", seed=0)
-    cfg = build_controller_config(st)
+    cfg = build_controller_config(_unlimited(st))
     res = replay(inp, cfg, "realtime")
     assert len(res.steps) == 18 and not res.mismatches, [s.k for s in res.mismatches]
     assert res.identified == 2 and res.skipped_deadlines == 2
     assert [s.deadline for s in res.steps] == [k for k in range(20) if k not in (7, 8)]
     # another firmware (here: another ŵ0) is different from the first step on
     st1, _ = resolve_settings(tmp_path / "rt.log", mode="dual", seed=1)
-    other = replay(inp, build_controller_config(st1), "realtime")
+    other = replay(inp, build_controller_config(_unlimited(st1)), "realtime")
     assert other.mismatches and other.mismatches[0].k == 0
 
 
