@@ -9,6 +9,7 @@ import time
 import uuid
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -330,3 +331,26 @@ def test_profile_file_is_checked_strictly(tmp_path: Path) -> None:
         with pytest.raises(ConfigError, match=key):
             load_profile(bad)
     assert load_profile().name == "odrive-d5065-10to1"
+
+
+def test_every_command_to_the_axis_feeds_the_watchdog_as_on_odrive() -> None:
+    """CANSimple::do_command feeds the watchdog before it looks at the command: the
+    estimate RTRs keep an axis alive; silence, or frames for another node, do not."""
+    now = [0.0]
+    plant = Plant(plant_config(get_scenario("paper"), 0))
+    cfg = EmulatorNodeConfig(watchdog_timeout=0.2)
+    node = EmulatorNode(vbus(f"t-{uuid.uuid4()}"), plant, cfg, log=lambda s: None,
+                        clock=lambda: now[0], hardware=load_profile())  # fmt: skip
+    for ax in node.axes:
+        ax.set_controller_mode(codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH)
+        ax.set_axis_state(codec.CLOSED_LOOP_CONTROL, 0.0)
+    rtr = can.Message(arbitration_id=0x009, is_extended_id=False, is_remote_frame=True, dlc=8)
+    other = msg(codec.arbitration_id(5, codec.CMD_SET_INPUT_TORQUE), bytes(8))
+    for _ in range(10):  # 1 s: RTRs to axis 0 every 0.1 s, only foreign frames for axis 1
+        now[0] += 0.1
+        node.handle(rtr)
+        node.handle(other)
+        node._check_watchdogs(now[0])
+    assert node.axes[0].state == codec.CLOSED_LOOP_CONTROL and node.axes[0].error == 0
+    assert node.axes[1].error == codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
+    node.bus.shutdown()
