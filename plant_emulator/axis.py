@@ -155,7 +155,7 @@ class EmulatedAxis:
                 self.watchdog_trip_time = now
             self._latch(
                 codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
-                f"watchdog: no torque command for {now - self.last_torque_time:.3f} s",
+                f"watchdog: no command to the axis for {now - self.last_torque_time:.3f} s",
             )
             return True
         return False

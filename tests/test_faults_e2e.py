@@ -368,7 +368,7 @@ def test_kill_9_of_the_firmware_watchdog_zeroes_both_axes(nodes: Nodes, bus_url:
         trips = s["watchdog_trips"]
         assert None not in trips
         trip.append(max(trips) - t_kill)
-        assert nodes.text(f"{tag}-emu").count("watchdog: no torque command") == 2
+        assert nodes.text(f"{tag}-emu").count("watchdog: no command to the axis") == 2
     keep("kill_firmware", {"watchdog_trip": bounds(trip, WATCHDOG + 0.05)})
 
 
