@@ -241,6 +241,8 @@ class EmulatorNode:
         verdict = cansimple.odrive_frame(cmd, len(msg.data))
         if verdict == cansimple.ACCEPT:
             return cansimple.kind_of(cmd, side), cansimple.padded(msg.data)
+        if verdict in (cansimple.REQUEST, cansimple.NOT_EMULATED):
+            self.axes[side].feed(self._last_rx)  # any command feeds ODrive's watchdog
         if verdict == cansimple.REQUEST:
             self.counts[codec.ENCODER_RIGHT + side] += 1
             self.consumed += 1

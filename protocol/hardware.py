@@ -55,7 +55,8 @@ def check_timeout(name: str, value: object, ceiling: float | None = None) -> flo
         raise ConfigError(f"{name}: expected a positive, finite number of seconds, got {value!r}")
     if v > lim:
         raise ConfigError(
-            f"{name}: {v:g} s is above its safety ceiling of {lim:g} s (docs/hardware.md)"
+            f"{name}: expected at most {lim:g} s (its safety ceiling, docs/hardware.md), "
+            f"got {v:g}"
         )
     return v
 

@@ -51,14 +51,14 @@ def test_field_comments_are_read_from_the_source() -> None:
     from plant_emulator.node import EmulatorNodeConfig
 
     c = field_comments(EmulatorNodeConfig)
-    assert c["overspeed"] == "wheel rate [rad/s] at which a drive trips (and stops)"
+    assert c["overspeed"].startswith("divergence guard [rad/s]: a wheel faster than this")
     assert c["idle_exit"].startswith("exit when no frame at all arrives for this long")
     assert c["clock"] == ""
 
 
 def test_accepted_ranges_come_from_the_validation() -> None:
     text = render()
-    assert "| `stale_periods` | an integer | `5` | an integer >= 1 |" in text
+    assert "| `stale_periods` | an integer | `5` | an integer >= 1 and <= 100 |" in text
     assert "a fraction of T in (0, 1]" in text  # rx_budget, as __post_init__ says it
 
 
