@@ -55,8 +55,7 @@ def check_timeout(name: str, value: object, ceiling: float | None = None) -> flo
         raise ConfigError(f"{name}: expected a positive, finite number of seconds, got {value!r}")
     if v > lim:
         raise ConfigError(
-            f"{name}: expected at most {lim:g} s (its safety ceiling, docs/hardware.md), "
-            f"got {v:g}"
+            f"{name}: expected at most {lim:g} s (its safety ceiling, docs/hardware.md), got {v:g}"
         )
     return v
 
