@@ -62,6 +62,9 @@ class Scenario:
     w0_sigma_f: float = 0.02  #: std of the random initial RBF weights ŵ0 (§IV)
     w0_sigma_g: float = 0.05  #: std of the random initial ĝ1, ĝ2 in ŵ0 (§IV)
     torque_limit: float | None = None  #: clip each wheel torque to ± this [N·m]; unset: none
+    #: law (7) of TNA knows the friction model's form and nominal coefficients;
+    #: false: its friction terms are zero (§IV lists no nominal friction)
+    tna_friction: bool = True
 
     def __post_init__(self) -> None:
         if not self.seconds > 0.0:
@@ -86,8 +89,21 @@ class Scenario:
         return self.eps_sigma**2 + 2.0 * s_v * s_v
 
 
+#: The paper read literally where it speaks (docs/reproduction.md, "paper-literal"):
+#: TNA knows §IV's nominal values and no friction; the adaptive modes' prior is broad
+#: (σ of ŵ0 a few times the physical scale of f and Ĝ) and ŵ0 is a draw from it.
+PAPER_LITERAL = Scenario(
+    name="paper-literal",
+    tna_friction=False,
+    w0_sigma_f=0.1,
+    w0_sigma_g=0.3,
+    p0_f=0.01002,
+    p0_g=0.1,
+)
+
 SCENARIOS: dict[str, Scenario] = {
     "paper": Scenario(),
+    "paper-literal": PAPER_LITERAL,
     "circle": Scenario(name="circle", reference=ReferenceConfig(shape="circle", size=5.0)),
 }
 
@@ -143,8 +159,8 @@ def controller_config(sc: Scenario, mode: Mode, seed: int, **overrides: Any) -> 
             I_c=nominal.I_c,
             I_w=nominal.I_w,
             I_m=nominal.I_m,
-            viscous=nominal.viscous_r,
-            coulomb=nominal.coulomb_r,
+            viscous=nominal.viscous_r if sc.tna_friction else 0.0,
+            coulomb=nominal.coulomb_r if sc.tna_friction else 0.0,
             coulomb_speed=nominal.coulomb_speed,
         ),
         gains=sc.gains,
