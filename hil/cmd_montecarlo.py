@@ -70,6 +70,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run on this Dask scheduler (e.g. tcp://127.0.0.1:8786) instead of a local pool "
         "(default: a local pool)",
     )
+    p.add_argument(
+        "--design",
+        metavar="NAME|FILE",
+        help="run a designed experiment over scenario choices instead: 'claims' (the map of "
+        "the paper's claims, docs/reproduction.md) or a TOML design file",
+    )
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new one under runs/)")
     p.add_argument(
         "--resume", action="store_true", help="continue the campaign in --out from its results"
@@ -277,6 +283,10 @@ def make_plots(
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.design:
+        from hil.cmd_design import run as run_design_command
+
+        return run_design_command(args)
     from hil.montecarlo import run_campaign, shutdown_executor
     from hil.outdir import prepare_out
 

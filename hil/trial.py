@@ -86,7 +86,7 @@ def run_trial(
 
     Series: t [s], ref (x_r, y_r, φ_r) [m, m, rad], pose (true x, y, φ), odom
     (odometry x, y, φ), tau (τ_r, τ_l) [N·m], err (pose error norm), nu (ν_r, ν_l)
-    [rad/s].
+    [rad/s], g_hat (ĝ1, ĝ2 of (10) used at step k; ŵ0's for TNA, which does not learn).
     """
     if isinstance(scenario, str):
         sc = get_scenario(scenario, seconds)
@@ -101,6 +101,7 @@ def run_trial(
     ref = Reference(sc.reference)
     n = sc.steps
     rk = np.zeros(5)
+    L2 = 2 * ccfg.rbf.L_f  # ĝ1, ĝ2 are ŵ's last two components
     if record:
         S = {
             "t": np.zeros(n),
@@ -110,6 +111,7 @@ def run_trial(
             "tau": np.zeros((n, 2)),
             "err": np.zeros(n),
             "nu": np.zeros((n, 2)),
+            "g_hat": np.zeros((n, 2)),
         }
     cost, max_tau, err = 0.0, 0.0, 0.0
     diverged_at: int | None = None
@@ -136,6 +138,7 @@ def run_trial(
             S["tau"][k] = tau
             S["err"][k] = err
             S["nu"][k] = plant.nu
+            S["g_hat"][k] = ctrl.estimator.w[L2 : L2 + 2]
         if hardware is None:
             plant.advance(tau[0], tau[1])
         else:
