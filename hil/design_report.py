@@ -131,8 +131,16 @@ def main_effects(run: DesignRun, costs: Mapping[str, F64]) -> dict[str, dict[str
     return out
 
 
+def _first_trials(
+    run: DesignRun, rows: Mapping[str, Sequence[Mapping[str, str]]]
+) -> dict[str, list[Mapping[str, str]]]:
+    """Each cell's rows of trials 0 … trials−1 (a resumed design may hold more)."""
+    return {c: [r for r in rs if int(r["trial"]) < run.trials] for c, rs in rows.items()}
+
+
 def analyse(run: DesignRun, rows: Mapping[str, Sequence[Mapping[str, str]]]) -> dict[str, Any]:
     """The design's summary: per cell orderings and levels, main effects, divergences."""
+    rows = _first_trials(run, rows)
     costs = {cid: cell_costs(r, run.trials, run.modes) for cid, r in rows.items()}
     cells = []
     for levels in run.cells:
@@ -254,7 +262,10 @@ def plot_design(summary: Mapping[str, Any], out: Path) -> Path:
                 fontsize=6,
             )
     a.set_title("per cell: z of the paper's ordering (blue: holds)", fontsize=9)
-    b.set_title("main effect of each factor on the paired difference (z)", fontsize=9)
+    b.set_title(
+        "main effect (z) on the paired difference; blue: the high level favours dual", fontsize=9
+    )
+    a.set_ylabel("cell: levels of " + ", ".join(names), fontsize=8)
     fig.colorbar(im, ax=b, shrink=0.6, label="z (clipped at ±10)")
     fig.suptitle(
         f"map of the claims: factors {', '.join(names)}; {summary['design']['trials']} trials/cell",
@@ -272,6 +283,7 @@ def divergences(
     """
     from hil.diagnose import diagnose
 
+    rows = _first_trials(run, rows)
     camps = {cell_id(c): (c, run.campaign(c)) for c in run.cells}
     hits = [(cid, r) for cid, rs in rows.items() for r in rs if r["diverged"] == "true"]
     by_level: dict[str, dict[str, dict[str, int]]] = {}
