@@ -14,8 +14,11 @@ ordering holds, computed on the trials of one cell (paired: common random number
 
 Main effects: for trial ``i``, the mean over the cells at a factor's high level of
 cost(other) − cost(dual), minus the mean over its low-level cells; averaged over
-trials, with the standard error from the trials' spread (the cells share their
-trials' random numbers, so this is the paired standard error).
+trials. Its standard error is the larger of two: from the trials' spread of that
+contrast (paired: the cells share their trials' random numbers; few degrees of
+freedom when the trials are few) and as if the cells were independent (every
+cell's spread; conservative under the positive correlation the shared random
+numbers give).
 Power: the smallest mean paired difference a cell detects at z = 2 is 2·sd(d)/√n.
 """
 
@@ -125,9 +128,24 @@ def main_effects(run: DesignRun, costs: Mapping[str, F64]) -> dict[str, dict[str
                 continue
             d = np.stack([costs[c][:, j[m]] - costs[c][:, j["dual"]] for c in ids], axis=1)
             keep = np.isfinite(d).all(axis=1)  # trials complete in every cell
-            e = d[keep][:, hi].mean(axis=1) - d[keep][:, lo].mean(axis=1)
-            mean, se, z = paired_z(e)
-            out[f.name][m] = {"effect": mean, "se": se, "z": z, "trials": int(keep.sum())}
+            dk = d[keep]
+            e = dk[:, hi].mean(axis=1) - dk[:, lo].mean(axis=1)
+            mean, se_paired, _ = paired_z(e)
+            # as if the cells were independent: conservative under the CRN's positive
+            # correlation between cells, and estimated from every cell's spread
+            n = dk.shape[0]
+            var_cells = dk.var(axis=0, ddof=1) / n if n > 1 else np.full(dk.shape[1], np.nan)
+            se_cells = float(np.sqrt(var_cells.sum()) / hi.sum())
+            se = max(se_paired, se_cells)
+            z = mean / se if se > 0 else math.nan
+            out[f.name][m] = {
+                "effect": mean,
+                "se": se,
+                "z": z,
+                "trials": n,
+                "se_paired": se_paired,
+                "se_independent_cells": se_cells,
+            }
     return out
 
 
