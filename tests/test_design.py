@@ -161,3 +161,21 @@ def test_toml_design_and_cli(tmp_path: Path) -> None:
     bad.write_text('[[factor]]\nname = "x"\nlow = {nope = 1}\nhigh = {}\n')
     assert main(["montecarlo", "--design", str(bad), "--out", str(tmp_path / "b")]) == 2
     assert main(["montecarlo", "--design", "no-such-design"]) == 2
+
+
+def test_diagnosis_reads_the_trial() -> None:
+    from hil.diagnose import diagnose
+    from hil.trial import run_trial
+
+    sc = get_scenario("paper-literal", seconds=2.0)
+    d = diagnose(sc, "hce", seed=1)
+    r = run_trial("hce", 1, scenario=sc)
+    assert d["cost"] == r.cost and d["torque_peak"] == r.max_torque
+    g1, g2 = d["true_g"]
+    assert 0.05 < g1 < 0.2 and 0.0 < g2 < g1  # T·M̄⁻¹ of a robot near nominal
+    signs = d["g1_sign_first_steps"]
+    assert len(signs) == 5 and set(signs) <= {"+", "-"}
+    first_plus = signs.find("+")
+    assert d["steps_to_positive_g1"] == first_plus or first_plus == -1
+    assert (d["left_chi_f_at_s"] is None) == (d["steps_outside_chi_f"] == 0)
+    assert diagnose(sc, "tna", seed=1)["steps_to_positive_g1"] is None
