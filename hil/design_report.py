@@ -192,7 +192,12 @@ def format_design_table(summary: Mapping[str, Any]) -> str:
     d = summary["design"]
     names = [f["name"] for f in d["design"]["factors"]]
     res = summary["resolution"]
-    frac = f"2^({len(names)}-1) half fraction, resolution {res}" if res else "full factorial"
+    roman = {3: "III", 4: "IV", 5: "V", 6: "VI", 7: "VII", 8: "VIII"}
+    frac = (
+        f"2^({len(names)}-1) half fraction, resolution {roman.get(res, res)}"
+        if res
+        else "full factorial"
+    )
     lines = [
         f"MAP OF THE CLAIMS  design '{d['design']['name']}' ({frac}), base scenario "
         f"'{d['base_scenario']['name']}', {d['trials']} trials x "
@@ -205,9 +210,10 @@ def format_design_table(summary: Mapping[str, Any]) -> str:
         "",
         "z > 0: the paper's ordering holds; |z| >= 2: resolved. 'detect' = smallest paired "
         "difference the cell resolves at z = 2 (dual vs cautious / tna / hce).",
+        "orderings: " + "; ".join(f"{SHORT[o]} = {o}" for o in ORDERINGS),
         "",
         f"{'cell':<8} "
-        + " ".join(f"{o[:13]:>13}" for o in ORDERINGS)
+        + " ".join(f"{SHORT[o]:>13}" for o in ORDERINGS)
         + "   detect c/t/h            diverged h/c/d/t  peak tau hce",
     ]
     for c in summary["cells"]:
