@@ -44,12 +44,11 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import can
 import numpy as np
 
-from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.scheduler import FixedRateLoop, GcPolicy
 from firmware.steplog import StepLog
@@ -57,6 +56,9 @@ from protocol import codec
 from protocol.configtools import MAX_SECONDS, ConfigError
 from protocol.hardware import CEILINGS, STALE_PERIODS_MAX, check_timeout
 from protocol.status import StatusWriter
+
+if TYPE_CHECKING:  # the node is given a built controller; NodeConfig alone needs no filterpy
+    from firmware.core.controller import Controller
 
 Clock = Literal["lockstep", "realtime"]
 SIDE = ("0 (right)", "1 (left)")

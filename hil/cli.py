@@ -20,8 +20,8 @@ import sys
 from collections.abc import Sequence
 
 from hil import lifeline
-from protocol.bus import BusOpenError
 from protocol.configtools import ConfigError
+from protocol.errors import BusOpenError
 
 #: name -> (module, one-line help). Order is the order shown by ``--help``.
 COMMANDS: dict[str, tuple[str, str]] = {

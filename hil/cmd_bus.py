@@ -1,10 +1,13 @@
 """``dualcan bus``: run the embedded default CAN bus.
 
-python-can-remote's server relaying a python-can ``virtual`` bus, on 127.0.0.1 by
-default. Nodes join it with ``interface="remote"`` and the printed URL (the default
-``ws://127.0.0.1:54701/`` needs no option at all). Prints the URL as one line on
-stdout, then serves until SIGTERM/SIGINT (exit 0). ``--measure SECONDS`` instead
-measures the round-trip latency through it and exits.
+By default the relay bus (:mod:`protocol.relay`) on a Unix socket only this user can
+open; nodes join it with ``interface="dualcan"`` and the printed socket path (the
+default path needs no option at all). ``--log FILE`` has the relay write the bus's CAN
+log itself. ``--interface remote`` (implied by ``--host``/``--port``) runs
+python-can-remote's server relaying a python-can ``virtual`` bus on 127.0.0.1 instead,
+for its browser view and for other machines or containers. Prints the socket path or
+URL as one line on stdout, then serves until SIGTERM/SIGINT (exit 0).
+``--measure SECONDS`` instead measures the round-trip latency through it and exits.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, BusOpenError
+from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, RELAY, BusOpenError
 from protocol.configtools import ConfigError, from_mapping
 from protocol.status import write_status
 
@@ -55,6 +58,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="TOML with a [bus] table: host, port, channel (docs/config.md; default: none)",
     )
     parser.add_argument(
+        "--interface",
+        "-i",
+        choices=(RELAY, "remote"),
+        default=None,
+        help=f"which bus server: {RELAY} (the relay on a Unix socket; default) or remote "
+        "(python-can-remote on TCP; implied by --host/--port)",
+    )
+    parser.add_argument(
+        "--log",
+        type=Path,
+        metavar="FILE",
+        help=f"with {RELAY}: write every frame to FILE (candump -L lines, flushed every 0.5 s)",
+    )
+    parser.add_argument(
         "--host",
         default=None,
         help=f"address to listen on (default: {DEFAULT_HOST}). WARNING: anything but a loopback "
@@ -70,7 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--channel",
         default=None,
-        help=f"name of the server's python-can virtual channel (default: {DEFAULT_CHANNEL})",
+        help=f"{RELAY}: the socket path (default: $DUALCAN_BUS, else "
+        "$XDG_RUNTIME_DIR/dualcan/bus.sock or /tmp/dualcan-UID/bus.sock); remote: the "
+        f"server's python-can virtual channel (default: {DEFAULT_CHANNEL})",
     )
     parser.add_argument(
         "--status-file",
@@ -117,28 +136,73 @@ class BusFileConfig:
 
 def _apply_config(args: argparse.Namespace) -> None:
     """Fill options not given on the command line from the file's ``[bus]`` table."""
-    from hil.runconfig import load_run_config, load_table
+    table: dict[str, Any] = {}
+    if args.config:  # (the run configuration imports the scenario: numpy and more)
+        from hil.runconfig import load_run_config, load_table
 
-    load_run_config(args.config)  # every table of the file is checked
-    cfg = from_mapping(BusFileConfig, load_table(args.config, "bus"), "bus")
+        load_run_config(args.config)  # every table of the file is checked
+        table = load_table(args.config, "bus")
+    cfg = from_mapping(BusFileConfig, table, "bus")
+    tcp = any(getattr(args, k) is not None for k in ("host", "port")) or bool(
+        {"host", "port"} & set(table)
+    )
+    if args.interface is None:
+        args.interface = "remote" if tcp else RELAY
+    elif args.interface == RELAY and tcp:
+        raise ConfigError(f"--host/--port are for --interface remote (the {RELAY} relay is a "
+                          "Unix socket: give its path with --channel)")  # fmt: skip
+    if args.log is not None and args.interface != RELAY:
+        raise ConfigError(f"--log is for --interface {RELAY} (with remote, log with a client: "
+                          "python -m can.logger -i remote -c URL)")  # fmt: skip
+    if args.interface == RELAY and args.channel is None and "channel" not in table:
+        from protocol.bus import default_channel
+
+        args.channel = default_channel()
     for name in ("host", "port", "channel"):
         if getattr(args, name) is None:
             setattr(args, name, getattr(cfg, name))
 
 
-def run(args: argparse.Namespace) -> int:
-    from protocol.bus import EmbeddedBusServer
+class _RelayServer:
+    """The relay served in a thread, with the few members ``run`` uses."""
 
+    def __init__(self, path: str, log: Path | None) -> None:
+        from protocol.relay import Relay
+
+        # the log's channel field is the bus used, one token (as hil.framenames.log_channel,
+        # which would import python-can into this process)
+        self.relay = Relay(path, log_path=log, log_channel="".join(path.split()) or RELAY)
+
+    @property
+    def clients(self) -> int:
+        return self.relay.clients
+
+    def start(self) -> str:
+        self.relay.start()
+        return str(self.relay.path)
+
+    def stop(self) -> None:
+        self.relay.stop()
+
+
+def run(args: argparse.Namespace) -> int:
     _apply_config(args)
     prog = "dualcan bus"
-    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.host.startswith("127."):
+    if args.interface == "remote" and args.host not in ("127.0.0.1", "localhost", "::1") \
+            and not args.host.startswith("127."):  # fmt: skip
         print(
             f"{prog}: warning: listening on {args.host}: anyone who can reach port "
             f"{args.port} can send frames to the robot (no authentication)",
             file=sys.stderr,
         )
-    server = EmbeddedBusServer(args.host, args.port, args.channel)
+    server: Any
     try:
+        if args.interface == RELAY:
+            server = _RelayServer(args.channel, args.log)
+        else:
+            from protocol.remote import EmbeddedBusServer
+
+            server = EmbeddedBusServer(args.host, args.port, args.channel)
         url = server.start()
     except BusOpenError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
@@ -160,6 +224,7 @@ def run(args: argparse.Namespace) -> int:
         doc = {
             "node": "bus",
             "state": state,
+            "interface": args.interface,
             "url": url,
             "clients": server.clients,
             "time": time.time(),

@@ -6,9 +6,11 @@ the emulator and the controller as two real processes (``python -m hil emulator`
 everything on success, failure, a dead process or Ctrl-C, and leaves in the output
 folder:
 
-* ``can.log``: every frame, candump format (python-can's ``CanutilsLogWriter``),
-  flushed every half second, so it is parseable up to the moment anything died; the
-  channel field is the bus the run used (the embedded bus's ``ws://`` URL, ``vcan0``);
+* ``can.log``: every frame, candump format, flushed every half second, so it is
+  parseable up to the moment anything died; the channel field is the bus the run used
+  (the relay's socket path, the embedded python-can-remote's ``ws://`` URL, ``vcan0``).
+  On the embedded relay bus (the default) the relay process writes it itself; on any
+  other bus a logger client here does (python-can's ``CanutilsLogWriter``);
 * ``summary.json``: cost, errors, timing, frame counts by kind (the firmware's RTR
   requests as ``RTR_GET_ENCODER_ESTIMATES_RIGHT``/``_LEFT``), exit codes and reasons;
 * ``path.png``: reference (thin, on top) vs robot path, start, end and the worst
@@ -31,6 +33,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -50,7 +53,7 @@ from hil.runconfig import load_run_config
 from hil.scenario import with_fields
 from hil.trial import pose_error_norm
 from protocol import codec
-from protocol.bus import EmbeddedBusServer, open_bus
+from protocol.bus import RELAY, open_bus, resolve_bus
 from protocol.status import StatusWriter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,6 +88,8 @@ class RunOptions:
     #: report that they left closed loop (their watchdog) before stopping the emulator
     safe_wait: float = 3.0
     bus_process: bool = True  #: run the embedded bus as its own process (else a thread here)
+    #: with ``interface`` None or ``"dualcan"`` and no channel the launcher starts the
+    #: relay bus; with ``"remote"`` and no channel, a python-can-remote server
     status_file: str | None = None  #: JSON status of the run (healthchecks), >= 1 Hz
     live: int | None = None  #: serve the live view on this port (0: any), hil.live
     recording: bool = True  #: the per-step record and run.mcap (hil.recording)
@@ -189,22 +194,42 @@ def _spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
     )
 
 
-def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Popen[bytes], str]:
-    """``dualcan bus --port 0`` as a child; returns it and the URL it printed."""
+def _embedded_kind(opts: RunOptions) -> str | None:
+    """The bus server the launcher starts itself (``"dualcan"`` or ``"remote"``), if any."""
+    if opts.channel is None and opts.interface in (None, RELAY, "remote"):
+        return opts.interface or RELAY
+    return None
+
+
+def _start_bus_process(
+    out: Path, kind: str, timeout: float = 20.0
+) -> tuple[subprocess.Popen[bytes], str, Path | None]:
+    """``dualcan bus`` as a child; returns it, the channel it printed (socket path or URL)
+    and the private socket directory to remove afterwards (relay only)."""
+    sockdir: Path | None = None
+    cmd = [sys.executable, "-m", "hil", "bus"]
+    if kind == RELAY:  # a private 0700 directory: only this user joins this run's bus
+        sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
+        cmd += ["--interface", RELAY, "--channel", str(sockdir / "bus.sock")]
+        cmd += ["--log", str(out / "can.log")]
+    else:
+        cmd += ["--interface", "remote", "--port", "0"]
     p = subprocess.Popen(
-        [sys.executable, "-m", "hil", "bus", "--port", "0"],
-        stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"),  # noqa: SIM115
+        cmd, stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"),  # noqa: SIM115
         env=_child_env(), process_group=0,
     )  # fmt: skip
     assert p.stdout is not None
+    want = b"ws://" if kind == "remote" else str(sockdir).encode()
     t_end = time.monotonic() + timeout
     line = b""
     while time.monotonic() < t_end:
         line = p.stdout.readline()
-        if line.startswith(b"ws://") or not line:
+        if line.startswith(want) or not line:
             break
-    if not line.startswith(b"ws://"):
+    if not line.startswith(want):
         _terminate(p, 2.0)
+        if sockdir is not None:
+            shutil.rmtree(sockdir, ignore_errors=True)
         raise RuntimeError(f"the bus server did not start (see {out / 'bus.out'})")
     stdout = p.stdout
 
@@ -213,7 +238,68 @@ def _start_bus_process(out: Path, timeout: float = 20.0) -> tuple[subprocess.Pop
             pass
 
     threading.Thread(target=drain, name="bus-stdout", daemon=True).start()
-    return p, line.decode().strip()
+    return p, line.decode().strip(), sockdir
+
+
+#: the frames the launcher itself follows (progress, the axes' safe stop)
+_PROGRESS_IDS = (codec.ID_CONTROLLER_STATUS, codec.ID_HEARTBEAT_RIGHT, codec.ID_HEARTBEAT_LEFT)
+
+
+@dataclass
+class _RunBus:
+    """The run's bus as the launcher holds it: what the nodes are told to open, the
+    launcher's own client, the log writer (None when the relay writes ``can.log``)."""
+
+    interface: str
+    channel: str
+    log_bus: can.BusABC
+    writer: can.CanutilsLogWriter | None = None
+    process: subprocess.Popen[bytes] | None = None
+    thread_server: Any = None
+    sockdir: Path | None = None
+
+    def close(self) -> None:
+        if self.thread_server is not None:
+            self.thread_server.stop()
+        if self.process is not None:
+            _terminate(self.process, 3.0)
+        if self.sockdir is not None:
+            shutil.rmtree(self.sockdir, ignore_errors=True)
+
+
+def _open_run_bus(opts: RunOptions, out: Path) -> _RunBus:
+    """Start the embedded bus if the options ask for it, and join it."""
+    kind = _embedded_kind(opts)
+    log_path = out / "can.log"
+    progress_only = codec.acceptance_filters(list(_PROGRESS_IDS))
+
+    def writer(iface: str, chan: str) -> can.CanutilsLogWriter:
+        return can.CanutilsLogWriter(str(log_path), channel=log_channel(iface, chan))
+
+    if kind is not None and opts.bus_process:
+        proc, chan, sockdir = _start_bus_process(out, kind)
+        if kind == RELAY:  # the relay writes can.log; we follow only the progress frames
+            return _RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
+                           process=proc, sockdir=sockdir)  # fmt: skip
+        return _RunBus(kind, chan, open_bus("remote", chan), writer(kind, chan), process=proc)
+    if kind == RELAY:  # in a thread of this process
+        from protocol.relay import Relay
+
+        sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
+        path = sockdir / "bus.sock"
+        relay = Relay(path, log_path=log_path, log_channel=log_channel(RELAY, str(path)))
+        chan = str(relay.start().path)
+        return _RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
+                       thread_server=relay, sockdir=sockdir)  # fmt: skip
+    if kind == "remote":
+        from protocol.remote import EmbeddedBusServer
+
+        server = EmbeddedBusServer(port=0, channel=f"dualcan-{os.getpid()}")
+        url = server.start()
+        log_bus = can.Bus(interface="virtual", channel=server.channel)
+        return _RunBus(kind, url, log_bus, writer(kind, url), thread_server=server)
+    iface, chan, _src = resolve_bus(opts.interface, opts.channel)
+    return _RunBus(iface, str(chan or ""), open_bus(iface, chan), writer(iface, str(chan or "")))
 
 
 def _start_live(
@@ -359,29 +445,15 @@ def _run(
 ) -> tuple[int, dict[str, Any]]:
     n_steps = sc.steps
     status = StatusWriter(opts.status_file, "run")
-    server: EmbeddedBusServer | None = None
-    bus_proc: subprocess.Popen[bytes] | None = None
-    if opts.interface is None and opts.channel is None and opts.bus_process:
-        bus_proc, url = _start_bus_process(out)
-        iface, chan = "remote", url
-        log_bus: can.BusABC = open_bus("remote", url)
-    elif opts.interface is None and opts.channel is None:
-        server = EmbeddedBusServer(port=0, channel=f"dualcan-{os.getpid()}")
-        url = server.start()
-        iface, chan = "remote", url
-        log_bus = can.Bus(interface="virtual", channel=server.channel)
-    else:
-        iface = opts.interface or "remote"
-        chan = opts.channel or ""
-        log_bus = open_bus(opts.interface, opts.channel)
-    log_path = out / "can.log"
-    writer = can.CanutilsLogWriter(str(log_path), channel=log_channel(iface, chan))
+    bus = _open_run_bus(opts, out)
+    iface, chan, log_bus, writer = bus.interface, bus.channel, bus.log_bus, bus.writer
     progress = _Progress()
-    notifier = can.Notifier(log_bus, [writer, progress], timeout=0.1)
+    listeners: list[can.Listener] = [progress] if writer is None else [writer, progress]
+    notifier = can.Notifier(log_bus, listeners, timeout=0.1)
     stop_flush = threading.Event()
 
     def flusher() -> None:
-        while not stop_flush.wait(0.5):
+        while writer is not None and not stop_flush.wait(0.5):
             with contextlib.suppress(Exception):
                 writer.file.flush()
 
@@ -459,14 +531,12 @@ def _run(
         if progress.error is not None:
             safety["can_log_error"] = progress.error  # can.log ends at that moment
         stop_flush.set()
-        writer.stop()
+        if writer is not None:
+            writer.stop()
         log_bus.shutdown()
         if live is not None:
             _terminate(live, 3.0)
-        if server is not None:
-            server.stop()
-        if bus_proc is not None:
-            _terminate(bus_proc, 3.0)
+        bus.close()
     wall = time.monotonic() - t_wall0
     code, summary = _finish(opts, out, sc, n_steps, ctl, emu, wall, interrupted, died_first, safety)
     status.update(

@@ -22,7 +22,6 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware.core.config import Mode
-from firmware.core.controller import Controller
 from firmware.core.kinematic import wrap_angle
 from firmware.core.reference import Reference
 from hil.scenario import Scenario, controller_config, get_scenario, plant_config, with_fields
@@ -96,6 +95,8 @@ def run_trial(
     if hardware is not None:
         over["torque_limit"] = _limit_under(hardware, over.get("torque_limit"))
     ccfg = controller_config(sc, mode, seed, **over)
+    from firmware.core.controller import Controller  # filterpy/scipy: only when a trial runs
+
     ctrl = Controller(ccfg)
     plant = Plant(plant_config(sc, seed))
     ref = Reference(sc.reference)

@@ -241,7 +241,13 @@ def test_socketcan_vcan0() -> None:
 def test_resolution_order(
     no_python_can_config: None, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    assert resolve_bus() == ("remote", DEFAULT_URL, "embedded default")
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    assert resolve_bus() == ("dualcan", str(tmp_path / "dualcan/bus.sock"), "embedded default")
+    assert resolve_bus(interface="remote")[1] == DEFAULT_URL
+    monkeypatch.setenv(ENV_URL, str(tmp_path / "other.sock"))
+    assert resolve_bus() == ("dualcan", str(tmp_path / "other.sock"), "embedded default")
+    assert resolve_bus(interface="remote")[1] == DEFAULT_URL
+    assert resolve_bus(channel="/run/x/bus.sock")[:2] == ("dualcan", "/run/x/bus.sock")
     monkeypatch.setenv(ENV_URL, "ws://127.0.0.1:9/")
     assert resolve_bus() == ("remote", "ws://127.0.0.1:9/", "embedded default")
     assert resolve_bus(interface="remote")[1] == "ws://127.0.0.1:9/"

@@ -1,0 +1,128 @@
+"""The records of the dualcan relay bus: fixed-size binary, one per socket message.
+
+The relay (:mod:`protocol.relay`) and its python-can client (:mod:`protocol.relaybus`)
+talk over a Unix ``SOCK_SEQPACKET`` socket, so each ``send`` is one record and each
+``recv`` returns exactly one: no stream framing to parse, one syscall per frame.
+
+Frame record, 80 bytes, little-endian (``FRAME``)::
+
+    offset size
+     0     u8    kind = 1
+     1     u8    flags: 1 extended id, 2 remote (RTR), 4 error frame, 8 CAN FD,
+                        16 bit-rate switch, 32 error-state indicator
+     2     u8    DLC as python-can's ``Message.dlc`` (an RTR frame's DLC may exceed its data)
+     3     u8    data length, 0..8 (classic) or 0..64 (FD)
+     4     u32   arbitration id (11 or 29 bits)
+     8     f64   timestamp, Unix seconds: stamped by the relay when it takes the frame
+    16     64 B  data, zero padded
+
+Hello record, client to relay, 4 + 12·n bytes (``HELLO`` then ``n`` × ``FILTER``),
+sent on connect and again on every ``set_filters``::
+
+     0     u8    kind = 2
+     1     u8    flags: 1 receive own messages
+     2     u16   n, the number of acceptance filters (0 = accept everything), n ≤ 64
+     4 + 12·i    u32 can_id, u32 can_mask, i32 extended (-1 any, 0 standard, 1 extended)
+
+Filters mean what python-can's ``can_filters`` mean: a frame passes if any filter has
+``id & can_mask == can_id & can_mask`` (and the id type matches ``extended`` if given).
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import TYPE_CHECKING, Final
+
+if TYPE_CHECKING:  # the relay process never imports python-can
+    import can
+
+FRAME: Final = struct.Struct("<BBBBId64s")
+FRAME_SIZE: Final = FRAME.size  #: 80
+HELLO: Final = struct.Struct("<BBH")
+FILTER: Final = struct.Struct("<IIi")
+KIND_FRAME: Final = 1
+KIND_HELLO: Final = 2
+MAX_FILTERS: Final = 64
+MAX_RECORD: Final = HELLO.size + MAX_FILTERS * FILTER.size  #: the largest valid record
+
+F_EXTENDED: Final = 1
+F_REMOTE: Final = 2
+F_ERROR: Final = 4
+F_FD: Final = 8
+F_BRS: Final = 16
+F_ESI: Final = 32
+_KNOWN_FLAGS: Final = 63
+HELLO_OWN: Final = 1
+TIMESTAMP_OFFSET: Final = 8
+
+
+def pack_frame(msg: can.Message) -> bytes:
+    """One frame record for ``msg`` (timestamp 0: the relay stamps it)."""
+    flags = (
+        (F_EXTENDED if msg.is_extended_id else 0)
+        | (F_REMOTE if msg.is_remote_frame else 0)
+        | (F_ERROR if msg.is_error_frame else 0)
+        | (F_FD if msg.is_fd else 0)
+        | (F_BRS if msg.bitrate_switch else 0)
+        | (F_ESI if msg.error_state_indicator else 0)
+    )
+    data = bytes(msg.data)
+    return FRAME.pack(KIND_FRAME, flags, msg.dlc, len(data), msg.arbitration_id, 0.0, data)
+
+
+def frame_problem(rec: bytes | bytearray | memoryview, size: int) -> str | None:
+    """Why a frame record of ``size`` bytes is invalid, or None if it is a frame."""
+    if size != FRAME_SIZE:
+        return f"frame record of {size} bytes (expected {FRAME_SIZE})"
+    flags, dlc, n, arb = rec[1], rec[2], rec[3], int.from_bytes(rec[4:8], "little")
+    if flags & ~_KNOWN_FLAGS:
+        return f"unknown flags 0x{flags:02X}"
+    if n > (64 if flags & F_FD else 8):
+        return f"data length {n} too long"
+    if arb > (0x1FFFFFFF if flags & F_EXTENDED else 0x7FF):
+        return f"arbitration id 0x{arb:X} out of range"
+    if dlc > 64:
+        return f"DLC {dlc} out of range"
+    return None
+
+
+def pack_hello(filters: can.typechecking.CanFilters | None, receive_own: bool) -> bytes:
+    """The hello record: acceptance filters and whether to echo own frames."""
+    fs = list(filters or [])
+    if len(fs) > MAX_FILTERS:
+        raise ValueError(f"at most {MAX_FILTERS} acceptance filters, got {len(fs)}")
+    out = [HELLO.pack(KIND_HELLO, HELLO_OWN if receive_own else 0, len(fs))]
+    for f in fs:
+        ext = f.get("extended")
+        out.append(FILTER.pack(f["can_id"], f["can_mask"], -1 if ext is None else int(bool(ext))))
+    return b"".join(out)
+
+
+def unpack_hello(
+    rec: bytes | bytearray | memoryview, size: int
+) -> tuple[list[tuple[int, int, int]], bool]:
+    """``(filters as (can_id, can_mask, extended), receive_own)``; ValueError if malformed."""
+    if size < HELLO.size:
+        raise ValueError(f"hello record of {size} bytes")
+    _kind, flags, n = HELLO.unpack_from(rec)
+    if n > MAX_FILTERS or size != HELLO.size + n * FILTER.size:
+        raise ValueError(f"hello record of {size} bytes for {n} filters")
+    fs = [FILTER.unpack_from(rec, HELLO.size + i * FILTER.size) for i in range(n)]
+    if any(ext not in (-1, 0, 1) for _i, _m, ext in fs):
+        raise ValueError("hello record: filter 'extended' must be -1, 0 or 1")
+    return fs, bool(flags & HELLO_OWN)
+
+
+def candump_line(rec: bytes | bytearray | memoryview, channel: str) -> str:
+    """The record as one candump ``-L`` line, as python-can's ``CanutilsLogWriter``
+    writes a received frame (``can.LogReader`` reads it back)."""
+    _kind, flags, _dlc, n, arb, ts, data = FRAME.unpack_from(rec)
+    if flags & F_ERROR:
+        return f"({ts:f}) {channel} 20000080#\n"  # CAN_ERR_FLAG | CAN_ERR_BUSERROR, as python-can
+    ident = f"{arb:08X}" if flags & F_EXTENDED else f"{arb:03X}"
+    if flags & F_REMOTE:
+        return f"({ts:f}) {channel} {ident}#R R\n"
+    if flags & F_FD:
+        fd = (1 if flags & F_BRS else 0) | (2 if flags & F_ESI else 0)
+        return f"({ts:f}) {channel} {ident}##{fd:X}{data[:n].hex().upper()} R\n"
+    return f"({ts:f}) {channel} {ident}#{data[:n].hex().upper()} R\n"

@@ -1,0 +1,488 @@
+"""python-can-remote, hardened: the ``remote`` client and the WebSocket bus server.
+
+Imported only when ``interface="remote"`` is used (``dualcan bus --interface remote``,
+``--interface remote`` on a node): python-can-remote costs start-up time the default
+relay bus does not need. See :mod:`protocol.bus` for how a bus is chosen.
+
+The remote client returned for ``interface="remote"`` is :class:`RemoteBus`, a
+subclass of python-can-remote's client that adds a connect timeout, sets
+``TCP_NODELAY`` explicitly, bounds ``shutdown()`` and turns a lost connection into
+:class:`can.CanOperationError` (the library raises its own ``WebsocketClosed``, or
+silently drops frames sent after the server closed).
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import logging
+import os
+import posixpath
+import socket
+import socketserver
+import sys
+import threading
+import time
+import urllib.parse
+from http.client import HTTPConnection, HTTPSConnection
+from pathlib import Path
+from typing import Any, Final
+
+import can
+import can_remote
+from can_remote.client import DEFAULT_SSL_CONTEXT, RemoteClientProtocol
+from can_remote.protocol import RemoteError, RemoteProtocolBase
+from can_remote.server import (
+    ClientRequestHandler,
+    RemoteServer,
+    RemoteServerError,
+    RemoteServerProtocol,
+)
+from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
+
+from protocol.errors import BusOpenError
+
+__all__ = ["DEFAULT_CHANNEL", "DEFAULT_HOST", "EmbeddedBusServer", "RemoteBus"]
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_HOST: Final = "127.0.0.1"
+DEFAULT_CHANNEL: Final = "dualcan"  #: name of the server's python-can virtual channel
+_WS_PROTOCOLS: Final = ["can.binary+json.v1", "can.json.v1"]
+
+
+# ============================================================================ client
+class _TimeoutWebSocket(WebSocket):  # type: ignore[misc]
+    """python-can-remote's WebSocket with a connect timeout and no ``assert`` checks."""
+
+    def __init__(self, url: str, protocols: list[str], ssl_context: Any, timeout: float):
+        self._timeout = timeout
+        super().__init__(url, protocols, ssl_context=ssl_context)
+
+    def connect(
+        self, protocols: list[str], headers: dict[str, str] | None = None, ssl_context: Any = None
+    ) -> None:
+        o = urllib.parse.urlparse(self.url, scheme="ws")
+        conn: HTTPConnection
+        if o.scheme == "wss":
+            conn = HTTPSConnection(o.netloc, timeout=self._timeout, context=ssl_context)
+            self._ssl = True
+        elif o.scheme == "ws":
+            conn = HTTPConnection(o.netloc, timeout=self._timeout)
+        else:
+            raise RemoteError(f"unsupported URL scheme {o.scheme!r} (use ws:// or wss://)")
+        key = base64.b64encode(os.urandom(16)).decode()
+        hdrs = dict(headers or {})
+        hdrs.update(
+            {
+                "User-Agent": f"python-can/{can.__version__} dualcan ({sys.platform})",
+                "Upgrade": "WebSocket",
+                "Connection": "Upgrade",
+                "Sec-WebSocket-Key": key,
+                "Sec-WebSocket-Version": "13",
+                "Sec-WebSocket-Protocol": ",".join(protocols),
+            }
+        )
+        conn.request("GET", o.path or "/", headers=hdrs)
+        res = conn.getresponse()
+        if res.status != 101:
+            raise RemoteError(
+                f"HTTP {res.status} {res.reason} instead of a WebSocket upgrade "
+                "(not a python-can-remote server?)"
+            )
+        if (res.getheader("Upgrade") or "").lower() != "websocket" or res.getheader(
+            "Sec-WebSocket-Accept"
+        ) != get_accept_key(key):
+            raise RemoteError("bad WebSocket handshake (not a python-can-remote server?)")
+        self.protocol = res.getheader("Sec-WebSocket-Protocol")
+        if self.protocol not in protocols:
+            raise RemoteError(f"server chose unsupported protocol {self.protocol!r}")
+        self.socket = conn.sock
+
+
+def _set_nodelay(sock: socket.socket, on: bool) -> bool:
+    """Set TCP_NODELAY and read it back (the value the kernel really has)."""
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1 if on else 0)
+    return bool(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+
+
+class RemoteBus(can_remote.RemoteBus):  # type: ignore[misc]
+    """python-can-remote client (``interface="remote"``) hardened for dualcan.
+
+    Differences from the library's class: ``connect_timeout`` bounds the TCP connect,
+    the HTTP upgrade and the bus handshake; ``TCP_NODELAY`` is set to ``nodelay`` and
+    read back (:attr:`nodelay`); ``send``/``recv`` on a lost connection raise
+    :class:`can.CanOperationError` instead of ``WebsocketClosed`` or dropping frames;
+    ``shutdown()`` waits at most ``close_timeout`` for the server's close reply.
+    Failures to connect raise :class:`BusOpenError`.
+    """
+
+    def __init__(
+        self,
+        channel: str,
+        *,
+        connect_timeout: float = 5.0,
+        nodelay: bool = True,
+        close_timeout: float = 1.0,
+        ssl_context: Any = None,
+        **config: Any,
+    ) -> None:
+        self._is_shutdown = True  # until fully open: no "not properly shut down" warning
+        url = channel if "://" in channel else "ws://" + channel
+        self.close_timeout = close_timeout
+        ws = None
+        try:
+            ws = _TimeoutWebSocket(
+                url,
+                _WS_PROTOCOLS,
+                DEFAULT_SSL_CONTEXT if ssl_context is None else ssl_context,
+                connect_timeout,
+            )
+            ws.socket.settimeout(connect_timeout)
+            self.remote_protocol = RemoteClientProtocol(config, ws)
+            ws.socket.settimeout(None)
+            self.nodelay = _set_nodelay(ws.socket, nodelay)
+        except (OSError, RemoteError, WebsocketClosed, ValueError) as exc:
+            if ws is not None and ws.socket is not None:
+                with contextlib.suppress(OSError):
+                    ws.socket.close()
+            raise BusOpenError(_connect_error(url, exc)) from exc
+        self._websocket = ws
+        self._lost: str | None = None  # why the connection is gone, once it is
+        self.socket = ws.socket
+        self.channel_info = self.remote_protocol.channel_info
+        self.channel = channel
+        can.BusABC.__init__(self, channel)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._lost is not None or self._websocket.closed:
+            raise can.CanOperationError(self._lost or "bus server connection is closed")
+        try:
+            msg: can.Message | None = super().recv(timeout)
+        except WebsocketClosed as exc:
+            self._lost = f"bus server closed the connection ({exc})"
+            raise can.CanOperationError(self._lost) from exc
+        except (OSError, ValueError) as exc:
+            self._lost = f"bus server connection lost: {exc}"
+            raise can.CanOperationError(self._lost) from exc
+        return msg
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._lost is not None or self._websocket.closed:
+            raise can.CanOperationError(self._lost or "bus server connection is closed")
+        try:
+            self.remote_protocol.send_msg(msg)
+        except (OSError, ValueError) as exc:
+            self._lost = f"bus server connection lost: {exc}"
+            raise can.CanOperationError(self._lost) from exc
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        try:
+            with contextlib.suppress(OSError, ValueError, WebsocketClosed):
+                self.remote_protocol.close()
+                deadline = time.monotonic() + self.close_timeout
+                while (left := deadline - time.monotonic()) > 0:
+                    with contextlib.suppress(RemoteError):
+                        self.remote_protocol.recv(left)
+        finally:
+            with contextlib.suppress(OSError):
+                self.socket.close()
+            can.BusABC.shutdown(self)
+
+
+def _connect_error(url: str, exc: BaseException) -> str:
+    if isinstance(exc, ConnectionRefusedError):
+        why = "connection refused: no bus server listening (start one with 'dualcan bus')"
+    elif isinstance(exc, socket.timeout | TimeoutError):
+        why = "timed out (is that a python-can-remote server?)"
+    elif isinstance(exc, socket.gaierror):
+        why = f"cannot resolve host ({exc})"
+    else:
+        why = f"{type(exc).__name__}: {exc}"
+    return f"cannot connect to the CAN bus server at {url}: {why}"
+
+
+# ============================================================================ server
+_WEB_ROOT: Final = Path(can_remote.__file__).resolve().parent / "web"
+HANDSHAKE_TIMEOUT: Final = 5.0  #: a client must send its bus request within this time
+
+
+class _RelayProtocol(RemoteServerProtocol):  # type: ignore[misc]
+    """The library's per-client server protocol, made robust for long runs.
+
+    The library's ``__init__`` waits forever for the bus request and ``print``s a bad
+    one to stdout; its sender thread dies on the first send error without shutting
+    down its virtual bus, whose unbounded queue then grows with all bus traffic for
+    the rest of the run. Here the request has a deadline, errors are logged (debug),
+    and the virtual bus is always shut down when the connection ends.
+    """
+
+    def __init__(self, config: dict[str, Any], websocket: WebSocket) -> None:
+        RemoteProtocolBase.__init__(self, websocket)
+        event = self.recv(HANDSHAKE_TIMEOUT)
+        if not isinstance(event, dict) or event.get("type") != "bus_request":
+            raise RemoteServerError("client did not send a bus request")
+        client_config = (event.get("payload") or {}).get("config") or {}
+        if not isinstance(client_config, dict):
+            raise RemoteServerError("client bus request config is not a mapping")
+        self.config = {**client_config, **config}  # the server's interface/channel win
+        try:
+            self.bus = can.Bus(**self.config)
+        except Exception as exc:
+            self.terminate(exc)
+            raise
+        self.send_bus_response(self.bus.channel_info)
+        self.running = True
+        self._send_tasks: dict[int, Any] = {}
+        self._send_thread = threading.Thread(
+            target=self._send_to_client, name="dualcan-bus-tx", daemon=True
+        )
+
+    def _send_to_client(self) -> None:
+        recv, send = self.bus.recv, self.send_msg
+        try:
+            while self.running:
+                msg = recv(0.2)
+                if msg is not None:
+                    send(msg)
+        except Exception:
+            logger.debug("bus server: sending to a client failed", exc_info=True)
+            self.running = False
+            with contextlib.suppress(OSError):
+                self._ws.socket.shutdown(socket.SHUT_RDWR)  # wake the receive loop
+        finally:
+            self.bus.shutdown()
+
+
+class _QuietHandler(ClientRequestHandler):  # type: ignore[misc]
+    """Request handler of :class:`EmbeddedBusServer`.
+
+    Over the library's handler: no per-request logging; TCP_NODELAY is read back
+    after ``setup()`` (the library sets it through ``disable_nagle_algorithm``);
+    WebSocket upgrades from a browser page of another origin are refused (any web page
+    could otherwise drive the robot through ws://127.0.0.1); the trace web page is
+    served only from the library's ``web`` folder (no ``..`` traversal).
+    """
+
+    disable_nagle_algorithm = True
+    server: _RelayServer
+
+    def log_message(self, format: str, *args: Any) -> None:
+        pass
+
+    def setup(self) -> None:
+        super().setup()
+        self.server.note_connection(self.connection)
+
+    def finish(self) -> None:
+        try:
+            super().finish()
+        finally:
+            self.server.forget_connection(self.connection)
+
+    def start_websocket(self) -> None:
+        # as the library's, with our protocol class and a client list kept exact
+        self.send_response(101)
+        self.send_header("Upgrade", "WebSocket")
+        self.send_header("Connection", "Upgrade")
+        self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
+        offered = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "").split(",")]
+        chosen = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
+        self.send_header("Sec-WebSocket-Protocol", chosen)
+        self.end_headers()
+        websocket = WebSocket(None, chosen, sock=self.request)
+        try:
+            protocol = _RelayProtocol(self.server.config, websocket)
+        except Exception:
+            logger.debug("bus server: rejected a client", exc_info=True)
+            return
+        self.server.clients.append(protocol)
+        try:
+            protocol.run()
+        finally:
+            self.server.clients.remove(protocol)
+
+    def do_GET(self) -> None:
+        if self.headers.get("Upgrade", "").lower() == "websocket":
+            origin = self.headers.get("Origin")
+            if origin is not None and origin not in self.server.allowed_origins():
+                self.send_error(403, "cross-origin WebSocket refused")
+                return
+            self.start_websocket()
+        else:
+            self.send_trace_webpage()
+
+    def send_trace_webpage(self) -> None:
+        raw: str = self.path  # type: ignore[has-type]
+        rel = posixpath.normpath("/" + urllib.parse.unquote(urllib.parse.urlsplit(raw).path))
+        target = (_WEB_ROOT / rel.lstrip("/")).resolve()
+        if not target.is_relative_to(_WEB_ROOT):
+            self.send_error(404)
+            return
+        safe = "/" + target.relative_to(_WEB_ROOT).as_posix()
+        if target.is_dir():
+            safe = safe.rstrip("./") + "/"
+        self.path = safe
+        super().send_trace_webpage()
+
+
+class _RelayServer(RemoteServer):  # type: ignore[misc]
+    """python-can-remote's server with our handler; binds exactly ``host``."""
+
+    daemon_threads = True
+    allow_reuse_address = True
+
+    def __init__(self, host: str, port: int, handler: type, **config: Any) -> None:
+        # RemoteServer.__init__ would hard-code its own handler; do its work here.
+        self.config = config
+        self.clients: list[Any] = []
+        self._conns: set[socket.socket] = set()
+        self._conns_lock = threading.Lock()
+        self.nodelay_all = True  #: every accepted connection had TCP_NODELAY
+        self.connections_total = 0
+        socketserver.TCPServer.__init__(self, (host, port), handler)
+
+    def server_bind(self) -> None:
+        # HTTPServer.server_bind does a reverse-DNS getfqdn(): slow without DNS.
+        socketserver.TCPServer.server_bind(self)
+        self.server_name, self.server_port = self.server_address[:2]
+
+    def note_connection(self, conn: socket.socket) -> None:
+        ok = bool(conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+        with self._conns_lock:
+            self._conns.add(conn)
+            self.connections_total += 1
+            self.nodelay_all = self.nodelay_all and ok
+
+    def forget_connection(self, conn: socket.socket) -> None:
+        with self._conns_lock:
+            self._conns.discard(conn)
+
+    def allowed_origins(self) -> set[str]:
+        host, port = self.server_address[:2]
+        return {f"http://{h}:{port}" for h in (host, "127.0.0.1", "localhost")}
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        # a misbehaving client must not print tracebacks on the bus' stderr
+        logger.debug("client %s: error", client_address, exc_info=True)
+
+    def drop_clients(self) -> None:
+        with self._conns_lock:
+            conns = list(self._conns)
+        for c in conns:
+            with contextlib.suppress(OSError):
+                c.shutdown(socket.SHUT_RDWR)
+
+
+class EmbeddedBusServer:
+    """python-can-remote server relaying a python-can ``virtual`` bus, in a thread.
+
+    Each connected client gets its own virtual bus on ``channel``, so frames relay among
+    clients; a client does not receive its own frames. In-process code may join the same
+    bus with ``can.Bus(interface="virtual", channel=channel)`` (virtual channels are
+    process-global: two servers in one process need different channel names).
+
+    ``tuned=False`` runs the library's own server class unchanged (still on ``host``),
+    for latency comparisons.
+
+    >>> with EmbeddedBusServer(port=0) as srv:  # doctest: +SKIP
+    ...     bus = open_bus(channel=srv.url)
+    """
+
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = 0,
+        channel: str = DEFAULT_CHANNEL,
+        *,
+        tuned: bool = True,
+        poll_interval: float = 0.05,
+    ) -> None:
+        self.host = host
+        self.port = port
+        self.channel = channel
+        self.tuned = tuned
+        self.poll_interval = poll_interval
+        self._server: Any = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        if self._server is None:
+            raise RuntimeError("server not started")
+        host, port = self._server.server_address[:2]
+        return f"ws://{host}:{port}/"
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound ``(host, port)`` (the listening socket's ``getsockname()``)."""
+        if self._server is None:
+            raise RuntimeError("server not started")
+        host, port = self._server.socket.getsockname()[:2]
+        return host, port
+
+    @property
+    def clients(self) -> int:
+        """Number of connected clients."""
+        return 0 if self._server is None else len(self._server.clients)
+
+    @property
+    def nodelay_verified(self) -> bool:
+        """True if every accepted connection had TCP_NODELAY (tuned server only)."""
+        return bool(getattr(self._server, "nodelay_all", False))
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> str:
+        """Bind, start serving in a daemon thread, return the URL ``ws://host:port/``."""
+        if self._server is not None:
+            return self.url
+        config = {"interface": "virtual", "channel": self.channel, "ignore_config": True}
+        try:
+            if self.tuned:
+                self._server = _RelayServer(self.host, self.port, _QuietHandler, **config)
+            else:
+                self._server = RemoteServer(host=self.host, port=self.port, **config)
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+            if isinstance(exc, socket.gaierror):
+                why = f"cannot resolve host ({exc})"
+            raise BusOpenError(
+                f"cannot listen on {self.host}:{self.port}: {why}"
+                + (" (another 'dualcan bus' running?)" if "in use" in why else "")
+            ) from exc
+        self._thread = threading.Thread(
+            target=self._server.serve_forever,
+            kwargs={"poll_interval": self.poll_interval},
+            name=f"dualcan-bus-{self.address[1]}",
+            daemon=True,
+        )
+        self._thread.start()
+        return self.url
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop serving, disconnect clients (they see the connection closed), unbind."""
+        srv, self._server = self._server, None
+        if srv is None:
+            return
+        srv.shutdown()
+        srv.server_close()
+        if isinstance(srv, _RelayServer):
+            srv.drop_clients()
+            deadline = time.monotonic() + timeout
+            while srv.clients and time.monotonic() < deadline:
+                time.sleep(0.01)
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def __enter__(self) -> EmbeddedBusServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
