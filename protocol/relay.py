@@ -35,6 +35,7 @@ from typing import IO, Final
 from protocol.errors import BusOpenError
 from protocol.relayrecord import (
     FRAME_SIZE,
+    KIND_ACK,
     KIND_FRAME,
     KIND_HELLO,
     MAX_RECORD,
@@ -228,7 +229,8 @@ class Relay:
             elif kind == KIND_HELLO:
                 try:
                     c.set_filters(*unpack_hello(view, n))
-                except ValueError:
+                    c.sock.send(bytes([KIND_ACK]) + bytes(view[1:4]))
+                except (ValueError, OSError):
                     self._reject(c)
                     return
             else:

@@ -15,9 +15,11 @@ did not ask for. :meth:`RelayBus.fileno` lets a :class:`can.Notifier` select on 
 
 from __future__ import annotations
 
+import collections
 import os
 import select
 import socket
+import time
 from pathlib import Path
 from typing import Any, Final
 
@@ -33,6 +35,8 @@ from protocol.relayrecord import (
     F_REMOTE,
     FRAME,
     FRAME_SIZE,
+    HELLO,
+    KIND_ACK,
     MAX_RECORD,
     pack_frame,
     pack_hello,
@@ -42,6 +46,7 @@ __all__ = ["ENV_BUS", "RelayBus", "RelayOpenError", "default_socket_path"]
 
 ENV_BUS: Final = "DUALCAN_BUS"  #: a socket path (or, with ``://``, a python-can-remote URL)
 SOCKET_NAME: Final = "bus.sock"
+ACK_SIZE: Final = HELLO.size
 
 
 class RelayOpenError(BusOpenError, can.CanInitializationError):
@@ -97,6 +102,8 @@ class RelayBus(can.BusABC):
         self._poll_in = select.poll()
         self._poll_in.register(sock.fileno(), select.POLLIN)
         self._lost: str | None = None
+        self._early: collections.deque[can.Message] = collections.deque()
+        self._ack_timeout = connect_timeout
         try:
             super().__init__(path, can_filters=can_filters, **kwargs)  # sends the hello
         except BaseException:
@@ -110,8 +117,27 @@ class RelayBus(can.BusABC):
         except (KeyError, TypeError, ValueError) as exc:
             raise can.CanInterfaceNotImplementedError(f"bad can_filters: {exc}") from exc
         self._send_record(hello, None)
+        self._await_ack()
+
+    def _await_ack(self) -> None:
+        """Wait for the relay's acknowledgement of the hello: the filters are in effect.
+        Frames that arrive before it (under the old filters) are kept, in order."""
+        deadline = time.monotonic() + self._ack_timeout
+        while (left := deadline - time.monotonic()) > 0:
+            if not self._poll_in.poll(left * 1000.0):
+                break
+            n = self._recv_now()
+            if n == 0:
+                raise RelayOpenError(f"bus relay at {self.channel} closed the connection")
+            if n == ACK_SIZE and self._buf[0] == KIND_ACK:
+                return
+            if n == FRAME_SIZE:
+                self._early.append(unpack_frame(self._buf, self.channel))
+        raise RelayOpenError(f"no answer from the bus relay at {self.channel} (not a relay?)")
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._early:
+            return self._early.popleft(), True
         if self._lost is not None:
             raise can.CanOperationError(self._lost)
         try:

@@ -17,7 +17,9 @@ Frame record, 80 bytes, little-endian (``FRAME``)::
     16     64 B  data, zero padded
 
 Hello record, client to relay, 4 + 12·n bytes (``HELLO`` then ``n`` × ``FILTER``),
-sent on connect and again on every ``set_filters``::
+sent on connect and again on every ``set_filters``; the relay answers each with an
+acknowledgement, the 4-byte hello header echoed (``HELLO``, kind 3), after which the
+filters are in effect::
 
      0     u8    kind = 2
      1     u8    flags: 1 receive own messages
@@ -42,6 +44,7 @@ HELLO: Final = struct.Struct("<BBH")
 FILTER: Final = struct.Struct("<IIi")
 KIND_FRAME: Final = 1
 KIND_HELLO: Final = 2
+KIND_ACK: Final = 3
 MAX_FILTERS: Final = 64
 MAX_RECORD: Final = HELLO.size + MAX_FILTERS * FILTER.size  #: the largest valid record
 
