@@ -2,8 +2,11 @@
 
 Median and p99 wall time of one controller ``step()`` per mode (steady state, a
 realistic input), the share of it spent inside filterpy's ``KalmanFilter.update``,
-one sampling interval of physics, and the wall time of one 180-s trial. The
-machine is shared: read medians and percentiles, and ratios within one run.
+one sampling interval of physics, and the wall time of one 180-s trial. With
+``--lockstep SECONDS``: lockstep steps/s of whole ``dualcan run`` s over the relay bus
+and over python-can-remote, on python-can's in-process ``virtual`` bus, and the
+projected limit 1 / (controller step + physics + relay round trip of one exchange).
+The machine is shared: read medians and percentiles, and ratios within one run.
 """
 
 from __future__ import annotations
@@ -102,16 +105,61 @@ def bench_lockstep_virtual(seconds: float = 60.0, seed: int = 0) -> dict[str, fl
     return {"steps": node.cycles, "loop_s": loop_s, "steps_per_second": node.cycles / loop_s}
 
 
-def bench_lockstep_remote(seconds: float = 60.0, seed: int = 0) -> dict[str, float]:
-    """Lockstep steps per second over the embedded default bus: three processes."""
+def bench_lockstep_run(
+    seconds: float = 60.0, seed: int = 0, interface: str | None = None
+) -> dict[str, float]:
+    """Lockstep steps per second of a whole ``dualcan run`` (three processes) on the
+    embedded bus: ``interface=None`` the relay (the default), ``"remote"``
+    python-can-remote."""
     import tempfile
 
     from hil.launcher import RunOptions, run_hil
 
     with tempfile.TemporaryDirectory() as d:
-        code, s = run_hil(RunOptions(seconds=seconds, seed=seed, out=d, progress=False))
+        code, s = run_hil(RunOptions(seconds=seconds, seed=seed, out=d, progress=False,
+                                     interface=interface))  # fmt: skip
     return {"exit": code, "steps": s["cycles"], "wall_s": s["wall_time_s"],
             "steps_per_second": s["steps_per_second"]}  # fmt: skip
+
+
+def bench_relay_round_trip(seconds: float = 5.0) -> dict[str, float]:
+    """One lockstep exchange through the relay between two processes (two frames out,
+    two back: ``hil.buslatency`` ping-pong, burst 2), relay in a third process."""
+    import dataclasses
+
+    from hil.buslatency import _reap, _spawn, run_pingpong
+
+    server, path = _spawn(["serve", "--relay"])
+    try:
+        st = run_pingpong(path, seconds, burst=2, label="relay burst=2")
+    finally:
+        _reap(server)
+    return dataclasses.asdict(st)
+
+
+def lockstep_report(seconds: float, step_us: float, physics_us: float) -> dict[str, Any]:
+    """Steps/s over the relay, python-can-remote and the in-process virtual bus (3 runs
+    each, alternated), and the projected limit 1 / (controller + physics + round trip)."""
+    runs: dict[str, list[dict[str, float]]] = {"relay": [], "remote": [], "virtual": []}
+    rtt: list[float] = []
+    for _ in range(3):  # alternate, so load drifts hit all alike
+        runs["relay"].append(bench_lockstep_run(seconds))
+        runs["remote"].append(bench_lockstep_run(seconds, interface="remote"))
+        runs["virtual"].append(bench_lockstep_virtual(seconds))
+        rtt.append(bench_relay_round_trip()["median_us"])
+    out: dict[str, Any] = {
+        k: {"median_steps_per_second": float(np.median([r["steps_per_second"] for r in v])),
+            "runs": v}
+        for k, v in runs.items()
+    }  # fmt: skip
+    per_step = step_us + physics_us + float(np.median(rtt))
+    out["limit"] = {
+        "controller_us": step_us, "physics_us": physics_us,
+        "relay_round_trip_us": float(np.median(rtt)), "round_trip_runs_us": rtt,
+        "median_steps_per_second": 1e6 / per_step,
+    }  # fmt: skip
+    out["relay_share_of_limit"] = out["relay"]["median_steps_per_second"] / (1e6 / per_step)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--lockstep", type=float, metavar="SECONDS", default=0.0,
                     help="also measure lockstep steps/s over CAN for a run this long "
-                    "(default bus and in-process virtual bus), 3 runs each")  # fmt: skip
+                    "(relay bus, python-can-remote, in-process virtual bus; 3 alternated "
+                    "runs each) and the projected limit")  # fmt: skip
     args = ap.parse_args(argv)
     report: dict[str, object] = {"step": {m: bench_step(m, args.steps) for m in MODES}}
     report["physics_interval"] = bench_physics(args.steps)
@@ -130,15 +179,9 @@ def main(argv: list[str] | None = None) -> int:
         trial[m] = {"median_s": float(np.median(walls)), "runs": walls}
     report["trial_180s"] = trial
     if args.lockstep:
-        runs = {"remote": [], "virtual": []}  # type: dict[str, list[dict[str, float]]]
-        for _ in range(3):  # alternate, so load drifts hit both alike
-            runs["remote"].append(bench_lockstep_remote(args.lockstep))
-            runs["virtual"].append(bench_lockstep_virtual(args.lockstep))
-        report["lockstep"] = {
-            k: {"median_steps_per_second": float(np.median([r["steps_per_second"] for r in v])),
-                "runs": v}
-            for k, v in runs.items()
-        }  # fmt: skip
+        step_us = report["step"]["dual"]["median_us"]  # type: ignore[index]
+        phys_us = report["physics_interval"]["median_us"]  # type: ignore[index]
+        report["lockstep"] = lockstep_report(args.lockstep, step_us, phys_us)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -154,9 +197,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'physics (T=50 ms)':<20}{ph['median_us']:>12.1f}{ph['p99_us']:>10.1f}")  # type: ignore[index]
     for m, r in trial.items():
         print(f"180-s trial {m}: median {r['median_s']:.2f} s over {len(r['runs'])} runs")
-    for k, r in report.get("lockstep", {}).items():  # type: ignore[attr-defined]
-        sps = [round(x["steps_per_second"]) for x in r["runs"]]
-        print(f"lockstep over {k:<8}: median {r['median_steps_per_second']:.0f} steps/s {sps}")
+    lock: dict[str, Any] = report.get("lockstep", {})  # type: ignore[assignment]
+    for k in ("relay", "remote", "virtual"):
+        if k in lock:
+            r = lock[k]
+            sps = [round(x["steps_per_second"]) for x in r["runs"]]
+            print(f"lockstep over {k:<8}: median {r['median_steps_per_second']:.0f} steps/s {sps}")
+    if "limit" in lock:
+        lim = lock["limit"]
+        print(
+            f"projected limit      : {lim['median_steps_per_second']:.0f} steps/s = 1 / "
+            f"({lim['controller_us']:.0f} controller + {lim['physics_us']:.0f} physics + "
+            f"{lim['relay_round_trip_us']:.0f} relay round trip µs); relay reaches "
+            f"{lock['relay_share_of_limit']:.0%} of it"
+        )
     return 0
 
 

@@ -39,7 +39,8 @@ from typing import IO
 import can
 import numpy as np
 
-from protocol.bus import EmbeddedBusServer, open_bus
+from protocol.bus import open_bus
+from protocol.remote import EmbeddedBusServer
 
 PING_ID = 0x7F0
 PONG_ID = 0x7F1
@@ -225,7 +226,7 @@ def run_pingpong(
             bus.shutdown()
     finally:
         _reap(echo)
-    return LatencyStats.from_samples(label or f"remote {url} burst={burst}", samples, lost)
+    return LatencyStats.from_samples(label or f"{url} burst={burst}", samples, lost)
 
 
 def measure_detached(
@@ -298,6 +299,7 @@ class _Variant:
     label: str
     plain_server: bool | None  # None: in-process virtual bus
     nodelay: bool = True
+    relay: bool = False  #: the relay bus (Unix socket) instead of python-can-remote
     server: subprocess.Popen[str] | None = None
     echo: subprocess.Popen[str] | None = None
     bus: can.BusABC | None = None
@@ -310,7 +312,8 @@ def compare(seconds: float, burst: int = 1, slice_s: float = 2.0) -> list[Latenc
     """Every variant for ``seconds`` in total, interleaved in ``slice_s`` slices (the
     order reversed every other round), so that load from elsewhere hits all alike."""
     variants = [
-        _Variant("tuned server, client NODELAY (dualcan default)", False, True),
+        _Variant("relay bus, Unix socket (dualcan default)", False, relay=True),
+        _Variant("python-can-remote: tuned server, client NODELAY", False, True),
         _Variant("library server, client NODELAY", True, True),
         _Variant("tuned server, client Nagle (NODELAY off)", False, False),
         _Variant("library server, client Nagle (NODELAY off)", True, False),
@@ -329,6 +332,7 @@ def compare(seconds: float, burst: int = 1, slice_s: float = 2.0) -> list[Latenc
                 echo_thread.start()
                 continue
             args = ["serve", "--channel", f"latency-{i}"] + (["--plain"] if v.plain_server else [])
+            args += ["--relay"] if v.relay else []
             v.server, url = _spawn(args)
             v.echo, _ = _spawn(["echo", url] + ([] if v.nodelay else ["--no-nodelay"]))
             v.bus = open_bus(channel=url, nodelay=v.nodelay)
@@ -392,6 +396,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ep.add_argument("--no-nodelay", action="store_true")
     sp = sub.add_parser("serve")
     sp.add_argument("--plain", action="store_true", help="the library's server class as is")
+    sp.add_argument("--relay", action="store_true", help="the relay bus (Unix socket)")
     sp.add_argument("--channel", default="dualcan-latency")
     args = p.parse_args(argv)
 
@@ -415,13 +420,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             bus.shutdown()
         return 0
     # serve
-    srv = EmbeddedBusServer(port=0, channel=args.channel, tuned=not args.plain)
-    print(srv.start(), flush=True)
+    import tempfile
+
+    from protocol.relay import Relay
+
+    srv: Relay | EmbeddedBusServer
+    if args.relay:
+        relay = Relay(Path(tempfile.mkdtemp()) / "bus.sock").start()
+        print(relay.path, flush=True)
+        srv = relay
+    else:
+        srv = EmbeddedBusServer(port=0, channel=args.channel, tuned=not args.plain)
+        print(srv.start(), flush=True)
     _stop_on_eof(sys.stdin, stop)
     try:
         stop.wait()
     finally:
         srv.stop()
+        if isinstance(srv, Relay):
+            with contextlib.suppress(OSError):
+                srv.path.parent.rmdir()
     return 0
 
 

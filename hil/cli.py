@@ -29,7 +29,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("hil.cmd_sim", "one trial in one process (no CAN), prints the paper's cost"),
     "montecarlo": ("hil.cmd_montecarlo", "the paper's Monte Carlo comparison (Table I, Fig. 2)"),
     "jitter": ("hil.cmd_jitter", "realtime loop timing over CAN, compared with cyclictest"),
-    "bus": ("hil.cmd_bus", "run the embedded default bus (python-can-remote on 127.0.0.1)"),
+    "bus": (
+        "hil.cmd_bus",
+        "run the embedded default bus (the relay on a Unix socket; or python-can-remote)",
+    ),
     "emulator": ("hil.cmd_emulator", "the plant-emulator node (two ODrive-like axes + robot)"),
     "controller": ("hil.cmd_controller", "the firmware node (dual adaptive controller)"),
     "fuzz": ("hil.cmd_fuzz", "a hostile node: floods and malformed frames"),

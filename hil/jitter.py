@@ -570,9 +570,11 @@ def build_report(
             "controller": (summary.get("processes") or {}).get("controller"),
             "emulator": (summary.get("processes") or {}).get("emulator"),
             "fault": ctl.get("fault"),
-            "bus": "embedded (python-can-remote on 127.0.0.1)"
-            if opts.interface is None and opts.channel is None
-            else f"{opts.interface or 'remote'}:{opts.channel or ''}",
+            "bus": "embedded relay (Unix socket)"
+            if opts.interface in (None, "dualcan") and opts.channel is None
+            else "embedded python-can-remote on 127.0.0.1"
+            if opts.interface == "remote" and opts.channel is None
+            else f"{opts.interface or 'auto'}:{opts.channel or ''}",
         },
         "files": {
             "json": str(out / "jitter.json"),

@@ -215,14 +215,18 @@ def test_startup_without_drives_is_a_startup_fault() -> None:
 # ------------------------------------------------------------- 2: lockstep equality
 
 
-@pytest.mark.parametrize("limits", ["profile", "none", "tight"])
+@pytest.mark.parametrize(
+    ("limits", "interface", "seconds"),
+    [("profile", None, 20), ("none", None, 20), ("tight", None, 20), ("profile", "remote", 5)],
+)
 def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
-    tmp_path: Path, limits: str
+    tmp_path: Path, limits: str, interface: str | None, seconds: int
 ) -> None:
-    """Two real processes over python-can-remote: torques, cost and saturation counts
-    bit for bit against the in-process trial with the same drive limits: the packaged
-    profile (the run's default), none (the paper's simulation), and a profile whose
-    limits bind often (its torque limit, velocity limiter and all)."""
+    """Two real processes over the relay bus (the default; its process writes can.log),
+    and over python-can-remote (a logger client writes it): torques, cost and saturation
+    counts bit for bit against the in-process trial with the same drive limits: the
+    packaged profile (the run's default), none (the paper's simulation), and a profile
+    whose limits bind often (its torque limit, velocity limiter and all)."""
     hw_file = tmp_path / "tight.toml"
     hw_file.write_text('name = "tight"\ntorque_limit = 4.0\nvel_limit = 2.0\nvel_gain = 10.0\n')
     flag = {"profile": (), "none": ("--hardware", "none"), "tight": ("--hardware", str(hw_file))}
@@ -230,11 +234,12 @@ def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
     out = tmp_path / "run"
     extra_c = (*flag[limits], *(("--torque-limit", "4.0") if limits == "tight" else ()))
     code, s = run_hil(
-        RunOptions(mode="dual", seconds=20, seed=3, out=str(out), progress=False,
-                   extra_controller=extra_c, extra_emulator=flag[limits])
+        RunOptions(mode="dual", seconds=seconds, seed=3, out=str(out), progress=False,
+                   extra_controller=extra_c, extra_emulator=flag[limits], interface=interface)
     )  # fmt: skip
     assert code == 0, s["processes"]
-    trial = run_trial("dual", seed=3, seconds=20, record=True, hardware=hw)
+    assert s["options"]["interface"] == interface
+    trial = run_trial("dual", seed=3, seconds=seconds, record=True, hardware=hw)
     assert trial.series is not None
     assert s["cost"] == trial.cost
     tr, tl = log_frames(out / "can.log")["torques"]
@@ -364,18 +369,28 @@ def test_socketcan_vcan0_lockstep_equals_sim(tmp_path: Path) -> None:
     assert s["cost"] == run_trial("dual", seed=0, seconds=5, hardware=load_profile()).cost
 
 
+@pytest.mark.parametrize("interface", ["virtual", "dualcan"])
 @pytest.mark.parametrize("no_filters", [False, True])
-def test_acceptance_filters_pass_only_what_the_node_consumes(no_filters: bool) -> None:
+def test_acceptance_filters_pass_only_what_the_node_consumes(
+    no_filters: bool, interface: str
+) -> None:
     import argparse
+    import tempfile
 
     from hil.nodeargs import open_node_bus
+    from protocol.relay import Relay
 
-    ch = f"t-{uuid.uuid4()}"
-    args = argparse.Namespace(interface="virtual", channel=ch, bus_config=None, faults=None,
+    relay = None
+    if interface == "virtual":
+        ch = f"t-{uuid.uuid4()}"
+    else:  # the relay bus: the filters are applied in the relay process's loop
+        relay = Relay(Path(tempfile.mkdtemp(prefix="dc-")) / "bus.sock").start()
+        ch = str(relay.path)
+    args = argparse.Namespace(interface=interface, channel=ch, bus_config=None, faults=None,
                               config=None, no_filters=no_filters)  # fmt: skip
     cls = codec.FrameClassifier()
     node_bus = open_node_bus(args, accept=codec.firmware_rx_ids(cls))
-    other = vbus(ch)
+    other = can.Bus(interface=interface, channel=ch)
     try:
         for arb in (
             codec.ID_HEARTBEAT_LEFT,
@@ -402,3 +417,6 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(no_filters: bool) -
     finally:
         node_bus.shutdown()
         other.shutdown()
+        if relay is not None:
+            relay.stop()
+            relay.path.parent.rmdir()
