@@ -60,7 +60,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--interface",
         "-i",
-        choices=(RELAY, "remote"),
         default=None,
         help=f"which bus server: {RELAY} (the relay on a Unix socket; default) or remote "
         "(python-can-remote on TCP; implied by --host/--port)",
@@ -151,6 +150,7 @@ def _apply_config(args: argparse.Namespace) -> None:
     elif args.interface == RELAY and tcp:
         raise ConfigError(f"--host/--port are for --interface remote (the {RELAY} relay is a "
                           "Unix socket: give its path with --channel)")  # fmt: skip
+    _check_served(args.interface, args.channel)
     if args.log is not None and args.interface != RELAY:
         raise ConfigError(f"--log is for --interface {RELAY} (with remote, log with a client: "
                           "python -m can.logger -i remote -c URL)")  # fmt: skip
@@ -161,6 +161,21 @@ def _apply_config(args: argparse.Namespace) -> None:
     for name in ("host", "port", "channel"):
         if getattr(args, name) is None:
             setattr(args, name, getattr(cfg, name))
+
+
+def _check_served(interface: str, channel: str | None) -> None:
+    """Only the relay and python-can-remote have a server; say why anything else has none."""
+    if interface in (RELAY, "remote"):
+        return
+    import can
+
+    if interface not in can.VALID_INTERFACES:
+        raise ConfigError(f"unknown CAN interface {interface!r} for a bus server "
+                          f"(dualcan bus serves: {RELAY}, remote)")  # fmt: skip
+    why = f"dualcan bus serves only {RELAY} or remote: a {interface} bus needs no server"
+    if interface == "socketcan" and channel and not Path("/sys/class/net", channel).exists():
+        why = f"CAN network device {channel!r} does not exist; and {why}"
+    raise ConfigError(why)
 
 
 class _RelayServer:

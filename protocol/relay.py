@@ -182,18 +182,28 @@ class Relay:
         poll, listen_fd, wake_fd = self._ep.poll, self._listener.fileno(), self._wake_r
         try:
             while not self._stop:
-                for fd, ev in poll(self.flush_period / 2):
+                for fd, _ev in poll(self.flush_period / 2):
                     if fd == listen_fd:
                         self._accept()
                     elif fd == wake_fd:
                         os.read(wake_fd, 64)
                     else:
-                        self._service(fd, ev)
+                        self._service(fd)
                 if self._log is not None and time.monotonic() >= flush_due:
                     self._log.flush()
                     flush_due = time.monotonic() + self.flush_period
         finally:
+            self._drain()
             self._close()
+
+    def _drain(self) -> None:
+        """Relay (and log) what clients sent before the stop: nothing sent is lost."""
+        for _ in range(1000):
+            before = self.frames
+            for fd in list(self._clients):
+                self._service(fd)
+            if self.frames == before:
+                return
 
     def _accept(self) -> None:
         with contextlib.suppress(BlockingIOError, InterruptedError):
@@ -207,7 +217,7 @@ class Relay:
                 self._ep.register(c.fd, select.EPOLLIN | select.EPOLLRDHUP)
                 self.connections_total += 1
 
-    def _service(self, fd: int, ev: int) -> None:
+    def _service(self, fd: int) -> None:
         c = self._clients.get(fd)
         if c is None:
             return
@@ -236,8 +246,7 @@ class Relay:
             else:
                 self._reject(c)
                 return
-        if ev & (select.EPOLLHUP | select.EPOLLERR):
-            self._drop(c)
+        # a peer that hung up is dropped when its queued records are read (recv → 0)
 
     def _forward(self, sender: _Client, rec: memoryview) -> None:
         ts = time.time()

@@ -374,6 +374,16 @@ def test_log_is_flushed_periodically_and_survives_kill_9(sockdir: Path) -> None:
             p.wait(10)
 
 
+def test_frames_sent_before_a_stop_are_all_logged(sockdir: Path) -> None:
+    r = Relay(sockdir / "bus.sock", log_path=sockdir / "can.log").start()
+    bus = join(r)
+    for i in range(300):
+        bus.send(can.Message(arbitration_id=i, data=bytes([i % 256]), is_extended_id=False))
+    r.stop()  # at once: the relay drains what its clients sent before it closes
+    assert [m.arbitration_id for m in can.LogReader(str(sockdir / "can.log"))] == list(range(300))
+    bus.shutdown()
+
+
 def test_python_can_logger_works_on_the_relay(relay: Relay, sockdir: Path) -> None:
     out = sockdir / "logger.log"
     p = subprocess.Popen(
