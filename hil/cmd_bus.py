@@ -198,6 +198,10 @@ class _RelayServer:
 
     def stop(self) -> None:
         self.relay.stop()
+        r = self.relay
+        print(f"dualcan bus: relayed {r.frames} frames; {r.connections_total} clients, "
+              f"{r.rejected} disconnected for invalid records; {r.dropped_total} frames lost "
+              "to full receive buffers", file=sys.stderr)  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -143,6 +143,7 @@ class Relay:
         self.frames = 0  #: frames relayed
         self.rejected = 0  #: clients disconnected for an invalid record
         self.connections_total = 0
+        self.dropped_total = 0  #: receive overruns of the clients that left (all, once stopped)
         self._clients: dict[int, _Client] = {}
         self._log: IO[str] | None = None
         if log_path is not None:
@@ -261,7 +262,7 @@ class Relay:
             try:
                 c.sock.send(rec)
             except (BlockingIOError, InterruptedError):
-                c.dropped += 1
+                c.dropped += 1  # a receive overrun, as a CAN controller's
             except OSError:
                 dead.append(c)
         for c in dead:
@@ -276,6 +277,7 @@ class Relay:
     def _drop(self, c: _Client) -> None:
         if self._clients.pop(c.fd, None) is None:
             return
+        self.dropped_total += c.dropped
         with contextlib.suppress(OSError, ValueError):
             self._ep.unregister(c.fd)
         c.sock.close()
