@@ -194,6 +194,8 @@ class _RelayServer:
 
     def start(self) -> str:
         self.relay.start()
+        print(f"dualcan bus: relay bus on {self.relay.path} (python-can: -i {RELAY} -c PATH)",
+              file=sys.stderr, flush=True)  # fmt: skip
         return str(self.relay.path)
 
     def stop(self) -> None:

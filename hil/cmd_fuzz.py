@@ -5,9 +5,10 @@ options name, at ``--rate`` frames/s or as fast as the bus takes them (``max``, 
 default), until ``--count`` frames, ``--seconds`` or SIGINT/SIGTERM. On exit it
 prints what it sent, per kind, as one line on stderr (``--json``: one JSON object on
 stdout; ``--summary PATH``: the same JSON to a file). Exit 0, or 1 if the bus failed
-for good. Example, against a running ``dualcan run`` on the embedded default bus::
+for good. Example, against nodes on a running ``dualcan bus`` (the default relay bus;
+a ``dualcan run``'s own bus is named on the first line of its ``bus.out``)::
 
-    dualcan fuzz --channel ws://127.0.0.1:54701/ --kinds absorb --rate max --seconds 10
+    dualcan fuzz --kinds absorb --rate max --seconds 10
 
 Config file: a ``[fuzz]`` table (keys of :class:`hil.fuzz.FuzzConfig`: kinds, rate,
 seconds, count, seed, right_node, left_node) and ``[faults] spec`` for the fuzzer's
