@@ -414,3 +414,36 @@ def test_dualcan_bus_rejects_tcp_options_for_the_relay(sockdir: Path) -> None:
         r = subprocess.run([sys.executable, "-m", "hil", "bus", *args], capture_output=True,
                            text=True, env=child_env(), cwd=sockdir, timeout=60)  # fmt: skip
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+
+
+def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
+    """The launcher's direct candump reading says what can.LogReader says, for every
+    frame kind; a line it does not know sends the file to can.LogReader."""
+    from hil.framenames import frame_name
+    from hil.launcher import _tally, log_frames
+    from protocol import codec
+
+    torque = codec.encode_input_torque(bytearray(8), -1.5)
+    frames = [*FRAMES, can.Message(arbitration_id=codec.ID_TORQUE_RIGHT, data=torque,
+                                   is_extended_id=False),
+              can.Message(arbitration_id=codec.ID_ENCODER_LEFT, is_remote_frame=True,
+                          is_extended_id=False),
+              can.Message(is_error_frame=True)]  # fmt: skip
+    log = sockdir / "kinds.log"
+    w = can.CanutilsLogWriter(str(log))
+    for m in frames:
+        w.on_message_received(m)
+    w.stop()
+
+    def reference(path: Path) -> dict[str, object]:
+        return _tally(
+            (codec.classify_message(m), frame_name(m), bytes(m.data))
+            for m in can.LogReader(str(path))
+        )
+
+    got = log_frames(log)
+    assert got == reference(log) and got["torques"] == ([-1.5], [])
+    assert got["by_kind"]["RTR_GET_ENCODER_ESTIMATES_LEFT"] == 2  # 0x029 of FRAMES, and this
+    odd = sockdir / "odd.log"
+    odd.write_text(log.read_text() + "(1.0) vcan0 123#ABC\n")  # odd hex: LogReader's pairs
+    assert log_frames(odd) == reference(odd) and log_frames(odd)["total"] == len(frames) + 1
