@@ -324,6 +324,11 @@ def _start_live(
     return p
 
 
+def _import_plots() -> None:
+    with contextlib.suppress(Exception):  # an import error shows where the plot is made
+        import hil.plots  # noqa: F401
+
+
 def _describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
     if p is None or p.returncode is None:
         return None, None
@@ -498,6 +503,8 @@ def _run(
     live = _start_live(opts, iface, chan, out)
     emu = _spawn(_node_cmd("emulator", opts, iface, chan, out), out / "emulator.out")
     ctl = _spawn(_node_cmd("controller", opts, iface, chan, out), out / "controller.out")
+    # path.png needs matplotlib at the end: import it while this process only waits
+    threading.Thread(target=_import_plots, name="import-plots", daemon=True).start()
     limit = opts.timeout or (
         opts.seconds * 1.5 + 60 if opts.clock == "realtime" else opts.seconds * 2 + 60
     )
