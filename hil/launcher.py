@@ -503,8 +503,7 @@ def _run(
     live = _start_live(opts, iface, chan, out)
     emu = _spawn(_node_cmd("emulator", opts, iface, chan, out), out / "emulator.out")
     ctl = _spawn(_node_cmd("controller", opts, iface, chan, out), out / "controller.out")
-    # path.png needs matplotlib at the end: import it while this process only waits
-    threading.Thread(target=_import_plots, name="import-plots", daemon=True).start()
+    plots_imported = False
     limit = opts.timeout or (
         opts.seconds * 1.5 + 60 if opts.clock == "realtime" else opts.seconds * 2 + 60
     )
@@ -538,6 +537,11 @@ def _run(
                 interrupted = f"timeout after {limit:.0f} s"
                 _terminate(ctl, 5.0)
                 break
+            if not plots_imported and progress.cycle > 0:
+                # path.png needs matplotlib at the end: import it while this process only
+                # waits, once the nodes have started (not competing with their imports)
+                threading.Thread(target=_import_plots, name="import-plots", daemon=True).start()
+                plots_imported = True
             if bar is not None:
                 bar.n = min(progress.cycle, n_steps)
                 bar.refresh()
