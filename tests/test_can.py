@@ -239,6 +239,10 @@ def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
     )  # fmt: skip
     assert code == 0, s["processes"]
     assert s["options"]["interface"] == interface
+    # the relay writes can.log itself, on remote a logger client does; either names the bus
+    first = (out / "can.log").read_text().split("\n", 1)[0].split()
+    assert first[1].endswith("/bus.sock") if interface is None else first[1].startswith("ws://")
+    assert interface is not None or f"relay bus on {first[1]}" in (out / "bus.out").read_text()
     trial = run_trial("dual", seed=3, seconds=seconds, record=True, hardware=hw)
     assert trial.series is not None
     assert s["cost"] == trial.cost
