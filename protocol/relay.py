@@ -48,6 +48,7 @@ from protocol.relayrecord import (
 __all__ = ["Relay", "prepare_socket_dir"]
 
 BATCH: Final = 64  #: records taken from one client per wake-up
+MAX_CLIENTS: Final = 64  #: connections beyond this are closed at once (counted in refused)
 SNDBUF: Final = 1 << 20  #: requested send buffer per client [bytes] (the kernel caps it)
 _STD_ALL: Final = 0x7FF
 _EXT_ALL: Final = 0x1FFFFFFF
@@ -142,6 +143,7 @@ class Relay:
         self.flush_period = flush_period
         self.frames = 0  #: frames relayed
         self.rejected = 0  #: clients disconnected for an invalid record
+        self.refused = 0  #: connections closed at once: MAX_CLIENTS reached or no fds left
         self.connections_total = 0
         self.dropped_total = 0  #: receive overruns of the clients that left (all, once stopped)
         self._clients: dict[int, _Client] = {}
@@ -207,16 +209,25 @@ class Relay:
                 return
 
     def _accept(self) -> None:
-        with contextlib.suppress(BlockingIOError, InterruptedError):
-            while True:
+        while True:
+            try:
                 sock, _ = self._listener.accept()
-                sock.setblocking(False)
-                with contextlib.suppress(OSError):
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF)
-                c = _Client(sock)
-                self._clients[c.fd] = c
-                self._ep.register(c.fd, select.EPOLLIN | select.EPOLLRDHUP)
-                self.connections_total += 1
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # out of file descriptors: the clients we have keep working
+                self.refused += 1
+                return
+            if len(self._clients) >= MAX_CLIENTS:
+                self.refused += 1
+                sock.close()
+                continue
+            sock.setblocking(False)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF)
+            c = _Client(sock)
+            self._clients[c.fd] = c
+            self._ep.register(c.fd, select.EPOLLIN | select.EPOLLRDHUP)
+            self.connections_total += 1
 
     def _service(self, fd: int) -> None:
         c = self._clients.get(fd)

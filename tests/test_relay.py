@@ -335,6 +335,24 @@ def test_a_flood_does_not_stop_the_others_and_overruns_are_counted(relay: Relay)
             bus.shutdown()
 
 
+def test_a_connection_flood_is_refused_beyond_the_client_limit(relay: Relay) -> None:
+    from protocol.relay import MAX_CLIENTS
+
+    a, b = join(relay), join(relay)
+    socks = [raw(relay) for _ in range(MAX_CLIENTS + 10)]
+    try:
+        assert wait_for(lambda: relay.clients == MAX_CLIENTS and relay.refused == 12)
+        a.send(FRAMES[1])  # the two first clients are still served
+        m = b.recv(5)
+        assert m is not None and same(m, FRAMES[1])
+    finally:
+        for s in socks:
+            s.close()
+        a.shutdown()
+        b.shutdown()
+    assert wait_for(lambda: relay.clients == 0)
+
+
 def test_disconnected_clients_are_dropped(relay: Relay) -> None:
     buses = [join(relay) for _ in range(5)]
     assert wait_for(lambda: relay.clients == 5)
@@ -384,13 +402,17 @@ def test_frames_sent_before_a_stop_are_all_logged(sockdir: Path) -> None:
     bus.shutdown()
 
 
-def test_python_can_logger_works_on_the_relay(relay: Relay, sockdir: Path) -> None:
-    out = sockdir / "logger.log"
+def test_python_can_logger_works_on_the_relay(relay: Relay) -> None:
+    import threading
+
     p = subprocess.Popen(
-        [sys.executable, "-m", "can.logger", "-i", "dualcan", "-c", str(relay.path),
-         "-f", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=child_env(), cwd=REPO,
+        [sys.executable, "-m", "can.logger", "-i", "dualcan", "-c", str(relay.path)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=child_env(), cwd=REPO,
     )  # fmt: skip
+    lines: list[str] = []
+    assert p.stdout is not None
+    reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")))
+    reader.start()
     try:
         n0 = relay.clients
         assert wait_for(lambda: relay.clients == n0 + 1, timeout=60)
@@ -398,15 +420,17 @@ def test_python_can_logger_works_on_the_relay(relay: Relay, sockdir: Path) -> No
         for m in FRAMES[:3]:
             a.send(m)
         a.shutdown()
-        assert wait_for(lambda: relay.frames == 3)
-        p.send_signal(signal.SIGINT)
-        p.wait(30)
-        got = list(can.LogReader(str(out)))
-        assert [m.arbitration_id for m in got] == [m.arbitration_id for m in FRAMES[:3]]
+        assert wait_for(lambda: sum("ID:" in x for x in lines) == 3, timeout=30), lines
+        got = [x.split("ID:")[1].split()[0] for x in lines if "ID:" in x]
+        assert [int(g, 16) for g in got] == [m.arbitration_id for m in FRAMES[:3]]
     finally:
-        if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(30)
+        except subprocess.TimeoutExpired:
             p.kill()
             p.wait(10)
+        reader.join(10)
 
 
 def test_dualcan_bus_rejects_tcp_options_for_the_relay(sockdir: Path) -> None:
