@@ -16,7 +16,8 @@ Hostile clients: a record that is not a valid hello or frame disconnects its sen
 (counted in :attr:`Relay.rejected`); a client is served at most ``BATCH`` records per
 wake-up, so a flooder cannot starve the others; a receiver whose socket buffer is full
 loses that frame (counted per client, as a CAN controller's receive overrun); a
-client that disconnects is dropped.
+client that disconnects is dropped; connections beyond ``MAX_CLIENTS`` are closed at
+once (counted in :attr:`Relay.refused`).
 """
 
 from __future__ import annotations
