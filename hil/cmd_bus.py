@@ -61,14 +61,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--interface",
         "-i",
         default=None,
-        help=f"which bus server: {RELAY} (the relay on a Unix socket; default) or remote "
-        "(python-can-remote on TCP; implied by --host/--port)",
+        help=f"which bus server: {RELAY} (the relay on a Unix socket) or remote "
+        f"(python-can-remote on TCP) (default: {RELAY}, remote if --host/--port are given)",
     )
     parser.add_argument(
         "--log",
         type=Path,
         metavar="FILE",
-        help=f"with {RELAY}: write every frame to FILE (candump -L lines, flushed every 0.5 s)",
+        help=f"with {RELAY}: write every frame to FILE (candump -L lines, flushed every 0.5 s; "
+        "default: no log)",
     )
     parser.add_argument(
         "--host",

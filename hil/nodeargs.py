@@ -54,17 +54,20 @@ def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None
     g = p.add_argument_group(
         "bus",
         "Which CAN bus. Nothing given: python-can's own config/env (CAN_INTERFACE, ...), "
-        "else the embedded default (ws://127.0.0.1:54701/, started by 'dualcan bus').",
+        "else the embedded default: the relay bus on its default socket, started by "
+        "'dualcan bus' ($DUALCAN_BUS: another socket path, or a ws:// URL).",
     )
     g.add_argument(
         "--interface",
         "-i",
-        help="python-can interface: remote, socketcan, virtual, ... (default: as above)",
+        help="python-can interface: dualcan (the relay), remote, socketcan, virtual, ... "
+        "(default: as above)",
     )
     g.add_argument(
         "--channel",
         "-c",
-        help="channel: ws://HOST:PORT/ for remote, vcan0 for socketcan (default: as above)",
+        help="channel: a socket path for dualcan, ws://HOST:PORT/ for remote, vcan0 for "
+        "socketcan (default: as above)",
     )
     g.add_argument(
         "--bus-config",
