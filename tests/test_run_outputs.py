@@ -51,7 +51,7 @@ def test_realtime_run_names_its_frames_and_channel(tmp_path: Path) -> None:
     assert sum(kinds.values()) == s["frames"]["total"]
     channels = {line.split()[1] for line in (out / "can.log").read_text().splitlines()}
     assert len(channels) == 1 and "vcan0" not in channels, channels
-    assert channels.pop().startswith("ws://127.0.0.1:")
+    assert channels.pop().endswith("/bus.sock")  # the default: the relay bus's socket
 
 
 def test_worst_error_is_the_largest_distance() -> None:
