@@ -204,7 +204,7 @@ class _RelayServer:
         r = self.relay
         print(f"dualcan bus: relayed {r.frames} frames; {r.connections_total} clients, "
               f"{r.rejected} disconnected for invalid records; {r.dropped_total} frames lost "
-              "to full receive buffers", file=sys.stderr)  # fmt: skip
+              f"to full receive buffers; clients left: {r.left}", file=sys.stderr)  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ once (counted in :attr:`Relay.refused`).
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import select
 import socket
@@ -59,7 +60,7 @@ _F64: Final = struct.Struct("<d")
 class _Client:
     """One connected client: its socket, acceptance filters and counters."""
 
-    __slots__ = ("dropped", "exact", "fd", "masks", "own", "sock")
+    __slots__ = ("dropped", "exact", "fd", "masks", "own", "reset", "sock")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -68,6 +69,7 @@ class _Client:
         self.exact: frozenset[tuple[int, bool]] | None = None  #: None = accept all
         self.masks: tuple[tuple[int, int, int], ...] = ()  #: the filters that are not exact
         self.dropped = 0  #: frames lost because its socket buffer was full
+        self.reset = False  #: it closed with frames unread (ECONNRESET seen)
 
     def set_filters(self, filters: list[tuple[int, int, int]], own: bool) -> None:
         self.own = own
@@ -147,6 +149,7 @@ class Relay:
         self.refused = 0  #: connections closed at once: MAX_CLIENTS reached or no fds left
         self.connections_total = 0
         self.dropped_total = 0  #: receive overruns of the clients that left (all, once stopped)
+        self.left: dict[str, int] = {}  #: clients that left, by why
         self._clients: dict[int, _Client] = {}
         self._log: IO[str] | None = None
         if log_path is not None:
@@ -240,11 +243,16 @@ class Relay:
                 n = c.sock.recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 break
-            except OSError:
-                self._drop(c)
+            except ConnectionResetError:
+                # the peer closed with frames of ours unread: Linux reports that first,
+                # once, before the records it sent and we have not read yet; read on
+                c.reset = True
+                continue
+            except OSError as exc:
+                self._drop(c, f"recv: {errno.errorcode.get(exc.errno or 0, exc)}")
                 return
             if n == 0:
-                self._drop(c)
+                self._drop(c, "hung up with frames unread" if c.reset else "hung up")
                 return
             kind = buf[0]
             if kind == KIND_FRAME and frame_problem(view, n) is None:
@@ -267,7 +275,7 @@ class Relay:
         arb = int.from_bytes(rec[4:8], "little")
         ext = bool(rec[1] & 1)
         self.frames += 1
-        dead: list[_Client] = []
+        dead: list[tuple[_Client, str]] = []
         for c in self._clients.values():
             if (c is sender and not c.own) or not c.accepts(arb, ext):
                 continue
@@ -275,20 +283,21 @@ class Relay:
                 c.sock.send(rec)
             except (BlockingIOError, InterruptedError):
                 c.dropped += 1  # a receive overrun, as a CAN controller's
-            except OSError:
-                dead.append(c)
-        for c in dead:
-            self._drop(c)
+            except OSError as exc:
+                dead.append((c, f"send: {errno.errorcode.get(exc.errno or 0, exc)}"))
+        for c, why in dead:
+            self._drop(c, why)
         if self._log is not None:
             self._log.write(candump_line(rec, self.log_channel))
 
     def _reject(self, c: _Client) -> None:
         self.rejected += 1
-        self._drop(c)
+        self._drop(c, "invalid record")
 
-    def _drop(self, c: _Client) -> None:
+    def _drop(self, c: _Client, why: str = "relay stopped") -> None:
         if self._clients.pop(c.fd, None) is None:
             return
+        self.left[why] = self.left.get(why, 0) + 1
         self.dropped_total += c.dropped
         with contextlib.suppress(OSError, ValueError):
             self._ep.unregister(c.fd)

@@ -402,6 +402,40 @@ def test_frames_sent_before_a_stop_are_all_logged(sockdir: Path) -> None:
     bus.shutdown()
 
 
+def test_a_client_that_leaves_with_frames_unread_loses_none_of_its_own(sockdir: Path) -> None:
+    """Linux reports ECONNRESET to the relay, before the records the client sent last,
+    when a client closes with frames unread; the relay reads on and relays them all."""
+    path, log = sockdir / "bus.sock", sockdir / "can.log"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hil", "bus", "--channel", str(path), "--log", str(log)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=child_env(), cwd=REPO,
+    )  # fmt: skip
+    try:
+        assert p.stdout is not None and p.stdout.readline().decode().strip() == str(path)
+        a = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        a.connect(str(path))
+        a.send(pack_hello(None, False))
+        a.settimeout(30)
+        assert a.recv(16, socket.MSG_PEEK)  # the acknowledgement: left unread
+        p.send_signal(signal.SIGSTOP)  # the relay reads nothing until we are gone
+        sent = [can.Message(arbitration_id=0x300 + i, data=bytes([i]), is_extended_id=False)
+                for i in range(20)]  # fmt: skip
+        for m in sent:
+            a.send(pack_frame(m))
+        a.close()
+        p.send_signal(signal.SIGCONT)
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=30)
+        assert [m.arbitration_id for m in can.LogReader(str(log))] == [
+            m.arbitration_id for m in sent
+        ]
+        assert b"hung up with frames unread" in err, err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+
+
 def test_python_can_logger_works_on_the_relay(relay: Relay) -> None:
     import threading
 
