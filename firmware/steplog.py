@@ -25,10 +25,12 @@ Columns (row i = the i-th cycle, shapes (n,) or (n, m)):
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from firmware.core.controller import Controller
+if TYPE_CHECKING:  # the record is handed a controller; importing it pulls in filterpy
+    from firmware.core.controller import Controller
 
 #: columns of a row and their widths, in order (see the module doc)
 COLUMNS = (("k", 1), ("tau", 2), ("nu", 2), ("nu_c", 2), ("G_hat", 2), ("trace_P", 1),

@@ -11,7 +11,7 @@ from support import ROOT, child_env
 
 #: what each process of ``dualcan run`` (default bus, lockstep) must never import
 FORBIDDEN = {
-    "launcher": {"filterpy", "scipy", "can_remote", "cantools", "dask", "hdrh"},
+    "launcher": {"filterpy", "scipy", "can_remote", "dask", "hdrh"},  # cantools: run.mcap
     "bus": {"can", "numpy", "filterpy", "scipy", "can_remote", "cantools", "matplotlib"},
     "controller": {"matplotlib", "can_remote", "cantools", "dask", "hdrh", "tqdm"},
     "emulator": {"filterpy", "scipy", "matplotlib", "can_remote", "cantools", "dask", "tqdm"},
