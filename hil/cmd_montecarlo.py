@@ -74,7 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--design",
         metavar="NAME|FILE",
         help="run a designed experiment over scenario choices instead: 'claims' (the map of "
-        "the paper's claims, docs/reproduction.md) or a TOML design file",
+        "the paper's claims, docs/reproduction.md) or a TOML design file (default: none, "
+        "one campaign of --scenario)",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new one under runs/)")
     p.add_argument(
