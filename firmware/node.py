@@ -14,11 +14,11 @@ Then one cycle per sampling instant k:
 * **realtime**: :class:`firmware.scheduler.FixedRateLoop` wakes on absolute monotonic
   deadlines; the cycle requests fresh estimates of both axes (CANSimple remote/RTR
   frames for Get_Encoder_Estimates, which an ODrive answers at once), waits for them
-  at most ``sample_timeout``, and uses the newest estimates it has (the drives'
-  cyclic ones if the replies are late). Sampling at the deadline keeps the feedback
-  delay small against T: the dead-beat laws (7) and (14) assume none.
-  Deadlines skipped in a stall advance the reference clock
-  (:meth:`Controller.skip`).
+  at most ``sample_timeout``. Sampling at the deadline keeps the feedback delay
+  small against T: the dead-beat laws (7) and (14) assume none. Irregular samples
+  follow :mod:`firmware.sampling`: the estimator learns only from regular
+  intervals; a stale sample (late replies) coasts (zero torque); deadlines skipped
+  in a stall advance the reference clock (:meth:`Controller.skip`).
 
 A cycle: check the peers (heartbeat age, axis state and error, feedback age), run the
 pure core, send both torques, send telemetry (status, tracking error, estimator
@@ -50,6 +50,7 @@ import can
 import numpy as np
 
 from firmware.faults import Fault
+from firmware.sampling import DEFAULT_TOLERANCE, REGULAR, SamplingPolicy, control_instant
 from firmware.scheduler import FixedRateLoop, GcPolicy
 from firmware.steplog import StepLog
 from protocol import codec
@@ -127,6 +128,10 @@ class NodeConfig:
     rx_record_capacity: int | None = None
     request_feedback: bool = True  #: realtime: RTR both estimates at each deadline
     sample_timeout: float | None = None  #: wait for the replies (default min(T/4, 5 ms))
+    #: realtime: an interval is regular (the estimator learns) only if the previous
+    #: torque was sent, and the samples are spaced, within this fraction of T
+    #: (firmware/sampling.py, docs/architecture.md "Irregular sampling")
+    regular_tolerance: float = DEFAULT_TOLERANCE
     inject_stall_at: int | None = None
     inject_stall_s: float = 0.0
 
@@ -148,6 +153,11 @@ class NodeConfig:
             )
         if self.gc_policy not in ("freeze", "disable", "off"):
             raise ConfigError(f"gc_policy: expected freeze, disable or off, got {self.gc_policy!r}")
+        if not 0.0 < self.regular_tolerance < 1.0:  # also rejects NaN
+            raise ConfigError(
+                "regular_tolerance: expected a fraction of T in (0, 1), "
+                f"got {self.regular_tolerance!r}"
+            )
 
 
 def check_node_timeouts(cfg: NodeConfig) -> None:
@@ -236,6 +246,11 @@ class FirmwareNode:
             cfg.sample_timeout if cfg.sample_timeout is not None else min(self.T / 4, 5e-3)
         )
         self.late_samples = 0  # cycles whose requested estimates did not arrive in time
+        self.sampling = SamplingPolicy(
+            round(self.T * 1e9), cfg.regular_tolerance, cfg.record_capacity
+        )
+        self.sample_fresh = True  # realtime: both replies to this deadline's RTR arrived
+        self.sample_ns = 0  # monotonic: when they had (or the window closed)
         self.m_status = _msg(codec.ID_CONTROLLER_STATUS)
         self.m_track = _msg(codec.ID_TRACKING_ERROR)
         self.m_health = _msg(codec.ID_ESTIMATOR_HEALTH)
@@ -525,25 +540,31 @@ class FirmwareNode:
                 )
 
     def _sample(self) -> None:
-        """Request both estimates (RTR) and wait for them, at most ``sample_timeout``."""
+        """Request both estimates (RTR) and wait for them, at most ``sample_timeout``.
+
+        Sets ``sample_fresh`` (both arrived in the window) and ``sample_ns``."""
         seen0, seen1 = self.enc_count
         t0 = time.perf_counter_ns()
         self._send(self.m_rtr[0])
         self._send(self.m_rtr[1])
         t_end = time.monotonic() + self.sample_timeout
+        self.sample_fresh = False
         while self.enc_count[0] == seen0 or self.enc_count[1] == seen1:
             left = t_end - time.monotonic()
             if left <= 0:
                 self.late_samples += 1
+                self.sample_ns = time.monotonic_ns()
                 return
             msg = self._recv(left)
             if msg is not None:
                 self.handle(msg)
+        self.sample_fresh = True
+        self.sample_ns = time.monotonic_ns()
         i = self.cycles
         if i < self.cfg.record_capacity:
             self.rec_sample_ns[i] = time.perf_counter_ns() - t0
 
-    def _cycle(self, lateness_ns: int) -> None:
+    def _cycle(self, lateness_ns: int, reason: int = REGULAR) -> None:
         ctrl = self.ctrl
         if self.cfg.clock == "realtime":
             now_wall = time.time()
@@ -562,12 +583,14 @@ class FirmwareNode:
         t0 = time.perf_counter_ns()
         if self.cycles == self.cfg.inject_stall_at:
             time.sleep(self.cfg.inject_stall_s)
-        tau = ctrl.step(self.enc_pos[0], self.enc_pos[1], self.enc_vel[0], self.enc_vel[1])
+        pos, vel = self.enc_pos, self.enc_vel
+        tau = control_instant(ctrl, reason, pos[0], pos[1], vel[0], vel[1])
         t1 = time.perf_counter_ns()
         if ctrl.fault is not None:
             raise _StopError(Fault.NON_FINITE, f"core fault: {ctrl.fault}")
         tx_wall_ns = time.time_ns()
         self._send_torques(tau[0], tau[1])
+        self.sampling.sent(time.monotonic_ns())
         self._last_tx_wall = time.time()
         t2 = time.perf_counter_ns()
         a = abs(tau[0]) if abs(tau[0]) > abs(tau[1]) else abs(tau[1])
@@ -629,7 +652,7 @@ class FirmwareNode:
         last_k = -1
         with loop:
             while not loop.stopped:
-                k, _deadline, lateness = loop.wait_next()
+                k, deadline, lateness = loop.wait_next()
                 if loop.stopped or self._stop_reason is not None or (n is not None and k >= n):
                     loop.cancel_cycle()  # woken to stop, or a stall skipped past the end
                     break
@@ -640,8 +663,11 @@ class FirmwareNode:
                     self._drain()
                     if cfg.request_feedback:
                         self._sample()
+                    else:
+                        self.sample_ns = time.monotonic_ns()
                     self._check_peers()
-                    self._cycle(lateness)
+                    reason = self.sampling.classify(k, deadline, self.sample_fresh, self.sample_ns)
+                    self._cycle(lateness, reason)
                 finally:
                     loop.done_cycle()
                     self.misses = loop.misses
@@ -762,6 +788,7 @@ class FirmwareNode:
             "cycles": self.cycles,
             "misses": self.misses,
             "late_samples": self.late_samples,
+            "intervals": self.sampling.summary() if self.cfg.clock == "realtime" else None,
             "max_abs_torque": self.max_abs_torque,
             "cost_estimate": self.ctrl.cost_estimate,  # Σ‖e_k‖ on odometry, not the truth
             "torque_limit": self.ctrl.cfg.torque_limit,
@@ -814,6 +841,7 @@ class FirmwareNode:
             "rx_data": self.rx_data[: self.rx_rows].copy(),
             "rx_bus_ns": self.rx_bus_ns[: self.rx_rows].copy(),
             "rx_read_ns": self.rx_read_ns[: self.rx_rows].copy(),
+            "interval_reason": self.sampling.reasons[: self.sampling.rows].copy(),
         }
         if self.loop is not None:
             r = self.loop.records()

@@ -93,3 +93,24 @@ class Nodes:
                     p.kill()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(5)
+
+
+class FakeClock:
+    """Monotonic clock that advances only when read (a tick) or slept/advanced."""
+
+    def __init__(self, tick_ns: int = 100) -> None:
+        self.now = 10**12
+        self.tick = tick_ns
+        self.overshoots: list[int] = []  # extra ns added to the next sleeps, one each
+
+    def monotonic_ns(self) -> int:
+        self.now += self.tick
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += max(0, round(seconds * 1e9))
+        if self.overshoots:
+            self.now += self.overshoots.pop(0)
+
+    def advance(self, ns: int) -> None:
+        self.now += ns

@@ -96,10 +96,19 @@ class Controller:
         self._resync = False  # after skipped instants: y_k would span several T
 
     # ------------------------------------------------------------------ step
-    def step(self, pos_r: float, pos_l: float, vel_r: float, vel_l: float) -> tuple[float, float]:
-        """Run instant k on encoder estimates [turns, turns/s]; return τ_k [N·m]."""
+    def step(
+        self, pos_r: float, pos_l: float, vel_r: float, vel_l: float, learn: bool = True
+    ) -> tuple[float, float]:
+        """Run instant k on encoder estimates [turns, turns/s]; return τ_k [N·m].
+
+        ``learn=False``: the interval k−1 → k did not satisfy model (5) (the caller's
+        clock says so: :mod:`firmware.sampling`), so the Kalman update (12) is not
+        made; the law runs on this (current) sample as usual.
+        """
         if self.fault is not None:
             return 0.0, 0.0
+        if not learn:
+            self._resync = True
         cfg, T = self.cfg, self.T
         nu = (TWO_PI * vel_r, TWO_PI * vel_l)
         if not (math.isfinite(nu[0]) and math.isfinite(nu[1])):
@@ -203,6 +212,20 @@ class Controller:
         if n > 0:
             self.k += n
             self._resync = True
+
+    def coast(self) -> tuple[float, float]:
+        """Instant k on a stale sample: command zero torque, learn nothing.
+
+        No dead-beat correction is computed from data that predates this instant;
+        the reference moves on as for a skipped instant and the next interval,
+        which begins with a zero torque of unknown duration, is not learnt from.
+        Returns τ_k = (0, 0) [N·m].
+        """
+        if self.fault is None:
+            self.k += 1
+            self._resync = True
+        self.tau = (0.0, 0.0)
+        return 0.0, 0.0
 
     def _latch(self, why: str) -> tuple[float, float]:
         self.fault = why

@@ -1,0 +1,151 @@
+"""Irregular sampling: which intervals satisfy model (5), and what the loop does.
+
+Model (5), ν_k = ν_k−1 + f(ν_k−1) + G τ_k−1 + ε_k, holds for an interval of exactly
+T with τ_k−1 in force over it. On a realtime clock that is a property of each
+interval, measured by the node (docs/architecture.md, "Irregular sampling"):
+
+* the **sample** of deadline k is *fresh* if the RTR replies of both axes to this
+  deadline's request arrived within the sample window; otherwise it is *stale*
+  (the newest estimate predates the request);
+* the interval k−1 → k is **regular** only if the loop ran at k−1 and at k with no
+  deadline skipped between, both samples are fresh, τ_k−1 was handed to the bus
+  within ``tolerance``·T of deadline k−1, and the two samples are T apart to
+  within ``tolerance``·T.
+
+What the node does with each (:func:`control_instant`): on a regular interval the
+core steps and the estimator (12) learns; on any other interval with a fresh sample
+the law (14)/(7) runs on the fresh (current) data but the estimator does not learn;
+on a stale sample the core *coasts*: zero torque for the period (it still feeds the
+drives' watchdogs), the reference advances as for a skipped instant, and the stale
+limit faults the run if staleness persists. :func:`classify_interval` is pure;
+:class:`SamplingPolicy` keeps the previous instant and the counts (preallocated).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from firmware.core.controller import Controller
+
+#: Why an interval k−1 → k is what it is; index into ``SamplingPolicy.counts``.
+#: The first reason that applies is the one counted, in this order.
+INTERVAL_REASONS = (
+    "regular",
+    "first",  # no previous instant: k = first executed cycle
+    "stale-sample",  # this deadline's replies did not arrive in the window: coast
+    "skipped-deadline",  # deadlines skipped between k−1 and k (a stall)
+    "stale-previous",  # the sample of k−1 was stale (its instant coasted)
+    "late-torque",  # τ_k−1 was sent later than tolerance·T after deadline k−1
+    "irregular-spacing",  # the samples were not T apart to within tolerance·T
+)
+REGULAR, FIRST, STALE_SAMPLE, SKIPPED, STALE_PREVIOUS, LATE_TORQUE, SPACING = range(7)
+DEFAULT_TOLERANCE = 0.25  #: fraction of T; the sample window is at most T/4 too
+
+
+def classify_interval(
+    *,
+    has_previous: bool,
+    skipped: int,
+    fresh_previous: bool,
+    fresh_now: bool,
+    send_delay_previous_ns: int,
+    spacing_ns: int,
+    period_ns: int,
+    tolerance: float,
+) -> int:
+    """The reason code (``INTERVAL_REASONS``) of the interval ending at this sample.
+
+    ``send_delay_previous_ns``: τ_k−1 handed to the bus minus deadline k−1;
+    ``spacing_ns``: sample time at k minus sample time at k−1 (monotonic).
+    """
+    if not fresh_now:
+        return STALE_SAMPLE
+    if not has_previous:
+        return FIRST
+    if skipped > 0:
+        return SKIPPED
+    if not fresh_previous:
+        return STALE_PREVIOUS
+    slack = tolerance * period_ns
+    if send_delay_previous_ns > slack:
+        return LATE_TORQUE
+    if abs(spacing_ns - period_ns) > slack:
+        return SPACING
+    return REGULAR
+
+
+def control_instant(
+    ctrl: Controller, reason: int, pos_r: float, pos_l: float, vel_r: float, vel_l: float
+) -> tuple[float, float]:
+    """Run the core for one instant under the policy; return the torques to send [N·m].
+
+    Stale sample: :meth:`Controller.coast` (zero torque, no learning). Otherwise
+    :meth:`Controller.step` on the sample, learning only if the interval is regular.
+    """
+    if reason == STALE_SAMPLE:
+        return ctrl.coast()
+    return ctrl.step(pos_r, pos_l, vel_r, vel_l, learn=reason == REGULAR)
+
+
+class SamplingPolicy:
+    """The previous instant, the counts by reason and (optionally) a per-cycle record.
+
+    Per instant: :meth:`classify` when the sample is in (before the core runs),
+    :meth:`sent` when the torques have been handed to the bus. Times are monotonic
+    ns. Nothing is allocated per instant.
+    """
+
+    def __init__(self, period_ns: int, tolerance: float, capacity: int = 0) -> None:
+        if not 0.0 < tolerance < 1.0:
+            raise ValueError(f"tolerance must be a fraction of T in (0, 1), got {tolerance!r}")
+        self.period_ns = period_ns
+        self.tolerance = tolerance
+        self.counts: npt.NDArray[np.int64] = np.zeros(len(INTERVAL_REASONS), dtype=np.int64)
+        self.reasons: npt.NDArray[np.int8] = np.zeros(capacity, dtype=np.int8)
+        self.rows = 0
+        self._has_prev = False
+        self._k_prev = 0
+        self._fresh_prev = False
+        self._deadline_prev = 0
+        self._sample_prev = 0
+        self._send_prev = 0
+
+    def classify(self, k: int, deadline_ns: int, fresh: bool, sample_ns: int) -> int:
+        """Classify the interval that ends with the sample of deadline k; count it."""
+        reason = classify_interval(
+            has_previous=self._has_prev,
+            skipped=k - self._k_prev - 1 if self._has_prev else 0,
+            fresh_previous=self._fresh_prev,
+            fresh_now=fresh,
+            send_delay_previous_ns=self._send_prev - self._deadline_prev,
+            spacing_ns=sample_ns - self._sample_prev,
+            period_ns=self.period_ns,
+            tolerance=self.tolerance,
+        )
+        self.counts[reason] += 1
+        i = self.rows
+        if i < self.reasons.shape[0]:
+            self.reasons[i] = reason
+            self.rows = i + 1
+        self._has_prev = True
+        self._k_prev, self._fresh_prev = k, fresh
+        self._deadline_prev = deadline_ns
+        self._sample_prev = sample_ns
+        self._send_prev = deadline_ns + 2 * self.period_ns  # "late" until sent()
+        return reason
+
+    def sent(self, send_ns: int) -> None:
+        """The torques of the instant just classified were handed to the bus."""
+        self._send_prev = send_ns
+
+    def summary(self) -> dict[str, object]:
+        """Counts by reason, the learning intervals and the coasted instants."""
+        by = {r: int(n) for r, n in zip(INTERVAL_REASONS, self.counts)}
+        return {
+            "tolerance": self.tolerance,
+            "by_reason": by,
+            "learnt": by["regular"],
+            "not_learnt": int(self.counts.sum()) - by["regular"],
+            "coasted": by["stale-sample"],
+        }
