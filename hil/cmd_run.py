@@ -64,6 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the axes' torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
     )
     add_hardware_argument(p, drive_facing=True)
+    from hil.stall import stall_arguments
+
+    stall_arguments(p)
     p.add_argument("--inject-kill", type=_kill, metavar="NODE:CYCLE", help=argparse.SUPPRESS)
     p.add_argument(
         "--config", metavar="FILE", help="TOML run configuration (docs/config.md; default: none)"
@@ -196,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
         status_file=args.status_file,
         live=_live_port(args.live),
         recording=not args.no_mcap,
+        stall=args.stall,
     )
     print(drive_limits_line(hw))
     out = prepare_out(args.out, default_out(opts), force=args.force)

@@ -27,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import math
 import os
 import shutil
 import signal
@@ -48,10 +47,11 @@ from firmware.core.reference import Reference
 from firmware.faults import Fault
 from hil import lifeline
 from hil.framenames import RTR_NAMES, frame_name, log_channel
+from hil.grid import evaluate_truth
 from hil.outdir import new_run_dir
 from hil.runconfig import load_run_config
 from hil.scenario import with_fields
-from hil.trial import pose_error_norm
+from hil.stall import StallInjector, StallPlan, stop_quietly
 from protocol import codec
 from protocol.bus import RELAY, open_bus, resolve_bus
 from protocol.status import StatusWriter
@@ -93,6 +93,7 @@ class RunOptions:
     status_file: str | None = None  #: JSON status of the run (healthchecks), >= 1 Hz
     live: int | None = None  #: serve the live view on this port (0: any), hil.live
     recording: bool = True  #: the per-step record and run.mcap (hil.recording)
+    stall: StallPlan | None = None  #: freeze a node process (hil/stall.py)
 
 
 @dataclass
@@ -429,27 +430,6 @@ def reference_path(sc: Any, n_steps: int) -> np.ndarray:
     return xy
 
 
-def evaluate_truth(truth_path: Path, scenario: Any, n_steps: int) -> dict[str, Any] | None:
-    """The paper's cost from the emulator's float64 truth, over steps 0 … n−1."""
-    try:
-        with np.load(truth_path) as z:
-            step, pose = z["step"], z["pose"]
-    except (OSError, KeyError, ValueError):
-        return None
-    ref = Reference(scenario.reference)
-    rk = np.zeros(5)
-    cost, err = 0.0, math.nan
-    used = 0
-    for s, p in zip(step, pose):
-        if s >= n_steps:
-            break
-        ref.sample(int(s) * scenario.T, rk)
-        err = pose_error_norm(rk, (float(p[0]), float(p[1]), float(p[2])))
-        cost += err
-        used += 1
-    return {"cost": cost, "final_error": err, "steps_evaluated": used, "pose": pose[:used]}
-
-
 def run_hil(opts: RunOptions) -> tuple[int, dict[str, Any]]:
     """Run one HIL dry run; returns (exit code, summary)."""
     out = Path(opts.out) if opts.out else new_run_dir(default_out(opts))
@@ -511,6 +491,11 @@ def _run(
     died_first: str | None = None
     safety: dict[str, Any] = {}
     kill_child = opts.kill_child
+    stall = None
+    if opts.stall is not None:
+        victim = ctl if opts.stall.target == "controller" else emu
+        stall = StallInjector(opts.stall, victim.pid, opts.seconds)
+        safety["stalls"] = stall.report()
     bar = None
     if opts.progress:
         from tqdm import tqdm
@@ -531,10 +516,12 @@ def _run(
             if emu.poll() is not None and died_first is None and not interrupted:
                 died_first = "emulator"  # the controller must notice and stop safely
             if interrupted:
+                stop_quietly(stall)
                 _terminate(ctl, 5.0)
                 break
             if time.monotonic() - t_wall0 > limit:
                 interrupted = f"timeout after {limit:.0f} s"
+                stop_quietly(stall)
                 _terminate(ctl, 5.0)
                 break
             if not plots_imported and progress.cycle > 0:
@@ -542,6 +529,8 @@ def _run(
                 # waits, once the nodes have started (not competing with their imports)
                 threading.Thread(target=_import_plots, name="import-plots", daemon=True).start()
                 plots_imported = True
+            if stall is not None and progress.cycle > 0:
+                stall.start(time.monotonic())  # once: the loop is running
             if bar is not None:
                 bar.n = min(progress.cycle, n_steps)
                 bar.refresh()
@@ -553,6 +542,7 @@ def _run(
                 safety["killed"] = {"process": kill_child[0], "at_cycle": progress.cycle}
                 kill_child = None
             time.sleep(0.1 if kill_child is None else 0.01)
+        stop_quietly(stall)  # a frozen emulator must answer the safe stop and SIGTERM
         if ctl.returncode is not None and ctl.returncode < 0 and not interrupted:
             died_first = died_first or "controller"
             # nobody commands the drives now: their watchdogs must take them out of
@@ -567,6 +557,9 @@ def _run(
             safety["axis_errors"] = list(progress.axis_error)
         _terminate(emu, 5.0)
     finally:
+        stop_quietly(stall)  # no child stays frozen, whatever happened
+        if stall is not None:
+            safety["stalls"] = stall.report()
         if ctl.poll() is None:
             _terminate(ctl, 2.0)
         if emu.poll() is None:
@@ -628,8 +621,8 @@ def _finish(
             reason = f"killed by {sig}" + (f" (after: {reason})" if reason else "")
         procs[name] = ProcessResult(name, p.pid, rc, sig, reason, summ, _tail(out / f"{name}.out"))
     frames = log_frames(out / "can.log")
-    truth = evaluate_truth(out / "truth.npz", sc, n_steps)
     c = procs["controller"]
+    truth = evaluate_truth(out / "truth.npz", sc, n_steps, c.summary)
     cycles = (c.summary or {}).get("cycles", 0)
     loop_s = (c.summary or {}).get("loop_s")
     ok = c.returncode == 0 and interrupted is None and died_first is None
@@ -646,7 +639,8 @@ def _finish(
         "wall_time_s": wall,
         "steps_per_second": (cycles / loop_s) if loop_s else None,
         "cost": truth["cost"] if truth else None,
-        "cost_source": "truth.npz (float64 true pose)" if truth else None,
+        "cost_source": f"truth.npz (float64 true pose) on {truth['grid']}" if truth else None,
+        "evaluation": {k: v for k, v in truth.items() if k != "pose"} if truth else None,
         "final_error": truth["final_error"] if truth else None,
         "max_torque": max((abs(t) for t in tr + tl), default=0.0),
         "saturation": saturation_summary(c.summary, procs["emulator"].summary),

@@ -165,6 +165,18 @@ def write_sim_recording(out: Path, series: dict[str, np.ndarray], T: float) -> d
     return _guarded(out, _write_sim, series, T)
 
 
+def _truth_on_grid(
+    out: Path, sc: Any, n_steps: int, ctl: dict[str, Any]
+) -> dict[str, np.ndarray] | None:
+    """The true pose at the firmware's instants k (hil.grid: by time in realtime)."""
+    from hil.grid import evaluate_truth
+
+    ev = evaluate_truth(out / "truth.npz", sc, n_steps, ctl)
+    if ev is None:
+        return None
+    return {"step": np.arange(len(ev["pose"])), "pose": ev["pose"]}
+
+
 def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
     from hil.launcher import reference_path
 
@@ -184,7 +196,7 @@ def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
     path, part = out / RECORDING, out / (RECORDING + ".part")
     _, writer, ch = _open(part)
     st = _Streams(ch, sc, t0, T)
-    st.truth, st.steps = _load_npz(out / "truth.npz"), steps
+    st.truth, st.steps = _truth_on_grid(out, sc, n_steps, ctl), steps
     driven = st.truth["pose"][:, :2] if st.truth is not None else np.zeros((0, 2))
     ch.log_paths({"reference": reference_path(sc, n_steps), "driven": driven}, t0)
     n_frames, read_error = 0, None

@@ -147,7 +147,9 @@ class EmulatorNode:
         self.exit_reason = "running"
         self._last_rx = self.now()
         n = cfg.truth_capacity
-        self.truth = np.zeros((n, 6))  # step, x, y, φ, τ_r, τ_l (τ applied after the pose)
+        # step, x, y, φ, τ_r, τ_l (τ applied after the pose), t: the instant of the pose
+        # (lockstep: simulated s; realtime: CLOCK_MONOTONIC s, one row per step h)
+        self.truth = np.zeros((n, 7))
         self.truth_rows = 0
         self._hb_steps = max(1, round(cfg.heartbeat_period / plant.cfg.T))
         self.clean_idle = False  # idle exit after a controller left the axes IDLE, no error
@@ -283,7 +285,7 @@ class EmulatorNode:
         self._publish_estimates()
         if self.cfg.publish_truth and (self.published - 1) % self._truth_every == 0:
             self._publish_truth_frames()
-        self._record_truth()
+        self._record_truth(self.sim_step * self.plant.cfg.T)
         self.fresh[0] = self.fresh[1] = False
 
     def _record_torque(self, tr: float, tl: float) -> None:
@@ -441,9 +443,10 @@ class EmulatorNode:
             self._tick += due - self._max_catchup
             due = self._max_catchup
         for _ in range(due):
-            if self._tick % self._n_per_T == 0:
-                self._record_truth()
-            self._substep(self._tick % self._n_per_T == 0)
+            # every step h, at the instant its state represents (a stall's burst is
+            # late, its states are not): the firmware's grid is placed by time
+            self._record_truth(self._t0 + self._tick * self._h)
+            self._substep(True)
             self._tick += 1
             if self._tick % self._n_per_T == 0:
                 self.sim_step += 1
@@ -488,12 +491,12 @@ class EmulatorNode:
             self.plant.stop_wheels()
             self._drain_events()
 
-    def _record_truth(self) -> None:
+    def _record_truth(self, t: float) -> None:
         i = self.truth_rows
         if i < self.truth.shape[0]:
             x, y, phi = self.plant.true_pose
             row = self.truth[i]
-            row[0], row[1], row[2], row[3] = self.sim_step, x, y, phi
+            row[0], row[1], row[2], row[3], row[6] = self.sim_step, x, y, phi, t
             self.truth_rows = i + 1
 
     def reply_rtr(self, side: int) -> None:
@@ -616,6 +619,15 @@ class EmulatorNode:
         }
 
     def truth_arrays(self) -> dict[str, np.ndarray]:
-        """Recorded truth: step, pose (x, y, φ) [m, m, rad] float64, applied τ [N·m]."""
+        """Recorded truth: step, pose (x, y, φ) [m, m, rad] float64, applied τ [N·m], and
+        ``t`` [s], the instant of each pose: simulated time in lockstep (one row per
+        T), CLOCK_MONOTONIC in realtime (one row per internal step h), the clock the
+        firmware's deadline grid is on (:mod:`hil.grid`)."""
         t = self.truth[: self.truth_rows]
-        return {"step": t[:, 0].astype(np.int64), "pose": t[:, 1:4].copy(), "tau": t[:, 4:6].copy()}
+        return {
+            "step": t[:, 0].astype(np.int64),
+            "pose": t[:, 1:4].copy(),
+            "tau": t[:, 4:6].copy(),
+            "t": t[:, 6].copy(),
+            "clock": np.array(self.cfg.clock),
+        }
