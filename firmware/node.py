@@ -651,6 +651,9 @@ class FirmwareNode:
         self.loop = loop
         last_k = -1
         with loop:
+            # start() collected and froze the heap (GC policy), which can take long on
+            # a loaded machine: feed the drives' watchdogs before the first deadline
+            self._send_torques(0.0, 0.0)
             while not loop.stopped:
                 k, deadline, lateness = loop.wait_next()
                 if loop.stopped or self._stop_reason is not None or (n is not None and k >= n):
