@@ -39,6 +39,7 @@ axes that was stored) or foreign (well-formed, not for us):
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import sys
 import time
@@ -467,6 +468,8 @@ class FirmwareNode:
 
     def startup(self) -> None:
         cfg = self.cfg
+        if cfg.clock == "realtime" and cfg.gc_policy != "off":
+            gc.collect()  # the heavy part of the loop's GC set-up, before the axes are armed
         self.state = codec.STATE_STARTUP
         self.t_start = time.monotonic()
         if not self._wait(lambda: min(self.hb_count) > 0, cfg.startup_timeout):
@@ -650,10 +653,9 @@ class FirmwareNode:
         )
         self.loop = loop
         last_k = -1
+        self._send_torques(0.0, 0.0)  # feed the watchdogs; the loop's set-up may take long
         with loop:
-            # start() collected and froze the heap (GC policy), which can take long on
-            # a loaded machine: feed the drives' watchdogs before the first deadline
-            self._send_torques(0.0, 0.0)
+            self._send_torques(0.0, 0.0)  # and again after it, before the first deadline
             while not loop.stopped:
                 k, deadline, lateness = loop.wait_next()
                 if loop.stopped or self._stop_reason is not None or (n is not None and k >= n):

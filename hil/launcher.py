@@ -16,7 +16,8 @@ folder:
 * ``path.png``: reference (thin, on top) vs robot path, start, end and the worst
   distance marked, ``FAILED (why)`` in the title of a failed run;
 * the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true
-  pose per step, from which the cost is computed) and, in realtime, ``timing.npz``.
+  pose and its instant, from which the cost is computed on the firmware's grid:
+  :mod:`hil.grid`) and, in realtime, ``timing.npz``.
 * ``run.mcap``: the recording of all of it for Foxglove (:mod:`hil.recording`,
   written after the run from ``can.log``, ``truth.npz`` and the firmware's per-step
   record ``steps.npz``), unless ``recording`` is off or the viz extra is missing.
