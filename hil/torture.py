@@ -7,7 +7,8 @@ Per cell (period × frozen process × stall length, plus a stall-free cell per p
 and the lossy-bus cell): runs completed without fault (and the faults by reason),
 max |τ| against the torque limit, recovery time (from SIGCONT until the true pose
 error on the firmware's grid is back under twice its median over the second before
-the stall), cost against the stall-free run of the same seed and period, skipped
+the stall), cost against the stall-free run of the same seed and period and against
+the lockstep run of the same seed and T (in process, = ``dualcan sim``), skipped
 deadlines and coasted instants. Run i of every cell uses seed i. Runs are made one
 after the other (2 cores: parallel realtime runs would time each other). Writes
 ``torture.json`` and prints the table; docs/timing.md "Stall torture" reads it.
@@ -32,6 +33,7 @@ from hil.launcher import RunOptions, run_hil
 from hil.nodeargs import duration, period
 from hil.scenario import get_scenario, with_fields
 from hil.stall import StallPlan
+from hil.trial import run_trial
 
 LOSSY = "drop=0.05,delay=uniform:0:2ms,dir=recv"
 
@@ -125,17 +127,29 @@ def one_run(cell: Cell, i: int, args: argparse.Namespace, root: Path) -> dict[st
     }
 
 
+def lockstep_cost(args: argparse.Namespace, T: float, seed: int) -> float:
+    """The cost of the lockstep run of this seed and T (= ``dualcan sim``, in process)."""
+    sc = with_fields(get_scenario("paper", args.seconds), T=T)
+    over = {"torque_limit": args.torque_limit}
+    return run_trial(args.mode, seed, scenario=sc, controller_overrides=over).cost
+
+
 def _med(xs: list[float]) -> float | None:
     return statistics.median(xs) if xs else None
 
 
 def summarise(
-    cell: Cell, runs: list[dict[str, Any]], clean: dict[int, float], lim: float
+    cell: Cell,
+    runs: list[dict[str, Any]],
+    clean: dict[int, float],
+    lock: dict[int, float],
+    lim: float,
 ) -> dict[str, Any]:
     rec = [r for run in runs for r in run["recovery_s"]]
     got = [r for r in rec if r is not None]
     ratios = [run["cost"] / clean[run["seed"]] for run in runs
               if run["ok"] and run["cost"] and clean.get(run["seed"])]  # fmt: skip
+    vs_lock = [run["cost"] / lock[run["seed"]] for run in runs if run["ok"] and run["cost"]]
     faults: dict[str, int] = {}
     for run in runs:
         if not run["ok"]:
@@ -149,6 +163,7 @@ def summarise(
         "recovered": len(got), "recovery_p50_s": _med(got),
         "recovery_max_s": max(got, default=None),
         "cost_ratio_p50": _med(ratios), "cost_ratio_max": max(ratios, default=None),
+        "vs_lockstep_p50": _med(vs_lock), "vs_lockstep_max": max(vs_lock, default=None),
         "skipped": sum(run["skipped"] or 0 for run in runs),
         "coasted": sum(run["coasted"] or 0 for run in runs),
     }  # fmt: skip
@@ -160,14 +175,16 @@ def _f(x: float | None, fmt: str) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = ("| cell | completed | max abs τ / limit [N·m] | recovered | recovery p50 / max [s] "
-            "| cost / clean p50 / max | skipped | coasted | faults |")  # fmt: skip
-    lines = [head, "|" + "---|" * 9]
+            "| cost / clean p50 / max | cost / lockstep p50 / max | skipped | coasted "
+            "| faults |")  # fmt: skip
+    lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(
             f"| {r['cell']} | {r['completed']}/{r['runs']} | {r['max_torque']:.1f} / "
             f"{r['torque_limit']:g} | {r['recovered']}/{r['stalls']} | "
             f"{_f(r['recovery_p50_s'], '.2f')} / {_f(r['recovery_max_s'], '.2f')} | "
             f"{_f(r['cost_ratio_p50'], '.3f')} / {_f(r['cost_ratio_max'], '.3f')} | "
+            f"{_f(r['vs_lockstep_p50'], '.3f')} / {_f(r['vs_lockstep_max'], '.3f')} | "
             f"{r['skipped']} | {r['coasted']} | "
             f"{'; '.join(f'{n}× {k}' for k, n in r['faults'].items()) or '—'} |"
         )
@@ -190,7 +207,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--torque-limit", type=float, default=40.0, help="N·m (default 40)")
     p.add_argument("--no-lossy", dest="lossy", action="store_false",
                    help=f"leave out the lossy-bus cell ({LOSSY} at T = 50 ms)")  # fmt: skip
-    p.add_argument("--only", help="run only the cells whose name contains this")
+    p.add_argument(
+        "--only",
+        help="run only the cells whose name contains one of these "
+        "comma-separated strings, e.g. 'T=50ms no stall,T=50ms controller 200ms'",
+    )
     p.add_argument("--out", metavar="DIR", help="default runs/<time>-torture")
     args = p.parse_args(argv)
     bad = [t for t in args.targets if t not in ("controller", "emulator")]
@@ -205,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     root = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}-torture")
     root.mkdir(parents=True, exist_ok=True)
-    todo = [c for c in cells(args) if not args.only or args.only in c.name]
+    only = args.only.split(",") if args.only else None
+    todo = [c for c in cells(args) if only is None or any(o in c.name for o in only)]
     clean: dict[float, dict[int, float]] = {}
     rows, runs_by_cell = [], {}
     for cell in sorted(todo, key=lambda c: c.target is not None or c.faults is not None):
@@ -219,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         if cell.target is None and cell.faults is None:
             clean[cell.period] = {r["seed"]: r["cost"] for r in runs if r["ok"] and r["cost"]}
         runs_by_cell[cell.name] = runs
-        rows.append(summarise(cell, runs, clean.get(cell.period, {}), args.torque_limit))
+        lock = {i: lockstep_cost(args, cell.period, i) for i in range(args.runs)}
+        rows.append(summarise(cell, runs, clean.get(cell.period, {}), lock, args.torque_limit))
         report = {"schema": "dualcan.torture/1", "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                   "command": " ".join(["python -m hil.torture", *(argv or sys.argv[1:])]),
                   "options": {k: v for k, v in vars(args).items()}, "cells": rows,
