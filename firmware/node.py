@@ -545,14 +545,23 @@ class FirmwareNode:
     def _sample(self) -> None:
         """Request both estimates (RTR) and wait for them, at most ``sample_timeout``.
 
-        Sets ``sample_fresh`` (both arrived in the window) and ``sample_ns``."""
+        Sets ``sample_fresh`` (an estimate of each axis stamped on the bus after the
+        request arrived in the window: a frame queued before it does not count) and
+        ``sample_ns``."""
         seen0, seen1 = self.enc_count
         t0 = time.perf_counter_ns()
+        t_req = time.time()  # an estimate stamped on the bus before this predates the request
         self._send(self.m_rtr[0])
         self._send(self.m_rtr[1])
         t_end = time.monotonic() + self.sample_timeout
         self.sample_fresh = False
-        while self.enc_count[0] == seen0 or self.enc_count[1] == seen1:
+        et = self.enc_time
+        while (
+            self.enc_count[0] == seen0
+            or self.enc_count[1] == seen1
+            or et[0] < t_req
+            or et[1] < t_req
+        ):
             left = t_end - time.monotonic()
             if left <= 0:
                 self.late_samples += 1
@@ -661,7 +670,7 @@ class FirmwareNode:
                 if loop.stopped or self._stop_reason is not None or (n is not None and k >= n):
                     loop.cancel_cycle()  # woken to stop, or a stall skipped past the end
                     break
-                if last_k >= 0 and k > last_k + 1:
+                if k > last_k + 1:  # also deadlines skipped before the first cycle
                     self.ctrl.skip(k - last_k - 1)
                 last_k = k
                 try:

@@ -48,14 +48,17 @@ def test_realtime_without_misses_gives_the_lockstep_cost(tmp_path: Path) -> None
     tries = []
     for i in range(RETRIES):
         code, rt = _run(tmp_path, f"realtime{i}", clock="realtime")
-        assert code == 0, rt["processes"]
-        _check_accounting(rt)
-        misses = rt["controller"]["misses"]
-        tries.append((misses, rt["cost"]))
-        if misses == 0:
-            break
+        c = rt["controller"] or {}
+        misses = c.get("misses")
+        tries.append((code, misses, rt["cost"], c.get("reason")))
+        # a machine stall beyond the stale limit or the watchdog is a named safe stop
+        # with missed deadlines: on this shared machine, try again (bounded)
+        if code == 0:
+            _check_accounting(rt)
+            if misses == 0:
+                break
     else:
-        pytest.fail(f"every realtime run missed deadlines (misses, cost): {tries}")
+        pytest.fail(f"no realtime run without a missed deadline (code, misses, cost, why): {tries}")
     assert rt["cost"] == pytest.approx(lock["cost"], rel=0.05), (tries, lock["cost"])
 
 
