@@ -316,6 +316,7 @@ class FirmwareNode:
         self.steps: StepLog | None = None  #: per-step record of the core, if set
         self.estop_failed = False  #: Estop was needed but the bus refused it
         self.safe_frames_failed = 0  #: of the safe stop's zero-torque + IDLE frames
+        self._gc_froze = False  # start-up froze the heap (realtime, gc_policy "freeze")
 
     # ================================================================== control
     def stop(self, reason: str = "interrupted") -> None:
@@ -469,7 +470,12 @@ class FirmwareNode:
     def startup(self) -> None:
         cfg = self.cfg
         if cfg.clock == "realtime" and cfg.gc_policy != "off":
-            gc.collect()  # the heavy part of the loop's GC set-up, before the axes are armed
+            # the slow part of the loop's GC policy (a full collection, 0.8 s at load 9
+            # here) before the axes are armed: their watchdogs are not fed meanwhile
+            gc.collect()
+            if cfg.gc_policy == "freeze" and gc.get_freeze_count() == 0:
+                gc.freeze()
+                self._gc_froze = True
         self.state = codec.STATE_STARTUP
         self.t_start = time.monotonic()
         if not self._wait(lambda: min(self.hb_count) > 0, cfg.startup_timeout):
@@ -773,6 +779,9 @@ class FirmwareNode:
             fault, why = Fault.INTERNAL, f"{type(exc).__name__}: {exc}"
         self.t_end_loop = time.monotonic()
         self.safe_stop(fault, why)
+        if self._gc_froze:
+            gc.unfreeze()
+            self._gc_froze = False
         if fault == Fault.NONE:
             self.log(f"dualcan controller: done: {why}; torques 0, axes IDLE; {self._cost_text()}")
         else:
