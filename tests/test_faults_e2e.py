@@ -173,10 +173,12 @@ class PoisonedController(Controller):
 
     at = 20
 
-    def step(self, pos_r: float, pos_l: float, vel_r: float, vel_l: float) -> tuple[float, float]:
+    def step(
+        self, pos_r: float, pos_l: float, vel_r: float, vel_l: float, learn: bool = True
+    ) -> tuple[float, float]:
         if self.k == self.at:
             self.estimator.kf.P[:] = math.nan
-        return super().step(pos_r, pos_l, vel_r, vel_l)
+        return super().step(pos_r, pos_l, vel_r, vel_l, learn)
 
 
 def test_non_finite_estimate_is_a_safe_stop_and_never_reaches_the_bus() -> None:
