@@ -196,8 +196,8 @@ class ProbedNode(FirmwareNode):
     traced: dict[int, int]
     snaps: dict[int, tracemalloc.Snapshot]
 
-    def _cycle(self, lateness_ns: int) -> None:
-        super()._cycle(lateness_ns)
+    def _cycle(self, lateness_ns: int, reason: int = 0) -> None:
+        super()._cycle(lateness_ns, reason)
         n = self.cycles
         if n == FIRST:
             self.snaps[n] = tracemalloc.take_snapshot()
