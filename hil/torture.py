@@ -204,7 +204,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--runs", type=int, default=10, help="runs per cell (default 10)")
     p.add_argument("--seconds", type=float, default=60.0, help="run length (default 60)")
     p.add_argument("--mode", default="dual")
-    p.add_argument("--torque-limit", type=float, default=40.0, help="N·m (default 40)")
+    p.add_argument("--torque-limit", type=float, default=None,
+                   help="N·m (default: the hardware profile's)")  # fmt: skip
     p.add_argument("--no-lossy", dest="lossy", action="store_false",
                    help=f"leave out the lossy-bus cell ({LOSSY} at T = 50 ms)")  # fmt: skip
     p.add_argument(
@@ -215,6 +216,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", metavar="DIR", help="default runs/<time>-torture")
     args = p.parse_args(argv)
     bad = [t for t in args.targets if t not in ("controller", "emulator")]
+    if args.torque_limit is None:
+        from protocol.hardware import load_profile
+
+        args.torque_limit = load_profile().torque_limit
     if bad or args.runs < 1 or not 0 < args.seconds <= 3600 or not 0 < args.torque_limit < 1e4:
         p.error("targets are controller|emulator; runs >= 1; 0 < seconds <= 3600; 0 < limit")
     if any(s >= args.every for s in args.stalls):

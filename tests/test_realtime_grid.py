@@ -15,6 +15,7 @@ import pytest
 
 from hil.launcher import RunOptions, run_hil
 from hil.stall import parse_stall
+from protocol.hardware import load_profile
 
 SECONDS = 12.0
 RETRIES = 3
@@ -63,10 +64,9 @@ def test_realtime_without_misses_gives_the_lockstep_cost(tmp_path: Path) -> None
 
 
 def test_injected_controller_stall_is_recorded_and_accounted(tmp_path: Path) -> None:
-    limit = 40.0
+    limit = load_profile().torque_limit  # run's default: the hardware profile's limits
     plan = parse_stall("controller:300ms@5s")
-    code, s = _run(tmp_path, "stall", clock="realtime", stall=plan,
-                   extra_controller=("--torque-limit", repr(limit)))  # fmt: skip
+    code, s = _run(tmp_path, "stall", clock="realtime", stall=plan)
     assert code == 0, s["processes"]
     _check_accounting(s)
     st = s["safety"]["stalls"]
@@ -82,4 +82,5 @@ def test_injected_controller_stall_is_recorded_and_accounted(tmp_path: Path) -> 
     # inside the loop's span
     t0 = loop["t0_ns"] * 1e-9
     assert t0 < done["stop_monotonic"] < t0 + SECONDS
+    assert s["controller"]["torque_limit"] == limit
     assert s["max_torque"] <= limit and s["controller"]["max_abs_torque"] <= limit
