@@ -80,7 +80,7 @@ def emulator():  # type: ignore[no-untyped-def]
     node = EmulatorNode(
         can.Bus(interface="virtual", channel=ch),
         plant,
-        EmulatorNodeConfig(clock="realtime", watchdog_timeout=2.0, idle_exit=None),
+        EmulatorNodeConfig(clock="realtime", watchdog_timeout=1.0, idle_exit=None),
         log=lambda s: None,
     )
     t = threading.Thread(target=node.run, daemon=True)

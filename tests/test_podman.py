@@ -105,7 +105,7 @@ def engine() -> Iterator[dict[str, str]]:
 # controller's stale-feedback floor, heartbeat and lockstep timeouts) so that it sees the
 # plumbing, not the load. The defaults are the robot's (docs/faults.md).
 WIDE_LIMITS = "[node]\nstale_floor = 2.0\nheartbeat_timeout = 2.0\nlockstep_timeout = 2.0\n"
-WIDE_WATCHDOG = "2s"
+WIDE_WATCHDOG = "1s"  # the ceiling of the drives' watchdog (protocol.hardware.CEILINGS)
 NODE_CONFIG = "/etc/dualcan/ci-node.toml"
 
 
