@@ -23,10 +23,13 @@ limit faults the run if staleness persists. :func:`classify_interval` is pure;
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import numpy.typing as npt
 
-from firmware.core.controller import Controller
+if TYPE_CHECKING:  # the launcher imports the node's config: not filterpy with it
+    from firmware.core.controller import Controller
 
 #: Why an interval k−1 → k is what it is; index into ``SamplingPolicy.counts``.
 #: The first reason that applies is the one counted, in this order.

@@ -182,7 +182,7 @@ def stall_arguments(p: argparse.ArgumentParser) -> None:
         type=parse_stall,
         metavar="SPEC",
         help="freeze a node process (SIGSTOP/SIGCONT), e.g. controller:100ms@5s,10s or "
-        "emulator:200ms/5s (every 5 s); times from the loop's start",
+        "emulator:200ms/5s (every 5 s); times from the loop's start (default: none)",
     )
 
 

@@ -140,7 +140,7 @@ def test_docker_run_equivalent_writes_a_dry_run_to_data(
             "--config", NODE_CONFIG, "--watchdog", WIDE_WATCHDOG,
             env=engine, timeout=300,
         )  # fmt: skip
-        assert run.stdout.startswith("ok: 200 steps"), run.stdout  # 10 s at T = 50 ms
+        assert "\nok: 200 steps" in run.stdout, run.stdout  # 10 s at T = 50 ms
         where = sh("podman", "volume", "inspect", "--format", "{{.Mountpoint}}", volume, env=engine)
         out = Path(where.stdout.strip()) / "run1"
         summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
