@@ -12,6 +12,7 @@ from firmware.core.config import MODES
 from hil.nodeargs import (
     add_bus_arguments,
     add_hardware_argument,
+    add_live_argument,
     check_table,
     duration,
     duration_or_zero,
@@ -103,15 +104,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--steps-out", metavar="PATH", help="write the per-step record, .npz (default: none)"
     )
-    p.add_argument(
-        "--live",
-        type=int,
-        nargs="?",
-        const=0,
-        metavar="PORT",
-        help="serve a live Foxglove WebSocket view on 127.0.0.1:PORT (PORT default: any free "
-        "port; needs the viz extra; docs/visualising.md; default: off)",
-    )
+    add_live_argument(p)
     p.add_argument("--inject-stall", type=_stall, metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
 
 

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from firmware.core.config import MODES
-from hil.nodeargs import add_hardware_argument, duration, period
+from hil.nodeargs import add_hardware_argument, add_live_argument, duration, period
 from hil.scenario import SCENARIOS
 
 
@@ -78,15 +78,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-mcap", action="store_true", help="no per-step record and no run.mcap recording"
     )
-    p.add_argument(
-        "--live",
-        type=int,
-        nargs="?",
-        const=0,
-        metavar="PORT",
-        help="serve a live Foxglove WebSocket view on 127.0.0.1:PORT (PORT default: any free "
-        "port; needs the viz extra; docs/visualising.md; default: off)",
-    )
+    add_live_argument(p)
 
 
 def _saturation_line(s: dict[str, object]) -> str:

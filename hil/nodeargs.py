@@ -50,6 +50,19 @@ def period(text: str) -> float:
     return value
 
 
+def add_live_argument(p: argparse.ArgumentParser) -> None:
+    """``--live [PORT]``: the Foxglove WebSocket view of a run (hil/live.py)."""
+    p.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=0,
+        metavar="PORT",
+        help="serve a live Foxglove WebSocket view on 127.0.0.1:PORT (PORT default: any free "
+        "port; needs the viz extra; docs/visualising.md; default: off)",
+    )
+
+
 def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None:
     g = p.add_argument_group(
         "bus",
