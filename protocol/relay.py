@@ -60,7 +60,7 @@ _F64: Final = struct.Struct("<d")
 class _Client:
     """One connected client: its socket, acceptance filters and counters."""
 
-    __slots__ = ("dropped", "exact", "fd", "masks", "own", "reset", "sock")
+    __slots__ = ("dropped", "exact", "fd", "gone", "masks", "own", "reset", "sock")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -70,6 +70,9 @@ class _Client:
         self.masks: tuple[tuple[int, int, int], ...] = ()  #: the filters that are not exact
         self.dropped = 0  #: frames lost because its socket buffer was full
         self.reset = False  #: it closed with frames unread (ECONNRESET seen)
+        #: a forward to it found the peer closed: nothing more is sent to it, and what it
+        #: sent before closing is still read (and logged) before it is dropped
+        self.gone = False
 
     def set_filters(self, filters: list[tuple[int, int, int]], own: bool) -> None:
         self.own = own
@@ -277,12 +280,16 @@ class Relay:
         self.frames += 1
         dead: list[tuple[_Client, str]] = []
         for c in self._clients.values():
-            if (c is sender and not c.own) or not c.accepts(arb, ext):
+            if (c is sender and not c.own) or c.gone or not c.accepts(arb, ext):
                 continue
             try:
                 c.sock.send(rec)
             except (BlockingIOError, InterruptedError):
                 c.dropped += 1  # a receive overrun, as a CAN controller's
+            except (BrokenPipeError, ConnectionResetError):
+                # the peer has closed; records it sent before closing may still be queued
+                # here (a node's safe-stop frames): _service reads them, then drops it
+                c.gone = True
             except OSError as exc:
                 dead.append((c, f"send: {errno.errorcode.get(exc.errno or 0, exc)}"))
         for c, why in dead:

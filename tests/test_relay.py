@@ -505,3 +505,36 @@ def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
     odd = sockdir / "odd.log"
     odd.write_text(log.read_text() + "(1.0) vcan0 123#ABC\n")  # odd hex: LogReader's pairs
     assert log_frames(odd) == reference(odd) and log_frames(odd)["total"] == len(frames) + 1
+
+
+def test_a_peer_that_closed_is_read_to_the_end_before_it_is_dropped(sockdir: Path) -> None:
+    """A node sends its last frames (a safe stop) and exits; before the relay reads them,
+    it forwards another client's frame to the closed node and finds the peer gone. The
+    node's last frames must still be relayed and logged, not dropped with its socket."""
+    r = Relay(sockdir / "bus.sock", log_path=sockdir / "can.log")  # driven by hand, no thread
+    a = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    b = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        a.connect(str(r.path))
+        b.connect(str(r.path))
+        r._accept()
+        fd_a, fd_b = sorted(r._clients)
+        last = [
+            can.Message(arbitration_id=0x00E, data=bytes(4), is_extended_id=False),
+            can.Message(arbitration_id=0x007, data=b"\x01\0\0\0", is_extended_id=False),
+        ]
+        for m in last:
+            a.send(pack_frame(m))
+        a.close()  # the node exits with its safe-stop frames unread by the relay
+        b.send(pack_frame(can.Message(arbitration_id=0x001, data=bytes(8), is_extended_id=False)))
+        r._service(fd_b)  # the forward to the closed node fails: it is gone, not yet dropped
+        assert r._clients[fd_a].gone
+        r._service(fd_a)  # its queued frames are relayed, then it is dropped at end of file
+        assert fd_a not in r._clients
+        got = [unpack_frame(b.recv(FRAME_SIZE)).arbitration_id for _ in last]
+        assert got == [0x00E, 0x007]
+    finally:
+        b.close()
+        r._close()
+    ids = [line.split()[2].split("#")[0] for line in (sockdir / "can.log").read_text().splitlines()]
+    assert ids == ["001", "00E", "007"]
