@@ -207,7 +207,12 @@ def _has(name: str, opt: str) -> bool:
     return not built(name) or opt in options(name)
 
 
-BUS_PARAMS = [(n, c) for n in COMMANDS for c in sorted(BUS_CASES) if _has(n, "--interface")]
+BUS_PARAMS = [
+    (n, c)
+    for n in COMMANDS
+    for c in sorted(BUS_CASES)
+    if _has(n, "--interface") and ("--faults" not in BUS_CASES[c][0] or _has(n, "--faults"))
+]  # a fault-spec case only where the command injects faults (the relay bus does not)
 
 
 @pytest.mark.parametrize(("name", "case"), TABLE_PARAMS)
@@ -225,8 +230,6 @@ def test_bus_errors(name: str, case: str, tmp_path: Path, capsys, monkeypatch) -
     if not built(name):
         pytest.skip("not built yet")
     args, needles = BUS_CASES[case]
-    if "--faults" not in options(name) and "--faults" in args:
-        pytest.skip(f"dualcan {name} injects no faults")
     monkeypatch.chdir(tmp_path)
     code, err = call(argv_for(name, tmp_path, *args), capsys)
     assert_one_clear_line(code, err, needles)
