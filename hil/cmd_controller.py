@@ -13,6 +13,7 @@ from hil.nodeargs import (
     add_bus_arguments,
     add_hardware_argument,
     add_live_argument,
+    add_scenario_argument,
     check_table,
     duration,
     duration_or_zero,
@@ -20,7 +21,6 @@ from hil.nodeargs import (
     period,
     save_npz,
 )
-from hil.scenario import SCENARIOS
 
 
 def _stall(text: str) -> tuple[int, float]:
@@ -47,12 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="lockstep",
         help="lockstep: a step per estimate pair, as fast as possible; realtime: deadlines every T",
     )
-    p.add_argument(
-        "--scenario",
-        choices=sorted(SCENARIOS),
-        default="paper",
-        help="named scenario, see docs/reproduction.md",
-    )
+    add_scenario_argument(p)
     p.add_argument("--seed", type=int, default=0, help="trial seed (initial weights ŵ0)")
     p.add_argument("--period", type=period, help="sampling interval T, 1ms..1s (default: 50ms)")
     p.add_argument(

@@ -10,13 +10,13 @@ from pathlib import Path
 from hil.nodeargs import (
     add_bus_arguments,
     add_hardware_argument,
+    add_scenario_argument,
     check_table,
     duration,
     install_stop_handlers,
     period,
     save_npz,
 )
-from hil.scenario import SCENARIOS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,12 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="lockstep",
         help="lockstep: one step per torque pair; realtime: the wall clock",
     )
-    p.add_argument(
-        "--scenario",
-        choices=sorted(SCENARIOS),
-        default="paper",
-        help="named scenario, see docs/reproduction.md",
-    )
+    add_scenario_argument(p)
     p.add_argument("--seed", type=int, default=0, help="trial seed (robot and noise)")
     p.add_argument("--period", type=period, help="sampling interval T (default: scenario's, 50ms)")
     p.add_argument(

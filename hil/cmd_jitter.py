@@ -16,8 +16,7 @@ import dataclasses
 import sys
 
 from firmware.core.config import MODES
-from hil.nodeargs import period
-from hil.scenario import SCENARIOS
+from hil.nodeargs import add_scenario_argument, period
 
 
 def _margin(text: str) -> float:
@@ -69,12 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=_seconds, default=60.0, help="run length [s]")
     p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
     p.add_argument("--seed", type=int, default=0, help="trial seed")
-    p.add_argument(
-        "--scenario",
-        choices=sorted(SCENARIOS),
-        default="paper",
-        help="named scenario, see docs/reproduction.md",
-    )
+    add_scenario_argument(p)
     p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
     p.add_argument(
         "--channel",

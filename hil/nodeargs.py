@@ -50,6 +50,18 @@ def period(text: str) -> float:
     return value
 
 
+def add_scenario_argument(p: argparse.ArgumentParser) -> None:
+    """``--scenario NAME``: one of the named scenarios (hil/scenario.py)."""
+    from hil.scenario import SCENARIOS
+
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario, see docs/reproduction.md",
+    )
+
+
 def add_live_argument(p: argparse.ArgumentParser) -> None:
     """``--live [PORT]``: the Foxglove WebSocket view of a run (hil/live.py)."""
     p.add_argument(
