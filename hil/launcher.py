@@ -18,7 +18,7 @@ folder:
 * the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true
   pose and its instant, from which the cost is computed on the firmware's grid:
   :mod:`hil.grid`) and, in realtime, ``timing.npz``.
-* ``run.mcap``: the recording of all of it for Foxglove (:mod:`hil.recording`,
+* ``run.mcap``: the recording of all of it for Foxglove (:mod:`hil.recording.writer`,
   written after the run from ``can.log``, ``truth.npz`` and the firmware's per-step
   record ``steps.npz``), unless ``recording`` is off or the viz extra is missing.
 """
@@ -92,8 +92,8 @@ class RunOptions:
     #: with ``interface`` None or ``"dualcan"`` and no channel the launcher starts the
     #: relay bus; with ``"remote"`` and no channel, a python-can-remote server
     status_file: str | None = None  #: JSON status of the run (healthchecks), >= 1 Hz
-    live: int | None = None  #: serve the live view on this port (0: any), hil.live
-    recording: bool = True  #: the per-step record and run.mcap (hil.recording)
+    live: int | None = None  #: serve the live view on this port (0: any), hil.recording.live
+    recording: bool = True  #: the per-step record and run.mcap (hil.recording.writer)
     stall: StallPlan | None = None  #: freeze a node process (hil/stall.py)
 
 
@@ -310,7 +310,7 @@ def _start_live(
     """The live view (``--live``) on the run's bus, before the nodes start."""
     if opts.live is None:
         return None
-    from hil.live import start_live
+    from hil.recording.live import start_live
 
     args = ["--clock", opts.clock, "--scenario", opts.scenario, "--seconds", f"{opts.seconds}"]
     if opts.period is not None:
@@ -662,7 +662,7 @@ def _finish(
         "controller": c.summary,
         "emulator": procs["emulator"].summary,
     }
-    from hil.recording import write_run_recording
+    from hil.recording.writer import write_run_recording
 
     summary["recording"] = (
         write_run_recording(out, sc, opts.clock, n_steps)

@@ -63,7 +63,7 @@ def add_scenario_argument(p: argparse.ArgumentParser) -> None:
 
 
 def add_live_argument(p: argparse.ArgumentParser) -> None:
-    """``--live [PORT]``: the Foxglove WebSocket view of a run (hil/live.py)."""
+    """``--live [PORT]``: the Foxglove WebSocket view of a run (hil/recording/live.py)."""
     p.add_argument(
         "--live",
         type=int,
@@ -165,7 +165,7 @@ def open_node_bus(
     spec = args.faults if args.faults is not None else faults
     parsed = None
     if spec is not None:
-        from hil.faults import parse_faults
+        from hil.faults.injection import parse_faults
 
         if not isinstance(spec, str):
             raise ConfigError(f"faults.spec: expected a string, got {spec!r}")
@@ -177,7 +177,7 @@ def open_node_bus(
         kw["can_filters"] = filters if filters is not None else acceptance_filters(accept or [])
     bus = open_bus(args.interface, args.channel, args.bus_config, **kw)
     if parsed is not None and not parsed.is_clean():
-        from hil.faults import FaultyBus
+        from hil.faults.injection import FaultyBus
 
         return FaultyBus(bus, parsed)
     return bus

@@ -18,13 +18,13 @@ Example::
     [emulator]           # the emulator node (plant_emulator.node.EmulatorNodeConfig)
     watchdog_timeout = 0.5
 
-    [faults]             # fault injection on the node's bus (hil.faults grammar)
+    [faults]             # fault injection on the node's bus (hil.faults.injection grammar)
     spec = "drop=0.05,delay=2ms"
 
     [bus]                # dualcan bus: host, port, channel
     port = 54701
 
-    [fuzz]               # dualcan fuzz (hil.fuzz.FuzzConfig)
+    [fuzz]               # dualcan fuzz (hil.faults.fuzz.FuzzConfig)
     rate = "max"
 
 ``[scenario]`` keys are the fields of :class:`hil.scenario.Scenario`;

@@ -1,7 +1,7 @@
 """Hot-path frame codec for the dualcan wire protocol (``protocol/wmr.dbc``).
 
 The DBC is the single source of truth; this module is a hand-written, fast mirror of
-it, checked against the DBC by ``tests/test_codec.py`` through cantools.
+it, checked against the DBC by ``tests/protocol/test_codec.py`` through cantools.
 
 Conventions
 -----------

@@ -21,7 +21,7 @@ from plant_emulator.physics.params import ParameterSpread, RobotParams, sample_r
 from plant_emulator.physics.sensors import EncoderConfig, encoder_reading
 from protocol.configtools import ConfigError
 
-#: Internal RK4 step [s], chosen by the step-halving test (tests/test_physics.py):
+#: Internal RK4 step [s], chosen by the step-halving test (tests/plant_emulator/test_physics.py):
 #: halving it changes the state after 10 s by < 1e-7 (measured 1.5e-8), far below
 #: one encoder count (7.7e-4 rad).
 DEFAULT_H = 0.005

@@ -1,0 +1,146 @@
+"""The ``dualcan`` command line.
+
+Each subcommand lives in its own module ``hil.cmd_<name>`` exposing
+``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when
+their subcommand is chosen, so ``dualcan --help`` is instant.
+
+Exit codes (the README's table): 0 success, 1 the run failed (the message names the
+fault class), 2 user error (bad arguments or configuration: one line naming the
+problem, never a traceback), 130 stopped by SIGINT/SIGTERM, and for ``controller``
+alone the firmware's fault classes 3-10 (:class:`firmware.faults.Fault`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import signal
+import sys
+from collections.abc import Sequence
+
+from hil import lifeline
+from protocol.configtools import ConfigError
+from protocol.errors import BusOpenError
+
+#: name -> (module, one-line help). Order is the order shown by ``--help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("hil.cli.run", "HIL dry run: bus + emulator + controller processes, with outputs"),
+    "sim": ("hil.cli.sim", "one trial in one process (no CAN), prints the paper's cost"),
+    "montecarlo": ("hil.cli.montecarlo", "the paper's Monte Carlo comparison (Table I, Fig. 2)"),
+    "jitter": ("hil.cli.jitter", "realtime loop timing over CAN, compared with cyclictest"),
+    "bus": (
+        "hil.cli.bus",
+        "run the embedded default bus (the relay on a Unix socket; or python-can-remote)",
+    ),
+    "emulator": ("hil.cli.emulator", "the plant-emulator node (two ODrive-like axes + robot)"),
+    "controller": ("hil.cli.controller", "the firmware node (dual adaptive controller)"),
+    "fuzz": ("hil.cli.fuzz", "a hostile node: floods and malformed frames"),
+    "replay": ("hil.cli.replay", "re-run the firmware core on a recorded CAN log and compare"),
+}
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in its help, the cantools way.
+
+    argparse's formatter appends ``(default: %(default)s)``; this one leaves alone a
+    help text that already says what the default is (an option whose default is
+    computed, ``None`` in argparse, must say it in words) and flags that are off
+    unless given.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.nargs == 0 or action.default is None:
+            return text
+        return super()._get_help_string(action) or text
+
+
+def package_version() -> str:
+    """The installed distribution's version (the package metadata), else 'unknown'."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("dualcan")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare source tree
+        return "unknown"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="dualcan",
+        description="Dual adaptive control of a differential-drive robot over CAN "
+        "(Bugeja & Fabri). Firmware, plant emulator, HIL dry runs, timing, Monte Carlo.",
+        epilog="Run 'dualcan COMMAND --help' for a command's options. "
+        "Exit codes: 0 ok, 1 run failed, 2 usage/config error, 130 interrupted; "
+        "controller: 3-10 its fault class.",
+    )
+    parser.add_argument("--version", action="version", version=f"dualcan {package_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
+        if only is None or name == only:
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+    return parser
+
+
+def _handled_interrupt() -> None:
+    """CPython (3.11) may keep a flag that a KeyboardInterrupt went unhandled (seen
+    when it lands while the command's modules are imported) and then end the process
+    by SIGINT, whatever exit code was asked for; this one was handled: clear the flag."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 0
+
+
+def _terminated(_signum: int, _frame: object) -> None:
+    """SIGTERM, for a command that does not handle it itself: as Ctrl-C."""
+    raise KeyboardInterrupt
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    lifeline.from_env()  # a child of a dualcan command dies with it (hil.lifeline)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    old_term = signal.getsignal(signal.SIGTERM)
+    if old_term is signal.SIG_DFL:  # as Ctrl-C: exit 130, outputs written
+        signal.signal(signal.SIGTERM, _terminated)
+    try:
+        code = _main(argv, chosen)
+        if code == 130:  # the command handled an interrupt itself
+            _handled_interrupt()
+        return code
+    except KeyboardInterrupt:  # also while the command's modules are imported
+        print(f"dualcan {chosen if chosen in COMMANDS else ''}: interrupted", file=sys.stderr)
+        _handled_interrupt()
+        return 130
+    finally:
+        if old_term is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _main(argv: list[str], chosen: str | None) -> int:
+    only = chosen if chosen in COMMANDS else "__none__"
+    parser = build_parser(only=only)
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    try:
+        return int(args._run(args))
+    except (ConfigError, BusOpenError) as exc:
+        print(f"dualcan {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

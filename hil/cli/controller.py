@@ -1,0 +1,226 @@
+"""``dualcan controller``: the firmware node (the dual adaptive controller on CAN)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from firmware.core.config import MODES
+from hil.nodeargs import (
+    add_bus_arguments,
+    add_hardware_argument,
+    add_live_argument,
+    add_scenario_argument,
+    check_table,
+    duration,
+    duration_or_zero,
+    install_stop_handlers,
+    period,
+    save_npz,
+)
+
+
+def _stall(text: str) -> tuple[int, float]:
+    cycle, _, secs = text.partition(":")
+    try:
+        return int(cycle), duration(secs)
+    except (ValueError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(
+            f"expected CYCLE:DURATION, e.g. 20:5ms, got {text!r}"
+        ) from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p, filters=True)
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML: [scenario], [controller], [node], [faults] (docs/config.md; default: none)",
+    )
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: a step per estimate pair, as fast as possible; realtime: deadlines every T",
+    )
+    add_scenario_argument(p)
+    p.add_argument("--seed", type=int, default=0, help="trial seed (initial weights ŵ0)")
+    p.add_argument("--period", type=period, help="sampling interval T, 1ms..1s (default: 50ms)")
+    p.add_argument(
+        "--seconds", type=float, help="run this long [s], then stop safely (default: forever)"
+    )
+    p.add_argument(
+        "--torque-limit",
+        type=float,
+        help="saturate each wheel torque at ± this [N·m], at most the drives' "
+        "(default: the hardware profile's)",
+    )
+    add_hardware_argument(p, drive_facing=True)
+    p.add_argument(
+        "--stale-periods",
+        type=int,
+        help="realtime: feedback older than N·T is a fault (default: [node] stale_periods, 5)",
+    )
+    p.add_argument(
+        "--spin-margin",
+        type=duration_or_zero,
+        help="realtime: busy-wait before each deadline (default: [node] spin_margin, 200us)",
+    )
+    p.add_argument(
+        "--gc",
+        choices=("freeze", "disable", "off"),
+        help="GC policy in the loop (default: [node] gc_policy, freeze)",
+    )
+    p.add_argument(
+        "--affinity",
+        help="realtime: pin to CPUs, e.g. 1 or 0,1, reported if refused (default: not pinned)",
+    )
+    p.add_argument(
+        "--fifo",
+        type=int,
+        metavar="PRIO",
+        help="realtime: SCHED_FIFO priority if permitted (default: not asked for)",
+    )
+    p.add_argument(
+        "--status-file",
+        metavar="PATH",
+        help="JSON status for healthchecks, >= 1 Hz (default: none)",
+    )
+    p.add_argument(
+        "--summary", metavar="PATH", help="write a JSON summary here on exit (default: none)"
+    )
+    p.add_argument(
+        "--timing-out", metavar="PATH", help="write per-cycle timing records, .npz (default: none)"
+    )
+    p.add_argument(
+        "--steps-out", metavar="PATH", help="write the per-step record, .npz (default: none)"
+    )
+    add_live_argument(p)
+    p.add_argument("--inject-stall", type=_stall, metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
+
+
+def run(args: argparse.Namespace) -> int:
+    from firmware.core.config import ControllerConfig
+    from firmware.core.controller import Controller
+    from firmware.node import FirmwareNode, NodeConfig, check_period_timeouts
+    from hil.nodeargs import (
+        drive_limits_line,
+        firmware_torque_limit,
+        hardware_profile,
+        open_node_bus,
+    )
+    from hil.runconfig import load_run_config, load_table
+    from hil.scenario import controller_config, with_fields
+    from protocol.configtools import check_seconds, replace_checked
+    from protocol.status import StatusWriter
+
+    sc, ctrl_over = load_run_config(args.config, args.scenario, period=args.period)
+    if args.period is not None:
+        sc = with_fields(sc, T=args.period)
+    hw = hardware_profile(args, drive_facing=True)
+    asked = args.torque_limit if args.torque_limit is not None else ctrl_over.get("torque_limit")
+    ctrl_over["torque_limit"] = firmware_torque_limit(hw, asked)
+    ccfg: ControllerConfig = controller_config(sc, args.mode, args.seed, **ctrl_over)
+    ncfg = check_table(NodeConfig, load_table(args.config, "node"), "node")
+    changes: dict[str, object] = {"clock": args.clock}
+    if args.seconds is not None:
+        changes["seconds"] = check_seconds(args.seconds, sc.T, "--seconds")
+    if args.stale_periods is not None:
+        changes["stale_periods"] = args.stale_periods
+    if args.spin_margin is not None:
+        changes["spin_margin"] = args.spin_margin
+    if args.gc is not None:
+        changes["gc_policy"] = args.gc
+    if args.affinity:
+        changes["cpu_affinity"] = [int(c) for c in args.affinity.split(",")]
+    if args.fifo is not None:
+        changes["sched_fifo_priority"] = args.fifo
+    if args.timing_out and not ncfg.record_capacity:
+        secs = args.seconds or 600.0
+        changes["record_capacity"] = round(secs / sc.T) + 16
+    if args.inject_stall:
+        changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
+    ncfg = replace_checked(ncfg, "node", **changes)
+    check_period_timeouts(ncfg, sc.T)
+    faults = load_table(args.config, "faults").get("spec")
+    live_port = _live_checked(args)
+    from hil.outdir import check_status_file
+
+    check_status_file(args.status_file, "controller")
+    from protocol import codec
+
+    bus = open_node_bus(
+        args,
+        faults,
+        accept=codec.firmware_rx_ids(codec.FrameClassifier(ncfg.right_node, ncfg.left_node)),
+    )
+    node = FirmwareNode(bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"))
+    if args.steps_out:
+        from firmware.steplog import StepLog
+
+        node.steps = StepLog(round((args.seconds or 600.0) / sc.T) + 16)
+    live = _start_live(args, live_port, sc.T)
+    node.log(
+        f"dualcan controller: {drive_limits_line(hw)}; torque saturation "
+        + (f"±{ccfg.torque_limit:g} N·m" if ccfg.torque_limit is not None else "none")
+    )
+    install_stop_handlers(node.stop)
+    try:
+        fault = node.run()
+    finally:
+        if args.summary:
+            Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
+        if args.timing_out:
+            save_npz(args.timing_out, {"T": sc.T, **node.timing_arrays()})
+        if node.steps is not None:
+            t0 = node.loop.t0_ns if node.loop is not None else 0
+            save_npz(args.steps_out, node.steps.arrays(sc.T, t0))
+        bus.shutdown()
+        if live is not None:
+            live.terminate()
+            live.wait(5)
+    return int(fault)
+
+
+def _live_checked(args: argparse.Namespace) -> int | None:
+    """``--live`` checked before the bus opens: a port, the extra, a shareable bus."""
+    if args.live is None:
+        return None
+    from hil.cli.run import _live_port
+
+    port = _live_port(args.live)
+    if not args.interface or not args.channel or args.interface == "virtual":
+        print(
+            "dualcan: error: --live needs a bus another process can open "
+            "(--interface and --channel, not virtual)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
+    return port
+
+
+def _start_live(
+    args: argparse.Namespace, port: int | None, T: float
+) -> subprocess.Popen[bytes] | None:
+    """``--live``: the live view as its own process on the same bus (never in the loop)."""
+    if port is None:
+        return None
+    from hil.recording.live import start_live
+
+    extra = ["--clock", args.clock, "--scenario", args.scenario, "--period", f"{T}"]
+    if args.seconds:
+        extra += ["--seconds", f"{args.seconds}"]
+    if args.config:
+        extra += ["--config", args.config]
+    log = Path(args.steps_out or args.summary or "controller").with_suffix(".live.out")
+    try:
+        p, url = start_live(args.interface, args.channel, port, extra, log)
+    except (RuntimeError, OSError) as exc:  # the firmware runs on without it
+        print(f"dualcan controller: no live view: {exc}", file=sys.stderr, flush=True)
+        return None
+    print(f"live view: {url}", file=sys.stderr, flush=True)
+    return p

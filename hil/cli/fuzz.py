@@ -1,0 +1,162 @@
+"""``dualcan fuzz``: a hostile node on any bus (floods, malformed and forged frames).
+
+Sends seeded hostile frames (:mod:`hil.faults.fuzz` lists the kinds) on the bus the usual
+options name, at ``--rate`` frames/s or as fast as the bus takes them (``max``, the
+default), until ``--count`` frames, ``--seconds`` or SIGINT/SIGTERM. On exit it
+prints what it sent, per kind, as one line on stderr (``--json``: one JSON object on
+stdout; ``--summary PATH``: the same JSON to a file). Exit 0, or 1 if the bus failed
+for good. Example, against nodes on a running ``dualcan bus`` (the default relay bus;
+a ``dualcan run``'s own bus is named on the first line of its ``bus.out``)::
+
+    dualcan fuzz --kinds absorb --rate max --seconds 10
+
+Config file: a ``[fuzz]`` table (keys of :class:`hil.faults.fuzz.FuzzConfig`: kinds, rate,
+seconds, count, seed, right_node, left_node) and ``[faults] spec`` for the fuzzer's
+own bus; the other tables of a run configuration are allowed (``[scenario]`` is checked,
+so that a shared file with a typo fails here too) and otherwise ignored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from hil.nodeargs import add_bus_arguments, install_stop_handlers
+
+PROG = "dualcan fuzz"
+
+
+def _rate(text: str) -> float | str:
+    from hil.faults.fuzz import parse_rate
+    from protocol.configtools import ConfigError
+
+    try:
+        value = parse_rate(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("rate: ")) from None
+    return "max" if value is None else value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_bus_arguments(p)
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML: [fuzz] and [faults] for this bus (docs/config.md; default: none)",
+    )
+    p.add_argument(
+        "--kinds",
+        help="comma-separated kinds or groups (default: all): random, badlen, flood, encoder, "
+        "torque, heartbeat, state, estop, foreign, rtr; groups all, nan, absorb, disrupt",
+    )
+    p.add_argument(
+        "--rate", type=_rate, help="frames per second, or 'max' (default) as fast as possible"
+    )
+    p.add_argument(
+        "--seconds", type=_positive, help="stop after this long [s] (default: on a signal)"
+    )
+    p.add_argument("--count", type=_count, help="stop after this many frames (default: no count)")
+    p.add_argument("--seed", type=int, help="seed of the frame sequence (default: 0)")
+    p.add_argument("--right-node", type=int, help="node ID of the right axis (default: 0)")
+    p.add_argument("--left-node", type=int, help="node ID of the left axis (default: 1)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    p.add_argument(
+        "--summary", metavar="PATH", help="write the report as JSON here on exit (default: none)"
+    )
+
+
+def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:
+    """(the raw ``[fuzz]`` table, ``[faults] spec``) of ``path``; tables are checked."""
+    from hil.nodeargs import check_faults_table
+    from hil.runconfig import KNOWN_TABLES
+    from hil.scenario import get_scenario
+    from protocol.configtools import ConfigError, load_toml
+
+    if not path:
+        return {}, None
+    data = load_toml(path)
+    known = KNOWN_TABLES
+    for key, value in data.items():
+        if key not in known:
+            raise ConfigError(f"{path}: {key}: unknown table; known: {', '.join(known)}")
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: {key}: expected a table, got {value!r}")
+    # the run tables are not ours, but a typo in a shared file is found by every command
+    sc_over = dict(data.get("scenario", {}))
+    get_scenario(sc_over.pop("name", "paper"), **sc_over)
+    return dict(data.get("fuzz", {})), check_faults_table(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.faults.fuzz import FrameFuzzer, FuzzConfig, parse_rate, run_fuzzer
+    from hil.nodeargs import open_node_bus
+    from protocol.configtools import from_mapping, replace_checked
+
+    table, faults = load_fuzz_config(args.config)
+    cfg = from_mapping(FuzzConfig, table, "fuzz")
+    changes: dict[str, Any] = {}
+    for name in ("kinds", "seconds", "count", "seed", "right_node", "left_node"):
+        value = getattr(args, name)
+        if value is not None:
+            changes[name] = value
+    if args.rate is not None:
+        changes["rate"] = args.rate
+    cfg = replace_checked(cfg, "fuzz", **changes)
+    if faults is not None:
+        from hil.faults.injection import parse_faults
+
+        parse_faults(faults)
+    fuzzer = FrameFuzzer(cfg.kinds, cfg.seed, cfg.right_node, cfg.left_node)
+    rate = parse_rate(cfg.rate)
+    bus = open_node_bus(args, faults)
+    stop = threading.Event()
+    why: list[str] = []
+
+    def on_stop(reason: str) -> None:
+        why.append(reason)
+        stop.set()
+
+    install_stop_handlers(on_stop)
+    print(
+        f"{PROG}: on {bus.channel_info}: kinds {','.join(fuzzer.kinds)}, "
+        f"rate {'max' if rate is None else f'{rate:g}/s'}, seed {cfg.seed}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        report = run_fuzzer(bus, fuzzer, rate, cfg.seconds, cfg.count, stop)
+    finally:
+        bus.shutdown()
+    if why and report.reason == "stop requested":
+        report.reason = why[0]
+    doc = report.to_dict()
+    if args.summary:
+        Path(args.summary).write_text(json.dumps(doc, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(doc), flush=True)
+    print(f"{PROG}: {report.line()}", file=sys.stderr, flush=True)
+    return 0 if report.ok else 1

@@ -1,0 +1,220 @@
+"""``dualcan jitter``: realtime loop timing over CAN, compared with cyclictest.
+
+Runs the realtime dry run (emulator + controller processes, like ``dualcan run
+--clock realtime``) with cyclictest beside it at the same period, and reports per
+cycle: wake-up lateness, core compute, cycle work, bus send, feedback age, sample
+round trip and end-to-end latency (HdrHistogram p50/p90/p99/p99.9/max), deadline
+misses and the longest run of them, accounting and drift checks, and the ratio of
+our lateness to cyclictest's. Writes ``jitter.json`` and ``jitter.png`` to
+``--out`` and prints a table. See docs/timing.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+from firmware.core.config import MODES
+from hil.nodeargs import add_scenario_argument, period
+
+
+def _margin(text: str) -> float:
+    from hil.timing.analysis import parse_duration
+
+    try:
+        value = parse_duration(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if value < 0 or value > 1.0:
+        raise argparse.ArgumentTypeError(f"spin margin must be between 0 and 1s, got {text!r}")
+    return value
+
+
+def _cpus(text: str) -> tuple[int, ...]:
+    try:
+        cpus = tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected CPU numbers like 1 or 0,1, got {text!r}"
+        ) from None
+    if not cpus or min(cpus) < 0:
+        raise argparse.ArgumentTypeError(f"expected CPU numbers like 1 or 0,1, got {text!r}")
+    return cpus
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"seconds must be > 0, got {text!r}")
+    return value
+
+
+def _prio(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a priority: {text!r}") from None
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"SCHED_FIFO priority must be 1..99, got {text!r}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--period", type=period, default="50ms", help="loop period T, 1ms..1s")
+    p.add_argument("--seconds", type=_seconds, default=60.0, help="run length [s]")
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
+    p.add_argument("--seed", type=int, default=0, help="trial seed")
+    add_scenario_argument(p)
+    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
+    p.add_argument(
+        "--channel",
+        "-c",
+        help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
+    )
+    p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-jitter-...)")
+    p.add_argument(
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
+    )
+    p.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help="faults on the controller's bus (docs/faults.md; default: none)",
+    )
+    p.add_argument(
+        "--torque-limit",
+        type=float,
+        metavar="NM",
+        help="saturate each wheel torque at ± this [N·m], at most the drives' "
+        "(default: the hardware profile's)",
+    )
+    from hil.nodeargs import add_hardware_argument
+
+    add_hardware_argument(p, drive_facing=True)
+    g = p.add_argument_group("the controller's loop (passed to the controller process)")
+    g.add_argument(
+        "--spin-margin",
+        type=_margin,
+        help="busy-wait before each deadline (default: 200us; 0 = sleep)",
+    )
+    g.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy (default: freeze)")
+    g.add_argument(
+        "--affinity", type=_cpus, help="pin the loop to CPUs, e.g. 1 or 0,1 (default: not pinned)"
+    )
+    g.add_argument(
+        "--fifo",
+        type=_prio,
+        metavar="PRIO",
+        help="SCHED_FIFO priority, also for cyclictest (default: not asked for)",
+    )
+    g.add_argument("--inject-stall", metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
+    c = p.add_argument_group("cyclictest")
+    c.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest")
+    c.add_argument(
+        "--cyclictest-binary", metavar="PATH", help="cyclictest to run (default: PATH, /usr/bin)"
+    )
+    c.add_argument(
+        "--cyclictest-cpu",
+        type=int,
+        metavar="CPU",
+        help="pin cyclictest to a CPU (default: not pinned)",
+    )
+    p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML run configuration for the dry run, as dualcan run (default: none)",
+    )
+    p.add_argument(
+        "--reanalyse",
+        metavar="DIR",
+        help="rebuild jitter.json/png of an earlier run in DIR from its records, runs nothing "
+        "(default: measure a new run)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.faults.injection import parse_faults
+    from hil.timing.jitter import JitterOptions, format_report, reanalyse, run_jitter
+
+    if args.reanalyse:
+        try:
+            rep = reanalyse(args.reanalyse, plot=not args.no_plot)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"dualcan jitter: error: cannot re-analyse {args.reanalyse}: {exc}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        print(format_report(rep))
+        return 0 if not rep.get("error") else 1
+    if args.faults:
+        parse_faults(args.faults)
+    from protocol.configtools import check_seconds
+
+    check_seconds(args.seconds, args.period, "--seconds")
+    # every table the dry run's nodes read, and the limits, checked before anything starts
+    from hil.cli.run import check_run_config
+    from hil.nodeargs import drive_limits_line, hardware_profile
+
+    args.clock = "realtime"
+    hw = hardware_profile(args, drive_facing=True)
+    check_run_config(
+        args.config, args.scenario, args.mode, args.seed, args.torque_limit, hw, args.period
+    )
+    print(drive_limits_line(hw))
+    if args.inject_stall:
+        from hil.cli.controller import _stall
+
+        try:
+            _stall(args.inject_stall)
+        except argparse.ArgumentTypeError as exc:
+            print(f"dualcan jitter: error: --inject-stall: {exc}", file=sys.stderr)
+            return 2
+    from hil.nodeargs import check_bus_arguments
+
+    check_bus_arguments(args)
+    opts = JitterOptions(
+        period=args.period,
+        seconds=args.seconds,
+        mode=args.mode,
+        seed=args.seed,
+        scenario=args.scenario,
+        interface=args.interface,
+        channel=args.channel,
+        out=args.out,
+        faults=args.faults,
+        config=args.config,
+        torque_limit=args.torque_limit,
+        hardware=args.hardware,
+        spin_margin=args.spin_margin,
+        gc=args.gc,
+        affinity=args.affinity,
+        fifo=args.fifo,
+        inject_stall=args.inject_stall,
+        cyclictest=not args.no_cyclictest,
+        cyclictest_binary=args.cyclictest_binary,
+        cyclictest_cpu=args.cyclictest_cpu,
+        plot=not args.no_plot,
+        progress=not args.no_progress,
+    )
+    from hil.outdir import prepare_out
+    from hil.timing.jitter import default_out
+
+    out = prepare_out(args.out, default_out(opts), force=args.force)
+    opts = dataclasses.replace(opts, out=str(out))
+    code, report = run_jitter(opts, argv=["dualcan", *sys.argv[1:]])
+    print(format_report(report))
+    files = report["files"]
+    print(f"outputs: {files['json']}" + (f", {files['png']}" if files.get("png") else ""))
+    if code != 0:
+        proc = (report.get("run") or {}).get("controller") or {}
+        fault = (report.get("run") or {}).get("fault") or "failed"
+        print(
+            f"dualcan jitter: the dry run failed: {fault} (controller exit "
+            f"{proc.get('returncode')}: {proc.get('reason')})",
+            file=sys.stderr,
+        )
+    return code

@@ -1,0 +1,235 @@
+"""``dualcan run``: the HIL dry run (bus + emulator + controller processes)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from firmware.core.config import MODES
+from hil.nodeargs import add_hardware_argument, add_live_argument, duration, period
+from hil.scenario import SCENARIOS
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
+    p.add_argument("--seconds", type=float, help="run length [s] (default: the scenario's, 180)")
+    p.add_argument("--seed", type=int, default=0, help="trial seed: robot, noise, ŵ0")
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario, see docs/reproduction.md",
+    )
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: deterministic, as fast as possible; realtime: wall clock",
+    )
+    p.add_argument(
+        "--period", type=period, help="sampling interval T, 1ms..1s (default: the scenario's, 50ms)"
+    )
+    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
+    p.add_argument(
+        "--channel",
+        "-c",
+        help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
+    )
+    p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-...)")
+    p.add_argument(
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
+    )
+    p.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help="faults on the controller's bus, e.g. drop=0.05,delay=2ms,dir=recv "
+        "(grammar: docs/faults.md; default: none, or the config's [faults])",
+    )
+    p.add_argument(
+        "--emulator-faults",
+        metavar="SPEC",
+        help="faults on the emulator's bus, same grammar, e.g. drop=0.01,dir=send (default: none)",
+    )
+    p.add_argument(
+        "--torque-limit",
+        type=float,
+        help="saturate each wheel torque at ± this [N·m], at most the drives' "
+        "(default: the hardware profile's)",
+    )
+    p.add_argument(
+        "--watchdog",
+        type=duration,
+        help="the axes' torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
+    )
+    add_hardware_argument(p, drive_facing=True)
+    from hil.stall import stall_arguments
+
+    stall_arguments(p)
+    p.add_argument("--inject-kill", type=_kill, metavar="NODE:CYCLE", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--config", metavar="FILE", help="TOML run configuration (docs/config.md; default: none)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--status-file", metavar="PATH", help="JSON status of the run (>= 1 Hz; default: none)"
+    )
+    p.add_argument(
+        "--no-mcap", action="store_true", help="no per-step record and no run.mcap recording"
+    )
+    add_live_argument(p)
+
+
+def _saturation_line(s: dict[str, object]) -> str:
+    """``saturation: ±12 N·m, 3/2 steps (right/left), law peak 33.1 N·m``."""
+    sat = s.get("saturation")
+    if not isinstance(sat, dict) or sat.get("torque_limit") is None:
+        return "saturation: none (no torque limit)"
+    steps = sat.get("saturated_steps") or [0, 0]
+    return (
+        f"saturation: ±{sat['torque_limit']:g} N·m, {steps[0]}/{steps[1]} steps "
+        f"(right/left), law peak {sat.get('max_abs_law_torque') or 0.0:.2f} N·m; "
+        f"drives clamped {sat.get('clamped_commands')} commands, velocity limiter "
+        f"{sat.get('vel_limited_steps')} internal steps"
+    )
+
+
+def _kill(text: str) -> tuple[str, int]:
+    name, _, cycle = text.partition(":")
+    try:
+        if name in ("controller", "emulator"):
+            return name, int(cycle)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected controller:CYCLE or emulator:CYCLE, got {text!r}")
+
+
+def check_run_config(
+    path: str | None,
+    scenario: str,
+    mode: str,
+    seed: int,
+    torque_limit: float | None,
+    hardware: object = None,
+    period: float | None = None,
+) -> float | None:
+    """What the two nodes will read from the config file, checked before they start:
+    ``[scenario]``, ``[controller]`` (with the mode and limit asked for, against the
+    ``hardware`` profile), ``[node]`` (its timeouts at the period), ``[emulator]``,
+    ``[faults]``. Otherwise a typo there would surface as a failed run. Returns the
+    firmware's torque saturation [N·m] (None: none)."""
+    from firmware.node import NodeConfig, check_period_timeouts
+    from hil.faults.injection import parse_faults
+    from hil.nodeargs import check_faults_table, check_table, firmware_torque_limit
+    from hil.runconfig import load_run_config, load_table
+    from hil.scenario import controller_config, with_fields
+    from plant_emulator.node import EmulatorNodeConfig
+
+    sc, over = load_run_config(path, scenario)
+    if period is not None:
+        sc = with_fields(sc, T=period)
+    asked = torque_limit if torque_limit is not None else over.get("torque_limit")
+    over["torque_limit"] = firmware_torque_limit(hardware, asked)
+    controller_config(sc, mode, seed, **over)  # type: ignore[arg-type]
+    ncfg = check_table(NodeConfig, load_table(path, "node"), "node")
+    check_period_timeouts(ncfg, sc.T)
+    check_table(EmulatorNodeConfig, load_table(path, "emulator"), "emulator")
+    spec = check_faults_table(path)
+    if spec is not None:
+        parse_faults(spec)
+    limit: float | None = over["torque_limit"]
+    return limit
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.faults.injection import parse_faults
+    from hil.launcher import RunOptions, default_out, run_hil
+    from hil.nodeargs import drive_limits_line, hardware_profile
+    from hil.outdir import check_status_file, prepare_out
+    from hil.runconfig import load_run_config
+    from protocol.hardware import check_timeout
+
+    sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)
+    # fail fast: a bad file or flag is one line, here, not a failed run
+    hw = hardware_profile(args, drive_facing=True)
+    limit = check_run_config(
+        args.config, args.scenario, args.mode, args.seed, args.torque_limit, hw, args.period
+    )
+    if args.watchdog is not None:
+        check_timeout("watchdog_timeout", args.watchdog)
+    for spec in (args.faults, args.emulator_faults):
+        if spec:
+            parse_faults(spec)
+    from hil.nodeargs import check_bus_arguments
+
+    check_bus_arguments(args)
+    check_status_file(args.status_file, "run")
+    opts = RunOptions(
+        mode=args.mode,
+        seconds=sc.seconds,  # --seconds, else the config file's [scenario] seconds
+        seed=args.seed,
+        scenario=args.scenario,
+        clock=args.clock,
+        period=args.period,
+        interface=args.interface,
+        channel=args.channel,
+        out=args.out,
+        faults=args.faults,
+        emulator_faults=args.emulator_faults,
+        extra_controller=(
+            *(("--torque-limit", repr(limit)) if limit is not None else ()),
+            *(("--hardware", args.hardware) if args.hardware else ()),
+        ),
+        extra_emulator=(
+            *(("--watchdog", repr(args.watchdog)) if args.watchdog else ()),
+            *(("--hardware", args.hardware) if args.hardware else ()),
+        ),
+        kill_child=args.inject_kill,
+        config=args.config,
+        progress=not args.no_progress,
+        status_file=args.status_file,
+        live=_live_port(args.live),
+        recording=not args.no_mcap,
+        stall=args.stall,
+    )
+    print(drive_limits_line(hw))
+    out = prepare_out(args.out, default_out(opts), force=args.force)
+    code, s = run_hil(dataclasses.replace(opts, out=str(out)))
+    out = s["out"]
+    procs = s["processes"]
+    if s["ok"]:
+        print(
+            f"ok: {s['cycles']} steps, {s['wall_time_s']:.1f} s wall "
+            f"(loop {s['steps_per_second']:.0f} steps/s); cost {s['cost']:.2f}, "
+            f"final error {s['final_error']:.4f}, max |tau| {s['max_torque']:.2f} N·m"
+        )
+    else:
+        why = s["interrupted"] or procs["controller"]["reason"] or "see summary.json"
+        what = f"{s['fault']} ({why})" if s["fault"] != why else why
+        print(
+            f"FAILED: {what}; controller exit {procs['controller']['returncode']}, "
+            f"emulator exit {procs['emulator']['returncode']}"
+        )
+    print(_saturation_line(s))
+    files = ("can.log", "summary.json", "path.png", "run.mcap")
+    written = [f for f in files if (Path(out) / f).exists()]
+    print(f"outputs: {out}/{', '.join(written)}")
+    rec = s.get("recording") or {}
+    if not rec.get("written"):
+        print(f"run.mcap not written: {rec.get('reason', 'no recording')}")
+    return code
+
+
+def _live_port(port: int | None) -> int | None:
+    """``--live [PORT]`` checked: a port 0..65535 and the viz extra installed (exit 2)."""
+    if port is None:
+        return None
+    from hil.recording.writer import viz_available
+
+    why = None if 0 <= port <= 65535 else f"expected a port 0..65535, got {port}"
+    why = why or viz_available()
+    if why is not None:
+        print(f"dualcan: error: --live: {why}", file=sys.stderr)
+        raise SystemExit(2)
+    return port

@@ -1,0 +1,112 @@
+"""``dualcan sim``: one trial in one process (no CAN), the paper's cost and a summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from firmware.core.config import MODES
+from hil.nodeargs import add_hardware_argument, save_npz
+from hil.scenario import SCENARIOS
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="duration [s] (default: the scenario's, 180)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="trial seed: robot, noise and initial weights"
+    )
+    p.add_argument(
+        "--scenario",
+        choices=sorted(SCENARIOS),
+        default="paper",
+        help="named scenario, see docs/reproduction.md",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML with [scenario] and [controller] tables (docs/config.md; default: none)",
+    )
+    add_hardware_argument(p, drive_facing=False)
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="save summary.json, series.npz and path.png here (default: nothing saved)",
+    )
+    p.add_argument(
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil.nodeargs import drive_limits_line, hardware_profile
+    from hil.runconfig import load_run_config
+    from hil.trial import run_trial
+
+    sc, overrides = load_run_config(args.config, args.scenario, args.seconds)
+    if args.out:  # checked (free, writable) before the trial runs
+        from hil.outdir import prepare_out
+
+        prepare_out(args.out, None, force=args.force)
+    hw = hardware_profile(args, drive_facing=False)
+    res = run_trial(
+        args.mode,
+        args.seed,
+        scenario=sc,
+        record=bool(args.out),
+        controller_overrides=overrides,
+        hardware=hw,
+    )
+    summary = res.summary()
+    if args.out:
+        out = Path(args.out)
+        assert res.series is not None
+        save_npz(str(out / "series.npz"), dict(res.series), compressed=True)
+        from hil.plots import path_title, plot_path
+
+        failed = res.fault or (f"diverged at step {res.diverged_at}" if res.diverged else None)
+        plot_path(
+            res.series["ref"][:, :2],
+            {f"robot ({args.mode})": res.series["pose"][:, :2]},
+            out / "path.png",
+            title=path_title("sim", sc.name, args.mode, args.seed, res.cost, failed),
+            failed=failed is not None,
+            T=sc.T,
+        )
+        from hil.recording.writer import write_sim_recording
+
+        rec = write_sim_recording(out, dict(res.series), sc.T)
+        summary["recording"] = rec
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        summary["out"] = str(out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(drive_limits_line(hw))
+        sat = res.saturated_steps
+        print(
+            f"{args.mode} seed {args.seed} on {sc.name}, {summary['seconds']:.0f} s: "
+            f"cost {res.cost:.2f}  final error {res.final_error:.4f}  "
+            f"max |tau| {res.max_torque:.2f} N·m  wall {res.wall_time:.2f} s"
+            + (
+                f"  saturated {sat[0]}/{sat[1]} steps at ±{res.torque_limit:g} N·m"
+                f" (law peak {res.max_abs_law_torque:.2f})"
+                if res.torque_limit is not None
+                else ""
+            )
+            + (f"  DIVERGED at step {res.diverged_at}" if res.diverged else "")
+            + (f"  FAULT: {res.fault}" if res.fault else "")
+        )
+        if args.out:
+            rec = summary["recording"]
+            print(f"wrote {args.out}/summary.json, series.npz, path.png"
+                  + (", run.mcap" if rec["written"] else ""))  # fmt: skip
+            if not rec["written"]:
+                print(f"run.mcap not written: {rec['reason']}")
+    sys.stdout.flush()
+    return 1 if res.fault else 0

@@ -1,0 +1,460 @@
+"""A hostile CAN node: seeded malformed, forged and flooding frames, on any bus.
+
+:class:`FrameFuzzer` makes frames, one *kind* at a time; :func:`run_fuzzer` sends
+them on a python-can bus at a rate (or as fast as the bus takes them) until a
+count, a duration or a stop event, and returns a :class:`FuzzReport` counting what
+was sent per kind. ``dualcan fuzz`` (:mod:`hil.cli.fuzz`) is the command line.
+
+Kinds (``--kinds``, comma-separated; groups expand):
+
+===========  ==========================================================================
+kind         frames
+===========  ==========================================================================
+random       random 11-bit ID (1/16 extended 29-bit, 1/32 remote), random DLC 0..8,
+             random payload; never a well-formed axis frame, nor one an ODrive acts
+             on (a random command or estimate would be a forgery, not noise: those
+             are the other kinds)
+badlen       an ID dualcan uses, with a DLC its frame never has (for an axis
+             setter, too short for its signal: an ODrive takes a longer one)
+flood        ID 0x000 (the highest priority: a babbling node wins every arbitration)
+encoder      Get_Encoder_Estimates of the axes with NaN, ±inf, NaN payloads, float32
+             max, or finite values far beyond any plausible wheel (``|pos| >= 1e8``
+             turns, ``|vel| >= 1e3`` turns/s): the firmware must drop every one
+torque       Set_Input_Torque to the axes: NaN/±inf (an axis latches
+             MOTOR_FAILED 0x40 and goes IDLE, as ODrive does) or huge finite values
+heartbeat    forged axis heartbeats: random error bits and states (also the
+             plausible "closed loop, no error")
+state        out-of-order axis commands: Set_Axis_State (IDLE, CLOSED_LOOP, undefined
+             states), Set_Controller_Mode (any modes), Clear_Errors
+estop        Estop to an axis
+foreign      well-formed frames that are nobody's business here: CANSimple commands
+             to other node IDs, forged project frames (controller status, telemetry,
+             Sim_Pose)
+rtr          remote (RTR) frames: Get_Encoder_Estimates of the axes, or random IDs
+===========  ==========================================================================
+
+Groups: ``all`` (every kind), ``nan`` (encoder, torque), ``absorb`` (random, badlen,
+flood, encoder, foreign, rtr: what a correct node must absorb *and keep running*),
+``disrupt`` (torque, heartbeat, state, estop: what must make a correct system go
+safe). Each kind draws from its own ``random.Random`` seeded from ``(seed, kind)``
+and the kind of each frame from another, so one seed gives one frame sequence.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from plant_emulator.cansimple import acted_on, refused_lengths
+from protocol import codec
+from protocol.configtools import ConfigError
+
+__all__ = [
+    "GROUPS",
+    "KINDS",
+    "FrameFuzzer",
+    "FuzzConfig",
+    "FuzzReport",
+    "parse_kinds",
+    "parse_rate",
+    "run_fuzzer",
+]
+
+KINDS: tuple[str, ...] = (
+    "random",
+    "badlen",
+    "flood",
+    "encoder",
+    "torque",
+    "heartbeat",
+    "state",
+    "estop",
+    "foreign",
+    "rtr",
+)
+GROUPS: dict[str, tuple[str, ...]] = {
+    "all": KINDS,
+    "nan": ("encoder", "torque"),
+    "absorb": ("random", "badlen", "flood", "encoder", "foreign", "rtr"),
+    "disrupt": ("torque", "heartbeat", "state", "estop"),
+}
+
+_F32 = struct.Struct("<f")
+_U32 = struct.Struct("<I")
+F32_MAX = 3.4028234663852886e38
+#: float32 bit patterns that are not finite: ±inf, quiet and signalling NaNs, payloads
+_NONFINITE_BITS = (0x7F800000, 0xFF800000, 0x7FC00000, 0xFFC00000, 0x7FA00000, 0x7FFFFFFF)
+
+
+def parse_kinds(text: str | Iterable[str]) -> tuple[str, ...]:
+    """Kinds from ``"random,nan,flood"`` (groups expanded, order kept, no repeats)."""
+    items = [t.strip().lower() for t in text.split(",")] if isinstance(text, str) else list(text)
+    out: list[str] = []
+    for item in items:
+        if not item:
+            raise ConfigError(f"kinds: {text!r}: empty item (a stray comma?)")
+        expanded = GROUPS.get(item, (item,))
+        for k in expanded:
+            if k not in KINDS:
+                raise ConfigError(
+                    f"kinds: unknown kind {item!r} (expected any of {', '.join(KINDS)} "
+                    f"or a group: {', '.join(GROUPS)})"
+                )
+            if k not in out:
+                out.append(k)
+    if not out:
+        raise ConfigError("kinds: expected at least one kind")
+    return tuple(out)
+
+
+def parse_rate(value: str | float | int) -> float | None:
+    """``"max"`` → None (as fast as the bus takes frames); else frames per second > 0."""
+    if isinstance(value, str):
+        text = value.strip().lower()
+        if text in ("max", "maximum", "inf"):
+            return None
+        try:
+            rate = float(text)
+        except ValueError:
+            raise ConfigError(f"rate: expected 'max' or frames per second, got {value!r}") from None
+    elif isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"rate: expected 'max' or frames per second, got {value!r}")
+    else:
+        rate = float(value)
+    if not (rate > 0 and math.isfinite(rate)):
+        raise ConfigError(f"rate: expected 'max' or a positive number of frames/s, got {value!r}")
+    return rate
+
+
+@dataclass(frozen=True)
+class FuzzConfig:
+    """The ``[fuzz]`` table of a config file (every key optional; CLI options win)."""
+
+    kinds: str = "all"  #: comma-separated kinds or groups (docs/faults.md, section 2)
+    rate: float | str = "max"  #: frames per second, or "max"
+    seconds: float | None = None  #: stop after this long [s]; unset: on a signal
+    count: int | None = None  #: stop after this many frames; unset: no count
+    seed: int = 0  #: seed of the frame sequence
+    right_node: int = codec.AXIS_RIGHT  #: node ID of the right axis to attack
+    left_node: int = codec.AXIS_LEFT  #: node ID of the left axis to attack
+
+    def __post_init__(self) -> None:
+        parse_kinds(self.kinds)
+        parse_rate(self.rate)
+        if self.seconds is not None and not (self.seconds > 0 and math.isfinite(self.seconds)):
+            raise ConfigError(f"seconds: expected a positive number, got {self.seconds!r}")
+        if self.count is not None and self.count < 1:
+            raise ConfigError(f"count: expected an integer >= 1, got {self.count!r}")
+        for name in ("right_node", "left_node"):
+            v = getattr(self, name)
+            if not 0 <= v <= codec.MAX_NODE:
+                raise ConfigError(f"{name}: expected a node id 0..{codec.MAX_NODE}, got {v!r}")
+        if self.right_node == self.left_node:
+            raise ConfigError(f"left_node: must differ from right_node ({self.right_node})")
+
+
+def _std(arb_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=arb_id, is_extended_id=False, data=data)
+
+
+class FrameFuzzer:
+    """Seeded generator of hostile frames: :meth:`next` gives ``(kind, frame)``.
+
+    ``right``/``left`` are the axis node IDs to attack (the firmware's and sim's are
+    fixed by the protocol). ``error_frames`` and ``fd`` add python-can error frames
+    and CAN FD frames (up to 64 bytes) to ``random``: for in-process receive paths;
+    most real buses refuse to send them.
+    """
+
+    def __init__(
+        self,
+        kinds: str | Iterable[str] = "all",
+        seed: int = 0,
+        right: int = codec.AXIS_RIGHT,
+        left: int = codec.AXIS_LEFT,
+        *,
+        error_frames: bool = False,
+        fd: bool = False,
+    ) -> None:
+        self.kinds = parse_kinds(kinds)
+        self.seed = seed
+        self.right, self.left = right, left
+        self.error_frames, self.fd = error_frames, fd
+        self.classifier = codec.FrameClassifier(right=right, left=left)
+        self._pick = random.Random(f"dualcan-fuzz:{seed}:pick")
+        self._rng = {k: random.Random(f"dualcan-fuzz:{seed}:{k}") for k in self.kinds}
+        self._make: dict[str, Callable[[random.Random], can.Message]] = {
+            k: getattr(self, f"_{k}") for k in self.kinds
+        }
+        ids = self.classifier.ids
+        self._axis_nodes = (right, left)
+        #: known IDs whose frames always have DLC 8 (badlen targets)
+        self._dlc8_ids = sorted(
+            {
+                ids[k]
+                for k in range(codec.AXIS_KIND_FIRST, codec.N_KINDS)
+                if self.classifier.classify(ids[k], 8) == k
+                and k not in (codec.ESTOP_RIGHT, codec.ESTOP_LEFT)
+                and k not in (codec.CLEAR_ERRORS_RIGHT, codec.CLEAR_ERRORS_LEFT)
+            }
+        )
+        taken = {right, left, codec.FIRMWARE_NODE, codec.SIM_NODE}
+        self._other_nodes = [n for n in range(codec.MAX_NODE + 1) if n not in taken]
+        self._axis_cmds = (
+            (codec.CMD_HEARTBEAT, 8),
+            (codec.CMD_ESTOP, 0),
+            (codec.CMD_SET_AXIS_STATE, 8),
+            (codec.CMD_GET_ENCODER_ESTIMATES, 8),
+            (codec.CMD_SET_CONTROLLER_MODE, 8),
+            (codec.CMD_SET_INPUT_TORQUE, 8),
+            (codec.CMD_CLEAR_ERRORS, 0),
+        )
+        self._project_ids = (
+            codec.ID_CONTROLLER_STATUS,
+            codec.ID_TRACKING_ERROR,
+            codec.ID_ESTIMATOR_HEALTH,
+            codec.ID_CONTROLLER_TIMING,
+            codec.ID_SIM_POSE_XY,
+            codec.ID_SIM_POSE_PHI,
+        )
+        self._flood_n = 0
+
+    def next(self) -> tuple[str, can.Message]:
+        """One frame of a randomly chosen kind (of those selected)."""
+        kind = self.kinds[self._pick.randrange(len(self.kinds))]
+        return kind, self._make[kind](self._rng[kind])
+
+    def frames(self, n: int) -> list[tuple[str, can.Message]]:
+        return [self.next() for _ in range(n)]
+
+    # ------------------------------------------------------------------ values
+    @staticmethod
+    def _nonfinite(rng: random.Random) -> bytes:
+        if rng.random() < 0.5:
+            return _U32.pack(rng.choice(_NONFINITE_BITS))
+        # any NaN: exponent all ones, random non-zero mantissa, random sign
+        bits = (rng.getrandbits(1) << 31) | 0x7F800000 | (rng.getrandbits(23) or 1)
+        return _U32.pack(bits)
+
+    @staticmethod
+    def _huge(rng: random.Random, lo: float) -> bytes:
+        """A finite float32 with ``lo <= |x| <= F32_MAX`` (log-uniform), random sign."""
+        x = math.exp(rng.uniform(math.log(lo), math.log(F32_MAX)))
+        x = min(x, F32_MAX)
+        return _F32.pack(x if rng.random() < 0.5 else -x)
+
+    def _axis_id(self, rng: random.Random, cmd: int) -> int:
+        return codec.arbitration_id(self._axis_nodes[rng.getrandbits(1)], cmd)
+
+    # ------------------------------------------------------------------- kinds
+    def _random(self, rng: random.Random) -> can.Message:
+        r = rng.random()
+        if self.error_frames and r < 0.02:
+            return can.Message(is_error_frame=True, arbitration_id=rng.getrandbits(29),
+                               data=rng.randbytes(rng.randint(0, 8)))  # fmt: skip
+        if self.fd and r < 0.06:
+            n = rng.choice((12, 16, 20, 24, 32, 48, 64))
+            return can.Message(arbitration_id=rng.getrandbits(11), is_extended_id=False,
+                               is_fd=True, data=rng.randbytes(n))  # fmt: skip
+        if r < 0.0625 + 0.06:
+            return can.Message(arbitration_id=rng.getrandbits(29), is_extended_id=True,
+                               data=rng.randbytes(rng.randint(0, 8)))  # fmt: skip
+        cls = self.classifier
+        while True:
+            arb, dlc = rng.getrandbits(11), rng.randint(0, 8)
+            kind = cls.classify(arb, dlc)
+            if not codec.AXIS_KIND_FIRST <= kind <= codec.AXIS_KIND_LAST and not acted_on(
+                arb, dlc, *self._axis_nodes
+            ):
+                break
+        if r < 0.0625 + 0.06 + 0.03:
+            return can.Message(arbitration_id=arb, is_extended_id=False,
+                               is_remote_frame=True, dlc=dlc)  # fmt: skip
+        return _std(arb, rng.randbytes(dlc))
+
+    def _badlen(self, rng: random.Random) -> can.Message:
+        arb = rng.choice(self._dlc8_ids)
+        if arb >> 5 in self._axis_nodes:  # an ODrive takes a setter whose DLC covers it
+            return _std(arb, rng.randbytes(rng.choice(refused_lengths(arb & 0x1F))))
+        return _std(arb, rng.randbytes(rng.randint(0, 7)))
+
+    def _flood(self, rng: random.Random) -> can.Message:
+        self._flood_n += 1
+        return _std(0x000, struct.pack("<Q", self._flood_n & 0xFFFFFFFFFFFFFFFF))
+
+    def _encoder(self, rng: random.Random) -> can.Message:
+        r = rng.random()
+        if r < 0.4:  # position non-finite or absurd, velocity anything
+            pos = self._nonfinite(rng) if rng.random() < 0.6 else self._huge(rng, 1e8)
+            vel = _F32.pack(rng.uniform(-10, 10)) if rng.random() < 0.5 else self._nonfinite(rng)
+        elif r < 0.8:  # velocity non-finite or absurd, a plausible position
+            pos = _F32.pack(rng.uniform(-100, 100))
+            vel = self._nonfinite(rng) if rng.random() < 0.6 else self._huge(rng, 1e3)
+        else:  # both bad
+            pos, vel = self._nonfinite(rng), self._huge(rng, 1e3)
+            if rng.random() < 0.5:
+                pos, vel = self._huge(rng, 1e8), self._nonfinite(rng)
+        return _std(self._axis_id(rng, codec.CMD_GET_ENCODER_ESTIMATES), pos + vel)
+
+    def _torque(self, rng: random.Random) -> can.Message:
+        value = self._nonfinite(rng) if rng.random() < 0.75 else self._huge(rng, 1e6)
+        return _std(self._axis_id(rng, codec.CMD_SET_INPUT_TORQUE), value + rng.randbytes(4))
+
+    def _heartbeat(self, rng: random.Random) -> can.Message:
+        error = rng.choice((0, 0, 0x1, 0x200, 0x800, 0x4000, rng.getrandbits(32)))
+        state = rng.choice((codec.CLOSED_LOOP_CONTROL, codec.IDLE, 0, 3, 7, rng.getrandbits(8)))
+        tail = bytes(3) if rng.random() < 0.7 else rng.randbytes(3)
+        data = struct.pack("<IB", error, state) + tail
+        return _std(self._axis_id(rng, codec.CMD_HEARTBEAT), data)
+
+    def _state(self, rng: random.Random) -> can.Message:
+        r = rng.random()
+        if r < 0.5:
+            req = rng.choice((codec.IDLE, codec.CLOSED_LOOP_CONTROL, 0, 2, 3, 7, 0xFFFFFFFF,
+                              rng.getrandbits(32)))  # fmt: skip
+            return _std(self._axis_id(rng, codec.CMD_SET_AXIS_STATE), _U32.pack(req) + bytes(4))
+        if r < 0.85:
+            cm = rng.choice((0, 1, 2, 3, rng.getrandbits(32)))
+            im = rng.choice((0, 1, 2, 5, rng.getrandbits(32)))
+            return _std(
+                self._axis_id(rng, codec.CMD_SET_CONTROLLER_MODE), struct.pack("<II", cm, im)
+            )
+        return _std(self._axis_id(rng, codec.CMD_CLEAR_ERRORS), rng.randbytes(rng.choice((0, 1))))
+
+    def _estop(self, rng: random.Random) -> can.Message:
+        return _std(self._axis_id(rng, codec.CMD_ESTOP), rng.randbytes(rng.choice((0, 0, 8))))
+
+    def _foreign(self, rng: random.Random) -> can.Message:
+        if rng.random() < 0.6:
+            cmd, dlc = rng.choice(self._axis_cmds)
+            node = rng.choice(self._other_nodes)
+            return _std(codec.arbitration_id(node, cmd), rng.randbytes(dlc))
+        return _std(rng.choice(self._project_ids), rng.randbytes(8))
+
+    def _rtr(self, rng: random.Random) -> can.Message:
+        if rng.random() < 0.7:
+            arb = self._axis_id(rng, codec.CMD_GET_ENCODER_ESTIMATES)
+        else:
+            arb = rng.getrandbits(11)
+        return can.Message(arbitration_id=arb, is_extended_id=False, is_remote_frame=True,
+                           dlc=rng.choice((8, 8, 0, rng.randint(0, 8))))  # fmt: skip
+
+
+@dataclass
+class FuzzReport:
+    """What :func:`run_fuzzer` sent."""
+
+    seed: int
+    kinds: tuple[str, ...]
+    rate: float | None  #: requested frames/s (None: max)
+    sent: dict[str, int] = field(default_factory=dict)  #: frames sent per kind
+    send_errors: int = 0  #: sends the bus refused (the frame counts as not sent)
+    seconds: float = 0.0
+    reason: str = ""
+    ok: bool = True  #: False if the bus failed for good
+
+    @property
+    def total(self) -> int:
+        return sum(self.sent.values())
+
+    @property
+    def achieved_rate(self) -> float:
+        return self.total / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed,
+            "kinds": list(self.kinds),
+            "rate": "max" if self.rate is None else self.rate,
+            "total": self.total,
+            "sent": dict(self.sent),
+            "send_errors": self.send_errors,
+            "seconds": self.seconds,
+            "achieved_rate": self.achieved_rate,
+            "reason": self.reason,
+            "ok": self.ok,
+        }
+
+    def line(self) -> str:
+        per = ", ".join(f"{k} {n}" for k, n in self.sent.items())
+        rate = "max" if self.rate is None else f"{self.rate:g}/s"
+        return (
+            f"sent {self.total} frames in {self.seconds:.2f} s ({self.achieved_rate:.0f}/s, "
+            f"rate {rate}, seed {self.seed}): {per or 'none'}; send errors {self.send_errors}; "
+            f"stopped: {self.reason}"
+        )
+
+
+#: consecutive refused sends after which the bus is considered gone
+MAX_CONSECUTIVE_ERRORS = 200
+
+
+def run_fuzzer(
+    bus: can.BusABC,
+    fuzzer: FrameFuzzer,
+    rate: float | None = None,
+    seconds: float | None = None,
+    count: int | None = None,
+    stop: threading.Event | None = None,
+    clock: Callable[[], float] = time.monotonic,
+) -> FuzzReport:
+    """Send ``fuzzer``'s frames on ``bus`` until ``count`` frames, ``seconds`` or ``stop``.
+
+    ``rate`` frames/s on an absolute schedule (a late sender catches up, never
+    drifts); None sends back to back. A send the bus refuses (full transmit queue,
+    ENOBUFS) is counted in ``send_errors`` and retried after 1 ms with the next frame;
+    :data:`MAX_CONSECUTIVE_ERRORS` in a row end the run with ``ok=False``.
+    """
+    report = FuzzReport(seed=fuzzer.seed, kinds=fuzzer.kinds, rate=rate)
+    sent = dict.fromkeys(fuzzer.kinds, 0)
+    report.sent = sent
+    t0 = clock()
+    t_end = math.inf if seconds is None else t0 + seconds
+    period = 0.0 if rate is None else 1.0 / rate
+    i = 0
+    errors_in_row = 0
+    reason = "stopped"
+    send = bus.send
+    nxt = fuzzer.next
+    while True:
+        if count is not None and i >= count:
+            reason = f"{count} frames sent"
+            break
+        now = clock()
+        if now >= t_end:
+            reason = f"{seconds:g} s elapsed"
+            break
+        if stop is not None and stop.is_set():
+            reason = "stop requested"
+            break
+        if period:
+            due = t0 + i * period
+            if due > now:
+                time.sleep(min(due - now, t_end - now, 0.1))  # stay responsive to stop
+                continue
+        kind, msg = nxt()
+        try:
+            send(msg)
+        except (can.CanError, OSError, ValueError, TypeError) as exc:
+            report.send_errors += 1
+            errors_in_row += 1
+            if errors_in_row >= MAX_CONSECUTIVE_ERRORS:
+                reason = f"bus error: {exc}"
+                report.ok = False
+                break
+            time.sleep(0.001)
+            continue
+        errors_in_row = 0
+        sent[kind] += 1
+        i += 1
+    report.seconds = clock() - t0
+    report.reason = reason
+    return report

@@ -1,0 +1,438 @@
+"""A designed experiment over the scenario's open choices: a map of the paper's claims.
+
+A *design* is a set of two-level *factors*, each a pair of scenario-field settings
+(low = −1, high = +1), and a full 2^k factorial or its half fraction 2^(k−1) with
+the defining relation I = AB…K (the last factor's level is the product of the
+others': resolution k, so with k = 6 main effects are aliased only with 5-factor
+interactions and 2-factor interactions with 4-factor ones). Each *cell* is one
+:class:`hil.montecarlo.campaign.Campaign` on the base scenario with the cell's settings;
+every cell uses the same seeds, so trial ``i`` of every cell of every mode shares
+its random numbers (common random numbers: the same uniform draws for the robot,
+the same noise, the same standard-normal draws behind ŵ0).
+
+Files in the output folder: ``design.json`` (the design, base scenario, modes,
+seeds) and ``cells/<id>/`` with each cell's ``campaign.json`` and
+``results.csv``, exactly the files ``dualcan montecarlo`` writes for that cell's
+campaign alone (tested), so ``--resume`` and every executor work per cell.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Executor, Future, as_completed, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hil.montecarlo.campaign import (
+    COLUMNS,
+    DEFAULT_MODES,
+    RESULTS,
+    Campaign,
+    TrialSpec,
+    code_version,
+    prepare_out,
+    row_key,
+    run_one,
+    scenario_from_mapping,
+    scenario_mapping,
+    sort_rows,
+    write_campaign_json,
+    write_results,
+)
+from hil.scenario import SCENARIOS, Scenario, get_scenario
+from protocol.configtools import ConfigError
+
+DESIGN = "design.json"
+
+#: Per-wheel drive torque limit [N·m] of the design's "limit" level, applied as the
+#: firmware's saturation (ControllerConfig.torque_limit). A hoverboard-class hub
+#: motor on an ODrive-class drive peaks near 20 N·m; it still gives this 34-kg robot
+#: 2·20/0.15/34 ≈ 8 m/s² of acceleration. The one place to point at the hardware
+#: profile's limit once it exists.
+DRIVE_TORQUE_LIMIT = 20.0
+
+
+@dataclass(frozen=True)
+class Factor:
+    """A two-level factor: scenario fields (dotted for nested) at level −1 and +1."""
+
+    name: str
+    low: Mapping[str, Any]
+    high: Mapping[str, Any]
+    low_label: str = "low"
+    high_label: str = "high"
+
+    def settings(self, level: int) -> Mapping[str, Any]:
+        return self.high if level > 0 else self.low
+
+    def label(self, level: int) -> str:
+        return self.high_label if level > 0 else self.low_label
+
+
+@dataclass(frozen=True)
+class Design:
+    """Factors and the fraction: ``half`` = 2^(k−1) with I = AB…K (resolution k)."""
+
+    name: str
+    factors: tuple[Factor, ...]
+    half: bool = False
+    base: str = "paper-literal"
+
+    def __post_init__(self) -> None:
+        if not self.factors:
+            raise ConfigError(f"design {self.name}: no factors")
+        names = [f.name for f in self.factors]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"design {self.name}: repeated factor name in {names}")
+        if self.half and len(self.factors) < 3:
+            raise ConfigError(f"design {self.name}: a half fraction needs at least 3 factors")
+
+    @property
+    def resolution(self) -> int | None:
+        """The design's resolution (None for a full factorial: nothing is aliased)."""
+        return len(self.factors) if self.half else None
+
+    def cells(self) -> list[tuple[int, ...]]:
+        """Levels (±1 per factor) of every cell, in standard order (first factor fastest)."""
+        k = len(self.factors) - (1 if self.half else 0)
+        out = []
+        for combo in itertools.product((-1, 1), repeat=k):
+            levels = tuple(reversed(combo))
+            if self.half:
+                prod = 1
+                for v in levels:
+                    prod *= v
+                levels = (*levels, prod)
+            out.append(levels)
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "half": self.half,
+            "base": self.base,
+            "factors": [
+                {
+                    "name": f.name,
+                    "low": dict(f.low),
+                    "high": dict(f.high),
+                    "low_label": f.low_label,
+                    "high_label": f.high_label,
+                }
+                for f in self.factors
+            ],
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], where: str = "design") -> Design:
+        try:
+            factors = tuple(
+                Factor(
+                    name=str(f["name"]),
+                    low=dict(f["low"]),
+                    high=dict(f["high"]),
+                    low_label=str(f.get("low_label", "low")),
+                    high_label=str(f.get("high_label", "high")),
+                )
+                for f in data["factors"]
+            )
+            return cls(
+                name=str(data.get("name", where)),
+                factors=factors,
+                half=bool(data.get("half", False)),
+                base=str(data.get("base", "paper-literal")),
+            )
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ConfigError(f"{where}: not a design ({type(exc).__name__}: {exc})") from None
+
+
+def cell_id(levels: Sequence[int]) -> str:
+    """A cell's name: one sign per factor, e.g. ``+-+--+``."""
+    return "".join("+" if v > 0 else "-" for v in levels)
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    node: Any = data
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        if not isinstance(node, dict) or part not in node:
+            raise ConfigError(f"design: {'.'.join(parts[: i + 1])} is not a scenario field")
+        if i < len(parts) - 1:
+            node = node[part]
+    node[parts[-1]] = list(value) if isinstance(value, tuple) else value
+
+
+def cell_scenario(design: Design, base: Scenario, levels: Sequence[int]) -> Scenario:
+    """``base`` with every factor's settings at the cell's levels."""
+    data = scenario_mapping(base)
+    for f, v in zip(design.factors, levels, strict=True):
+        for key, value in f.settings(v).items():
+            _set_dotted(data, key, value)
+    data["name"] = f"{base.name}[{cell_id(levels)}]"
+    return scenario_from_mapping(data)
+
+
+@dataclass(frozen=True)
+class DesignRun:
+    """What one design campaign runs: the design on a base scenario."""
+
+    design: Design
+    base: Scenario
+    trials: int = 10
+    modes: tuple[str, ...] = DEFAULT_MODES
+    seed: int = 0
+    cells: tuple[tuple[int, ...], ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "cells", tuple(self.design.cells()))
+
+    def campaign(self, levels: Sequence[int]) -> Campaign:
+        """The cell's campaign: what ``dualcan montecarlo`` would run for it alone."""
+        sc = cell_scenario(self.design, self.base, levels)
+        return Campaign(scenario=sc, trials=self.trials, modes=self.modes, seed=self.seed)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "design": self.design.to_json(),
+            "base_scenario": scenario_mapping(self.base),
+            "trials": self.trials,
+            "modes": list(self.modes),
+            "seed": self.seed,
+            "cells": [cell_id(c) for c in self.cells],
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> DesignRun:
+        return cls(
+            design=Design.from_json(data["design"]),
+            base=scenario_from_mapping(data["base_scenario"]),
+            trials=int(data["trials"]),
+            modes=tuple(data["modes"]),
+            seed=int(data["seed"]),
+        )
+
+
+def claims_design() -> Design:
+    """The map of the claims: the six open choices, 2^(6−1), resolution VI (I = ABCDEF)."""
+    paper, literal = SCENARIOS["paper"], SCENARIOS["paper-literal"]
+
+    def prior(sc: Scenario) -> dict[str, Any]:
+        return {k: getattr(sc, k) for k in ("w0_sigma_f", "w0_sigma_g", "p0_f", "p0_g")}
+
+    ref0 = (0.0, 0.0, 0.7853981633974483)  # the reference's pose at t = 0 (origin, 45°)
+    return Design(
+        name="claims",
+        half=True,
+        base="paper-literal",
+        factors=(
+            Factor(
+                "tna_friction",
+                {"tna_friction": False},
+                {"tna_friction": True},
+                "none",
+                "exact form",
+            ),
+            Factor("prior", prior(paper), prior(literal), "tight", "broad"),
+            Factor(
+                "initial_error",
+                {"initial_pose": ref0},
+                {"initial_pose": paper.initial_pose},
+                "zero",
+                "1.06",
+            ),
+            Factor(
+                "spread",
+                {"spread.mass": 0.3, "spread.inertia": 0.3},
+                {"spread.mass": 0.5, "spread.inertia": 0.5},
+                "±30 %",
+                "±50 %",
+            ),
+            Factor(
+                "vel_noise",
+                {"encoder.vel_noise": 0.002},
+                {"encoder.vel_noise": 0.01},
+                "0.002",
+                "0.01 turns/s",
+            ),
+            Factor(
+                "torque_limit",
+                {"torque_limit": None},
+                {"torque_limit": DRIVE_TORQUE_LIMIT},
+                "none",
+                f"{DRIVE_TORQUE_LIMIT:g} N·m",
+            ),
+        ),
+    )
+
+
+DESIGNS: dict[str, Callable[[], Design]] = {"claims": claims_design}
+
+
+def load_design(text: str) -> Design:
+    """A built-in design by name, or a TOML file: ``name``, ``half``, ``base`` and
+    ``[[factor]]`` tables with ``name``, ``low``, ``high`` (scenario fields) and labels."""
+    if text in DESIGNS:
+        return DESIGNS[text]()
+    path = Path(text)
+    if not path.is_file():
+        raise ConfigError(f"--design: expected {', '.join(DESIGNS)} or a TOML file, got {text!r}")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"--design {path}: {exc}") from None
+    data["factors"] = data.pop("factor", [])
+    return Design.from_json(data, where=f"--design {path}")
+
+
+def base_scenario(design: Design, name: str | None, seconds: float | None) -> Scenario:
+    return get_scenario(name or design.base, seconds)
+
+
+# ------------------------------------------------------------------------ running
+@dataclass
+class DesignResult:
+    """What :func:`run_design` did: every cell's rows (sorted as its results.csv)."""
+
+    rows: dict[str, list[dict[str, str]]]
+    total: int
+    new: int
+    complete: bool
+    interrupted: bool
+    wall_time: float
+    errors: list[str] = field(default_factory=list)
+
+
+def _prepare(run: DesignRun, out: Path, resume: bool) -> None:
+    path = out / DESIGN
+    if resume:
+        if not path.exists():
+            raise ConfigError(f"--resume: {out} has no {DESIGN}; nothing to resume")
+        saved = json.loads(path.read_text(encoding="utf-8"))
+        mine = run.to_json()
+        diff = sorted(k for k in mine if k != "trials" and saved.get(k) != mine[k])
+        if diff:
+            raise ConfigError(f"--resume: {out} holds a different design (differs in: {diff})")
+    elif path.exists():
+        raise ConfigError(f"--out: {out} already holds a design; use --resume or a new folder")
+    out.mkdir(parents=True, exist_ok=True)
+    data = {**run.to_json(), "code": code_version()}
+    path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+
+
+def run_design(
+    run: DesignRun,
+    out: str | Path,
+    executor: Executor,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_row: Callable[[dict[str, str]], None] | None = None,
+    grace: float = 120.0,
+) -> DesignResult:
+    """Run every cell's missing trials on one executor, trial-major across cells.
+
+    Each cell's folder gets the files :func:`hil.montecarlo.campaign.run_campaign` would
+    write for its campaign; on KeyboardInterrupt pending trials are cancelled,
+    running ones kept (up to ``grace`` s), and ``resume=True`` continues.
+    """
+    out = Path(out)
+    _prepare(run, out, resume)
+    version = code_version()
+    camps = {cell_id(c): run.campaign(c) for c in run.cells}
+    rows: dict[str, dict[tuple[str, int, str], dict[str, str]]] = {}
+    files, writers = {}, {}
+    for cid, camp in camps.items():
+        cdir = out / "cells" / cid
+        existing, _ = prepare_out(cdir, camp, resume and (cdir / "campaign.json").exists())
+        write_campaign_json(cdir, camp, {"code": version})
+        rows[cid] = {row_key(r): r for r in existing}
+        write_results(cdir / RESULTS, sort_rows(rows[cid].values(), camp))
+        files[cid] = (cdir / RESULTS).open("a", newline="", encoding="utf-8")
+        writers[cid] = csv.writer(files[cid], lineterminator="\n")
+    specs = {cid: camp.specs() for cid, camp in camps.items()}
+    n_var = len(next(iter(camps.values())).variants())
+    pending: list[tuple[str, TrialSpec]] = [
+        (cid, s)
+        for i in range(run.trials)
+        for cid in camps
+        for s in specs[cid][i * n_var : (i + 1) * n_var]
+        if s.key not in rows[cid]
+    ]
+    total = sum(len(s) for s in specs.values())
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=total,
+            initial=total - len(pending),
+            desc="design",
+            unit="trial",
+            file=sys.stderr,
+            dynamic_ncols=True,
+            smoothing=0.05,
+        )
+    errors: list[str] = []
+    futures: dict[Future[dict[str, str]], tuple[str, TrialSpec]] = {}
+    interrupted = False
+    t0 = time.perf_counter()
+
+    def record(cid: str, spec: TrialSpec, fut: Future[dict[str, str]]) -> None:
+        if spec.key in rows[cid]:
+            return
+        try:
+            row = fut.result()
+        except Exception as exc:  # the executor failed (e.g. a worker died)
+            errors.append(f"cell {cid} trial {spec.trial} {spec.mode}: {exc!r}")
+            return
+        rows[cid][spec.key] = row
+        writers[cid].writerow([row[c] for c in COLUMNS])
+        files[cid].flush()
+        if bar is not None:
+            bar.update(1)
+        if on_row is not None:
+            on_row(row)
+
+    try:
+        try:
+            for cid, spec in pending:
+                futures[executor.submit(run_one, spec)] = (cid, spec)
+            for fut in as_completed(futures):
+                record(*futures[fut], fut)
+        except KeyboardInterrupt:
+            interrupted = True
+            for f in futures:
+                f.cancel()
+            running = [f for f in futures if not f.cancelled()]
+            try:
+                done, _ = wait(running, timeout=grace)
+                for f in done:
+                    if not f.cancelled():
+                        record(*futures[f], f)
+            except KeyboardInterrupt:
+                pass
+    finally:
+        for fh in files.values():
+            fh.close()
+        if bar is not None:
+            bar.close()
+        final = {cid: sort_rows(rows[cid].values(), camps[cid]) for cid in camps}
+        for cid, r in final.items():
+            write_results(out / "cells" / cid / RESULTS, r)
+    done_keys = sum(1 for cid in camps for s in specs[cid] if s.key in rows[cid])
+    return DesignResult(
+        rows=final,
+        total=total,
+        new=sum(1 for cid, s in pending if s.key in rows[cid]),
+        complete=done_keys == total,
+        interrupted=interrupted,
+        wall_time=time.perf_counter() - t0,
+        errors=errors,
+    )

@@ -1,0 +1,1 @@
+"""Run recordings (run.mcap) and the live Foxglove view, shared by every command."""

@@ -1,0 +1,51 @@
+"""Reading a dualcan ``run.mcap`` back: its raw CAN frames as python-can messages.
+
+Uses the ``mcap`` package (the viz extra). The frames come from the
+``/can/frames`` channel (``dualcan.CanFrame``, JSON) in the order they were
+written (the channel's sequence numbers), with the capture timestamps of can.log:
+what :func:`hil.replay.engine.load_log` needs to replay a recording bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+
+from hil.recording.channels import T_FRAMES, message_from_frame
+
+MISSING_READER = "reading MCAP needs the mcap package (pip install 'dualcan[viz]')"
+
+
+class McapFrameReader:
+    """Iterates the raw frames of a recording; ``stop()`` closes the file."""
+
+    def __init__(self, path: str | Path) -> None:
+        try:
+            from mcap.reader import make_reader
+        except ImportError:
+            raise ValueError(MISSING_READER) from None
+        self._fh = open(path, "rb")  # noqa: SIM115 - closed by stop()
+        try:
+            self._reader = make_reader(self._fh)
+            self._reader.get_header()
+        except Exception:
+            self._fh.close()
+            raise
+
+    def __iter__(self) -> Iterator[can.Message]:
+        found = False
+        for _schema, channel, msg in self._reader.iter_messages(
+            topics=[T_FRAMES], log_time_order=False
+        ):
+            found = True
+            if channel.message_encoding != "json":
+                raise ValueError(f"{T_FRAMES}: expected json, got {channel.message_encoding}")
+            yield message_from_frame(json.loads(msg.data))
+        if not found:
+            raise ValueError(f"no {T_FRAMES} channel with frames (not a dualcan recording?)")
+
+    def stop(self) -> None:
+        self._fh.close()

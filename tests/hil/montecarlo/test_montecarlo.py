@@ -1,0 +1,390 @@
+"""``dualcan montecarlo``: campaigns, executors, resume, reports (hil.montecarlo.campaign)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.montecarlo.campaign import (
+    COLUMNS,
+    PAPER_TABLE_I,
+    Campaign,
+    InlineExecutor,
+    Row,
+    format_row,
+    format_table_i,
+    parse_sweep,
+    process_pool,
+    read_results,
+    run_campaign,
+    run_one,
+    scenario_with,
+    summarise,
+)
+from hil.scenario import get_scenario
+from protocol.configtools import ConfigError
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def _campaign(trials: int = 2, seconds: float = 5.0, **kw: object) -> Campaign:
+    return Campaign(scenario=get_scenario("paper", seconds=seconds), trials=trials, **kw)  # type: ignore[arg-type]
+
+
+def _strip_wall(path: Path) -> list[list[str]]:
+    """The results file without the measured columns (wall_time, cpu_time)."""
+    with path.open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    keep = [i for i, c in enumerate(rows[0]) if c not in ("wall_time", "cpu_time")]
+    return [[r[i] for i in keep] for r in rows]
+
+
+def _costs(path: Path) -> dict[tuple[int, str, str], float]:
+    rows, _ = read_results(path)
+    return {(int(r["trial"]), r["mode"], r["sweep_value"]): float(r["cost"]) for r in rows}
+
+
+# ----------------------------------------------------------------- the protocol
+def test_reduced_campaign_robust_ordering(tmp_path: Path) -> None:
+    """A reduced campaign of the default scenario, seeds fixed: the robust part of Table I.
+
+    What the full protocol (docs/reproduction.md) shows robustly, and so what is
+    asserted here: dual beats cautious (85/100 trials at 180 s; the cautious mode's
+    start-up "turn-off", Remark 3.6), HCE's first torques are the largest
+    ("excessive control actions"), nothing diverges. Not asserted, because our
+    full protocol does not show it: dual below HCE and TNA, and the variance order.
+    """
+    camp = _campaign(trials=6, seconds=20.0)
+    with process_pool(2) as ex:
+        run = run_campaign(camp, tmp_path, ex, progress=False)
+    assert run.complete and len(run.rows) == 24
+    rows = [Row.parse(r) for r in run.rows]
+    assert not any(r.diverged or r.fault for r in rows)
+    by = {(r.trial, r.mode): r for r in rows}
+    s = summarise(camp, run.rows)["modes"]
+    assert s["dual"]["mean"] < s["cautious"]["mean"]
+    assert s["cautious"]["paired_vs_dual"]["other_lower_in"] >= 5  # dual lower in >= 5 of 6
+    for i in range(6):
+        assert by[(i, "hce")].max_torque >= by[(i, "dual")].max_torque  # 99 of 100 at 180 s
+    assert s["hce"]["max_torque_median"] > 2.0 * s["dual"]["max_torque_median"]
+    for m in ("hce", "cautious", "dual", "tna"):
+        assert s[m]["trials"] == 6 and s[m]["capped"] == 0
+
+
+def test_same_trial_same_cost_as_sim(tmp_path: Path) -> None:
+    """Trial i of a campaign is ``dualcan sim --seed i``: bit-identical cost.
+
+    Montecarlo runs every trial with one BLAS thread (hil.montecarlo.campaign.limit_blas_threads),
+    as ``sim`` does (hil/__init__.py); OpenBLAS's threaded path would round differently
+    (measured: the 180-s cost changes in the 9th digit).
+    """
+    camp = _campaign(trials=2, seconds=10.0, modes=("dual", "hce"))
+    run_campaign(camp, tmp_path / "mc", InlineExecutor(), progress=False)
+    costs = _costs(tmp_path / "mc" / "results.csv")
+    for mode, seed in (("dual", 1), ("hce", 0)):
+        cmd = [sys.executable, "-m", "hil", "sim", "--json", "--mode", mode, "--seed", str(seed)]
+        cmd += ["--seconds", "10"]
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+        out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+        assert json.loads(out.stdout)["cost"] == costs[(seed, mode, "")]
+    # Without the variable, hil/__init__ sets one BLAS thread itself: identical again.
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    env["PYTHONPATH"] = str(ROOT)
+    cmd = [sys.executable, "-m", "hil", "sim", "--json", "--seed", "1", "--seconds", "10"]
+    out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout)["cost"] == costs[(1, "dual", "")]
+
+
+# ----------------------------------------------------------------- executors
+@pytest.mark.slow
+@pytest.mark.parametrize("processes", [True, False])
+def test_dask_local_cluster_matches_process_pool(tmp_path: Path, processes: bool) -> None:
+    distributed = pytest.importorskip("distributed")
+    camp = _campaign(trials=2, seconds=5.0)
+    with process_pool(2) as ex:
+        run_campaign(camp, tmp_path / "pool", ex, progress=False)
+    from hil.montecarlo.campaign import dask_executor, shutdown_executor
+
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=processes,
+        protocol="tcp://",  # a real socket on loopback, also for threads in one process
+        host="127.0.0.1",
+        dashboard_address=None,
+        worker_dashboard_address=None,
+    ) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        ex, close = dask_executor(cluster.scheduler_address)  # what --scheduler uses
+        try:
+            run = run_campaign(camp, tmp_path / "dask", ex, progress=False)
+        finally:
+            shutdown_executor(ex, cancel=False)
+            close()
+    assert run.complete
+    a = _strip_wall(tmp_path / "pool" / "results.csv")
+    b = _strip_wall(tmp_path / "dask" / "results.csv")
+    assert a == b and len(a) == 1 + 8
+
+
+def test_dask_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    from hil.montecarlo.campaign import dask_executor
+
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with pytest.raises(ConfigError, match=r"pip install 'dualcan\[dask\]'"):
+        dask_executor("tcp://127.0.0.1:1")
+
+
+# ----------------------------------------------------------------- resume
+def test_resume_more_trials_equals_one_run(tmp_path: Path) -> None:
+    camp3 = _campaign(trials=3, seconds=4.0)
+    run_campaign(camp3, tmp_path / "full", InlineExecutor(), progress=False)
+    run_campaign(_campaign(trials=1, seconds=4.0), tmp_path / "r", InlineExecutor(), progress=False)
+    r = run_campaign(camp3, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
+    assert r.complete and r.new == 8
+    assert _strip_wall(tmp_path / "full" / "results.csv") == _strip_wall(
+        tmp_path / "r" / "results.csv"
+    )
+
+
+def test_interrupted_then_resumed_equals_one_run(tmp_path: Path) -> None:
+    """KeyboardInterrupt mid-campaign (as Ctrl-C raises it): finished trials are kept."""
+    camp = _campaign(trials=8, seconds=3.0, modes=("dual", "tna"))
+    run_campaign(camp, tmp_path / "full", InlineExecutor(), progress=False)
+    seen: list[dict[str, str]] = []
+
+    def stop_after_three(row: dict[str, str]) -> None:
+        seen.append(row)
+        if len(seen) == 3:
+            raise KeyboardInterrupt
+
+    with process_pool(2) as ex:
+        r1 = run_campaign(camp, tmp_path / "r", ex, progress=False, on_row=stop_after_three)
+    assert r1.interrupted and not r1.complete
+    kept, bad = read_results(tmp_path / "r" / "results.csv")
+    assert len(kept) >= 3 and bad == 0
+    r2 = run_campaign(camp, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
+    assert r2.complete and r2.new == 16 - len(kept)
+    assert _strip_wall(tmp_path / "full" / "results.csv") == _strip_wall(
+        tmp_path / "r" / "results.csv"
+    )
+
+
+def test_resume_rejects_a_different_campaign(tmp_path: Path) -> None:
+    run_campaign(_campaign(trials=1, seconds=2.0), tmp_path, InlineExecutor(), progress=False)
+    with pytest.raises(ConfigError, match="different campaign"):
+        run_campaign(
+            _campaign(trials=1, seconds=3.0),
+            tmp_path,
+            InlineExecutor(),
+            resume=True,
+            progress=False,
+        )
+    with pytest.raises(ConfigError, match="already holds a campaign"):
+        run_campaign(_campaign(trials=1, seconds=2.0), tmp_path, InlineExecutor(), progress=False)
+
+
+def test_resume_skips_a_torn_last_line(tmp_path: Path) -> None:
+    camp = _campaign(trials=2, seconds=2.0, modes=("tna",))
+    run_campaign(camp, tmp_path / "full", InlineExecutor(), progress=False)
+    run_campaign(_campaign(trials=1, seconds=2.0, modes=("tna",)), tmp_path / "r",
+                 InlineExecutor(), progress=False)  # fmt: skip
+    with (tmp_path / "r" / "results.csv").open("a") as fh:
+        fh.write("1,1,tna,,,12.5")  # a write cut short by a crash
+    run_campaign(camp, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
+    assert _strip_wall(tmp_path / "full" / "results.csv") == _strip_wall(
+        tmp_path / "r" / "results.csv"
+    )
+
+
+@pytest.mark.slow
+def test_ctrl_c_on_the_command_line_then_resume(tmp_path: Path) -> None:
+    """A real SIGINT to the process group (what a terminal's Ctrl-C sends)."""
+    out = tmp_path / "mc"
+    args = ["--trials", "24", "--seconds", "6", "--modes", "dual,tna", "--workers", "2"]
+    cmd = [sys.executable, "-m", "hil", "montecarlo", *args, "--out", str(out), "--no-plots"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        rows, _ = read_results(out / "results.csv") if (out / "results.csv").exists() else ([], 0)
+        if len(rows) >= 4:
+            break
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "--resume" in err.decode()
+    kept, bad = read_results(out / "results.csv")
+    assert 4 <= len(kept) < 48 and bad == 0
+    done = subprocess.run([*cmd, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    camp = _campaign(trials=24, seconds=6.0, modes=("dual", "tna"))
+    run_campaign(camp, tmp_path / "ref", InlineExecutor(), progress=False)
+    assert _strip_wall(out / "results.csv") == _strip_wall(tmp_path / "ref" / "results.csv")
+
+
+# ----------------------------------------------------------------- sweeps
+def test_q3_sweep_endpoints_are_hce_and_cautious(tmp_path: Path) -> None:
+    """Q3 = −Q1 is HCE and Q3 = 0 is cautious (Remark 3.6): the same numbers."""
+    sw = parse_sweep("q3_scale=-1,-0.8,0")
+    camp = _campaign(trials=2, seconds=3.0, sweep=sw)
+    assert camp.variants() == [("dual", -1.0), ("dual", -0.8), ("dual", 0.0)]
+    run_campaign(camp, tmp_path / "sw", InlineExecutor(), progress=False)
+    ref = _campaign(trials=2, seconds=3.0, modes=("hce", "cautious", "dual"))
+    run_campaign(ref, tmp_path / "ref", InlineExecutor(), progress=False)
+    a, b = _costs(tmp_path / "sw" / "results.csv"), _costs(tmp_path / "ref" / "results.csv")
+    for i in range(2):
+        assert a[(i, "dual", "-1.0")] == b[(i, "hce", "")]
+        assert a[(i, "dual", "0.0")] == b[(i, "cautious", "")]
+        assert a[(i, "dual", "-0.8")] == b[(i, "dual", "")]
+    rows, _ = read_results(tmp_path / "sw" / "results.csv")
+    s = summarise(camp, rows)
+    assert [v["value"] for v in s["sweep"]["values"]] == [-1.0, -0.8, 0.0]
+    assert s["sweep"]["values"][1]["dual"]["paired_vs_q3_scale=-1"]["n"] == 2
+
+
+def test_scenario_field_sweep_runs_every_mode(tmp_path: Path) -> None:
+    camp = _campaign(
+        trials=1, seconds=2.0, modes=("dual", "tna"), sweep=parse_sweep("eps_sigma=0,0.02")
+    )
+    specs = camp.specs()
+    assert [(s.mode, s.sweep_value, s.scenario.eps_sigma) for s in specs] == [
+        ("dual", 0.0, 0.0), ("tna", 0.0, 0.0), ("dual", 0.02, 0.02), ("tna", 0.02, 0.02)
+    ]  # fmt: skip
+    nested = scenario_with(camp.scenario, "spread.friction", 0.2)
+    assert nested.spread.friction == 0.2 and nested.spread.mass == camp.scenario.spread.mass
+    assert specs[0].scenario.spread == camp.scenario.spread
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("q3_scale", "expected NAME="),
+        ("q3_scale=-1.5,0", "outside"),
+        ("q3_scale=a", "numbers"),
+        ("eps_sigma=0.1,0.1", "repeated"),
+    ],
+)
+def test_bad_sweeps(text: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        parse_sweep(text)
+
+
+def test_bad_sweep_fields() -> None:
+    sc = get_scenario("paper", seconds=2.0)
+    with pytest.raises(ConfigError, match="not a scenario field"):
+        scenario_with(sc, "eps_sigmaa", 0.1)
+    with pytest.raises(ConfigError, match="scalar numeric"):
+        scenario_with(sc, "name", 1.0)
+    with pytest.raises(ConfigError, match="modes"):
+        Campaign(scenario=sc, modes=("dual", "lqr"))
+
+
+def test_q3_override_reaches_dual_only() -> None:
+    camp = _campaign(controller_overrides={"q3_scale": -0.5, "torque_limit": 80.0})
+    assert camp.overrides_for("dual", None) == {"q3_scale": -0.5, "torque_limit": 80.0}
+    assert camp.overrides_for("hce", None) == {"torque_limit": 80.0}
+    from hil.scenario import controller_config
+
+    for spec in camp.specs()[:4]:  # every mode builds its controller without a ConfigError
+        cfg = controller_config(spec.scenario, spec.mode, spec.seed, **spec.overrides)  # type: ignore[arg-type]
+        if spec.mode == "dual":
+            assert cfg.Q3 == (-0.5, -0.5)
+        assert cfg.torque_limit == 80.0
+
+
+# ----------------------------------------------------------------- reports
+def _row(trial: int, mode: str, cost: float, diverged: bool = False) -> dict[str, str]:
+    return format_row(
+        {
+            "trial": trial, "seed": trial, "mode": mode, "sweep_param": None,
+            "sweep_value": None, "cost": cost, "capped": diverged, "diverged": diverged,
+            "diverged_at": 7 if diverged else None, "final_error": 0.1, "max_torque": 3.0,
+            "wall_time": 0.5, "cpu_time": 0.4, "fault": None,
+        }
+    )  # fmt: skip
+
+
+def test_summary_sample_variance_and_capped_count() -> None:
+    camp = _campaign(trials=4)
+    dual = [10.0, 11.0, 12.5, 9.0]
+    hce = [12.0, 13.0, 9000.0, 10.0]
+    rows = [_row(i, "dual", c) for i, c in enumerate(dual)]
+    rows += [_row(i, "hce", c, diverged=(c > 1000)) for i, c in enumerate(hce)]
+    s = summarise(camp, rows)
+    d, h = s["modes"]["dual"], s["modes"]["hce"]
+    assert d["variance"] == pytest.approx(np.var(dual, ddof=1))
+    assert d["mean"] == pytest.approx(np.mean(dual))
+    assert h["trials"] == 4 and h["diverged"] == 1 and h["capped"] == 1
+    assert h["mean"] == pytest.approx(np.mean(hce))  # the diverged trial is kept
+    assert h["mean_not_diverged"] == pytest.approx(np.mean([12.0, 13.0, 10.0]))
+    p = h["paired_vs_dual"]
+    assert p["n"] == 4 and p["other_lower_in"] == 4
+    assert s["checks"]["mean dual < hce"] is True
+    assert s["checks"]["variance hce >= 10 x dual"] is True
+    assert "ddof = 1" in s["variance"]
+    table = format_table_i(s["modes"], camp)
+    assert "1602" in table and "6.20e+07" in table and "1/4" in table
+    assert "ddof = 1" in table and "capped" in table
+    assert PAPER_TABLE_I["dual"] == (362.0, 33.0)
+
+
+def test_rows_round_trip_exactly(tmp_path: Path) -> None:
+    spec = _campaign(trials=1, seconds=1.0, modes=("dual",)).specs()[0]
+    row = run_one(spec)
+    assert tuple(row) == COLUMNS
+    parsed = Row.parse(row)
+    assert repr(parsed.cost) == row["cost"] and not parsed.diverged
+
+
+def test_cli_end_to_end(tmp_path: Path) -> None:
+    from hil.cli import main
+
+    out = tmp_path / "cli"
+    rc = main(["montecarlo", "--trials", "2", "--seconds", "4", "--workers", "0",
+               "--out", str(out), "--no-progress"])  # fmt: skip
+    assert rc == 0
+    for name in ("results.csv", "campaign.json", "summary.json", "table1.txt"):
+        assert (out / name).exists(), name
+    for name in ("fig2.png", "cost_per_mode.png"):
+        assert (out / name).stat().st_size > 10_000, name
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and set(s["modes"]) == {"hce", "cautious", "dual", "tna"}
+    assert s["modes"]["dual"]["trials"] == 2
+    assert main(["montecarlo", "--out", str(out), "--trials", "2"]) == 2  # exists: usage error
+
+
+def test_same_trial_same_cost_as_sim_with_the_drive_limits(tmp_path: Path) -> None:
+    """With the hardware profile on both sides, trial i of a campaign is still
+    ``dualcan sim --seed i --hardware default``, bit for bit, saturation included;
+    the output says which limits applied."""
+    from protocol.hardware import load_profile
+
+    hw = load_profile()
+    camp = dataclasses.replace(_campaign(trials=2, seconds=10.0, modes=("hce",)), hardware=hw)
+    run_campaign(camp, tmp_path / "mc", InlineExecutor(), progress=False)
+    costs = _costs(tmp_path / "mc" / "results.csv")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "hil", "sim", "--json", "--mode", "hce", "--seed", "1"]
+    out = subprocess.run([*cmd, "--seconds", "10", "--hardware", "default"], cwd=ROOT, env=env,
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    s = json.loads(out.stdout)
+    assert s["cost"] == costs[(1, "hce", "")] and s["drive_limits"] == hw.name
+    assert s["torque_limit"] == hw.torque_limit and max(s["saturated_steps"]) > 0
+    plain = subprocess.run([*cmd[:4], "--seconds", "1"], cwd=ROOT, env=env,
+                           capture_output=True, text=True, check=True)  # fmt: skip
+    assert "drive limits: none (the paper's simulation has none)" in plain.stdout

@@ -1,0 +1,520 @@
+"""The hot-path codec against protocol/wmr.dbc (through cantools), ODrive's own DBC, and
+explicit byte strings."""
+
+from __future__ import annotations
+
+import math
+import struct
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol import codec as c
+
+REPO = Path(__file__).resolve().parents[2]
+REFERENCE_DBC = Path(__file__).resolve().parents[3] / "shared" / "reference"
+REFERENCE_DBC = REFERENCE_DBC / "odrive-cansimple-v0.5.dbc"
+
+DB = c.load_dbc()
+
+F32_MAX = float(np.finfo(np.float32).max)
+f32s = st.floats(width=32, allow_nan=False)  # exactly representable in float32
+any_floats = st.floats(allow_nan=True, allow_infinity=True)
+u8 = st.integers(0, 0xFF)
+u16 = st.integers(0, 0xFFFF)
+u32 = st.integers(0, 0xFFFFFFFF)
+
+# name (without Axis<n>_) -> (encoder, decoder, signal names in codec order, strategies,
+# right-wheel kind). Empty frames have no codec functions.
+AXIS = {
+    "Heartbeat": (c.encode_heartbeat, c.decode_heartbeat, ("Axis_Error", "Axis_State"),
+                  (u32, u8), c.HEARTBEAT_RIGHT),
+    "Estop": (None, None, (), (), c.ESTOP_RIGHT),
+    "Set_Axis_State": (c.encode_set_axis_state, c.decode_set_axis_state,
+                       ("Axis_Requested_State",), (u32,), c.SET_AXIS_STATE_RIGHT),
+    "Get_Encoder_Estimates": (c.encode_encoder_estimates, c.decode_encoder_estimates,
+                              ("Pos_Estimate", "Vel_Estimate"), (f32s, f32s), c.ENCODER_RIGHT),
+    "Set_Controller_Mode": (c.encode_set_controller_mode, c.decode_set_controller_mode,
+                            ("Control_Mode", "Input_Mode"), (u32, u32),
+                            c.SET_CONTROLLER_MODE_RIGHT),
+    "Set_Input_Torque": (c.encode_input_torque, c.decode_input_torque, ("Input_Torque",),
+                         (f32s,), c.TORQUE_RIGHT),
+    "Clear_Errors": (None, None, (), (), c.CLEAR_ERRORS_RIGHT),
+}  # fmt: skip
+PROJECT = {
+    "Controller_Status": (c.encode_controller_status, c.decode_controller_status,
+                          ("State", "Mode", "Fault_Bits", "Cycle"), (u8, u8, u16, u32),
+                          c.CONTROLLER_STATUS),
+    "Tracking_Error": (c.encode_tracking_error, c.decode_tracking_error,
+                       ("E1", "E2", "E3", "Error_Norm"),
+                       (st.integers(-32768, 32767).map(lambda r: r * 0.001),
+                        st.integers(-32768, 32767).map(lambda r: r * 0.001),
+                        st.integers(-32768, 32767).map(lambda r: r * 0.0001),
+                        st.integers(0, 65535).map(lambda r: r * 0.001)), c.TRACKING_ERROR),
+    "Estimator_Health": (c.encode_estimator_health, c.decode_estimator_health,
+                         ("Trace_P", "Innovation_Norm"), (f32s, f32s), c.ESTIMATOR_HEALTH),
+    "Controller_Timing": (c.encode_controller_timing, c.decode_controller_timing,
+                          ("Compute_Time", "Wake_Lateness", "Deadline_Misses"), (u16, u16, u32),
+                          c.CONTROLLER_TIMING),
+    "Sim_Pose_XY": (c.encode_sim_pose_xy, c.decode_sim_pose_xy, ("X", "Y"), (f32s, f32s),
+                    c.SIM_POSE_XY),
+    "Sim_Pose_Phi": (c.encode_sim_pose_phi, c.decode_sim_pose_phi, ("Phi", "Step"), (f32s, u32),
+                     c.SIM_POSE_PHI),
+}  # fmt: skip
+EXPECTED_IDS = {
+    **{f"Axis{n}_{name}": (n << 5) | cmd for n in (0, 1) for name, cmd in (
+        ("Heartbeat", 0x01), ("Estop", 0x02), ("Set_Axis_State", 0x07),
+        ("Get_Encoder_Estimates", 0x09), ("Set_Controller_Mode", 0x0B),
+        ("Set_Input_Torque", 0x0E), ("Clear_Errors", 0x18))},
+    "Controller_Status": 0x201, "Tracking_Error": 0x202, "Estimator_Health": 0x203,
+    "Controller_Timing": 0x204, "Sim_Pose_XY": 0x221, "Sim_Pose_Phi": 0x222,
+}  # fmt: skip
+
+
+def spec(name: str) -> tuple:
+    """(encoder, decoder, signals, strategies, kind) of a DBC message name."""
+    if name.startswith(("Axis0_", "Axis1_")):
+        enc, dec, sigs, strats, kind = AXIS[name[6:]]
+        return enc, dec, sigs, strats, kind + int(name[4])
+    return PROJECT[name]
+
+
+def as_tuple(v: object) -> tuple:
+    return v if isinstance(v, tuple) else (v,)
+
+
+def same(a: float, b: float) -> bool:
+    if isinstance(a, float) and math.isnan(a):
+        return isinstance(b, float) and math.isnan(b)
+    return a == b and math.copysign(1, a) == math.copysign(1, b)
+
+
+def frame_values(name: str) -> st.SearchStrategy[tuple]:
+    return st.tuples(*spec(name)[3])
+
+
+# ---------------------------------------------------------------- the DBC itself
+def test_dbc_has_exactly_the_designed_frames_and_ids() -> None:
+    assert {m.name: m.frame_id for m in DB.messages} == EXPECTED_IDS
+    for m in DB.messages:
+        assert not m.is_extended_frame
+        assert all(s.byte_order == "little_endian" for s in m.signals)
+        node, cmd = c.split_id(m.frame_id)
+        assert c.arbitration_id(node, cmd) == m.frame_id
+        assert m.length == (0 if m.name.endswith(("_Estop", "_Clear_Errors")) else 8)
+        assert m.comment, f"{m.name} has no CM_ comment"
+        for s in m.signals:
+            assert s.comment, f"{m.name}.{s.name} has no CM_ comment"
+
+
+def test_codec_constants_match_the_dbc() -> None:
+    ids = {
+        "Axis0_Heartbeat": c.ID_HEARTBEAT_RIGHT, "Axis1_Heartbeat": c.ID_HEARTBEAT_LEFT,
+        "Axis0_Estop": c.ID_ESTOP_RIGHT, "Axis1_Estop": c.ID_ESTOP_LEFT,
+        "Axis0_Set_Axis_State": c.ID_SET_AXIS_STATE_RIGHT,
+        "Axis1_Set_Axis_State": c.ID_SET_AXIS_STATE_LEFT,
+        "Axis0_Get_Encoder_Estimates": c.ID_ENCODER_RIGHT,
+        "Axis1_Get_Encoder_Estimates": c.ID_ENCODER_LEFT,
+        "Axis0_Set_Controller_Mode": c.ID_SET_CONTROLLER_MODE_RIGHT,
+        "Axis1_Set_Controller_Mode": c.ID_SET_CONTROLLER_MODE_LEFT,
+        "Axis0_Set_Input_Torque": c.ID_TORQUE_RIGHT, "Axis1_Set_Input_Torque": c.ID_TORQUE_LEFT,
+        "Axis0_Clear_Errors": c.ID_CLEAR_ERRORS_RIGHT,
+        "Axis1_Clear_Errors": c.ID_CLEAR_ERRORS_LEFT,
+        "Controller_Status": c.ID_CONTROLLER_STATUS, "Tracking_Error": c.ID_TRACKING_ERROR,
+        "Estimator_Health": c.ID_ESTIMATOR_HEALTH, "Controller_Timing": c.ID_CONTROLLER_TIMING,
+        "Sim_Pose_XY": c.ID_SIM_POSE_XY, "Sim_Pose_Phi": c.ID_SIM_POSE_PHI,
+    }  # fmt: skip
+    assert ids == EXPECTED_IDS
+    assert (c.AXIS_RIGHT, c.AXIS_LEFT, c.FIRMWARE_NODE, c.SIM_NODE) == (0, 1, 0x10, 0x11)
+    hb = DB.get_message_by_name("Axis0_Heartbeat").get_signal_by_name("Axis_State").choices
+    assert hb[c.IDLE] == "IDLE" and hb[c.CLOSED_LOOP_CONTROL] == "CLOSED_LOOP_CONTROL"
+    mode = DB.get_message_by_name("Axis1_Set_Controller_Mode")
+    assert mode.get_signal_by_name("Control_Mode").choices[c.TORQUE_CONTROL] == "TORQUE_CONTROL"
+    assert mode.get_signal_by_name("Input_Mode").choices[c.INPUT_MODE_PASSTHROUGH] == "PASSTHROUGH"
+    status = DB.get_message_by_name("Controller_Status")
+    states = status.get_signal_by_name("State").choices
+    assert [states[i] for i in range(len(c.STATE_NAMES))] == list(c.STATE_NAMES)
+    modes = status.get_signal_by_name("Mode").choices
+    assert [modes[i] for i in range(len(c.MODE_NAMES))] == list(c.MODE_NAMES)
+    assert (c.MODE_HCE, c.MODE_CAUTIOUS, c.MODE_DUAL, c.MODE_TNA) == (0, 1, 2, 3)
+    assert states[c.STATE_RUNNING] == "RUNNING" and states[c.STATE_FAULT] == "FAULT"
+
+
+def test_float_signals_are_float32_and_units_are_set() -> None:
+    floats = {(m.name, s.name) for m in DB.messages for s in m.signals if s.is_float}
+    want = {(f"Axis{n}_{msg}", s) for n in (0, 1) for msg, s in (
+        ("Get_Encoder_Estimates", "Pos_Estimate"), ("Get_Encoder_Estimates", "Vel_Estimate"),
+        ("Set_Input_Torque", "Input_Torque"))} | {
+        ("Estimator_Health", "Trace_P"), ("Estimator_Health", "Innovation_Norm"),
+        ("Sim_Pose_XY", "X"), ("Sim_Pose_XY", "Y"), ("Sim_Pose_Phi", "Phi")}  # fmt: skip
+    assert floats == want
+    units = {(m.name, s.name): s.unit for m in DB.messages for s in m.signals}
+    assert units["Axis0_Get_Encoder_Estimates", "Vel_Estimate"] == "turns/s"
+    assert units["Axis1_Set_Input_Torque", "Input_Torque"] == "Nm"
+    assert units["Tracking_Error", "E3"] == "rad"
+    assert units["Controller_Timing", "Wake_Lateness"] == "us"
+
+
+# ------------------------------------------------------- explicit byte strings
+def enc(fn, *args) -> bytes:  # type: ignore[no-untyped-def]
+    buf = bytearray(b"\xaa" * 8)  # dirty buffer: encoders must write every byte
+    assert fn(buf, *args) is buf
+    return bytes(buf)
+
+
+@pytest.mark.parametrize(
+    ("fn", "args", "hexbytes"),
+    [
+        (c.encode_heartbeat, (0x800, 8), "0008000008000000"),
+        (c.encode_heartbeat, (0x04030201, 1), "0102030401000000"),
+        (c.encode_set_axis_state, (8,), "0800000000000000"),
+        (c.encode_encoder_estimates, (1.0, -2.0), "0000803f000000c0"),
+        (c.encode_set_controller_mode, (1, 1), "0100000001000000"),
+        (c.encode_input_torque, (0.5,), "0000003f00000000"),
+        (c.encode_input_torque, (-1.5,), "0000c0bf00000000"),
+        (c.encode_controller_status, (2, 2, 0x0104, 0x01020304), "0202040104030201"),
+        (c.encode_tracking_error, (0.001, -0.002, 0.0003, 1.0), "0100feff0300e803"),
+        (c.encode_estimator_health, (1.0, 0.5), "0000803f0000003f"),
+        (c.encode_controller_timing, (100, 65536, 7), "6400ffff07000000"),
+        (c.encode_sim_pose_xy, (1.5, -1.0), "0000c03f000080bf"),
+        (c.encode_sim_pose_phi, (3.0, 20), "0000404014000000"),
+    ],
+)
+def test_field_positions_and_endianness(fn, args, hexbytes) -> None:  # type: ignore[no-untyped-def]
+    assert enc(fn, *args).hex() == hexbytes
+
+
+def test_empty_frames() -> None:
+    assert c.EMPTY == b""
+    for name in ("Axis0_Estop", "Axis1_Clear_Errors"):
+        assert DB.encode_message(name, {}) == b""
+
+
+# --------------------------------------------------------- codec <-> cantools
+ENCODABLE = sorted(m.name for m in DB.messages if m.length)
+
+
+@pytest.mark.parametrize("name", ENCODABLE)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_codec_encode_cantools_decode(name: str, data: st.DataObject) -> None:
+    enc_fn, _, sigs, _, _ = spec(name)
+    values = data.draw(frame_values(name))
+    payload = enc(enc_fn, *values)
+    decoded = DB.decode_message(name, payload, decode_choices=False, scaling=True)
+    assert set(decoded) == set(sigs)
+    for s, v in zip(sigs, values, strict=True):
+        assert math.isclose(decoded[s], v, rel_tol=1e-9, abs_tol=1e-12), (s, decoded[s], v)
+
+
+@pytest.mark.parametrize("name", ENCODABLE)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_cantools_encode_codec_decode(name: str, data: st.DataObject) -> None:
+    _, dec_fn, sigs, _, _ = spec(name)
+    values = data.draw(frame_values(name))
+    payload = DB.encode_message(name, dict(zip(sigs, values, strict=True)), strict=True)
+    assert len(payload) == 8
+    got = as_tuple(dec_fn(payload))
+    assert len(got) == len(sigs)
+    for g, v in zip(got, values, strict=True):
+        assert math.isclose(g, v, rel_tol=1e-9, abs_tol=1e-12), (g, v)
+    assert enc(spec(name)[0], *values) == payload  # and the same bytes both ways
+
+
+# ---------------------------------------------------------- ODrive's reference
+@pytest.fixture(scope="module")
+def reference() -> cantools.database.Database:
+    if not REFERENCE_DBC.is_file():
+        pytest.skip(f"ODrive reference DBC absent ({REFERENCE_DBC}); it is in ../shared in CI")
+    return cantools.database.load_file(REFERENCE_DBC)
+
+
+AXIS_MESSAGES = sorted(m.name for m in DB.messages if m.name.startswith("Axis"))
+
+
+@pytest.mark.parametrize("name", AXIS_MESSAGES)
+def test_axis_layout_matches_odrive_reference(name: str, reference) -> None:  # type: ignore[no-untyped-def]
+    ours = DB.get_message_by_name(name)
+    cmd = ours.frame_id & 0x1F
+    if cmd in (c.CMD_ESTOP, c.CMD_CLEAR_ERRORS):  # not in ODrive's 0.5 DBC: empty payloads
+        assert cmd not in {m.frame_id for m in reference.messages}
+        assert ours.length == 0 and not ours.signals
+        return
+    ref = reference.get_message_by_frame_id(cmd)
+    assert name.split("_", 1)[1] == ref.name
+    assert ours.length == ref.length == 8
+    assert {s.name for s in ours.signals} == {s.name for s in ref.signals}
+    for rs in ref.signals:
+        s = ours.get_signal_by_name(rs.name)
+        assert (s.start, s.byte_order, s.is_signed) == (rs.start, rs.byte_order, rs.is_signed)
+        assert s.is_float == rs.is_float, rs.name
+        # ODrive 0.6 narrows Heartbeat's Axis_State to one byte; bytes 5..7 are zero here
+        assert s.length == (8 if rs.name == "Axis_State" else rs.length)
+
+
+@pytest.mark.parametrize("name", [n for n in AXIS_MESSAGES if not n.endswith(("Estop", "Errors"))])
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_axis_frames_decode_identically_with_odrive_reference(
+    name: str, reference, data: st.DataObject
+) -> None:  # type: ignore[no-untyped-def]
+    enc_fn, dec_fn, sigs, _, _ = spec(name)
+    values = data.draw(frame_values(name))
+    payload = enc(enc_fn, *values)
+    ref_msg = reference.get_message_by_frame_id(DB.get_message_by_name(name).frame_id & 0x1F)
+    theirs = ref_msg.decode(payload, decode_choices=False)
+    ours = DB.decode_message(name, payload, decode_choices=False)
+    assert theirs == ours
+    # and what ODrive's DBC encodes, our codec decodes
+    back = ref_msg.encode(dict(zip(sigs, values, strict=True)))
+    assert back == payload
+    assert as_tuple(dec_fn(back)) == tuple(values)
+
+
+# ----------------------------------------------------------- float32 semantics
+@settings(max_examples=300, deadline=None)
+@given(x=any_floats)
+def test_f32_is_numpy_float32_rounding(x: float) -> None:
+    with np.errstate(over="ignore"):
+        want = float(np.float32(x))
+    got = c.f32(x)
+    assert same(got, want)
+    assert same(c.f32(got), got)  # idempotent
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=any_floats)
+def test_torque_round_trip_is_f32_rounding(t: float) -> None:
+    buf = bytearray(8)
+    assert same(c.decode_input_torque(c.encode_input_torque(buf, t)), c.f32(t))
+    assert buf[4:] == b"\0\0\0\0"
+    checked = c.decode_input_torque_checked(buf)
+    assert checked is None if not math.isfinite(c.f32(t)) else same(checked, c.f32(t))
+
+
+@settings(max_examples=300, deadline=None)
+@given(p=any_floats, v=any_floats)
+def test_encoder_round_trip_and_finiteness(p: float, v: float) -> None:
+    payload = enc(c.encode_encoder_estimates, p, v)
+    got = c.decode_encoder_estimates(payload)
+    assert got is not None and same(got[0], c.f32(p)) and same(got[1], c.f32(v))
+    finite = math.isfinite(c.f32(p)) and math.isfinite(c.f32(v))
+    assert c.all_finite(got) is finite
+    assert (c.decode_encoder_estimates_checked(payload) is not None) is finite
+
+
+@settings(max_examples=200, deadline=None)
+@given(a=any_floats, b=any_floats, step=st.integers(0, 2**40))
+def test_other_float_frames_round_trip(a: float, b: float, step: int) -> None:
+    for fn, dec in (
+        (c.encode_estimator_health, c.decode_estimator_health),
+        (c.encode_sim_pose_xy, c.decode_sim_pose_xy),
+    ):
+        x, y = dec(enc(fn, a, b))
+        assert same(x, c.f32(a)) and same(y, c.f32(b))
+    phi, s = c.decode_sim_pose_phi(enc(c.encode_sim_pose_phi, a, step))
+    assert same(phi, c.f32(a)) and s == step % 2**32  # Step wraps
+
+
+def test_f32_known_values() -> None:
+    assert c.f32(0.1) == 0.10000000149011612
+    assert c.f32(1e39) == math.inf and c.f32(-1e39) == -math.inf
+    assert c.f32(F32_MAX) == F32_MAX
+    assert math.isnan(c.f32(math.nan))
+    assert c.is_finite(1.0) and not c.is_finite(math.inf) and not c.is_finite(math.nan)
+
+
+# -------------------------------------------------------------- integer frames
+@settings(max_examples=200, deadline=None)
+@given(err=u32, state=u8, tail=st.binary(min_size=3, max_size=3))
+def test_heartbeat_round_trip_ignores_odrive06_tail(err: int, state: int, tail: bytes) -> None:
+    payload = enc(c.encode_heartbeat, err, state)
+    assert payload[5:] == b"\0\0\0"
+    assert c.decode_heartbeat(payload) == (err, state)
+    assert c.decode_heartbeat(payload[:5] + tail) == (err, state)  # ODrive 0.6 bytes 5..7
+
+
+@settings(max_examples=200, deadline=None)
+@given(s=u8, m=u8, f=u16, cycle=st.integers(0, 2**40), cm=u32, im=u32, rq=u32)
+def test_int_frames_round_trip(s: int, m: int, f: int, cycle: int, cm: int, im: int, rq: int):  # type: ignore[no-untyped-def]
+    assert c.decode_controller_status(enc(c.encode_controller_status, s, m, f, cycle)) == (
+        s, m, f, cycle & 0xFFFFFFFF)  # fmt: skip
+    assert c.decode_set_controller_mode(enc(c.encode_set_controller_mode, cm, im)) == (cm, im)
+    assert c.decode_set_axis_state(enc(c.encode_set_axis_state, rq)) == rq
+
+
+def _sat_ref(x: float, scale: float, lo: int, hi: int) -> int:
+    if math.isnan(x):
+        return hi
+    if x / scale >= hi:
+        return hi
+    if x / scale <= lo:
+        return lo
+    return round(x / scale)
+
+
+@settings(max_examples=300, deadline=None)
+@given(e1=any_floats, e2=any_floats, e3=any_floats, n=any_floats)
+def test_tracking_error_saturates(e1: float, e2: float, e3: float, n: float) -> None:
+    payload = enc(c.encode_tracking_error, e1, e2, e3, n)
+    raw = struct.unpack("<hhhH", payload)
+    want = (
+        _sat_ref(e1, 0.001, -32768, 32767),
+        _sat_ref(e2, 0.001, -32768, 32767),
+        _sat_ref(e3, 0.0001, -32768, 32767),
+        _sat_ref(n, 0.001, 0, 65535),
+    )
+    for r, w in zip(raw, want, strict=True):
+        assert abs(r - w) <= 1  # x/scale vs x*(1/scale) may round differently by one step
+    got = c.decode_tracking_error(payload)
+    assert got == (raw[0] * 0.001, raw[1] * 0.001, raw[2] * 0.0001, raw[3] * 0.001)
+
+
+def test_tracking_error_limits() -> None:
+    assert c.decode_tracking_error(enc(c.encode_tracking_error, 100, -100, 4, 1e9)) == (
+        32.767, -32.768, 3.2767, 65.535)  # fmt: skip
+    assert c.decode_tracking_error(enc(c.encode_tracking_error, math.nan, -math.inf, -4, -1)) == (
+        32.767, -32.768, -3.2768, 0.0)  # fmt: skip
+
+
+@settings(max_examples=200, deadline=None)
+@given(ct=st.floats(-1e9, 1e9) | st.sampled_from([math.nan, math.inf, -math.inf]),
+       wl=st.floats(-1e9, 1e9), misses=st.integers(0, 2**40))  # fmt: skip
+def test_timing_saturates(ct: float, wl: float, misses: int) -> None:
+    got = c.decode_controller_timing(enc(c.encode_controller_timing, ct, wl, misses))
+
+    def sat(x: float) -> int:
+        return 65535 if (math.isnan(x) or x >= 65535) else 0 if x <= 0 else int(x)
+
+    assert got == (sat(ct), sat(wl), min(misses, 0xFFFFFFFF))
+
+
+# ------------------------------------------------------------- wrong lengths
+DECODERS = [
+    c.decode_heartbeat, c.decode_set_axis_state, c.decode_encoder_estimates,
+    c.decode_encoder_estimates_checked, c.decode_set_controller_mode, c.decode_input_torque,
+    c.decode_input_torque_checked, c.decode_controller_status, c.decode_tracking_error,
+    c.decode_estimator_health, c.decode_controller_timing, c.decode_sim_pose_xy,
+    c.decode_sim_pose_phi,
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("dec", DECODERS, ids=lambda f: f.__name__)
+def test_wrong_length_is_none_not_exception(dec) -> None:  # type: ignore[no-untyped-def]
+    for n in (*range(8), 9, 12, 64):
+        assert dec(bytes(n)) is None
+        assert dec(bytearray(n)) is None
+        assert dec(memoryview(bytes(n))) is None
+    assert dec(bytes(8)) is not None
+    assert dec(memoryview(bytearray(8))) is not None
+
+
+def test_non_finite_detected() -> None:
+    nan_pos = struct.pack("<ff", math.nan, 1.0)
+    assert c.decode_encoder_estimates_checked(nan_pos) is None
+    assert c.decode_encoder_estimates_checked(struct.pack("<ff", 1.0, -math.inf)) is None
+    assert c.decode_encoder_estimates_checked(struct.pack("<ff", 1.0, 2.0)) == (1.0, 2.0)
+    assert not c.all_finite(c.decode_encoder_estimates(nan_pos))
+    assert c.decode_input_torque_checked(struct.pack("<f4x", math.inf)) is None
+    assert c.decode_input_torque_checked(struct.pack("<f4x", 2.5)) == 2.5
+    assert math.isnan(c.decode_input_torque(struct.pack("<f4x", math.nan)))
+    bad_nan = b"\x01\x00\xc0\x7f" + bytes(4)  # a signalling-NaN pattern: still rejected
+    assert c.decode_input_torque_checked(bad_nan) is None
+
+
+# ------------------------------------------------------------------ classifier
+def _expected_kind(arb_id: int, dlc: int) -> int:
+    by_id = {m.frame_id: m for m in DB.messages}
+    m = by_id.get(arb_id)
+    if m is None:
+        return c.UNKNOWN
+    kind = spec(m.name)[4]
+    if m.length == 0:  # Estop / Clear_Errors: honoured whatever the payload
+        return kind
+    return kind if dlc == m.length else c.BAD_LENGTH
+
+
+def test_classify_every_id_and_dlc() -> None:
+    for arb_id in range(2048):
+        for dlc in range(9):
+            assert c.classify(arb_id, dlc) == _expected_kind(arb_id, dlc), (hex(arb_id), dlc)
+    for arb_id in (2048, 0x1FFFFFFF, -1):
+        assert c.classify(arb_id, 8) == c.UNKNOWN
+
+
+def test_kind_names_and_pairs() -> None:
+    assert len(c.KIND_NAMES) == c.N_KINDS
+    for k, name in enumerate(c.KIND_NAMES):
+        assert getattr(c, name) == k and c.kind_name(k) == name
+    for k in range(c.AXIS_KIND_FIRST, c.AXIS_KIND_LAST + 1):
+        assert c.KIND_NAMES[k].endswith("_LEFT" if k & 1 else "_RIGHT")
+        assert c.KIND_NAMES[k & ~1] == c.KIND_NAMES[k].replace("_LEFT", "_RIGHT")
+    assert c.kind_name(99) == "?99"
+
+
+def test_classify_message_filters_frame_types() -> None:
+    def msg(**kw) -> can.Message:  # type: ignore[no-untyped-def]
+        return can.Message(**{"arbitration_id": 0x09, "data": bytes(8), "is_extended_id": False,
+                              **kw})  # fmt: skip
+
+    assert c.classify_message(msg()) == c.ENCODER_RIGHT
+    assert c.classify_message(msg(data=bytes(4))) == c.BAD_LENGTH
+    assert c.classify_message(msg(is_extended_id=True)) == c.UNKNOWN
+    assert c.classify_message(msg(is_remote_frame=True, data=None, dlc=8)) == c.UNKNOWN
+    assert c.classify_message(msg(is_error_frame=True)) == c.UNKNOWN
+    assert c.classify_message(msg(arbitration_id=0x2E)) == c.TORQUE_LEFT
+
+
+def test_configurable_node_ids() -> None:
+    fc = c.FrameClassifier(right=3, left=4, firmware=0x20, sim=0x21)
+    assert fc.classify(3 << 5 | 0x09, 8) == c.ENCODER_RIGHT
+    assert fc.classify(4 << 5 | 0x0E, 8) == c.TORQUE_LEFT
+    assert fc.classify(0x20 << 5 | 0x01, 8) == c.CONTROLLER_STATUS
+    assert fc.classify(0x21 << 5 | 0x02, 8) == c.SIM_POSE_PHI
+    assert fc.classify(0x09, 8) == c.UNKNOWN  # node 0 is nobody now
+    assert fc.ids[c.ENCODER_LEFT] == 4 << 5 | 0x09
+    assert fc.axis_id(1, c.CMD_SET_INPUT_TORQUE) == 4 << 5 | 0x0E
+    assert c.DEFAULT_CLASSIFIER.ids[c.SIM_POSE_XY] == c.ID_SIM_POSE_XY
+    with pytest.raises(ValueError, match="distinct"):
+        c.FrameClassifier(right=1, left=1)
+
+
+def test_arbitration_id_and_split_id() -> None:
+    for node in range(64):
+        for cmd in range(32):
+            arb = c.arbitration_id(node, cmd)
+            assert arb == node << 5 | cmd and c.split_id(arb) == (node, cmd)
+    for bad in ((64, 0), (0, 32), (-1, 0)):
+        with pytest.raises(ValueError):
+            c.arbitration_id(*bad)
+    with pytest.raises(ValueError):
+        c.split_id(0x800)
+
+
+# ------------------------------------------------------------ hostile payloads
+@settings(max_examples=500, deadline=None)
+@given(arb_id=st.integers(0, 2047) | st.integers(-(2**31), 2**31), payload=st.binary(max_size=8))
+def test_any_payload_on_any_id_never_raises(arb_id: int, payload: bytes) -> None:
+    kind = c.classify(arb_id, len(payload))
+    assert 0 <= kind < c.N_KINDS
+    for dec in DECODERS:
+        r = dec(payload)
+        assert r is None or isinstance(r, tuple | int | float)
+        assert (r is None) == (len(payload) != 8) or dec.__name__.endswith("_checked")
+    if len(payload) == 8 and kind not in (c.UNKNOWN, c.BAD_LENGTH):
+        name = next(m.name for m in DB.messages if spec(m.name)[4] == kind)
+        DB.decode_message(name, payload)  # and cantools agrees it is a frame of that kind
+
+
+# ------------------------------------------------------------------ the docs
+def test_every_dbc_message_is_documented() -> None:
+    doc = (REPO / "docs" / "protocol.md").read_text()
+    for m in DB.messages:
+        assert f"`{m.name}`" in doc, f"{m.name} missing from docs/protocol.md"
+        assert f"0x{m.frame_id:03X}" in doc, f"id of {m.name} missing from docs/protocol.md"
