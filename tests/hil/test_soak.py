@@ -50,6 +50,7 @@ def rss_kib() -> int:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # CPU-bound: 72 000 core steps, minutes on a loaded 2-core machine
 def test_one_hour_of_lockstep_time_in_process() -> None:
     sc = get_scenario("paper", seconds=STEPS * 0.05)
     assert sc.steps == STEPS and STEPS >= 6_000
