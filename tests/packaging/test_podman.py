@@ -49,7 +49,9 @@ PODMAN_COMPOSE: list[str] = (
     else [p for p in [shutil.which("podman-compose")] if p]
 )
 
-pytestmark = pytest.mark.slow
+# The first test builds the image inside its set-up: a cold build (base file system and
+# image) takes 3-4 min on a quiet machine and more under load, past the suite's 300 s.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
 def podman_env() -> dict[str, str]:
