@@ -50,6 +50,17 @@ def grid_instants(loop: dict[str, Any], n: int) -> F64:
     return ((t0 + np.arange(n, dtype=np.int64) * T) * 1e-9).astype(np.float64)
 
 
+def reference_path(sc: Any, n_steps: int) -> F64:
+    """(x_r, y_r) of the virtual vehicle at k·T, k = 0 … n−1, shape (n, 2) [m]."""
+    ref = Reference(sc.reference)
+    rk = np.zeros(5)
+    xy = np.empty((n_steps, 2))
+    for k in range(n_steps):
+        ref.sample(k * sc.T, rk)
+        xy[k] = rk[:2]
+    return xy
+
+
 def cost_on_grid(scenario: Any, poses: F64) -> tuple[float, float, F64]:
     """Σ_k ‖p_r(kT) − p_k‖, the last error and the per-k errors, for poses (n, 3)."""
     ref = Reference(scenario.reference)

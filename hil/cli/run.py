@@ -144,10 +144,11 @@ def check_run_config(
 
 def run(args: argparse.Namespace) -> int:
     from hil.faults.injection import parse_faults
-    from hil.launcher import RunOptions, default_out, run_hil
+    from hil.launcher import RunOptions, run_hil
     from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import load_run_config
+    from hil.runoptions import default_out
     from protocol.hardware import check_timeout
 
     sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)

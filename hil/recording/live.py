@@ -51,7 +51,7 @@ class LivePublisher:
 
     def __init__(self, ch: Any, sc: Any, clock: str) -> None:
         from firmware.core.reference import Reference
-        from hil.launcher import reference_path
+        from hil.grid import reference_path
         from protocol import codec
 
         self.ch, self.sc, self.clock, self.codec = ch, sc, clock, codec

@@ -178,7 +178,7 @@ def _truth_on_grid(
 
 
 def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
-    from hil.launcher import reference_path
+    from hil.grid import reference_path
 
     t_start = time.perf_counter()
 

@@ -19,7 +19,8 @@ from support import ROOT, Sniffer, msg, vbus
 from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.node import FirmwareNode, NodeConfig
-from hil.launcher import RunOptions, log_frames, run_hil
+from hil.canlog import log_frames
+from hil.launcher import RunOptions, run_hil
 from hil.scenario import controller_config, get_scenario, plant_config
 from hil.trial import run_trial
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig

@@ -1,0 +1,122 @@
+"""The run's child processes: the node commands, their environment, starting and
+stopping them, the live view beside them, and reading what they left behind."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from hil import lifeline
+from hil.runoptions import RunOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "hil", name, "--interface", iface, "--channel", chan]
+    cmd += ["--clock", opts.clock, "--seed", str(opts.seed), "--scenario", opts.scenario]
+    if opts.period is not None:
+        cmd += ["--period", f"{opts.period}"]
+    if opts.config:
+        cmd += ["--config", opts.config]
+    cmd += ["--summary", str(out / f"{name}.json")]
+    if name == "emulator":
+        cmd += ["--truth-out", str(out / "truth.npz"), "--idle-exit", "10"]
+        if opts.emulator_faults:
+            cmd += ["--faults", opts.emulator_faults]
+        cmd += list(opts.extra_emulator)
+    else:
+        cmd += ["--mode", opts.mode, "--seconds", f"{opts.seconds}"]
+        if opts.recording:
+            cmd += ["--steps-out", str(out / "steps.npz")]
+        if opts.clock == "realtime":
+            cmd += ["--timing-out", str(out / "timing.npz")]
+        if opts.faults:
+            cmd += ["--faults", opts.faults]
+        cmd += list(opts.extra_controller)
+    return cmd
+
+
+def child_env() -> dict[str, str]:
+    """This checkout first on the path, unbuffered output, and tied to this process:
+    SIGTERM (a node's safe stop) when the launcher dies, even by SIGKILL."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (
+        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
+    )
+    env["PYTHONUNBUFFERED"] = "1"
+    return lifeline.child_env(env, signal.SIGTERM)
+
+
+def spawn(cmd: list[str], log_path: Path) -> subprocess.Popen[bytes]:
+    env = child_env()
+    fh = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed by the OS
+    # Own process group: a Ctrl-C at the terminal reaches the launcher only, which then
+    # stops the nodes in order (the controller first, while the drives can still
+    # acknowledge IDLE) instead of every process at once.
+    return subprocess.Popen(
+        cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd(), process_group=0
+    )
+
+
+def start_live(
+    opts: RunOptions, iface: str, chan: str, out: Path
+) -> subprocess.Popen[bytes] | None:
+    """The live view (``--live``) on the run's bus, before the nodes start."""
+    if opts.live is None:
+        return None
+    from hil.recording.live import start_live
+
+    args = ["--clock", opts.clock, "--scenario", opts.scenario, "--seconds", f"{opts.seconds}"]
+    if opts.period is not None:
+        args += ["--period", f"{opts.period}"]
+    if opts.config:
+        args += ["--config", opts.config]
+    try:
+        p, url = start_live(iface, chan, opts.live, args, out / "live.out")
+    except (RuntimeError, OSError) as exc:  # the run goes on without it
+        print(f"dualcan run: no live view: {exc}", file=sys.stderr, flush=True)
+        return None
+    print(f"live view: {url} (Foxglove: open connection, Foxglove WebSocket)", flush=True)
+    return p
+
+
+def describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
+    if p is None or p.returncode is None:
+        return None, None
+    rc = p.returncode
+    if rc < 0:
+        return rc, signal.Signals(-rc).name
+    return rc, None
+
+
+def terminate(p: subprocess.Popen[bytes], grace: float) -> None:
+    if p.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(grace)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(path.read_text())
+        return data if isinstance(data, dict) else None
+    except (OSError, ValueError):
+        return None
+
+
+def tail(path: Path, n: int = 6) -> list[str]:
+    try:
+        return path.read_text(errors="replace").splitlines()[-n:]
+    except OSError:
+        return []

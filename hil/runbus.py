@@ -1,0 +1,160 @@
+"""The run's bus as the launcher holds it: the embedded relay or python-can-remote
+server (its own process, or a thread here) or the bus given, the launcher's own client
+on it, and ``can.log`` (written by the relay, else by a logger client here)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.framenames import log_channel
+from hil.nodeprocs import child_env, terminate
+from hil.runoptions import RunOptions
+from protocol import codec
+from protocol.bus import RELAY, open_bus, resolve_bus
+
+
+def embedded_kind(opts: RunOptions) -> str | None:
+    """The bus server the launcher starts itself (``"dualcan"`` or ``"remote"``), if any."""
+    if opts.channel is None and opts.interface in (None, RELAY, "remote"):
+        return opts.interface or RELAY
+    return None
+
+
+def start_bus_process(
+    out: Path, kind: str, timeout: float = 20.0
+) -> tuple[subprocess.Popen[bytes], str, Path | None]:
+    """``dualcan bus`` as a child; returns it, the channel it printed (socket path or URL)
+    and the private socket directory to remove afterwards (relay only)."""
+    sockdir: Path | None = None
+    cmd = [sys.executable, "-m", "hil", "bus"]
+    if kind == RELAY:  # a private 0700 directory: only this user joins this run's bus
+        sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
+        cmd += ["--interface", RELAY, "--channel", str(sockdir / "bus.sock")]
+        cmd += ["--log", str(out / "can.log")]
+    else:
+        cmd += ["--interface", "remote", "--port", "0"]
+    p = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"),  # noqa: SIM115
+        env=child_env(), process_group=0,
+    )  # fmt: skip
+    assert p.stdout is not None
+    want = b"ws://" if kind == "remote" else str(sockdir).encode()
+    t_end = time.monotonic() + timeout
+    line = b""
+    while time.monotonic() < t_end:
+        line = p.stdout.readline()
+        if line.startswith(want) or not line:
+            break
+    if not line.startswith(want):
+        terminate(p, 2.0)
+        if sockdir is not None:
+            shutil.rmtree(sockdir, ignore_errors=True)
+        raise RuntimeError(f"the bus server did not start (see {out / 'bus.out'})")
+    stdout = p.stdout
+
+    def drain() -> None:  # never let a full pipe block the server
+        for _ in iter(stdout.readline, b""):
+            pass
+
+    threading.Thread(target=drain, name="bus-stdout", daemon=True).start()
+    return p, line.decode().strip(), sockdir
+
+
+#: the frames the launcher itself follows (progress, the axes' safe stop)
+PROGRESS_IDS = (codec.ID_CONTROLLER_STATUS, codec.ID_HEARTBEAT_RIGHT, codec.ID_HEARTBEAT_LEFT)
+
+
+@dataclass
+class RunBus:
+    """The run's bus as the launcher holds it: what the nodes are told to open, the
+    launcher's own client, the log writer (None when the relay writes ``can.log``)."""
+
+    interface: str
+    channel: str
+    log_bus: can.BusABC
+    writer: can.CanutilsLogWriter | None = None
+    process: subprocess.Popen[bytes] | None = None
+    thread_server: Any = None
+    sockdir: Path | None = None
+    notifier: can.Notifier | None = None
+    stop_flush: threading.Event | None = None
+
+    def follow(self, progress: can.Listener) -> None:
+        """Hand every frame of the launcher's client to ``progress`` (and to the log
+        writer, if it writes ``can.log``: flushed every half second)."""
+        writer = self.writer
+        listeners: list[can.Listener] = [progress] if writer is None else [writer, progress]
+        self.notifier = can.Notifier(self.log_bus, listeners, timeout=0.1)
+        stop_flush = self.stop_flush = threading.Event()
+
+        def flusher() -> None:
+            while writer is not None and not stop_flush.wait(0.5):
+                with contextlib.suppress(Exception):
+                    writer.file.flush()
+
+        threading.Thread(target=flusher, name="can-log-flush", daemon=True).start()
+
+    def stop_following(self) -> None:
+        """The listeners and the writer stopped, the launcher's client shut down."""
+        if self.notifier is not None:
+            self.notifier.stop()
+        if self.stop_flush is not None:
+            self.stop_flush.set()
+        if self.writer is not None:
+            self.writer.stop()
+        self.log_bus.shutdown()
+
+    def close(self) -> None:
+        if self.thread_server is not None:
+            self.thread_server.stop()
+        if self.process is not None:
+            terminate(self.process, 3.0)
+        if self.sockdir is not None:
+            shutil.rmtree(self.sockdir, ignore_errors=True)
+
+
+def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
+    """Start the embedded bus if the options ask for it, and join it."""
+    kind = embedded_kind(opts)
+    log_path = out / "can.log"
+    progress_only = codec.acceptance_filters(list(PROGRESS_IDS))
+
+    def writer(iface: str, chan: str) -> can.CanutilsLogWriter:
+        return can.CanutilsLogWriter(str(log_path), channel=log_channel(iface, chan))
+
+    if kind is not None and opts.bus_process:
+        proc, chan, sockdir = start_bus_process(out, kind)
+        if kind == RELAY:  # the relay writes can.log; we follow only the progress frames
+            return RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
+                          process=proc, sockdir=sockdir)  # fmt: skip
+        return RunBus(kind, chan, open_bus("remote", chan), writer(kind, chan), process=proc)
+    if kind == RELAY:  # in a thread of this process
+        from protocol.relay import Relay
+
+        sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
+        path = sockdir / "bus.sock"
+        relay = Relay(path, log_path=log_path, log_channel=log_channel(RELAY, str(path)))
+        chan = str(relay.start().path)
+        return RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
+                      thread_server=relay, sockdir=sockdir)  # fmt: skip
+    if kind == "remote":
+        from protocol.remote import EmbeddedBusServer
+
+        server = EmbeddedBusServer(port=0, channel=f"dualcan-{os.getpid()}")
+        url = server.start()
+        log_bus = can.Bus(interface="virtual", channel=server.channel)
+        return RunBus(kind, url, log_bus, writer(kind, url), thread_server=server)
+    iface, chan, _src = resolve_bus(opts.interface, opts.channel)
+    return RunBus(iface, str(chan or ""), open_bus(iface, chan), writer(iface, str(chan or "")))

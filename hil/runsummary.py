@@ -1,0 +1,176 @@
+"""What a finished run leaves: ``summary.json`` (the cost from the truth on the
+firmware's grid, frames, processes, safety), ``run.mcap``, ``path.png``, and the exit
+code of the orchestrating commands."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from firmware.faults import Fault
+from hil.canlog import log_frames
+from hil.grid import evaluate_truth, reference_path
+from hil.nodeprocs import describe, read_json, tail
+from hil.runoptions import RunOptions
+from hil.supervise import Outcome
+
+#: exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT, as a shell reports it)
+INTERRUPTED_EXIT = 130
+
+
+@dataclass
+class ProcessResult:
+    name: str
+    pid: int | None = None
+    returncode: int | None = None
+    signal: str | None = None
+    reason: str | None = None
+    summary: dict[str, Any] | None = None
+    stderr_tail: list[str] = field(default_factory=list)
+
+
+def process_results(
+    out: Path, ctl: subprocess.Popen[bytes], emu: subprocess.Popen[bytes]
+) -> dict[str, ProcessResult]:
+    """How each node ended: exit code, signal, reason (its own summary's, or the signal's)."""
+    procs = {}
+    for name, p in (("controller", ctl), ("emulator", emu)):
+        rc, sig = describe(p)
+        summ = read_json(out / f"{name}.json")
+        reason = (summ or {}).get("reason") or (summ or {}).get("exit_reason")
+        if sig:
+            reason = f"killed by {sig}" + (f" (after: {reason})" if reason else "")
+        procs[name] = ProcessResult(name, p.pid, rc, sig, reason, summ, tail(out / f"{name}.out"))
+    return procs
+
+
+def saturation_summary(ctl: dict[str, Any] | None, emu: dict[str, Any] | None) -> dict[str, Any]:
+    """The firmware's saturation and the drives' clamping, from the nodes' summaries."""
+    c, e = ctl or {}, emu or {}
+    return {
+        "torque_limit": c.get("torque_limit"),
+        "saturated_steps": c.get("saturated_steps"),
+        "max_abs_law_torque": c.get("max_abs_law_torque"),
+        "drive_limits": e.get("drive_limits"),
+        "clamped_commands": e.get("clamped_commands"),
+        "vel_limited_steps": e.get("vel_limited_steps"),
+    }
+
+
+def write_outputs(
+    opts: RunOptions,
+    out: Path,
+    sc: Any,
+    n_steps: int,
+    nodes: tuple[subprocess.Popen[bytes], subprocess.Popen[bytes]],
+    wall: float,
+    found: Outcome,
+) -> tuple[int, dict[str, Any]]:
+    """``summary.json``, ``run.mcap`` and ``path.png`` of a finished run; its exit code."""
+    procs = process_results(out, *nodes)
+    c = procs["controller"]
+    truth = evaluate_truth(out / "truth.npz", sc, n_steps, c.summary)
+    ok = c.returncode == 0 and found.interrupted is None and found.died_first is None
+    summary = _summary(opts, out, sc, n_steps, procs, wall, found, truth, ok)
+    from hil.recording.writer import write_run_recording
+
+    summary["recording"] = (
+        write_run_recording(out, sc, opts.clock, n_steps)
+        if opts.recording
+        else {"written": False, "reason": "--no-mcap"}
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    if truth is not None and len(truth["pose"]):
+        fault = (c.summary or {}).get("fault") or f"controller exit {c.returncode}"
+        died = found.died_first and f"{found.died_first} died"
+        why = None if ok else (found.interrupted or died or fault)
+        _plot_path(opts, out, sc, n_steps, truth, summary["cost"], why)
+    return run_exit_code(ok, found.interrupted), summary
+
+
+def _summary(
+    opts: RunOptions,
+    out: Path,
+    sc: Any,
+    n_steps: int,
+    procs: dict[str, ProcessResult],
+    wall: float,
+    found: Outcome,
+    truth: dict[str, Any] | None,
+    ok: bool,
+) -> dict[str, Any]:
+    """summary.json's document (without ``recording``), keys in their documented order."""
+    c = procs["controller"]
+    frames = log_frames(out / "can.log")
+    cycles = (c.summary or {}).get("cycles", 0)
+    loop_s = (c.summary or {}).get("loop_s")
+    fault = None if ok else (c.summary or {}).get("fault") or c.reason or found.interrupted
+    tr, tl = frames["torques"]
+    return {
+        "ok": ok,
+        "fault": fault,  #: the controller's fault class, else what ended the run
+        "options": asdict(opts),
+        "out": str(out),
+        "scenario": sc.name,
+        "steps": n_steps,
+        "cycles": cycles,
+        "wall_time_s": wall,
+        "steps_per_second": (cycles / loop_s) if loop_s else None,
+        "cost": truth["cost"] if truth else None,
+        "cost_source": f"truth.npz (float64 true pose) on {truth['grid']}" if truth else None,
+        "evaluation": {k: v for k, v in truth.items() if k != "pose"} if truth else None,
+        "final_error": truth["final_error"] if truth else None,
+        "max_torque": max((abs(t) for t in tr + tl), default=0.0),
+        "saturation": saturation_summary(c.summary, procs["emulator"].summary),
+        "interrupted": found.interrupted,
+        "died_first": found.died_first,
+        "safety": found.safety or {},
+        "frames": {"total": frames["total"], "by_kind": frames["by_kind"]},
+        "processes": {
+            k: {
+                "pid": v.pid,
+                "returncode": v.returncode,
+                "signal": v.signal,
+                "reason": v.reason,
+                "output_tail": v.stderr_tail,
+            }
+            for k, v in procs.items()
+        },
+        "controller": c.summary,
+        "emulator": procs["emulator"].summary,
+    }
+
+
+def _plot_path(
+    opts: RunOptions,
+    out: Path,
+    sc: Any,
+    n_steps: int,
+    truth: dict[str, Any],
+    cost: Any,
+    why: str | None,
+) -> None:
+    """path.png: the reference vs the robot's true path, ``FAILED (why)`` if it failed."""
+    from hil.plots import path_title, plot_path
+
+    plot_path(
+        reference_path(sc, n_steps),
+        {f"robot ({opts.mode}, over CAN)": truth["pose"][:, :2]},
+        out / "path.png",
+        title=path_title(f"run {opts.clock}", sc.name, opts.mode, opts.seed,
+                         cost, why, (truth["steps_evaluated"], n_steps)),
+        failed=why is not None,
+        T=sc.T,
+    )  # fmt: skip
+
+
+def run_exit_code(ok: bool, interrupted: str | None) -> int:
+    """The one contract of the orchestrating commands: 0 ok, 130 stopped by SIGINT or
+    SIGTERM, 1 any other failed run (its fault class is in the message and in
+    ``summary.json``'s ``fault``; the controller's own exit code is under ``processes``)."""
+    if ok:
+        return 0
+    return INTERRUPTED_EXIT if interrupted in ("SIGINT", "SIGTERM") else int(Fault.RUN_FAILED)
