@@ -99,12 +99,48 @@ def run_trial(
 
     ctrl = Controller(ccfg)
     plant = Plant(plant_config(sc, seed))
-    ref = Reference(sc.reference)
-    n = sc.steps
-    rk = np.zeros(5)
-    L2 = 2 * ccfg.rbf.L_f  # ĝ1, ĝ2 are ŵ's last two components
-    if record:
-        S = {
+    series = _Series(sc.steps, 2 * ccfg.rbf.L_f) if record else None
+    t0 = time.perf_counter()
+    run = _close_the_loop(sc, ctrl, plant, hardware, series)
+    wall = time.perf_counter() - t0
+    return TrialResult(
+        mode=mode,
+        seed=seed,
+        scenario=sc.name,
+        steps=sc.steps,
+        T=sc.T,
+        cost=run.cost,
+        final_error=run.err,
+        max_torque=run.max_tau,
+        diverged=run.diverged_at is not None,
+        diverged_at=run.diverged_at,
+        fault=ctrl.fault or run.drive_fault,
+        wall_time=wall,
+        series=series.arrays(run.diverged_at) if series is not None else None,
+        torque_limit=ccfg.torque_limit,
+        saturated_steps=(ctrl.saturated[0], ctrl.saturated[1]),
+        max_abs_law_torque=ctrl.max_abs_law,
+        drive_limits=hardware.name if hardware is not None else None,
+    )
+
+
+@dataclass
+class _Run:
+    """What the closed loop of one trial accumulated."""
+
+    cost: float = 0.0
+    max_tau: float = 0.0
+    err: float = 0.0
+    diverged_at: int | None = None
+    drive_fault: str | None = None
+
+
+class _Series:
+    """The recorded time series of a trial, one row per step k."""
+
+    def __init__(self, n: int, L2: int) -> None:
+        self.L2 = L2  # ĝ1, ĝ2 are ŵ's last two components
+        self.S = {
             "t": np.zeros(n),
             "ref": np.zeros((n, 3)),
             "pose": np.zeros((n, 3)),
@@ -114,62 +150,61 @@ def run_trial(
             "nu": np.zeros((n, 2)),
             "g_hat": np.zeros((n, 2)),
         }
-    cost, max_tau, err = 0.0, 0.0, 0.0
-    diverged_at: int | None = None
-    drive_fault: str | None = None
-    t0 = time.perf_counter()
+
+    def put(
+        self, k: int, t: float, rk: F64, pose: Any, ctrl: Any, tau: Any, err: float, nu: Any
+    ) -> None:
+        S = self.S
+        S["t"][k] = t
+        S["ref"][k] = rk[:3]
+        S["pose"][k] = pose
+        S["odom"][k] = ctrl.pose
+        S["tau"][k] = tau
+        S["err"][k] = err
+        S["nu"][k] = nu
+        S["g_hat"][k] = ctrl.estimator.w[self.L2 : self.L2 + 2]
+
+    def arrays(self, diverged_at: int | None) -> dict[str, F64]:
+        """The series, cut where a diverged trial stopped."""
+        if diverged_at is not None:
+            return {key: v[:diverged_at] for key, v in self.S.items()}
+        return self.S
+
+
+def _close_the_loop(
+    sc: Scenario, ctrl: Any, plant: Plant, hardware: HardwareProfile | None, series: _Series | None
+) -> _Run:
+    """At each k: the plant reports its encoders, the core computes τ_k, the plant
+    integrates T with τ_k held; the pose error accumulates into the cost."""
+    ref = Reference(sc.reference)
+    n = sc.steps
+    rk = np.zeros(5)
+    run = _Run()
     for k in range(n):
         ref.sample(k * sc.T, rk)
         pose = plant.true_pose
         err = pose_error_norm(rk, pose)
         if not math.isfinite(err) or err > DIVERGENCE_NORM:
-            diverged_at = k
-            cost += DIVERGENCE_NORM * (n - k)
-            err = DIVERGENCE_NORM
-            break
-        cost += err
+            run.diverged_at = k
+            run.cost += DIVERGENCE_NORM * (n - k)
+            run.err = DIVERGENCE_NORM
+            return run
+        run.cost += err
+        run.err = err
         enc = plant.encoders()
         tau = ctrl.step(*enc)
-        max_tau = max(max_tau, abs(tau[0]), abs(tau[1]))
-        if record:
-            S["t"][k] = k * sc.T
-            S["ref"][k] = rk[:3]
-            S["pose"][k] = pose
-            S["odom"][k] = ctrl.pose
-            S["tau"][k] = tau
-            S["err"][k] = err
-            S["nu"][k] = plant.nu
-            S["g_hat"][k] = ctrl.estimator.w[L2 : L2 + 2]
+        run.max_tau = max(run.max_tau, abs(tau[0]), abs(tau[1]))
+        if series is not None:
+            series.put(k, k * sc.T, rk, pose, ctrl, tau, err, plant.nu)
         if hardware is None:
             plant.advance(tau[0], tau[1])
         else:
-            drive_fault = advance_through_drives(plant, hardware, tau)
-            if drive_fault is not None:
-                diverged_at = k + 1
-                cost += DIVERGENCE_NORM * (n - k - 1)
-                break
-    wall = time.perf_counter() - t0
-    if record and diverged_at is not None:
-        S = {key: v[:diverged_at] for key, v in S.items()}
-    return TrialResult(
-        mode=mode,
-        seed=seed,
-        scenario=sc.name,
-        steps=n,
-        T=sc.T,
-        cost=cost,
-        final_error=err,
-        max_torque=max_tau,
-        diverged=diverged_at is not None,
-        diverged_at=diverged_at,
-        fault=ctrl.fault or drive_fault,
-        wall_time=wall,
-        series=S if record else None,
-        torque_limit=ccfg.torque_limit,
-        saturated_steps=(ctrl.saturated[0], ctrl.saturated[1]),
-        max_abs_law_torque=ctrl.max_abs_law,
-        drive_limits=hardware.name if hardware is not None else None,
-    )
+            run.drive_fault = advance_through_drives(plant, hardware, tau)
+            if run.drive_fault is not None:
+                run.diverged_at = k + 1
+                run.cost += DIVERGENCE_NORM * (n - k - 1)
+                return run
+    return run
 
 
 def _limit_under(hw: HardwareProfile, asked: Any) -> float:
