@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import re
 import signal
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
@@ -73,6 +74,20 @@ def add_live_argument(p: argparse.ArgumentParser) -> None:
         help="serve a live Foxglove WebSocket view on 127.0.0.1:PORT (PORT default: any free "
         "port; needs the viz extra; docs/visualising.md; default: off)",
     )
+
+
+def live_port(port: int | None) -> int | None:
+    """``--live [PORT]`` checked: a port 0..65535 and the viz extra installed (exit 2)."""
+    if port is None:
+        return None
+    from hil.recording.writer import viz_available
+
+    why = None if 0 <= port <= 65535 else f"expected a port 0..65535, got {port}"
+    why = why or viz_available()
+    if why is not None:
+        print(f"dualcan: error: --live: {why}", file=sys.stderr)
+        raise SystemExit(2)
+    return port
 
 
 def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None:

@@ -81,3 +81,37 @@ def load_run_config(
     if "mode" in ctrl:
         raise ConfigError(f"{path}: controller.mode: set the mode with --mode, not in the file")
     return sc, ctrl
+
+
+def check_run_config(
+    path: str | None,
+    scenario: str,
+    mode: str,
+    seed: int,
+    torque_limit: float | None,
+    hardware: object = None,
+    period: float | None = None,
+) -> float | None:
+    """What the two nodes will read from the config file, checked before they start:
+    ``[scenario]``, ``[controller]`` (with the mode and limit asked for, against the
+    ``hardware`` profile), ``[node]`` (its timeouts at the period), ``[emulator]``, the
+    form of ``[faults]`` (its spec's grammar is the fault injection's:
+    ``hil.faults.injection.parse_faults``). Otherwise a typo there would surface as a
+    failed run. Returns the firmware's torque saturation [N·m] (None: none)."""
+    from firmware.node import NodeConfig, check_period_timeouts
+    from hil.nodeargs import check_faults_table, check_table, firmware_torque_limit
+    from hil.scenario import controller_config, with_fields
+    from plant_emulator.node import EmulatorNodeConfig
+
+    sc, over = load_run_config(path, scenario)
+    if period is not None:
+        sc = with_fields(sc, T=period)
+    asked = torque_limit if torque_limit is not None else over.get("torque_limit")
+    over["torque_limit"] = firmware_torque_limit(hardware, asked)
+    controller_config(sc, mode, seed, **over)  # type: ignore[arg-type]
+    ncfg = check_table(NodeConfig, load_table(path, "node"), "node")
+    check_period_timeouts(ncfg, sc.T)
+    check_table(EmulatorNodeConfig, load_table(path, "emulator"), "emulator")
+    check_faults_table(path)
+    limit: float | None = over["torque_limit"]
+    return limit

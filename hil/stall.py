@@ -175,6 +175,18 @@ class StallInjector:
         }
 
 
+def cycle_stall(text: str) -> tuple[int, float]:
+    """``CYCLE:DURATION`` of the controller's ``--inject-stall`` test hook (argparse type):
+    at that cycle the firmware's core sleeps that long (not a frozen process)."""
+    cycle, _, secs = text.partition(":")
+    try:
+        return int(cycle), duration(secs)
+    except (ValueError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(
+            f"expected CYCLE:DURATION, e.g. 20:5ms, got {text!r}"
+        ) from None
+
+
 def stall_arguments(p: argparse.ArgumentParser) -> None:
     """``--stall SPEC`` for commands that launch the dry run."""
     p.add_argument(

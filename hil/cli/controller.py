@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 from firmware.core.config import MODES
 from hil.nodeargs import (
@@ -14,25 +15,15 @@ from hil.nodeargs import (
     add_hardware_argument,
     add_live_argument,
     add_scenario_argument,
-    check_table,
-    duration,
     duration_or_zero,
     install_stop_handlers,
     period,
     save_npz,
 )
+from hil.stall import cycle_stall
 
 
-def _stall(text: str) -> tuple[int, float]:
-    cycle, _, secs = text.partition(":")
-    try:
-        return int(cycle), duration(secs)
-    except (ValueError, argparse.ArgumentTypeError):
-        raise argparse.ArgumentTypeError(
-            f"expected CYCLE:DURATION, e.g. 20:5ms, got {text!r}"
-        ) from None
-
-
+# long because one add_argument per option, in --help order
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p, filters=True)
     p.add_argument(
@@ -100,52 +91,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--steps-out", metavar="PATH", help="write the per-step record, .npz (default: none)"
     )
     add_live_argument(p)
-    p.add_argument("--inject-stall", type=_stall, metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--inject-stall", type=cycle_stall, metavar="CYCLE:DURATION", help=argparse.SUPPRESS
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from firmware.core.config import ControllerConfig
     from firmware.core.controller import Controller
-    from firmware.node import FirmwareNode, NodeConfig, check_period_timeouts
-    from hil.nodeargs import (
-        drive_limits_line,
-        firmware_torque_limit,
-        hardware_profile,
-        open_node_bus,
-    )
-    from hil.runconfig import load_run_config, load_table
-    from hil.scenario import controller_config, with_fields
-    from protocol.configtools import check_seconds, replace_checked
+    from firmware.node import FirmwareNode
+    from hil.nodeargs import drive_limits_line, open_node_bus
+    from hil.nodeconfigs import controller_configs
+    from hil.runconfig import load_table
     from protocol.status import StatusWriter
 
-    sc, ctrl_over = load_run_config(args.config, args.scenario, period=args.period)
-    if args.period is not None:
-        sc = with_fields(sc, T=args.period)
-    hw = hardware_profile(args, drive_facing=True)
-    asked = args.torque_limit if args.torque_limit is not None else ctrl_over.get("torque_limit")
-    ctrl_over["torque_limit"] = firmware_torque_limit(hw, asked)
-    ccfg: ControllerConfig = controller_config(sc, args.mode, args.seed, **ctrl_over)
-    ncfg = check_table(NodeConfig, load_table(args.config, "node"), "node")
-    changes: dict[str, object] = {"clock": args.clock}
-    if args.seconds is not None:
-        changes["seconds"] = check_seconds(args.seconds, sc.T, "--seconds")
-    if args.stale_periods is not None:
-        changes["stale_periods"] = args.stale_periods
-    if args.spin_margin is not None:
-        changes["spin_margin"] = args.spin_margin
-    if args.gc is not None:
-        changes["gc_policy"] = args.gc
-    if args.affinity:
-        changes["cpu_affinity"] = [int(c) for c in args.affinity.split(",")]
-    if args.fifo is not None:
-        changes["sched_fifo_priority"] = args.fifo
-    if args.timing_out and not ncfg.record_capacity:
-        secs = args.seconds or 600.0
-        changes["record_capacity"] = round(secs / sc.T) + 16
-    if args.inject_stall:
-        changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
-    ncfg = replace_checked(ncfg, "node", **changes)
-    check_period_timeouts(ncfg, sc.T)
+    sc, ccfg, ncfg, hw = controller_configs(args)
     faults = load_table(args.config, "faults").get("spec")
     live_port = _live_checked(args)
     from hil.outdir import check_status_file
@@ -172,13 +131,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         fault = node.run()
     finally:
-        if args.summary:
-            Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
-        if args.timing_out:
-            save_npz(args.timing_out, {"T": sc.T, **node.timing_arrays()})
-        if node.steps is not None:
-            t0 = node.loop.t0_ns if node.loop is not None else 0
-            save_npz(args.steps_out, node.steps.arrays(sc.T, t0))
+        _save_outputs(args, node, sc.T)
         bus.shutdown()
         if live is not None:
             live.terminate()
@@ -186,13 +139,24 @@ def run(args: argparse.Namespace) -> int:
     return int(fault)
 
 
+def _save_outputs(args: argparse.Namespace, node: Any, T: float) -> None:
+    """--summary, --timing-out and --steps-out, whatever ended the run."""
+    if args.summary:
+        Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
+    if args.timing_out:
+        save_npz(args.timing_out, {"T": T, **node.timing_arrays()})
+    if node.steps is not None:
+        t0 = node.loop.t0_ns if node.loop is not None else 0
+        save_npz(args.steps_out, node.steps.arrays(T, t0))
+
+
 def _live_checked(args: argparse.Namespace) -> int | None:
     """``--live`` checked before the bus opens: a port, the extra, a shareable bus."""
     if args.live is None:
         return None
-    from hil.cli.run import _live_port
+    from hil.nodeargs import live_port
 
-    port = _live_port(args.live)
+    port = live_port(args.live)
     if not args.interface or not args.channel or args.interface == "virtual":
         print(
             "dualcan: error: --live needs a bus another process can open "

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -11,7 +10,6 @@ from hil.nodeargs import (
     add_bus_arguments,
     add_hardware_argument,
     add_scenario_argument,
-    check_table,
     duration,
     install_stop_handlers,
     period,
@@ -73,35 +71,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.nodeargs import drive_limits_line, hardware_profile, open_node_bus
-    from hil.runconfig import load_run_config, load_table
-    from hil.scenario import plant_config, with_fields
-    from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+    from hil.nodeargs import drive_limits_line, open_node_bus
+    from hil.nodeconfigs import emulator_configs
+    from hil.runconfig import load_table
+    from hil.scenario import plant_config
+    from plant_emulator.node import EmulatorNode
     from plant_emulator.physics.plant import Plant
-    from protocol.configtools import check_seconds
     from protocol.status import StatusWriter
 
-    sc, _ = load_run_config(args.config, args.scenario, period=args.period)
-    if args.period is not None:
-        sc = with_fields(sc, T=args.period)
-    node_over = load_table(args.config, "emulator")
-    ncfg = check_table(EmulatorNodeConfig, node_over, "emulator")
-    if args.seconds is not None:
-        check_seconds(args.seconds, sc.T, "--seconds")
-    changes = {
-        "clock": args.clock,
-        **({"watchdog_timeout": args.watchdog} if args.watchdog else {}),
-        **({"encoder_period": args.encoder_period} if args.encoder_period else {}),
-        **({"idle_exit": args.idle_exit} if args.idle_exit else {}),
-        **({"max_sim_seconds": args.seconds} if args.seconds else {}),
-    }
-    if args.timing_out:
-        # cyclic estimates of both axes plus the RTR replies at every T, with room
-        enc = args.encoder_period or ncfg.encoder_period or sc.T
-        per_s = 2 / enc + 2 / sc.T
-        changes["estimate_capacity"] = round(args.timing_seconds * per_s * 1.25) + 256
-    hw = hardware_profile(args, drive_facing=True)
-    ncfg = dataclasses.replace(ncfg, **changes)
+    sc, ncfg, hw = emulator_configs(args)
     faults = load_table(args.config, "faults").get("spec")
     from hil.outdir import check_status_file
 

@@ -156,17 +156,18 @@ def run(args: argparse.Namespace) -> int:
 
     check_seconds(args.seconds, args.period, "--seconds")
     # every table the dry run's nodes read, and the limits, checked before anything starts
-    from hil.cli.run import check_run_config
-    from hil.nodeargs import drive_limits_line, hardware_profile
+    from hil.nodeargs import check_faults_table, drive_limits_line, hardware_profile
+    from hil.runconfig import check_run_config
 
     args.clock = "realtime"
     hw = hardware_profile(args, drive_facing=True)
     check_run_config(
         args.config, args.scenario, args.mode, args.seed, args.torque_limit, hw, args.period
     )
+    parse_faults(check_faults_table(args.config))
     print(drive_limits_line(hw))
     if args.inject_stall:
-        from hil.cli.controller import _stall
+        from hil.stall import cycle_stall as _stall
 
         try:
             _stall(args.inject_stall)

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from firmware.core.config import MODES
 from hil.nodeargs import add_hardware_argument, add_live_argument, duration, period
 from hil.scenario import SCENARIOS
 
+if TYPE_CHECKING:
+    from hil.runoptions import RunOptions
 
+
+# long because one add_argument per option, in --help order
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
     p.add_argument("--seconds", type=float, help="run length [s] (default: the scenario's, 180)")
@@ -105,49 +109,12 @@ def _kill(text: str) -> tuple[str, int]:
     raise argparse.ArgumentTypeError(f"expected controller:CYCLE or emulator:CYCLE, got {text!r}")
 
 
-def check_run_config(
-    path: str | None,
-    scenario: str,
-    mode: str,
-    seed: int,
-    torque_limit: float | None,
-    hardware: object = None,
-    period: float | None = None,
-) -> float | None:
-    """What the two nodes will read from the config file, checked before they start:
-    ``[scenario]``, ``[controller]`` (with the mode and limit asked for, against the
-    ``hardware`` profile), ``[node]`` (its timeouts at the period), ``[emulator]``,
-    ``[faults]``. Otherwise a typo there would surface as a failed run. Returns the
-    firmware's torque saturation [N·m] (None: none)."""
-    from firmware.node import NodeConfig, check_period_timeouts
-    from hil.faults.injection import parse_faults
-    from hil.nodeargs import check_faults_table, check_table, firmware_torque_limit
-    from hil.runconfig import load_run_config, load_table
-    from hil.scenario import controller_config, with_fields
-    from plant_emulator.node import EmulatorNodeConfig
-
-    sc, over = load_run_config(path, scenario)
-    if period is not None:
-        sc = with_fields(sc, T=period)
-    asked = torque_limit if torque_limit is not None else over.get("torque_limit")
-    over["torque_limit"] = firmware_torque_limit(hardware, asked)
-    controller_config(sc, mode, seed, **over)  # type: ignore[arg-type]
-    ncfg = check_table(NodeConfig, load_table(path, "node"), "node")
-    check_period_timeouts(ncfg, sc.T)
-    check_table(EmulatorNodeConfig, load_table(path, "emulator"), "emulator")
-    spec = check_faults_table(path)
-    if spec is not None:
-        parse_faults(spec)
-    limit: float | None = over["torque_limit"]
-    return limit
-
-
 def run(args: argparse.Namespace) -> int:
     from hil.faults.injection import parse_faults
-    from hil.launcher import RunOptions, run_hil
-    from hil.nodeargs import drive_limits_line, hardware_profile
+    from hil.launcher import run_hil
+    from hil.nodeargs import check_faults_table, drive_limits_line, hardware_profile
     from hil.outdir import check_status_file, prepare_out
-    from hil.runconfig import load_run_config
+    from hil.runconfig import check_run_config, load_run_config
     from hil.runoptions import default_out
     from protocol.hardware import check_timeout
 
@@ -157,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     limit = check_run_config(
         args.config, args.scenario, args.mode, args.seed, args.torque_limit, hw, args.period
     )
+    parse_faults(check_faults_table(args.config))
     if args.watchdog is not None:
         check_timeout("watchdog_timeout", args.watchdog)
     for spec in (args.faults, args.emulator_faults):
@@ -166,9 +134,23 @@ def run(args: argparse.Namespace) -> int:
 
     check_bus_arguments(args)
     check_status_file(args.status_file, "run")
-    opts = RunOptions(
+    opts = _run_options(args, sc.seconds, limit)
+    print(drive_limits_line(hw))
+    out = prepare_out(args.out, default_out(opts), force=args.force)
+    code, s = run_hil(dataclasses.replace(opts, out=str(out)))
+    _print_outcome(s)
+    return code
+
+
+def _run_options(args: argparse.Namespace, seconds: float, limit: float | None) -> RunOptions:
+    """The launcher's options from the command line (``seconds``: --seconds, else the
+    config file's [scenario] seconds; ``limit``: the firmware's torque saturation)."""
+    from hil.nodeargs import live_port
+    from hil.runoptions import RunOptions
+
+    return RunOptions(
         mode=args.mode,
-        seconds=sc.seconds,  # --seconds, else the config file's [scenario] seconds
+        seconds=seconds,
         seed=args.seed,
         scenario=args.scenario,
         clock=args.clock,
@@ -190,13 +172,14 @@ def run(args: argparse.Namespace) -> int:
         config=args.config,
         progress=not args.no_progress,
         status_file=args.status_file,
-        live=_live_port(args.live),
+        live=live_port(args.live),
         recording=not args.no_mcap,
         stall=args.stall,
     )
-    print(drive_limits_line(hw))
-    out = prepare_out(args.out, default_out(opts), force=args.force)
-    code, s = run_hil(dataclasses.replace(opts, out=str(out)))
+
+
+def _print_outcome(s: dict[str, Any]) -> None:
+    """ok or FAILED (why), the saturation, and the outputs written."""
     out = s["out"]
     procs = s["processes"]
     if s["ok"]:
@@ -219,18 +202,3 @@ def run(args: argparse.Namespace) -> int:
     rec = s.get("recording") or {}
     if not rec.get("written"):
         print(f"run.mcap not written: {rec.get('reason', 'no recording')}")
-    return code
-
-
-def _live_port(port: int | None) -> int | None:
-    """``--live [PORT]`` checked: a port 0..65535 and the viz extra installed (exit 2)."""
-    if port is None:
-        return None
-    from hil.recording.writer import viz_available
-
-    why = None if 0 <= port <= 65535 else f"expected a port 0..65535, got {port}"
-    why = why or viz_available()
-    if why is not None:
-        print(f"dualcan: error: --live: {why}", file=sys.stderr)
-        raise SystemExit(2)
-    return port

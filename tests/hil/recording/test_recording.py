@@ -177,10 +177,10 @@ def test_without_the_extra_the_run_says_why(
     rec = write_run_recording(tmp_path, get_scenario("paper", 5), "lockstep", 100)
     assert rec == {"written": False, "reason": MISSING_EXTRA}
     assert not (tmp_path / "run.mcap").exists()
-    from hil.cli.run import _live_port
+    from hil.nodeargs import live_port
 
     with pytest.raises(SystemExit) as exc:
-        _live_port(0)
+        live_port(0)
     assert exc.value.code == 2
 
 
