@@ -52,7 +52,7 @@ def _tables() -> list[ConfigTable]:
     """Every table of a config file, in the order documented (imports wait till here)."""
     from firmware.core.config import ControllerConfig
     from firmware.node import NodeConfig
-    from hil.cli.bus import BusFileConfig
+    from hil.busnode import BusFileConfig
     from hil.faults.fuzz import FuzzConfig
     from hil.nodeargs import FaultsTable
     from hil.scenario import Scenario
