@@ -6,10 +6,14 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from firmware.core.config import MODES
-from hil.nodeargs import add_hardware_argument, save_npz
+from hil.nodeargs import add_hardware_argument
 from hil.scenario import SCENARIOS
+
+if TYPE_CHECKING:
+    from hil.trial import TrialResult
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,44 +68,14 @@ def run(args: argparse.Namespace) -> int:
     )
     summary = res.summary()
     if args.out:
-        out = Path(args.out)
-        assert res.series is not None
-        save_npz(str(out / "series.npz"), dict(res.series), compressed=True)
-        from hil.plots import path_title, plot_path
+        from hil.simoutputs import write_sim_outputs
 
-        failed = res.fault or (f"diverged at step {res.diverged_at}" if res.diverged else None)
-        plot_path(
-            res.series["ref"][:, :2],
-            {f"robot ({args.mode})": res.series["pose"][:, :2]},
-            out / "path.png",
-            title=path_title("sim", sc.name, args.mode, args.seed, res.cost, failed),
-            failed=failed is not None,
-            T=sc.T,
-        )
-        from hil.recording.writer import write_sim_recording
-
-        rec = write_sim_recording(out, dict(res.series), sc.T)
-        summary["recording"] = rec
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        summary["out"] = str(out)
+        summary = write_sim_outputs(Path(args.out), res, sc)
     if args.json:
         print(json.dumps(summary))
     else:
         print(drive_limits_line(hw))
-        sat = res.saturated_steps
-        print(
-            f"{args.mode} seed {args.seed} on {sc.name}, {summary['seconds']:.0f} s: "
-            f"cost {res.cost:.2f}  final error {res.final_error:.4f}  "
-            f"max |tau| {res.max_torque:.2f} N·m  wall {res.wall_time:.2f} s"
-            + (
-                f"  saturated {sat[0]}/{sat[1]} steps at ±{res.torque_limit:g} N·m"
-                f" (law peak {res.max_abs_law_torque:.2f})"
-                if res.torque_limit is not None
-                else ""
-            )
-            + (f"  DIVERGED at step {res.diverged_at}" if res.diverged else "")
-            + (f"  FAULT: {res.fault}" if res.fault else "")
-        )
+        print(_result_line(res, sc.name, summary["seconds"]))
         if args.out:
             rec = summary["recording"]
             print(f"wrote {args.out}/summary.json, series.npz, path.png"
@@ -110,3 +84,21 @@ def run(args: argparse.Namespace) -> int:
                 print(f"run.mcap not written: {rec['reason']}")
     sys.stdout.flush()
     return 1 if res.fault else 0
+
+
+def _result_line(res: TrialResult, scenario: str, seconds: float) -> str:
+    """``dual seed 0 on paper, 20 s: cost ...``, with saturation, divergence, fault."""
+    sat = res.saturated_steps
+    return (
+        f"{res.mode} seed {res.seed} on {scenario}, {seconds:.0f} s: "
+        f"cost {res.cost:.2f}  final error {res.final_error:.4f}  "
+        f"max |tau| {res.max_torque:.2f} N·m  wall {res.wall_time:.2f} s"
+        + (
+            f"  saturated {sat[0]}/{sat[1]} steps at ±{res.torque_limit:g} N·m"
+            f" (law peak {res.max_abs_law_torque:.2f})"
+            if res.torque_limit is not None
+            else ""
+        )
+        + (f"  DIVERGED at step {res.diverged_at}" if res.diverged else "")
+        + (f"  FAULT: {res.fault}" if res.fault else "")
+    )
