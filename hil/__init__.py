@@ -1,4 +1,11 @@
-"""Orchestration: trials, launcher, Monte Carlo, timing analysis, reports, the CLI."""
+"""The HIL orchestration, in rooms.
+
+Here, shared by every study: scenarios, the in-process trial, the run configuration,
+node options, the launcher of the dry run (bus, node processes, supervision, outputs)
+and its grid, health and plots; ``recording/`` (run.mcap, the live view). One package
+per study: ``montecarlo/``, ``timing/``, ``faults/``, ``replay/``; they import the
+shared rooms, never each other. ``cli/``: one thin module per ``dualcan`` subcommand.
+"""
 
 import os
 

@@ -1,8 +1,10 @@
 """The ``dualcan`` command line.
 
-Each subcommand lives in its own module ``hil.cmd_<name>`` exposing
-``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when
-their subcommand is chosen, so ``dualcan --help`` is instant.
+Each subcommand lives in its own module ``hil.cli.<name>`` exposing
+``add_arguments(parser)`` and ``run(args) -> int``: it parses, validates, calls the
+shared orchestration or a study, and prints; no subcommand module imports another.
+Modules are imported only when their subcommand is chosen, so ``dualcan --help`` is
+instant.
 
 Exit codes (the README's table): 0 success, 1 the run failed (the message names the
 fault class), 2 user error (bad arguments or configuration: one line naming the
