@@ -165,7 +165,7 @@ def open_node_bus(
     spec = args.faults if args.faults is not None else faults
     parsed = None
     if spec is not None:
-        from hil.faults.injection import parse_faults
+        from hil.faults.spec import parse_faults
 
         if not isinstance(spec, str):
             raise ConfigError(f"faults.spec: expected a string, got {spec!r}")
@@ -177,7 +177,7 @@ def open_node_bus(
         kw["can_filters"] = filters if filters is not None else acceptance_filters(accept or [])
     bus = open_bus(args.interface, args.channel, args.bus_config, **kw)
     if parsed is not None and not parsed.is_clean():
-        from hil.faults.injection import FaultyBus
+        from hil.faults.faultybus import FaultyBus
 
         return FaultyBus(bus, parsed)
     return bus

@@ -18,7 +18,7 @@ Example::
     [emulator]           # the emulator node (plant_emulator.node.EmulatorNodeConfig)
     watchdog_timeout = 0.5
 
-    [faults]             # fault injection on the node's bus (hil.faults.injection grammar)
+    [faults]             # fault injection on the node's bus (hil.faults.spec grammar)
     spec = "drop=0.05,delay=2ms"
 
     [bus]                # dualcan bus: host, port, channel

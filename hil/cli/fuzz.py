@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         changes["rate"] = args.rate
     cfg = replace_checked(cfg, "fuzz", **changes)
     if faults is not None:
-        from hil.faults.injection import parse_faults
+        from hil.faults.spec import parse_faults
 
         parse_faults(faults)
     fuzzer = FrameFuzzer(cfg.kinds, cfg.seed, cfg.right_node, cfg.left_node)

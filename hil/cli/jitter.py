@@ -138,7 +138,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.faults.injection import parse_faults
+    from hil.faults.spec import parse_faults
     from hil.timing.jitter import JitterOptions, format_report, reanalyse, run_jitter
 
     if args.reanalyse:

@@ -120,7 +120,7 @@ def check_run_config(
     ``[faults]``. Otherwise a typo there would surface as a failed run. Returns the
     firmware's torque saturation [N·m] (None: none)."""
     from firmware.node import NodeConfig, check_period_timeouts
-    from hil.faults.injection import parse_faults
+    from hil.faults.spec import parse_faults
     from hil.nodeargs import check_faults_table, check_table, firmware_torque_limit
     from hil.runconfig import load_run_config, load_table
     from hil.scenario import controller_config, with_fields
@@ -143,7 +143,7 @@ def check_run_config(
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.faults.injection import parse_faults
+    from hil.faults.spec import parse_faults
     from hil.launcher import RunOptions, default_out, run_hil
     from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.outdir import check_status_file, prepare_out

@@ -39,7 +39,7 @@ from support import Nodes, Sniffer, child_env, vbus
 from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.node import FirmwareNode, NodeConfig
-from hil.faults.injection import FaultyBus
+from hil.faults.faultybus import FaultyBus
 from hil.launcher import RunOptions, log_frames, run_hil
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
