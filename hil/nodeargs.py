@@ -6,7 +6,6 @@ import argparse
 import re
 import signal
 from collections.abc import Callable
-from dataclasses import dataclass, fields
 from typing import Any
 
 import can
@@ -114,32 +113,6 @@ def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None
     )
 
 
-@dataclass(frozen=True)
-class FaultsTable:
-    """Fault injection on the node's bus; ``--faults`` on the command line wins."""
-
-    #: a fault spec, e.g. "drop=0.05,delay=2ms,dir=recv,seed=1" (grammar: docs/faults.md)
-    spec: str | None = None
-
-
-def check_faults_table(path: str | None) -> str | None:
-    """The ``[faults]`` table of a config file, checked: only ``spec``, a string."""
-    if not path:
-        return None
-    from protocol.configtools import load_toml
-
-    table = load_toml(path).get("faults", {})
-    if not isinstance(table, dict):
-        raise ConfigError(f"{path}: faults: expected a table, got {table!r}")
-    unknown = sorted(set(table) - {f.name for f in fields(FaultsTable)})
-    if unknown:
-        raise ConfigError(f"faults.{unknown[0]}: unknown key; known keys: spec")
-    spec = table.get("spec")
-    if spec is not None and not isinstance(spec, str):
-        raise ConfigError(f'faults.spec: expected a string like "drop=0.05,dir=recv", got {spec!r}')
-    return spec
-
-
 def check_bus_arguments(args: argparse.Namespace) -> None:
     """Fail fast, before anything starts, on a bus the options cannot name."""
     if args.interface == "socketcan" and not args.channel:
@@ -148,39 +121,22 @@ def check_bus_arguments(args: argparse.Namespace) -> None:
 
 def open_node_bus(
     args: argparse.Namespace,
-    faults: str | None = None,
     accept: list[int] | None = None,
     filters: list[dict[str, int | bool]] | None = None,
 ) -> can.BusABC:
-    """Open the bus the options name, wrapped in fault injection if asked for.
+    """Open the bus the options name (fault injection is the caller's:
+    :mod:`hil.faults.nodebus`, whose spec is checked before this opens the bus).
 
     ``accept``: the ids the node consumes, installed as acceptance filters unless
     ``--no-filters`` was given (then the node sees, counts and drops everything);
     ``filters``: python-can ``can_filters`` to install instead (same rule).
-
-    The fault spec (``--faults``, else the config file's ``[faults] spec``) is checked
-    before the bus is opened: a bad spec is a user error, whatever the bus does.
     """
-    check_faults_table(getattr(args, "config", None))
-    spec = args.faults if args.faults is not None else faults
-    parsed = None
-    if spec is not None:
-        from hil.faults.spec import parse_faults
-
-        if not isinstance(spec, str):
-            raise ConfigError(f"faults.spec: expected a string, got {spec!r}")
-        parsed = parse_faults(spec)
     kw: dict[str, Any] = {}
     if (accept is not None or filters is not None) and not getattr(args, "no_filters", False):
         from protocol.codec import acceptance_filters
 
         kw["can_filters"] = filters if filters is not None else acceptance_filters(accept or [])
-    bus = open_bus(args.interface, args.channel, args.bus_config, **kw)
-    if parsed is not None and not parsed.is_clean():
-        from hil.faults.faultybus import FaultyBus
-
-        return FaultyBus(bus, parsed)
-    return bus
+    return open_bus(args.interface, args.channel, args.bus_config, **kw)
 
 
 def install_stop_handlers(stop: Callable[[str], Any]) -> None:

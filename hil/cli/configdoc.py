@@ -54,7 +54,7 @@ def _tables() -> list[ConfigTable]:
     from firmware.node import NodeConfig
     from hil.cli.bus import BusFileConfig
     from hil.faults.fuzz import FuzzConfig
-    from hil.nodeargs import FaultsTable
+    from hil.faults.nodebus import FaultsTable
     from hil.scenario import Scenario
     from plant_emulator.node import EmulatorNodeConfig
 

@@ -107,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
     from firmware.core.config import ControllerConfig
     from firmware.core.controller import Controller
     from firmware.node import FirmwareNode, NodeConfig, check_period_timeouts
+    from hil.faults.nodebus import node_faults, with_faults
     from hil.nodeargs import (
         drive_limits_line,
         firmware_torque_limit,
@@ -153,11 +154,12 @@ def run(args: argparse.Namespace) -> int:
     check_status_file(args.status_file, "controller")
     from protocol import codec
 
+    spec = node_faults(args, faults)
     bus = open_node_bus(
         args,
-        faults,
         accept=codec.firmware_rx_ids(codec.FrameClassifier(ncfg.right_node, ncfg.left_node)),
     )
+    bus = with_faults(bus, spec)
     node = FirmwareNode(bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"))
     if args.steps_out:
         from firmware.steplog import StepLog

@@ -73,6 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil.faults.nodebus import node_faults, with_faults
     from hil.nodeargs import drive_limits_line, hardware_profile, open_node_bus
     from hil.runconfig import load_run_config, load_table
     from hil.scenario import plant_config, with_fields
@@ -109,8 +110,10 @@ def run(args: argparse.Namespace) -> int:
 
     from plant_emulator.cansimple import odrive_filters
 
+    spec = node_faults(args, faults)
     # ODrive's own subscription: every command id of both nodes (mask 0x7E0)
-    bus = open_node_bus(args, faults, filters=odrive_filters(ncfg.right_node, ncfg.left_node))
+    bus = open_node_bus(args, filters=odrive_filters(ncfg.right_node, ncfg.left_node))
+    bus = with_faults(bus, spec)
     plant = Plant(plant_config(sc, args.seed))
     node = EmulatorNode(bus, plant, ncfg, StatusWriter(args.status_file, "emulator"), hardware=hw)
     node.log(f"dualcan emulator: {drive_limits_line(hw)}; watchdog {node.watchdog_timeout:g} s")

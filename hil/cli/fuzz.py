@@ -91,7 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:
     """(the raw ``[fuzz]`` table, ``[faults] spec``) of ``path``; tables are checked."""
-    from hil.nodeargs import check_faults_table
+    from hil.faults.nodebus import check_faults_table
     from hil.runconfig import KNOWN_TABLES
     from hil.scenario import get_scenario
     from protocol.configtools import ConfigError, load_toml
@@ -113,6 +113,7 @@ def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:
 
 def run(args: argparse.Namespace) -> int:
     from hil.faults.fuzz import FrameFuzzer, FuzzConfig, parse_rate, run_fuzzer
+    from hil.faults.nodebus import node_faults, with_faults
     from hil.nodeargs import open_node_bus
     from protocol.configtools import from_mapping, replace_checked
 
@@ -132,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
         parse_faults(faults)
     fuzzer = FrameFuzzer(cfg.kinds, cfg.seed, cfg.right_node, cfg.left_node)
     rate = parse_rate(cfg.rate)
-    bus = open_node_bus(args, faults)
+    spec = node_faults(args, faults)
+    bus = with_faults(open_node_bus(args), spec)
     stop = threading.Event()
     why: list[str] = []
 

@@ -120,8 +120,9 @@ def check_run_config(
     ``[faults]``. Otherwise a typo there would surface as a failed run. Returns the
     firmware's torque saturation [N·m] (None: none)."""
     from firmware.node import NodeConfig, check_period_timeouts
+    from hil.faults.nodebus import check_faults_table
     from hil.faults.spec import parse_faults
-    from hil.nodeargs import check_faults_table, check_table, firmware_torque_limit
+    from hil.nodeargs import check_table, firmware_torque_limit
     from hil.runconfig import load_run_config, load_table
     from hil.scenario import controller_config, with_fields
     from plant_emulator.node import EmulatorNodeConfig
