@@ -24,7 +24,7 @@ Example::
     [bus]                # dualcan bus: host, port, channel
     port = 54701
 
-    [fuzz]               # dualcan fuzz (hil.faults.fuzz.FuzzConfig)
+    [fuzz]               # dualcan fuzz (hil.faults.fuzzconfig.FuzzConfig)
     rate = "max"
 
 ``[scenario]`` keys are the fields of :class:`hil.scenario.Scenario`;

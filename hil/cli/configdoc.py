@@ -53,7 +53,7 @@ def _tables() -> list[ConfigTable]:
     from firmware.core.config import ControllerConfig
     from firmware.node import NodeConfig
     from hil.cli.bus import BusFileConfig
-    from hil.faults.fuzz import FuzzConfig
+    from hil.faults.fuzzconfig import FuzzConfig
     from hil.faults.nodebus import FaultsTable
     from hil.scenario import Scenario
     from plant_emulator.node import EmulatorNodeConfig

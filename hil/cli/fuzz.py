@@ -1,6 +1,6 @@
 """``dualcan fuzz``: a hostile node on any bus (floods, malformed and forged frames).
 
-Sends seeded hostile frames (:mod:`hil.faults.fuzz` lists the kinds) on the bus the usual
+Sends seeded hostile frames (:mod:`hil.faults.fuzzframes` lists the kinds) on the bus the usual
 options name, at ``--rate`` frames/s or as fast as the bus takes them (``max``, the
 default), until ``--count`` frames, ``--seconds`` or SIGINT/SIGTERM. On exit it
 prints what it sent, per kind, as one line on stderr (``--json``: one JSON object on
@@ -10,7 +10,7 @@ a ``dualcan run``'s own bus is named on the first line of its ``bus.out``)::
 
     dualcan fuzz --kinds absorb --rate max --seconds 10
 
-Config file: a ``[fuzz]`` table (keys of :class:`hil.faults.fuzz.FuzzConfig`: kinds, rate,
+Config file: a ``[fuzz]`` table (keys of :class:`hil.faults.fuzzconfig.FuzzConfig`: kinds, rate,
 seconds, count, seed, right_node, left_node) and ``[faults] spec`` for the fuzzer's
 own bus; the other tables of a run configuration are allowed (``[scenario]`` is checked,
 so that a shared file with a typo fails here too) and otherwise ignored.
@@ -31,7 +31,7 @@ PROG = "dualcan fuzz"
 
 
 def _rate(text: str) -> float | str:
-    from hil.faults.fuzz import parse_rate
+    from hil.faults.fuzzconfig import parse_rate
     from protocol.configtools import ConfigError
 
     try:
@@ -89,36 +89,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def load_fuzz_config(path: str | None) -> tuple[dict[str, Any], str | None]:
-    """(the raw ``[fuzz]`` table, ``[faults] spec``) of ``path``; tables are checked."""
-    from hil.faults.nodebus import check_faults_table
-    from hil.runconfig import KNOWN_TABLES
-    from hil.scenario import get_scenario
-    from protocol.configtools import ConfigError, load_toml
-
-    if not path:
-        return {}, None
-    data = load_toml(path)
-    known = KNOWN_TABLES
-    for key, value in data.items():
-        if key not in known:
-            raise ConfigError(f"{path}: {key}: unknown table; known: {', '.join(known)}")
-        if not isinstance(value, dict):
-            raise ConfigError(f"{path}: {key}: expected a table, got {value!r}")
-    # the run tables are not ours, but a typo in a shared file is found by every command
-    sc_over = dict(data.get("scenario", {}))
-    get_scenario(sc_over.pop("name", "paper"), **sc_over)
-    return dict(data.get("fuzz", {})), check_faults_table(path)
-
-
 def run(args: argparse.Namespace) -> int:
-    from hil.faults.fuzz import FrameFuzzer, FuzzConfig, parse_rate, run_fuzzer
+    from hil.faults.fuzzconfig import fuzz_config, parse_rate
+    from hil.faults.fuzzframes import FrameFuzzer
+    from hil.faults.fuzzrun import run_fuzzer
     from hil.faults.nodebus import node_faults, with_faults
     from hil.nodeargs import open_node_bus
-    from protocol.configtools import from_mapping, replace_checked
 
-    table, faults = load_fuzz_config(args.config)
-    cfg = from_mapping(FuzzConfig, table, "fuzz")
     changes: dict[str, Any] = {}
     for name in ("kinds", "seconds", "count", "seed", "right_node", "left_node"):
         value = getattr(args, name)
@@ -126,11 +103,7 @@ def run(args: argparse.Namespace) -> int:
             changes[name] = value
     if args.rate is not None:
         changes["rate"] = args.rate
-    cfg = replace_checked(cfg, "fuzz", **changes)
-    if faults is not None:
-        from hil.faults.spec import parse_faults
-
-        parse_faults(faults)
+    cfg, faults = fuzz_config(args.config, changes)
     fuzzer = FrameFuzzer(cfg.kinds, cfg.seed, cfg.right_node, cfg.left_node)
     rate = parse_rate(cfg.rate)
     spec = node_faults(args, faults)

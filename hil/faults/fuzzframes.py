@@ -1,9 +1,8 @@
-"""A hostile CAN node: seeded malformed, forged and flooding frames, on any bus.
+"""The hostile node's frames: seeded malformed, forged and flooding frames.
 
-:class:`FrameFuzzer` makes frames, one *kind* at a time; :func:`run_fuzzer` sends
-them on a python-can bus at a rate (or as fast as the bus takes them) until a
-count, a duration or a stop event, and returns a :class:`FuzzReport` counting what
-was sent per kind. ``dualcan fuzz`` (:mod:`hil.cli.fuzz`) is the command line.
+:class:`FrameFuzzer` makes frames, one *kind* at a time; :mod:`hil.faults.fuzzrun`
+sends them on a python-can bus, with the settings of :mod:`hil.faults.fuzzconfig`.
+``dualcan fuzz`` (:mod:`hil.cli.fuzz`) is the command line.
 
 Kinds (``--kinds``, comma-separated; groups expand):
 
@@ -45,11 +44,7 @@ from __future__ import annotations
 import math
 import random
 import struct
-import threading
-import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
-from typing import Any
 
 import can
 
@@ -57,16 +52,7 @@ from plant_emulator.cansimple import acted_on, refused_lengths
 from protocol import codec
 from protocol.configtools import ConfigError
 
-__all__ = [
-    "GROUPS",
-    "KINDS",
-    "FrameFuzzer",
-    "FuzzConfig",
-    "FuzzReport",
-    "parse_kinds",
-    "parse_rate",
-    "run_fuzzer",
-]
+__all__ = ["GROUPS", "KINDS", "FrameFuzzer", "parse_kinds"]
 
 KINDS: tuple[str, ...] = (
     "random",
@@ -113,52 +99,6 @@ def parse_kinds(text: str | Iterable[str]) -> tuple[str, ...]:
     if not out:
         raise ConfigError("kinds: expected at least one kind")
     return tuple(out)
-
-
-def parse_rate(value: str | float | int) -> float | None:
-    """``"max"`` → None (as fast as the bus takes frames); else frames per second > 0."""
-    if isinstance(value, str):
-        text = value.strip().lower()
-        if text in ("max", "maximum", "inf"):
-            return None
-        try:
-            rate = float(text)
-        except ValueError:
-            raise ConfigError(f"rate: expected 'max' or frames per second, got {value!r}") from None
-    elif isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"rate: expected 'max' or frames per second, got {value!r}")
-    else:
-        rate = float(value)
-    if not (rate > 0 and math.isfinite(rate)):
-        raise ConfigError(f"rate: expected 'max' or a positive number of frames/s, got {value!r}")
-    return rate
-
-
-@dataclass(frozen=True)
-class FuzzConfig:
-    """The ``[fuzz]`` table of a config file (every key optional; CLI options win)."""
-
-    kinds: str = "all"  #: comma-separated kinds or groups (docs/faults.md, section 2)
-    rate: float | str = "max"  #: frames per second, or "max"
-    seconds: float | None = None  #: stop after this long [s]; unset: on a signal
-    count: int | None = None  #: stop after this many frames; unset: no count
-    seed: int = 0  #: seed of the frame sequence
-    right_node: int = codec.AXIS_RIGHT  #: node ID of the right axis to attack
-    left_node: int = codec.AXIS_LEFT  #: node ID of the left axis to attack
-
-    def __post_init__(self) -> None:
-        parse_kinds(self.kinds)
-        parse_rate(self.rate)
-        if self.seconds is not None and not (self.seconds > 0 and math.isfinite(self.seconds)):
-            raise ConfigError(f"seconds: expected a positive number, got {self.seconds!r}")
-        if self.count is not None and self.count < 1:
-            raise ConfigError(f"count: expected an integer >= 1, got {self.count!r}")
-        for name in ("right_node", "left_node"):
-            v = getattr(self, name)
-            if not 0 <= v <= codec.MAX_NODE:
-                raise ConfigError(f"{name}: expected a node id 0..{codec.MAX_NODE}, got {v!r}")
-        if self.right_node == self.left_node:
-            raise ConfigError(f"left_node: must differ from right_node ({self.right_node})")
 
 
 def _std(arb_id: int, data: bytes) -> can.Message:
@@ -346,115 +286,3 @@ class FrameFuzzer:
             arb = rng.getrandbits(11)
         return can.Message(arbitration_id=arb, is_extended_id=False, is_remote_frame=True,
                            dlc=rng.choice((8, 8, 0, rng.randint(0, 8))))  # fmt: skip
-
-
-@dataclass
-class FuzzReport:
-    """What :func:`run_fuzzer` sent."""
-
-    seed: int
-    kinds: tuple[str, ...]
-    rate: float | None  #: requested frames/s (None: max)
-    sent: dict[str, int] = field(default_factory=dict)  #: frames sent per kind
-    send_errors: int = 0  #: sends the bus refused (the frame counts as not sent)
-    seconds: float = 0.0
-    reason: str = ""
-    ok: bool = True  #: False if the bus failed for good
-
-    @property
-    def total(self) -> int:
-        return sum(self.sent.values())
-
-    @property
-    def achieved_rate(self) -> float:
-        return self.total / self.seconds if self.seconds > 0 else 0.0
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "seed": self.seed,
-            "kinds": list(self.kinds),
-            "rate": "max" if self.rate is None else self.rate,
-            "total": self.total,
-            "sent": dict(self.sent),
-            "send_errors": self.send_errors,
-            "seconds": self.seconds,
-            "achieved_rate": self.achieved_rate,
-            "reason": self.reason,
-            "ok": self.ok,
-        }
-
-    def line(self) -> str:
-        per = ", ".join(f"{k} {n}" for k, n in self.sent.items())
-        rate = "max" if self.rate is None else f"{self.rate:g}/s"
-        return (
-            f"sent {self.total} frames in {self.seconds:.2f} s ({self.achieved_rate:.0f}/s, "
-            f"rate {rate}, seed {self.seed}): {per or 'none'}; send errors {self.send_errors}; "
-            f"stopped: {self.reason}"
-        )
-
-
-#: consecutive refused sends after which the bus is considered gone
-MAX_CONSECUTIVE_ERRORS = 200
-
-
-def run_fuzzer(
-    bus: can.BusABC,
-    fuzzer: FrameFuzzer,
-    rate: float | None = None,
-    seconds: float | None = None,
-    count: int | None = None,
-    stop: threading.Event | None = None,
-    clock: Callable[[], float] = time.monotonic,
-) -> FuzzReport:
-    """Send ``fuzzer``'s frames on ``bus`` until ``count`` frames, ``seconds`` or ``stop``.
-
-    ``rate`` frames/s on an absolute schedule (a late sender catches up, never
-    drifts); None sends back to back. A send the bus refuses (full transmit queue,
-    ENOBUFS) is counted in ``send_errors`` and retried after 1 ms with the next frame;
-    :data:`MAX_CONSECUTIVE_ERRORS` in a row end the run with ``ok=False``.
-    """
-    report = FuzzReport(seed=fuzzer.seed, kinds=fuzzer.kinds, rate=rate)
-    sent = dict.fromkeys(fuzzer.kinds, 0)
-    report.sent = sent
-    t0 = clock()
-    t_end = math.inf if seconds is None else t0 + seconds
-    period = 0.0 if rate is None else 1.0 / rate
-    i = 0
-    errors_in_row = 0
-    reason = "stopped"
-    send = bus.send
-    nxt = fuzzer.next
-    while True:
-        if count is not None and i >= count:
-            reason = f"{count} frames sent"
-            break
-        now = clock()
-        if now >= t_end:
-            reason = f"{seconds:g} s elapsed"
-            break
-        if stop is not None and stop.is_set():
-            reason = "stop requested"
-            break
-        if period:
-            due = t0 + i * period
-            if due > now:
-                time.sleep(min(due - now, t_end - now, 0.1))  # stay responsive to stop
-                continue
-        kind, msg = nxt()
-        try:
-            send(msg)
-        except (can.CanError, OSError, ValueError, TypeError) as exc:
-            report.send_errors += 1
-            errors_in_row += 1
-            if errors_in_row >= MAX_CONSECUTIVE_ERRORS:
-                reason = f"bus error: {exc}"
-                report.ok = False
-                break
-            time.sleep(0.001)
-            continue
-        errors_in_row = 0
-        sent[kind] += 1
-        i += 1
-    report.seconds = clock() - t0
-    report.reason = reason
-    return report

@@ -1,0 +1,63 @@
+"""hil.faults.fuzzframes: the fuzzer's frames are seeded and of the kind asked for."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hil.faults.fuzzframes import GROUPS, KINDS, FrameFuzzer, parse_kinds
+from protocol import codec
+from protocol.configtools import ConfigError
+
+
+def test_same_seed_same_frames_other_seed_other_frames() -> None:
+    def sig(seed: int) -> list[tuple[str, int, bool, bytes]]:
+        fz = FrameFuzzer("all", seed)
+        return [(k, m.arbitration_id, m.is_remote_frame, bytes(m.data)) for k, m in fz.frames(3000)]
+
+    assert sig(5) == sig(5)
+    assert sig(5) != sig(6)
+
+
+def test_kinds_make_what_they_say() -> None:
+    cls = codec.DEFAULT_CLASSIFIER
+    for kind in KINDS:
+        fz = FrameFuzzer(kind, seed=1)
+        for _, m in fz.frames(2000):
+            k = cls.classify_message(m)
+            if kind == "random":  # never a well-formed axis frame
+                assert not codec.AXIS_KIND_FIRST <= k <= codec.AXIS_KIND_LAST
+            elif kind == "badlen":
+                assert k == codec.BAD_LENGTH
+            elif kind == "flood":
+                assert m.arbitration_id == 0 and k == codec.UNKNOWN
+            elif kind == "encoder":
+                assert k in (codec.ENCODER_RIGHT, codec.ENCODER_LEFT)
+                pos, vel = codec.decode_encoder_estimates(m.data)
+                assert not (math.isfinite(pos) and math.isfinite(vel)) or (
+                    abs(pos) >= 1e8 or abs(vel) >= 1e3
+                )
+            elif kind == "torque":
+                assert k in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT)
+                t = codec.decode_input_torque(m.data)
+                assert t is not None and (not math.isfinite(t) or abs(t) >= 1e6)
+            elif kind == "heartbeat":
+                assert k in (codec.HEARTBEAT_RIGHT, codec.HEARTBEAT_LEFT)
+            elif kind == "estop":
+                assert k in (codec.ESTOP_RIGHT, codec.ESTOP_LEFT)
+            elif kind == "state":
+                assert k in range(codec.AXIS_KIND_FIRST, codec.AXIS_KIND_LAST + 1)
+            elif kind == "foreign":
+                assert k == codec.UNKNOWN or k >= codec.CONTROLLER_STATUS
+            elif kind == "rtr":
+                assert m.is_remote_frame
+
+
+def test_kinds_parsing() -> None:
+    assert parse_kinds("nan") == ("encoder", "torque")
+    assert parse_kinds("random,nan,random") == ("random", "encoder", "torque")
+    assert parse_kinds("all") == KINDS
+    assert set(GROUPS["absorb"]) | set(GROUPS["disrupt"]) == set(KINDS)
+    with pytest.raises(ConfigError, match="unknown kind 'bogus'"):
+        parse_kinds("random,bogus")
