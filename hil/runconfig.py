@@ -18,13 +18,13 @@ Example::
     [emulator]           # the emulator node (plant_emulator.node.EmulatorNodeConfig)
     watchdog_timeout = 0.5
 
-    [faults]             # fault injection on the node's bus (hil.faults.injection grammar)
+    [faults]             # fault injection on the node's bus (hil.faults.spec grammar)
     spec = "drop=0.05,delay=2ms"
 
     [bus]                # dualcan bus: host, port, channel
     port = 54701
 
-    [fuzz]               # dualcan fuzz (hil.faults.fuzz.FuzzConfig)
+    [fuzz]               # dualcan fuzz (hil.faults.fuzzconfig.FuzzConfig)
     rate = "max"
 
 ``[scenario]`` keys are the fields of :class:`hil.scenario.Scenario`;
@@ -94,12 +94,13 @@ def check_run_config(
 ) -> float | None:
     """What the two nodes will read from the config file, checked before they start:
     ``[scenario]``, ``[controller]`` (with the mode and limit asked for, against the
-    ``hardware`` profile), ``[node]`` (its timeouts at the period), ``[emulator]``, the
-    form of ``[faults]`` (its spec's grammar is the fault injection's:
-    ``hil.faults.injection.parse_faults``). Otherwise a typo there would surface as a
-    failed run. Returns the firmware's torque saturation [N·m] (None: none)."""
+    ``hardware`` profile), ``[node]`` (its timeouts at the period), ``[emulator]``.
+    ``[faults]`` belongs to the fault injection and is checked by the commands that
+    inject faults (``hil.faults.nodebus.check_faults_table``, then the spec's grammar).
+    Otherwise a typo there would surface as a failed run. Returns the firmware's torque
+    saturation [N·m] (None: none)."""
     from firmware.node import NodeConfig, check_period_timeouts
-    from hil.nodeargs import check_faults_table, check_table, firmware_torque_limit
+    from hil.nodeargs import check_table, firmware_torque_limit
     from hil.scenario import controller_config, with_fields
     from plant_emulator.node import EmulatorNodeConfig
 
@@ -112,6 +113,5 @@ def check_run_config(
     ncfg = check_table(NodeConfig, load_table(path, "node"), "node")
     check_period_timeouts(ncfg, sc.T)
     check_table(EmulatorNodeConfig, load_table(path, "emulator"), "emulator")
-    check_faults_table(path)
     limit: float | None = over["torque_limit"]
     return limit

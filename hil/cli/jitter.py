@@ -138,7 +138,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.faults.injection import parse_faults
+    from hil.faults.spec import parse_faults
     from hil.timing.jitter import JitterOptions, format_report, reanalyse, run_jitter
 
     if args.reanalyse:
@@ -156,7 +156,8 @@ def run(args: argparse.Namespace) -> int:
 
     check_seconds(args.seconds, args.period, "--seconds")
     # every table the dry run's nodes read, and the limits, checked before anything starts
-    from hil.nodeargs import check_faults_table, drive_limits_line, hardware_profile
+    from hil.faults.nodebus import check_faults_table
+    from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.runconfig import check_run_config
 
     args.clock = "realtime"

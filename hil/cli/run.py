@@ -110,9 +110,10 @@ def _kill(text: str) -> tuple[str, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.faults.injection import parse_faults
+    from hil.faults.nodebus import check_faults_table
+    from hil.faults.spec import parse_faults
     from hil.launcher import run_hil
-    from hil.nodeargs import check_faults_table, drive_limits_line, hardware_profile
+    from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import check_run_config, load_run_config
     from hil.runoptions import default_out

@@ -40,7 +40,7 @@ from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.node import FirmwareNode, NodeConfig
 from hil.canlog import log_frames
-from hil.faults.injection import FaultyBus
+from hil.faults.faultybus import FaultyBus
 from hil.launcher import RunOptions, run_hil
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
