@@ -75,7 +75,7 @@ def _fail(args: argparse.Namespace, msg: str, notes: list[str] | None = None) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.replay.engine import ReplayError
+    from hil.replay.log import ReplayError
     from protocol.configtools import ConfigError
 
     try:
@@ -85,16 +85,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from hil.replay.engine import (
-        build_controller_config,
-        detect_clock,
-        fmt_torque,
-        load_log,
-        node_limits,
-        replay,
-        resolve_settings,
-        to_json,
-    )
+    from hil.replay.engine import detect_clock, replay
+    from hil.replay.format import fmt_torque
+    from hil.replay.log import load_log
+    from hil.replay.settings import build_controller_config, node_limits, resolve_settings
+    from hil.replay.verdict import to_json
 
     # node ids and limits first (from the config the user names, else the run's)
     pre, _ = resolve_settings(args.log, config=args.config)

@@ -3,7 +3,7 @@
 Uses the ``mcap`` package (the viz extra). The frames come from the
 ``/can/frames`` channel (``dualcan.CanFrame``, JSON) in the order they were
 written (the channel's sequence numbers), with the capture timestamps of can.log:
-what :func:`hil.replay.engine.load_log` needs to replay a recording bit for bit.
+what :func:`hil.replay.log.load_log` needs to replay a recording bit for bit.
 """
 
 from __future__ import annotations

@@ -28,15 +28,10 @@ import pytest
 
 from firmware.core.controller import Controller
 from hil import cli
-from hil.replay.engine import (
-    ReplayInput,
-    Settings,
-    build_controller_config,
-    infer_deadlines,
-    load_log,
-    replay,
-    resolve_settings,
-)
+from hil.replay.engine import replay
+from hil.replay.log import ReplayInput, load_log
+from hil.replay.realtime import infer_deadlines
+from hil.replay.settings import Settings, build_controller_config, resolve_settings
 from protocol import codec
 from protocol.configtools import ConfigError
 
