@@ -54,15 +54,6 @@ def _note(text: str) -> None:
     print(f"{PROG}: note: {text}", file=sys.stderr)
 
 
-def _origin(sources: dict[str, str]) -> str:
-    """'from summary.json' or 'mode from command line, seed from default, ...'."""
-    names = ("mode", "seed", "scenario", "period")
-    where = {sources.get(n, "default") for n in names}
-    if len(where) == 1:
-        return f"from {where.pop()}"
-    return ", ".join(f"{n} from {sources.get(n, 'default')}" for n in names)
-
-
 def _fail(args: argparse.Namespace, msg: str, notes: list[str] | None = None) -> int:
     """Exit 2 with one line on stderr (and, with --json, a JSON object on stdout)."""
     if args.json:
@@ -85,16 +76,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from hil.replay.engine import detect_clock, replay
-    from hil.replay.format import fmt_torque
-    from hil.replay.log import load_log
-    from hil.replay.settings import build_controller_config, node_limits, resolve_settings
-    from hil.replay.verdict import to_json
+    from hil.replay.engine import replay_file
+    from hil.replay.format import header, verdict_lines
+    from hil.replay.verdict import exit_code, json_document
 
-    # node ids and limits first (from the config the user names, else the run's)
-    pre, _ = resolve_settings(args.log, config=args.config)
-    inp = load_log(args.log, **node_limits(pre.config))
-    st, notes = resolve_settings(
+    done = replay_file(
         args.log,
         mode=args.mode,
         seed=args.seed,
@@ -102,91 +88,21 @@ def _run(args: argparse.Namespace) -> int:
         period=args.period,
         clock=args.clock,
         config=args.config,
-        status_modes=inp.status_modes,
     )
-    cfg = build_controller_config(st)
-    clock = st.clock
-    if clock is None:
-        clock, why = detect_clock(inp, cfg.T)
-        st.sources["clock"] = f"detected: {why}"
-    res = replay(inp, cfg, clock)
-    notes += res.notes
-    src = st.sources
-    header = (
-        f"replay {args.log}: {clock} ({src.get('clock', 'default')}), mode {st.mode}, "
-        f"seed {st.seed}, scenario {st.scenario}, T = {cfg.T * 1e3:g} ms "
-        f"({_origin(src)}); firmware config: {st.config or 'defaults'}"
-        + (f" ({src['config']})" if st.config else "")
-        + (
-            f"; torque limit {st.torque_limit:g} N·m ({src['torque_limit']})"
-            if st.torque_limit is not None
-            else ""
-        )
-    )
-    if not res.steps:
+    if not done.result.steps:
         return _fail(
             args,
-            f"{args.log}: nothing to compare: {inp.encoder_frames} encoder and "
-            f"{inp.torque_frames} torque frames, but no cycle has its torques in the log",
-            notes,
+            f"{args.log}: nothing to compare: {done.log.encoder_frames} encoder and "
+            f"{done.log.torque_frames} torque frames, but no cycle has its torques in the log",
+            done.notes,
         )
-
-    summary = to_json(res)
-    mm = res.mismatches
-    n = len(res.steps)
-    # lockstep: any difference is a regression; realtime: only with --strict
-    code = 1 if mm and (clock == "lockstep" or args.strict) else 0
-    lines: list[str] = []
-    if clock == "realtime":
-        ident = f" ({res.identified} with the node's input identified from the log)"
-        lines.append(
-            f"realtime log: {n} steps; bit-identity is not expected (the core ran on the "
-            "newest estimates the node had read at each deadline, which the log does not "
-            f"record): |Δτ| max {summary['max_abs_diff']:.4g} N·m, median "
-            f"{summary['median_abs_diff']:.4g} N·m; {n - len(mm)} of {n} steps bit-identical"
-            + (ident if res.identified else "")
-            + (f", the first difference at step {mm[0].k}" if mm else "")
-        )
-    if not mm:
-        if clock == "lockstep":
-            lines.append(f"match: {n} steps, torques bit-identical")
-    elif clock == "lockstep" or args.strict:
-        s = mm[0]
-        exp = tuple(fmt_torque(v) for v in summary["first_mismatch"]["expected"])
-        got = tuple(fmt_torque(v) for v in summary["first_mismatch"]["got"])
-        lines.append(
-            f"mismatch at step {s.k}: expected (τr, τl) = ({exp[0]}, {exp[1]}), "
-            f"got ({got[0]}, {got[1]})" + (f" [replayed core fault: {s.fault}]" if s.fault else "")
-        )
-        lines.append(
-            f"{len(mm)} of {n} steps differ; max |Δτ| {summary['max_abs_diff']:.4g} N·m "
-            "(expected: the torques in the log; got: this firmware's)"
-        )
+    code = exit_code(done.result, done.clock, args.strict)
     if args.json:
-        settings = {
-            "mode": st.mode,
-            "seed": st.seed,
-            "scenario": st.scenario,
-            "T": cfg.T,
-            "clock": clock,
-            "config": st.config,
-            "torque_limit": st.torque_limit,
-            "sources": st.sources,
-        }
-        doc = {
-            "ok": code == 0,
-            "exit_code": code,
-            "log": args.log,
-            "settings": settings,
-            **summary,
-            "notes": notes,
-            "frames": inp.frames,
-        }
-        print(json.dumps(doc, indent=2))
+        print(json.dumps(json_document(done, args.log, code), indent=2))
         return code
-    print(header)
-    for note in notes:
+    print(header(done, args.log))
+    for note in done.notes:
         _note(note)
-    for line in lines:
+    for line in verdict_lines(done, args.strict):
         print(line)
     return code

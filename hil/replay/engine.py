@@ -21,19 +21,22 @@ reproduced, the one that reproduces the logged torques (:mod:`hil.replay.realtim
 :func:`~hil.replay.settings.resolve_settings` finds the run settings (``summary.json``
 next to the log, overridden by the caller) and
 :func:`~hil.replay.settings.build_controller_config` turns them into the firmware's
-configuration exactly as ``dualcan controller`` does.
+configuration exactly as ``dualcan controller`` does; :func:`replay_file` does all
+of it for one file.
 """
 
 from __future__ import annotations
 
 import itertools
 import statistics
+from dataclasses import dataclass
 
 from firmware.core.config import ControllerConfig
 from firmware.core.controller import Controller
 from hil.replay.lockstep import replay_lockstep
-from hil.replay.log import ENC, TORQUE, ReplayInput, segment
+from hil.replay.log import ENC, TORQUE, ReplayInput, load_log, segment
 from hil.replay.realtime import replay_realtime
+from hil.replay.settings import Settings, build_controller_config, node_limits, resolve_settings
 from hil.replay.steps import ReplayResult
 
 
@@ -87,3 +90,53 @@ def detect_clock(inp: ReplayInput, T: float) -> tuple[str, str]:
         return "lockstep", f"one estimate pair per cycle, cycles {dt * 1e3:.2g} ms apart"
     why = "estimates and cycles interleave freely" if not strict else "cycles at the period"
     return "realtime", f"{why} (median {dt * 1e3:.3g} ms between cycles, T = {T * 1e3:g} ms)"
+
+
+@dataclass
+class Replayed:
+    """One log file replayed: what it holds, what the core ran with, what came out."""
+
+    log: ReplayInput
+    settings: Settings
+    cfg: ControllerConfig
+    clock: str  #: as given or recorded, else detected (``settings.sources`` says which)
+    result: ReplayResult
+    notes: list[str]  #: the settings' notes, then the replay's
+
+
+def replay_file(
+    path: str,
+    *,
+    mode: str | None = None,
+    seed: int | None = None,
+    scenario: str | None = None,
+    period: float | None = None,
+    clock: str | None = None,
+    config: str | None = None,
+) -> Replayed:
+    """Read ``path``, settle its settings (the caller's over the run's) and replay it.
+
+    Raises :class:`~hil.replay.log.ReplayError` or
+    :class:`~protocol.configtools.ConfigError` when the log or a setting is unusable.
+    """
+    # node ids and limits first (from the config the user names, else the run's)
+    pre, _ = resolve_settings(path, config=config)
+    inp = load_log(path, **node_limits(pre.config))
+    st, notes = resolve_settings(
+        path,
+        mode=mode,
+        seed=seed,
+        scenario=scenario,
+        period=period,
+        clock=clock,
+        config=config,
+        status_modes=inp.status_modes,
+    )
+    cfg = build_controller_config(st)
+    clk = st.clock
+    if clk is None:
+        clk, why = detect_clock(inp, cfg.T)
+        st.sources["clock"] = f"detected: {why}"
+    res = replay(inp, cfg, clk)
+    notes += res.notes
+    return Replayed(inp, st, cfg, clk, res, notes)

@@ -1,12 +1,19 @@
-"""The verdict of a replay in machine-readable (JSON) form."""
+"""The verdict of a replay: its exit code and its machine-readable (JSON) form."""
 
 from __future__ import annotations
 
 import statistics
 from typing import Any
 
+from hil.replay.engine import Replayed
 from hil.replay.log import bits_f32
 from hil.replay.steps import ReplayResult
+
+
+def exit_code(res: ReplayResult, clock: str, strict: bool) -> int:
+    """1 if the torques differ and that is a regression, else 0."""
+    # lockstep: any difference is a regression; realtime: only with --strict
+    return 1 if res.mismatches and (clock == "lockstep" or strict) else 0
 
 
 def to_json(res: ReplayResult, limit: int = 100) -> dict[str, Any]:
@@ -40,4 +47,28 @@ def to_json(res: ReplayResult, limit: int = 100) -> dict[str, Any]:
         "skipped_deadlines": res.skipped_deadlines,
         "identified_steps": res.identified,
         "notes": res.notes,
+    }
+
+
+def json_document(run: Replayed, log: str, code: int) -> dict[str, Any]:
+    """What ``dualcan replay --json`` prints: the verdict, the settings and every note."""
+    st = run.settings
+    settings = {
+        "mode": st.mode,
+        "seed": st.seed,
+        "scenario": st.scenario,
+        "T": run.cfg.T,
+        "clock": run.clock,
+        "config": st.config,
+        "torque_limit": st.torque_limit,
+        "sources": st.sources,
+    }
+    return {
+        "ok": code == 0,
+        "exit_code": code,
+        "log": log,
+        "settings": settings,
+        **to_json(run.result),
+        "notes": run.notes,
+        "frames": run.log.frames,
     }
