@@ -1,0 +1,144 @@
+"""Synthetic CAN logs for the replay tests, as the firmware node would write them.
+
+:func:`synthetic_frames`, a lockstep session; :func:`synthetic_realtime`, a realtime
+one with remote requests, a lagging node and a stall; :func:`write_log` writes either.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import can
+
+from firmware.core.controller import Controller
+from hil.replay.settings import Settings, build_controller_config, resolve_settings
+from protocol import codec
+
+
+def msg(arb_id: int, data: bytes | bytearray, t: float) -> can.Message:
+    return can.Message(arbitration_id=arb_id, is_extended_id=False, data=bytes(data), timestamp=t)
+
+
+def synthetic_frames(
+    n: int,
+    *,
+    seed: int = 0,
+    pre_stop_pair: bool = True,
+    bad_estimate_at: int | None = None,
+    lose_torque_at: int | None = None,
+) -> list[can.Message]:
+    """A lockstep session as the firmware node produces it, torques from the real core.
+
+    Start-up (mode, zero torques, CLOSED_LOOP), n cycles of (estimates, torques) with
+    a slowly accelerating robot, then the next estimate pair and the safe stop (zero
+    torques, IDLE). ``bad_estimate_at``: a NaN estimate the node drops, before the
+    real one of that cycle. ``lose_torque_at``: that cycle's torque frames are lost.
+    """
+    st, _ = resolve_settings("/nonexistent/x.log", mode="dual", seed=seed)
+    ctrl = Controller(build_controller_config(st))
+    t = [0.0]
+
+    def at() -> float:
+        t[0] += 0.001
+        return t[0]
+
+    out: list[can.Message] = []
+    buf = bytearray(8)
+    out.append(msg(codec.ID_SET_CONTROLLER_MODE_RIGHT, codec.encode_set_controller_mode(
+        bytearray(8), codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH), at()))  # fmt: skip
+    for arb in (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT):
+        out.append(msg(arb, codec.encode_input_torque(buf, 0.0), at()))
+    for arb in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT):
+        out.append(msg(arb, codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL), at()))
+    pos = [0.0, 0.0]
+    for k in range(n + 1):
+        vel = (0.02 * k + 0.001 * math.sin(k), 0.019 * k)
+        pos = [codec.f32(pos[0] + vel[0] * 0.05), codec.f32(pos[1] + vel[1] * 0.05)]
+        v = (codec.f32(vel[0]), codec.f32(vel[1]))
+        if k == bad_estimate_at:
+            out.append(msg(codec.ID_ENCODER_LEFT, codec.encode_encoder_estimates(
+                buf, math.nan, 0.0), at()))  # fmt: skip
+        for side, arb in enumerate((codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)):
+            out.append(msg(arb, codec.encode_encoder_estimates(buf, pos[side], v[side]), at()))
+        if k == n:
+            break  # the firmware has done its n cycles: safe stop follows
+        tau = ctrl.step(pos[0], pos[1], v[0], v[1])
+        if k != lose_torque_at:
+            out.append(msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), at()))
+            out.append(msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), at()))
+    stop = [
+        msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), at()),
+        msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), at()),
+        msg(codec.ID_SET_AXIS_STATE_RIGHT, codec.encode_set_axis_state(buf, codec.IDLE), at()),
+        msg(codec.ID_SET_AXIS_STATE_LEFT, codec.encode_set_axis_state(buf, codec.IDLE), at()),
+    ]
+    if pre_stop_pair:
+        return out + stop
+    # the other race: the last estimate pair is logged after the safe stop
+    return out[:-2] + stop + out[-2:]
+
+
+def write_log(path: Path, frames: list[can.Message]) -> Path:
+    with can.Logger(str(path)) as w:
+        for m in frames:
+            w.on_message_received(m)
+    return path
+
+
+def unlimited(st: Settings) -> Settings:
+    """``st`` as a run with ``--hardware none`` (no torque saturation)."""
+    return dataclasses.replace(st, hardware="none")
+
+
+def synthetic_realtime(seed: int = 0, lag_at=(3, 11), skip_after: int = 6) -> list[can.Message]:
+    """A realtime session: cyclic estimates every 10 ms, RTR requests at each deadline
+    and their answers, torques. The node uses the answers, except at ``lag_at``
+    cycles, where it had not read past the last estimate before its requests; the two
+    deadlines after ``skip_after`` are skipped (a stall). No drive limits: saturated
+    torques cannot identify their inputs (docs/hardware.md)."""
+    st, _ = resolve_settings("/nonexistent/x.log", mode="dual", seed=seed)
+    ctrl = Controller(build_controller_config(unlimited(st)))
+    T, t0 = 0.05, 100.0
+    buf = bytearray(8)
+
+    def enc(side: int, t: float) -> can.Message:
+        vel = 0.5 + 0.3 * math.sin(3 * t + side)
+        pos = 0.5 * (t - t0) + 0.1 * side
+        return msg((codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)[side],
+                    codec.encode_encoder_estimates(buf, pos, vel), t)  # fmt: skip
+
+    out = [
+        msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
+        msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
+        msg(
+            codec.ID_SET_AXIS_STATE_RIGHT,
+            codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL),
+            t0 - 0.2,
+        ),
+    ]
+    out += [enc(s, t0 - 0.01 + 0.0001 * s) for s in (0, 1)]
+    ks = [k for k in range(20) if not skip_after < k <= skip_after + 2]
+    last = -1
+    for k in ks:
+        d = t0 + k * T
+        if last >= 0 and k > last + 1:
+            ctrl.skip(k - last - 1)
+        last = k
+        rtr = [can.Message(arbitration_id=a, is_extended_id=False, is_remote_frame=True,
+                           dlc=8, timestamp=d + 0.0010)
+               for a in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)]  # fmt: skip
+        answers = [enc(0, d + 0.0015), enc(1, d + 0.0017)]
+        before = [m for m in out if not m.is_remote_frame and m.arbitration_id in
+                  (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)]  # fmt: skip
+        used = before[-2:] if k in lag_at else answers
+        vals = {m.arbitration_id: codec.decode_encoder_estimates(m.data) for m in used}
+        (pr, vr), (pl, vl) = vals[codec.ID_ENCODER_RIGHT], vals[codec.ID_ENCODER_LEFT]
+        tau = ctrl.step(pr, pl, vr, vl)
+        out += rtr + answers
+        out.append(msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), d + 0.003))
+        out.append(msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), d + 0.0031))
+        for m in range(1, 5):  # the drives' cyclic estimates until the next deadline
+            out += [enc(s, d + 0.01 * m + 0.0001 * s) for s in (0, 1)]
+    return out

@@ -1,0 +1,48 @@
+"""Lockstep replay: the pairing rules on synthetic logs.
+
+Start-up and safe-stop torques are not steps, dropped estimates do not count, a
+cycle whose torques are missing is not a step, another firmware mismatches at once.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import pytest
+from replaylogs import synthetic_frames, write_log
+
+from hil.replay.engine import replay
+from hil.replay.log import ReplayInput, load_log
+from hil.replay.settings import build_controller_config, resolve_settings
+
+
+def replay_frames(tmp_path: Path, frames: list[can.Message], seed: int = 0):
+    inp: ReplayInput = load_log(write_log(tmp_path / "s.log", frames), max_speed=200.0)
+    st, _ = resolve_settings(tmp_path / "s.log", mode="dual", seed=seed)
+    return replay(inp, build_controller_config(st), "lockstep")
+
+
+@pytest.mark.parametrize("pre_stop_pair", [True, False])
+def test_start_up_and_safe_stop_torques_are_not_steps(tmp_path, pre_stop_pair):
+    res = replay_frames(tmp_path, synthetic_frames(30, pre_stop_pair=pre_stop_pair))
+    assert len(res.steps) == 30 and not res.mismatches
+    assert [s.k for s in res.steps] == list(range(30))
+    assert not res.notes, res.notes  # a normal end needs no comment
+
+
+def test_a_dropped_estimate_does_not_make_a_cycle(tmp_path):
+    res = replay_frames(tmp_path, synthetic_frames(20, bad_estimate_at=7))
+    assert len(res.steps) == 20 and not res.mismatches
+    assert any("non-finite or out of range" in n for n in res.notes)
+
+
+def test_a_cycle_whose_torques_are_lost_is_not_a_step(tmp_path):
+    res = replay_frames(tmp_path, synthetic_frames(20, lose_torque_at=5))
+    assert [s.k for s in res.steps] == [k for k in range(20) if k != 5]
+    assert not res.mismatches and res.unanswered == 1
+
+
+def test_another_seed_mismatches_from_step_0(tmp_path):
+    res = replay_frames(tmp_path, synthetic_frames(10), seed=1)
+    assert res.mismatches and res.mismatches[0].k == 0
