@@ -18,33 +18,18 @@ campaign alone (tested), so ``--resume`` and every executor work per cell.
 
 from __future__ import annotations
 
-import csv
 import itertools
-import json
-import sys
-import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Executor, Future, as_completed, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hil.montecarlo.campaign import (
-    COLUMNS,
     DEFAULT_MODES,
-    RESULTS,
     Campaign,
-    TrialSpec,
-    code_version,
-    prepare_out,
-    row_key,
-    run_one,
     scenario_from_mapping,
     scenario_mapping,
-    sort_rows,
-    write_campaign_json,
-    write_results,
 )
 from hil.scenario import SCENARIOS, Scenario, get_scenario
 from protocol.configtools import ConfigError
@@ -293,146 +278,3 @@ def load_design(text: str) -> Design:
 
 def base_scenario(design: Design, name: str | None, seconds: float | None) -> Scenario:
     return get_scenario(name or design.base, seconds)
-
-
-# ------------------------------------------------------------------------ running
-@dataclass
-class DesignResult:
-    """What :func:`run_design` did: every cell's rows (sorted as its results.csv)."""
-
-    rows: dict[str, list[dict[str, str]]]
-    total: int
-    new: int
-    complete: bool
-    interrupted: bool
-    wall_time: float
-    errors: list[str] = field(default_factory=list)
-
-
-def _prepare(run: DesignRun, out: Path, resume: bool) -> None:
-    path = out / DESIGN
-    if resume:
-        if not path.exists():
-            raise ConfigError(f"--resume: {out} has no {DESIGN}; nothing to resume")
-        saved = json.loads(path.read_text(encoding="utf-8"))
-        mine = run.to_json()
-        diff = sorted(k for k in mine if k != "trials" and saved.get(k) != mine[k])
-        if diff:
-            raise ConfigError(f"--resume: {out} holds a different design (differs in: {diff})")
-    elif path.exists():
-        raise ConfigError(f"--out: {out} already holds a design; use --resume or a new folder")
-    out.mkdir(parents=True, exist_ok=True)
-    data = {**run.to_json(), "code": code_version()}
-    path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-
-
-def run_design(
-    run: DesignRun,
-    out: str | Path,
-    executor: Executor,
-    *,
-    resume: bool = False,
-    progress: bool = True,
-    on_row: Callable[[dict[str, str]], None] | None = None,
-    grace: float = 120.0,
-) -> DesignResult:
-    """Run every cell's missing trials on one executor, trial-major across cells.
-
-    Each cell's folder gets the files :func:`hil.montecarlo.campaign.run_campaign` would
-    write for its campaign; on KeyboardInterrupt pending trials are cancelled,
-    running ones kept (up to ``grace`` s), and ``resume=True`` continues.
-    """
-    out = Path(out)
-    _prepare(run, out, resume)
-    version = code_version()
-    camps = {cell_id(c): run.campaign(c) for c in run.cells}
-    rows: dict[str, dict[tuple[str, int, str], dict[str, str]]] = {}
-    files, writers = {}, {}
-    for cid, camp in camps.items():
-        cdir = out / "cells" / cid
-        existing, _ = prepare_out(cdir, camp, resume and (cdir / "campaign.json").exists())
-        write_campaign_json(cdir, camp, {"code": version})
-        rows[cid] = {row_key(r): r for r in existing}
-        write_results(cdir / RESULTS, sort_rows(rows[cid].values(), camp))
-        files[cid] = (cdir / RESULTS).open("a", newline="", encoding="utf-8")
-        writers[cid] = csv.writer(files[cid], lineterminator="\n")
-    specs = {cid: camp.specs() for cid, camp in camps.items()}
-    n_var = len(next(iter(camps.values())).variants())
-    pending: list[tuple[str, TrialSpec]] = [
-        (cid, s)
-        for i in range(run.trials)
-        for cid in camps
-        for s in specs[cid][i * n_var : (i + 1) * n_var]
-        if s.key not in rows[cid]
-    ]
-    total = sum(len(s) for s in specs.values())
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=total,
-            initial=total - len(pending),
-            desc="design",
-            unit="trial",
-            file=sys.stderr,
-            dynamic_ncols=True,
-            smoothing=0.05,
-        )
-    errors: list[str] = []
-    futures: dict[Future[dict[str, str]], tuple[str, TrialSpec]] = {}
-    interrupted = False
-    t0 = time.perf_counter()
-
-    def record(cid: str, spec: TrialSpec, fut: Future[dict[str, str]]) -> None:
-        if spec.key in rows[cid]:
-            return
-        try:
-            row = fut.result()
-        except Exception as exc:  # the executor failed (e.g. a worker died)
-            errors.append(f"cell {cid} trial {spec.trial} {spec.mode}: {exc!r}")
-            return
-        rows[cid][spec.key] = row
-        writers[cid].writerow([row[c] for c in COLUMNS])
-        files[cid].flush()
-        if bar is not None:
-            bar.update(1)
-        if on_row is not None:
-            on_row(row)
-
-    try:
-        try:
-            for cid, spec in pending:
-                futures[executor.submit(run_one, spec)] = (cid, spec)
-            for fut in as_completed(futures):
-                record(*futures[fut], fut)
-        except KeyboardInterrupt:
-            interrupted = True
-            for f in futures:
-                f.cancel()
-            running = [f for f in futures if not f.cancelled()]
-            try:
-                done, _ = wait(running, timeout=grace)
-                for f in done:
-                    if not f.cancelled():
-                        record(*futures[f], f)
-            except KeyboardInterrupt:
-                pass
-    finally:
-        for fh in files.values():
-            fh.close()
-        if bar is not None:
-            bar.close()
-        final = {cid: sort_rows(rows[cid].values(), camps[cid]) for cid in camps}
-        for cid, r in final.items():
-            write_results(out / "cells" / cid / RESULTS, r)
-    done_keys = sum(1 for cid in camps for s in specs[cid] if s.key in rows[cid])
-    return DesignResult(
-        rows=final,
-        total=total,
-        new=sum(1 for cid, s in pending if s.key in rows[cid]),
-        complete=done_keys == total,
-        interrupted=interrupted,
-        wall_time=time.perf_counter() - t0,
-        errors=errors,
-    )

@@ -1,5 +1,5 @@
-"""The map of the claims (hil.montecarlo.design, hil.montecarlo.design_report): design,
-runner, analysis."""
+"""The map of the claims (hil.montecarlo.design, design_run, design_stats, design_report):
+design, runner, analysis."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.montecarlo.campaign import InlineExecutor, process_pool, read_results, run_campaign
+from hil.montecarlo.campaign_run import run_campaign
 from hil.montecarlo.design import (
     Design,
     DesignRun,
@@ -19,9 +19,11 @@ from hil.montecarlo.design import (
     cell_id,
     claims_design,
     load_design,
-    run_design,
 )
-from hil.montecarlo.design_report import analyse, cell_costs, paired_z, pitman_morgan
+from hil.montecarlo.design_run import run_design
+from hil.montecarlo.design_stats import analyse, cell_costs, paired_z, pitman_morgan
+from hil.montecarlo.executors import InlineExecutor, process_pool
+from hil.montecarlo.results import read_results
 from hil.scenario import get_scenario
 from protocol.configtools import ConfigError
 

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from hil.montecarlo.campaign import Campaign, format_table_i, parse_sweep
+from hil.montecarlo.campaign import Campaign, parse_sweep
 from hil.montecarlo.protocol import caveat, protocol_differences
+from hil.montecarlo.report import format_table_i
 from hil.scenario import get_scenario
 
 

@@ -1,4 +1,5 @@
-"""``dualcan montecarlo``: campaigns, executors, resume, reports (hil.montecarlo.campaign)."""
+"""Running a campaign (hil.montecarlo.campaign_run, executors, trials): the same numbers
+on every executor and as ``dualcan sim``, resume, Ctrl-C, the command line."""
 
 from __future__ import annotations
 
@@ -12,25 +13,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from hil.montecarlo.campaign import (
-    COLUMNS,
-    PAPER_TABLE_I,
-    Campaign,
-    InlineExecutor,
-    Row,
-    format_row,
-    format_table_i,
-    parse_sweep,
-    process_pool,
-    read_results,
-    run_campaign,
-    run_one,
-    scenario_with,
-    summarise,
-)
+from hil.montecarlo.campaign import Campaign, parse_sweep
+from hil.montecarlo.campaign_run import run_campaign
+from hil.montecarlo.executors import InlineExecutor, process_pool
+from hil.montecarlo.results import Row, read_results
+from hil.montecarlo.stats import summarise
 from hil.scenario import get_scenario
 from protocol.configtools import ConfigError
 
@@ -84,7 +73,7 @@ def test_reduced_campaign_robust_ordering(tmp_path: Path) -> None:
 def test_same_trial_same_cost_as_sim(tmp_path: Path) -> None:
     """Trial i of a campaign is ``dualcan sim --seed i``: bit-identical cost.
 
-    Montecarlo runs every trial with one BLAS thread (hil.montecarlo.campaign.limit_blas_threads),
+    Montecarlo runs every trial with one BLAS thread (hil.montecarlo.trials.limit_blas_threads),
     as ``sim`` does (hil/__init__.py); OpenBLAS's threaded path would round differently
     (measured: the 180-s cost changes in the 9th digit).
     """
@@ -113,7 +102,7 @@ def test_dask_local_cluster_matches_process_pool(tmp_path: Path, processes: bool
     camp = _campaign(trials=2, seconds=5.0)
     with process_pool(2) as ex:
         run_campaign(camp, tmp_path / "pool", ex, progress=False)
-    from hil.montecarlo.campaign import dask_executor, shutdown_executor
+    from hil.montecarlo.executors import dask_executor, shutdown_executor
 
     with distributed.LocalCluster(
         n_workers=2,
@@ -138,7 +127,7 @@ def test_dask_local_cluster_matches_process_pool(tmp_path: Path, processes: bool
 
 
 def test_dask_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    from hil.montecarlo.campaign import dask_executor
+    from hil.montecarlo.executors import dask_executor
 
     monkeypatch.setitem(sys.modules, "distributed", None)
     with pytest.raises(ConfigError, match=r"pip install 'dualcan\[dask\]'"):
@@ -255,100 +244,6 @@ def test_q3_sweep_endpoints_are_hce_and_cautious(tmp_path: Path) -> None:
     s = summarise(camp, rows)
     assert [v["value"] for v in s["sweep"]["values"]] == [-1.0, -0.8, 0.0]
     assert s["sweep"]["values"][1]["dual"]["paired_vs_q3_scale=-1"]["n"] == 2
-
-
-def test_scenario_field_sweep_runs_every_mode(tmp_path: Path) -> None:
-    camp = _campaign(
-        trials=1, seconds=2.0, modes=("dual", "tna"), sweep=parse_sweep("eps_sigma=0,0.02")
-    )
-    specs = camp.specs()
-    assert [(s.mode, s.sweep_value, s.scenario.eps_sigma) for s in specs] == [
-        ("dual", 0.0, 0.0), ("tna", 0.0, 0.0), ("dual", 0.02, 0.02), ("tna", 0.02, 0.02)
-    ]  # fmt: skip
-    nested = scenario_with(camp.scenario, "spread.friction", 0.2)
-    assert nested.spread.friction == 0.2 and nested.spread.mass == camp.scenario.spread.mass
-    assert specs[0].scenario.spread == camp.scenario.spread
-
-
-@pytest.mark.parametrize(
-    "text, match",
-    [
-        ("q3_scale", "expected NAME="),
-        ("q3_scale=-1.5,0", "outside"),
-        ("q3_scale=a", "numbers"),
-        ("eps_sigma=0.1,0.1", "repeated"),
-    ],
-)
-def test_bad_sweeps(text: str, match: str) -> None:
-    with pytest.raises(ConfigError, match=match):
-        parse_sweep(text)
-
-
-def test_bad_sweep_fields() -> None:
-    sc = get_scenario("paper", seconds=2.0)
-    with pytest.raises(ConfigError, match="not a scenario field"):
-        scenario_with(sc, "eps_sigmaa", 0.1)
-    with pytest.raises(ConfigError, match="scalar numeric"):
-        scenario_with(sc, "name", 1.0)
-    with pytest.raises(ConfigError, match="modes"):
-        Campaign(scenario=sc, modes=("dual", "lqr"))
-
-
-def test_q3_override_reaches_dual_only() -> None:
-    camp = _campaign(controller_overrides={"q3_scale": -0.5, "torque_limit": 80.0})
-    assert camp.overrides_for("dual", None) == {"q3_scale": -0.5, "torque_limit": 80.0}
-    assert camp.overrides_for("hce", None) == {"torque_limit": 80.0}
-    from hil.scenario import controller_config
-
-    for spec in camp.specs()[:4]:  # every mode builds its controller without a ConfigError
-        cfg = controller_config(spec.scenario, spec.mode, spec.seed, **spec.overrides)  # type: ignore[arg-type]
-        if spec.mode == "dual":
-            assert cfg.Q3 == (-0.5, -0.5)
-        assert cfg.torque_limit == 80.0
-
-
-# ----------------------------------------------------------------- reports
-def _row(trial: int, mode: str, cost: float, diverged: bool = False) -> dict[str, str]:
-    return format_row(
-        {
-            "trial": trial, "seed": trial, "mode": mode, "sweep_param": None,
-            "sweep_value": None, "cost": cost, "capped": diverged, "diverged": diverged,
-            "diverged_at": 7 if diverged else None, "final_error": 0.1, "max_torque": 3.0,
-            "wall_time": 0.5, "cpu_time": 0.4, "fault": None,
-        }
-    )  # fmt: skip
-
-
-def test_summary_sample_variance_and_capped_count() -> None:
-    camp = _campaign(trials=4)
-    dual = [10.0, 11.0, 12.5, 9.0]
-    hce = [12.0, 13.0, 9000.0, 10.0]
-    rows = [_row(i, "dual", c) for i, c in enumerate(dual)]
-    rows += [_row(i, "hce", c, diverged=(c > 1000)) for i, c in enumerate(hce)]
-    s = summarise(camp, rows)
-    d, h = s["modes"]["dual"], s["modes"]["hce"]
-    assert d["variance"] == pytest.approx(np.var(dual, ddof=1))
-    assert d["mean"] == pytest.approx(np.mean(dual))
-    assert h["trials"] == 4 and h["diverged"] == 1 and h["capped"] == 1
-    assert h["mean"] == pytest.approx(np.mean(hce))  # the diverged trial is kept
-    assert h["mean_not_diverged"] == pytest.approx(np.mean([12.0, 13.0, 10.0]))
-    p = h["paired_vs_dual"]
-    assert p["n"] == 4 and p["other_lower_in"] == 4
-    assert s["checks"]["mean dual < hce"] is True
-    assert s["checks"]["variance hce >= 10 x dual"] is True
-    assert "ddof = 1" in s["variance"]
-    table = format_table_i(s["modes"], camp)
-    assert "1602" in table and "6.20e+07" in table and "1/4" in table
-    assert "ddof = 1" in table and "capped" in table
-    assert PAPER_TABLE_I["dual"] == (362.0, 33.0)
-
-
-def test_rows_round_trip_exactly(tmp_path: Path) -> None:
-    spec = _campaign(trials=1, seconds=1.0, modes=("dual",)).specs()[0]
-    row = run_one(spec)
-    assert tuple(row) == COLUMNS
-    parsed = Row.parse(row)
-    assert repr(parsed.cost) == row["cost"] and not parsed.diverged
 
 
 def test_cli_end_to_end(tmp_path: Path) -> None:
