@@ -27,7 +27,7 @@ Job = TypeVar("Job")
 
 def code_version() -> dict[str, Any]:
     """The git commit of the code that ran (and whether the tree had local changes)."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # the repository: hil/montecarlo/ is two down
     try:
         head = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
