@@ -20,7 +20,7 @@ from hil.nodeargs import add_scenario_argument, period
 
 
 def _margin(text: str) -> float:
-    from hil.timing.analysis import parse_duration
+    from hil.timing.duration import parse_duration
 
     try:
         value = parse_duration(text)
@@ -139,7 +139,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil.faults.injection import parse_faults
-    from hil.timing.jitter import JitterOptions, format_report, reanalyse, run_jitter
+    from hil.timing.jitter import reanalyse, run_jitter
+    from hil.timing.options import JitterOptions
+    from hil.timing.table import format_report
 
     if args.reanalyse:
         try:
