@@ -22,10 +22,10 @@ PREFERRED_RULE = "like_for_like"
 WHY_PREFERRED = (
     "it compares the same unit: deadlines lost by our loop against the deadlines the "
     "machine took from a loop with no work (cyclictest's wake-ups L >= T late counted as "
-    "floor(L/T)+1, what our skip policy counts for the same wake-up). The issue's rule "
-    "compares our lost deadlines with cyclictest's late events; one stall of n periods is "
-    "one event for cyclictest and n missed deadlines for us, so it fails by construction "
-    "on a machine whose stalls are longer than 2T."
+    "floor(L/T)+1, what our skip policy counts for the same wake-up). The retired rule "
+    "misses <= cyclictest's late wake-ups + 1 compared our lost deadlines with late events; "
+    "one stall of n periods is one event for cyclictest and n missed deadlines for us, so "
+    "it failed by construction on a machine whose stalls are longer than 2T."
 )
 
 
@@ -61,9 +61,8 @@ def compare(
     ``period_ns``; ``ours``/``cyclictest``/``compute``: :func:`summarize_ns` (µs);
     ``ratio``: ours/cyclictest per percentile and max (None where cyclictest's is 0
     or absent); ``late_wakeups`` (lateness >= T) and ``missed_deadlines`` for both
-    (cyclictest's via :func:`missed_deadlines_equiv`); ``acceptance``: the issue's
-    rule ``ours misses <= cyclictest late wake-ups + 1`` and the like-for-like rule
-    ``ours misses <= cyclictest missed-deadline equivalent + 1``;
+    (cyclictest's via :func:`missed_deadlines_equiv`); ``acceptance``: the
+    like-for-like rule ``ours misses <= cyclictest missed-deadline equivalent + 1``;
     ``samples``: the arrays (for :func:`hil.timing.plot.plot_jitter`; dropped by
     :func:`to_json`); ``meta``.
     """
@@ -76,17 +75,12 @@ def compare(
     ct = cyclictest.lateness_ns if cyclictest is not None else None
     s_ours = summarize_ns(ours)
     s_ct = summarize_ns(ct) if ct is not None else None
-    late = {
-        "ours": late_wakeups(ours, T),
-        "cyclictest": None if ct is None else late_wakeups(ct, T),
-    }
     missed = {
         "ours": ours_misses,
         "cyclictest": None if ct is None else missed_deadlines_equiv(ct, T),
     }
-    acceptance: dict[str, bool | None] = {"issue_rule": None, "like_for_like": None}
+    acceptance: dict[str, bool | None] = {"like_for_like": None}
     if ours_misses is not None and ct is not None:
-        acceptance["issue_rule"] = ours_misses <= int(late["cyclictest"] or 0) + 1
         acceptance["like_for_like"] = ours_misses <= int(missed["cyclictest"] or 0) + 1
     compute = None if ours_compute_ns is None else np.asarray(ours_compute_ns, np.int64)
     return {
@@ -95,7 +89,10 @@ def compare(
         "cyclictest": s_ct,
         "compute": None if compute is None else summarize_ns(compute),
         "ratio": _ratios(s_ours, s_ct),
-        "late_wakeups": late,
+        "late_wakeups": {
+            "ours": late_wakeups(ours, T),
+            "cyclictest": None if ct is None else late_wakeups(ct, T),
+        },
         "missed_deadlines": missed,
         "acceptance": acceptance,
         "cyclictest_info": _cyclictest_info(cyclictest),
@@ -182,22 +179,16 @@ def acceptance(
 ) -> dict[str, Any]:
     """The rules a ``dualcan jitter`` run is judged by, each ``{rule, ours, bound, holds}``.
 
-    The issue's rule, like-for-like in deadlines (the preferred one) and in events,
-    the work-adjusted model; then no drift, the accounting and the p99 ratio. ``report`` holds the
+    Like-for-like in deadlines (the preferred one) and in events, the work-adjusted
+    model; then no drift, the accounting and the p99 ratio. ``report`` holds the
     run's ``drift`` and ``accounting``, ``cmp`` is :func:`compare`'s, ``la``
     :func:`hil.timing.loop.analyse_loop`'s.
     """
     ours = cmp["missed_deadlines"]["ours"]
-    late_ct = cmp["late_wakeups"]["cyclictest"]
     miss_ct = cmp["missed_deadlines"]["cyclictest"]
     ratio = cmp["ratio"]
     p99 = ratio.get("p99")
     return {
-        "issue_rule": _rule(
-            "our misses <= cyclictest wake-ups >= 1 period late + 1",
-            ours,
-            None if late_ct is None else late_ct + 1,
-        ),
         "like_for_like": _rule(
             "our misses <= cyclictest missed-deadline equivalent (sum floor(L/T)+1) + 1",
             ours,

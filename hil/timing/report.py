@@ -33,8 +33,8 @@ skipped), ``misses = missed_cycles + skipped``; drift: every deadline is on
 ``t0 + k·T``. Comparison with cyclictest over the same window (its samples are
 placed on our clock and trimmed to our loop's deadlines,
 :func:`hil.timing.timeline.trim_cyclictest`):
-ratios per percentile and three acceptance rules (the issue's, like-for-like in
-deadlines, like-for-like in events).
+ratios per percentile and the acceptance rules (like-for-like in deadlines, the
+preferred one, and in events; the work-adjusted model).
 """
 
 from __future__ import annotations

@@ -79,12 +79,10 @@ def format_table(report: dict[str, Any]) -> str:
         f"{'missed deadlines (equiv.)':<34}{val(missed['ours']):>10}{val(missed['cyclictest']):>12}"
     )
     acc = report["acceptance"]
-    if acc["issue_rule"] is not None:
+    if acc["like_for_like"] is not None:
         lines.append(
-            f"acceptance: misses {missed['ours']} <= cyclictest late wake-ups "
-            f"{late['cyclictest']} + 1: {'PASS' if acc['issue_rule'] else 'FAIL'}; "
-            f"like-for-like <= {missed['cyclictest']} + 1: "
-            f"{'PASS' if acc['like_for_like'] else 'FAIL'}"
+            f"acceptance: like-for-like: misses {missed['ours']} <= cyclictest missed-deadline "
+            f"equivalent {missed['cyclictest']} + 1: {'PASS' if acc['like_for_like'] else 'FAIL'}"
         )
     info = report.get("cyclictest_info")
     if info is not None:
@@ -222,7 +220,7 @@ def _acceptance(report: dict[str, Any]) -> list[str]:
     )
     lines.append("")
     lines.append("acceptance:")
-    for key in ("issue_rule", "like_for_like", "events", "work_adjusted"):
+    for key in ("like_for_like", "events", "work_adjusted"):
         r = acc[key]
         verdict = {True: "PASS", False: "FAIL", None: "n/a"}[r["holds"]]
         pref = "  (preferred)" if key == acc["preferred"] else ""

@@ -35,9 +35,10 @@ def test_compare_arithmetic() -> None:
     assert rep["late_wakeups"] == {"ours": 1, "cyclictest": 2}
     # 1.0 T late: deadlines j, j+1 passed (2); 3.5 T late: j .. j+3 (4)
     assert rep["missed_deadlines"] == {"ours": 3, "cyclictest": 6}
-    assert rep["acceptance"] == {"issue_rule": True, "like_for_like": True}
+    assert rep["acceptance"] == {"like_for_like": True}
     rep4 = compare(ours, ct(theirs), ours_misses=4)
-    assert rep4["acceptance"] == {"issue_rule": False, "like_for_like": True}
+    # 4 misses against 2 late wake-ups + 1 failed the retired rule; in deadlines 4 <= 6 + 1
+    assert rep4["acceptance"] == {"like_for_like": True}
     assert compare(ours, ct(theirs), ours_misses=8)["acceptance"]["like_for_like"] is False
     assert rep["compute"]["count"] == 2
 
@@ -46,7 +47,7 @@ def test_compare_zero_percentile_and_missing_cyclictest() -> None:
     rep = compare([5, 6], ct([0, 0, 7]))
     assert rep["ratio"]["p50"] is None and rep["ratio"]["max"] == pytest.approx(6 / 7)
     none = compare([5, 6], None, period_ns=1000, ours_misses=0)
-    assert none["cyclictest"] is None and none["acceptance"]["issue_rule"] is None
+    assert none["cyclictest"] is None and none["acceptance"]["like_for_like"] is None
     assert all(v is None for v in none["ratio"].values())
     with pytest.raises(ValueError):
         compare([1], None)

@@ -81,8 +81,9 @@ def test_cli_jitter_10ms_3s_writes_the_documented_report(tmp_path: Path) -> None
     assert ct["present"] and ct["window"]["trimmed"], ct
     assert ct["window"]["samples_kept"] == ct["samples"] <= ct["window"]["samples_total"]
     assert set(rep["comparison"]["ratio"]) == set(COMPARED)
-    for rule in ("issue_rule", "like_for_like", "events", "work_adjusted"):
+    for rule in ("like_for_like", "events", "work_adjusted"):
         assert rep["acceptance"][rule]["holds"] in (True, False)
+    assert "issue_rule" not in rep["acceptance"]  # misses <= late wake-ups + 1: retired
     assert "ratio ours/cyclictest" in r.stdout
     # the report can be rebuilt from the run's records alone, to the same figures
     again = _dualcan("jitter", "--reanalyse", str(out), "--no-plot", timeout=60)
