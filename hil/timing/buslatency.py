@@ -16,7 +16,8 @@ Command line (``python -m hil.timing.buslatency ...``):
   spawns the echo client, pings from this process, prints the statistics.
 * ``compare --seconds S [--burst B]``: the tuned server vs the library's own server,
   client TCP_NODELAY on vs off, and python-can's in-process ``virtual`` bus, measured
-  in interleaved slices of the same run so that their ratios are fair.
+  in interleaved slices of the same run so that their ratios are fair
+  (:mod:`hil.timing.buscompare`).
 * ``echo URL`` / ``serve [--plain]``: the helper processes (stop at stdin EOF).
 """
 
@@ -45,7 +46,7 @@ from protocol.remote import EmbeddedBusServer
 PING_ID = 0x7F0
 PONG_ID = 0x7F1
 _FRAME = struct.Struct("<IBB2x")
-_REPO_ROOT = Path(__file__).resolve().parents[1]
+_REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,91 +294,8 @@ def run_virtual(seconds: float, burst: int = 1, channel: str = "dualcan-latency"
     return LatencyStats.from_samples(f"virtual in-process burst={burst}", samples, lost)
 
 
-# --------------------------------------------------------------------- comparison
-@dataclasses.dataclass
-class _Variant:
-    label: str
-    plain_server: bool | None  # None: in-process virtual bus
-    nodelay: bool = True
-    relay: bool = False  #: the relay bus (Unix socket) instead of python-can-remote
-    server: subprocess.Popen[str] | None = None
-    echo: subprocess.Popen[str] | None = None
-    bus: can.BusABC | None = None
-    samples: list[int] = dataclasses.field(default_factory=list)
-    lost: int = 0
-    seq: int = 0
-
-
-def compare(seconds: float, burst: int = 1, slice_s: float = 2.0) -> list[LatencyStats]:
-    """Every variant for ``seconds`` in total, interleaved in ``slice_s`` slices (the
-    order reversed every other round), so that load from elsewhere hits all alike."""
-    variants = [
-        _Variant("relay bus, Unix socket (dualcan default)", False, relay=True),
-        _Variant("python-can-remote: tuned server, client NODELAY", False, True),
-        _Variant("library server, client NODELAY", True, True),
-        _Variant("tuned server, client Nagle (NODELAY off)", False, False),
-        _Variant("library server, client Nagle (NODELAY off)", True, False),
-        _Variant("python-can virtual, in-process", None),
-    ]
-    stop = threading.Event()
-    vbus_echo: can.BusABC | None = None
-    echo_thread = None
-    try:
-        for i, v in enumerate(variants):
-            if v.plain_server is None:
-                ch = f"dualcan-latency-{os.getpid()}"
-                v.bus = can.Bus(interface="virtual", channel=ch, ignore_config=True)
-                vbus_echo = can.Bus(interface="virtual", channel=ch, ignore_config=True)
-                echo_thread = threading.Thread(target=echo_loop, args=(vbus_echo, stop))
-                echo_thread.start()
-                continue
-            args = ["serve", "--channel", f"latency-{i}"] + (["--plain"] if v.plain_server else [])
-            args += ["--relay"] if v.relay else []
-            v.server, url = _spawn(args)
-            v.echo, _ = _spawn(["echo", url] + ([] if v.nodelay else ["--no-nodelay"]))
-            v.bus = open_bus(channel=url, nodelay=v.nodelay)
-        for v in variants:  # warm-up
-            assert v.bus is not None
-            _, _, v.seq = ping_loop(v.bus, 0.2, burst, warmup=0)
-        rounds = max(1, round(seconds / slice_s))
-        for r in range(rounds):  # alternate the order: no variant always follows another
-            for v in variants if r % 2 == 0 else variants[::-1]:
-                assert v.bus is not None
-                _, lost, v.seq = ping_loop(
-                    v.bus, seconds / rounds, burst, warmup=0, samples=v.samples, seq0=v.seq
-                )
-                v.lost += lost
-    finally:
-        stop.set()
-        if echo_thread is not None:
-            echo_thread.join()
-        for v in variants:
-            if v.bus is not None:
-                v.bus.shutdown()
-            for p in (v.echo, v.server):
-                if p is not None:
-                    _reap(p)
-        if vbus_echo is not None:
-            vbus_echo.shutdown()
-    return [LatencyStats.from_samples(v.label, v.samples, v.lost) for v in variants]
-
-
-def format_compare(stats: list[LatencyStats]) -> str:
-    base = stats[0]
-    rows = [
-        "| variant | n | median µs | p99 µs | max µs | median ratio | p99 ratio |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for s in stats:
-        rows.append(
-            f"| {s.label} | {s.n} | {s.median_us:.0f} | {s.p99_us:.0f} | {s.max_us:.0f} "
-            f"| {s.median_us / base.median_us:.2f} | {s.p99_us / base.p99_us:.2f} |"
-        )
-    return "\n".join(rows)
-
-
 # ---------------------------------------------------------------------------- CLI
-def main(argv: Sequence[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m hil.timing.buslatency", description=__doc__.split("\n")[0]
     )
@@ -400,8 +318,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     sp.add_argument("--plain", action="store_true", help="the library's server class as is")
     sp.add_argument("--relay", action="store_true", help="the relay bus (Unix socket)")
     sp.add_argument("--channel", default="dualcan-latency")
-    args = p.parse_args(argv)
+    return p
 
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     if args.cmd == "pingpong":
         st = run_pingpong(
             args.url, args.seconds, args.burst, nodelay=not args.no_nodelay, period=args.period
@@ -409,6 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps(dataclasses.asdict(st)) if args.json else st.line(), flush=True)
         return 0
     if args.cmd == "compare":
+        from hil.timing.buscompare import compare, format_compare
+
         print(format_compare(compare(args.seconds, args.burst, args.slice)), flush=True)
         return 0
     stop = threading.Event()
@@ -421,7 +344,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         finally:
             bus.shutdown()
         return 0
-    # serve
+    return _serve(args, stop)
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
+    """``serve``: the embedded bus server (or the relay) until stdin closes."""
     import tempfile
 
     from protocol.relay import Relay
