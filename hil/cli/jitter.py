@@ -14,9 +14,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from typing import TYPE_CHECKING
 
 from firmware.core.config import MODES
 from hil.nodeargs import add_scenario_argument, period
+
+if TYPE_CHECKING:
+    from hil.timing.options import JitterOptions
 
 
 def _margin(text: str) -> float:
@@ -64,6 +68,26 @@ def _prio(text: str) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    _add_run_arguments(p)
+    _add_loop_group(p)
+    _add_cyclictest_group(p)
+    p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML run configuration for the dry run, as dualcan run (default: none)",
+    )
+    p.add_argument(
+        "--reanalyse",
+        metavar="DIR",
+        help="rebuild jitter.json/png of an earlier run in DIR from its records, runs nothing "
+        "(default: measure a new run)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The dry run's options, as for ``dualcan run``."""
     p.add_argument("--period", type=period, default="50ms", help="loop period T, 1ms..1s")
     p.add_argument("--seconds", type=_seconds, default=60.0, help="run length [s]")
     p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
@@ -94,6 +118,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from hil.nodeargs import add_hardware_argument
 
     add_hardware_argument(p, drive_facing=True)
+
+
+def _add_loop_group(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("the controller's loop (passed to the controller process)")
     g.add_argument(
         "--spin-margin",
@@ -111,6 +138,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="SCHED_FIFO priority, also for cyclictest (default: not asked for)",
     )
     g.add_argument("--inject-stall", metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
+
+
+def _add_cyclictest_group(p: argparse.ArgumentParser) -> None:
     c = p.add_argument_group("cyclictest")
     c.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest")
     c.add_argument(
@@ -122,36 +152,54 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="CPU",
         help="pin cyclictest to a CPU (default: not pinned)",
     )
-    p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML run configuration for the dry run, as dualcan run (default: none)",
-    )
-    p.add_argument(
-        "--reanalyse",
-        metavar="DIR",
-        help="rebuild jitter.json/png of an earlier run in DIR from its records, runs nothing "
-        "(default: measure a new run)",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.faults.injection import parse_faults
-    from hil.timing.jitter import reanalyse, run_jitter
-    from hil.timing.options import JitterOptions
+    from hil.outdir import prepare_out
+    from hil.timing.jitter import default_out, run_jitter
     from hil.timing.table import format_report
 
     if args.reanalyse:
-        try:
-            rep = reanalyse(args.reanalyse, plot=not args.no_plot)
-        except (OSError, ValueError, KeyError) as exc:
-            print(f"dualcan jitter: error: cannot re-analyse {args.reanalyse}: {exc}",
-                  file=sys.stderr)  # fmt: skip
-            return 2
-        print(format_report(rep))
-        return 0 if not rep.get("error") else 1
+        return _reanalyse(args)
+    code = _check(args)
+    if code:
+        return code
+    opts = _options(args)
+    out = prepare_out(args.out, default_out(opts), force=args.force)
+    opts = dataclasses.replace(opts, out=str(out))
+    code, report = run_jitter(opts, argv=["dualcan", *sys.argv[1:]])
+    print(format_report(report))
+    files = report["files"]
+    print(f"outputs: {files['json']}" + (f", {files['png']}" if files.get("png") else ""))
+    if code != 0:
+        proc = (report.get("run") or {}).get("controller") or {}
+        fault = (report.get("run") or {}).get("fault") or "failed"
+        print(
+            f"dualcan jitter: the dry run failed: {fault} (controller exit "
+            f"{proc.get('returncode')}: {proc.get('reason')})",
+            file=sys.stderr,
+        )
+    return code
+
+
+def _reanalyse(args: argparse.Namespace) -> int:
+    from hil.timing.jitter import reanalyse
+    from hil.timing.table import format_report
+
+    try:
+        rep = reanalyse(args.reanalyse, plot=not args.no_plot)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"dualcan jitter: error: cannot re-analyse {args.reanalyse}: {exc}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    print(format_report(rep))
+    return 0 if not rep.get("error") else 1
+
+
+def _check(args: argparse.Namespace) -> int:
+    """Every option and table the dry run reads, checked before anything starts; 0 if fine."""
+    from hil.faults.injection import parse_faults
+
     if args.faults:
         parse_faults(args.faults)
     from protocol.configtools import check_seconds
@@ -178,7 +226,13 @@ def run(args: argparse.Namespace) -> int:
     from hil.nodeargs import check_bus_arguments
 
     check_bus_arguments(args)
-    opts = JitterOptions(
+    return 0
+
+
+def _options(args: argparse.Namespace) -> JitterOptions:
+    from hil.timing.options import JitterOptions
+
+    return JitterOptions(
         period=args.period,
         seconds=args.seconds,
         mode=args.mode,
@@ -202,21 +256,3 @@ def run(args: argparse.Namespace) -> int:
         plot=not args.no_plot,
         progress=not args.no_progress,
     )
-    from hil.outdir import prepare_out
-    from hil.timing.jitter import default_out
-
-    out = prepare_out(args.out, default_out(opts), force=args.force)
-    opts = dataclasses.replace(opts, out=str(out))
-    code, report = run_jitter(opts, argv=["dualcan", *sys.argv[1:]])
-    print(format_report(report))
-    files = report["files"]
-    print(f"outputs: {files['json']}" + (f", {files['png']}" if files.get("png") else ""))
-    if code != 0:
-        proc = (report.get("run") or {}).get("controller") or {}
-        fault = (report.get("run") or {}).get("fault") or "failed"
-        print(
-            f"dualcan jitter: the dry run failed: {fault} (controller exit "
-            f"{proc.get('returncode')}: {proc.get('reason')})",
-            file=sys.stderr,
-        )
-    return code
