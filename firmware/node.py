@@ -848,7 +848,7 @@ class FirmwareNode:
         Also the torque sends (``tx_wall_ns``: wall time just before the pair was
         sent; ``tx_count``: pairs sent so far, start-up zero included) and every valid
         encoder estimate received (``rx_*``: side, payload as a little-endian u64,
-        bus timestamp and read time, wall ns), from which :mod:`hil.timing.jitter` matches
+        bus timestamp and read time, wall ns), from which :mod:`hil.timing.e2e` matches
         each torque to the first estimate the emulator computed with it applied.
         """
         n = min(self.cycles, self.cfg.record_capacity)

@@ -166,7 +166,7 @@ class EmulatorNode:
         # Every estimate sent: side, payload (little-endian u64), wall time before the
         # send, and how many torque commands of that axis the state it reports has
         # integrated (the axis' command count at the last integration step): the
-        # firmware's "torque sent -> estimate that reflects it" latency (hil.timing.jitter).
+        # firmware's "torque sent -> estimate that reflects it" latency (hil.timing.e2e).
         m = cfg.estimate_capacity
         self.est_side = np.zeros(m, dtype=np.int8)
         self.est_data = np.zeros(m, dtype=np.uint64)
