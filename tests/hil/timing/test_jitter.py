@@ -1,9 +1,10 @@
-"""dualcan jitter: the report's machinery on itself, and the command end to end.
+"""dualcan jitter end to end: the command, its report (hil.timing.report) and reanalyse.
 
 Nothing here asserts a speed: the machine is shared and stalls. The checks are the
 accounting (every deadline run or skipped), the grid (no drift), the definitions
 (an injected stall is a miss and compute time; lateness is never negative), the
-cyclictest timeline and the report's shape.
+cyclictest window and the report's shape. The report's parts are tested on
+themselves beside their modules (test_loop, test_e2e, test_timeline, test_compare).
 """
 
 from __future__ import annotations
