@@ -146,7 +146,7 @@ def start_live(
     timeout: float = 20.0,
 ) -> tuple[subprocess.Popen[bytes], str]:  # fmt: skip
     """Start ``python -m hil.recording.live`` on the bus; returns it and its ws:// URL."""
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])  # the folder that holds hil/ (two up)
     env = dict(os.environ)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["PYTHONUNBUFFERED"] = "1"
