@@ -12,7 +12,7 @@ from hil.nodeargs import add_hardware_argument, add_live_argument, duration, per
 from hil.scenario import SCENARIOS
 
 if TYPE_CHECKING:
-    from hil.runoptions import RunOptions
+    from hil.launcher.options import RunOptions
 
 
 # long because one add_argument per option, in --help order
@@ -113,10 +113,10 @@ def run(args: argparse.Namespace) -> int:
     from hil.faults.nodebus import check_faults_table
     from hil.faults.spec import parse_faults
     from hil.launcher import run_hil
+    from hil.launcher.options import default_out
     from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import check_run_config, load_run_config
-    from hil.runoptions import default_out
     from protocol.hardware import check_timeout
 
     sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)
@@ -146,8 +146,8 @@ def run(args: argparse.Namespace) -> int:
 def _run_options(args: argparse.Namespace, seconds: float, limit: float | None) -> RunOptions:
     """The launcher's options from the command line (``seconds``: --seconds, else the
     config file's [scenario] seconds; ``limit``: the firmware's torque saturation)."""
+    from hil.launcher.options import RunOptions
     from hil.nodeargs import live_port
-    from hil.runoptions import RunOptions
 
     return RunOptions(
         mode=args.mode,

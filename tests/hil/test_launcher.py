@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from support import ROOT
 
-from hil.canlog import log_frames
 from hil.launcher import RunOptions, run_hil
+from hil.launcher.canlog import log_frames
 from hil.scenario import get_scenario
 from hil.trial import run_trial
 from protocol import codec

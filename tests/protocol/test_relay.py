@@ -477,8 +477,8 @@ def test_dualcan_bus_rejects_tcp_options_for_the_relay(sockdir: Path) -> None:
 def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
     """The launcher's direct candump reading says what can.LogReader says, for every
     frame kind; a line it does not know sends the file to can.LogReader."""
-    from hil.canlog import _tally, log_frames
     from hil.framenames import frame_name
+    from hil.launcher.canlog import _tally, log_frames
     from protocol import codec
 
     torque = codec.encode_input_torque(bytearray(8), -1.5)

@@ -39,9 +39,9 @@ from support import Nodes, Sniffer, child_env, vbus
 from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.node import FirmwareNode, NodeConfig
-from hil.canlog import log_frames
 from hil.faults.faultybus import FaultyBus
 from hil.launcher import RunOptions, run_hil
+from hil.launcher.canlog import log_frames
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant

@@ -17,8 +17,8 @@ from typing import Any
 
 import can
 
-from hil.nodeprocs import terminate
-from hil.runoptions import RunOptions
+from hil.launcher.options import RunOptions
+from hil.launcher.processes import terminate
 from hil.stall import StallInjector, stop_quietly
 from protocol import codec
 from protocol.status import StatusWriter

@@ -22,9 +22,9 @@ folder:
   written after the run from ``can.log``, ``truth.npz`` and the firmware's per-step
   record ``steps.npz``), unless ``recording`` is off or the viz extra is missing.
 
-The pieces: the options (:mod:`hil.runoptions`), the bus (:mod:`hil.runbus`), the
-node processes (:mod:`hil.nodeprocs`), watching them (:mod:`hil.supervise`) and the
-outputs (:mod:`hil.runsummary`, :mod:`hil.canlog`).
+The pieces, one module each in this package: the options (:mod:`.options`), the bus
+(:mod:`.bus`), the node processes (:mod:`.processes`), watching them (:mod:`.supervise`)
+and the outputs (:mod:`.summary`, :mod:`.canlog`).
 """
 
 from __future__ import annotations
@@ -37,14 +37,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from hil.nodeprocs import node_cmd, spawn, start_live, terminate
+from hil.launcher.bus import open_run_bus
+from hil.launcher.options import RunOptions, default_out
+from hil.launcher.processes import node_cmd, spawn, start_live, terminate
+from hil.launcher.summary import write_outputs
+from hil.launcher.supervise import Progress, Supervisor
 from hil.outdir import new_run_dir
-from hil.runbus import open_run_bus
 from hil.runconfig import load_run_config
-from hil.runoptions import RunOptions, default_out
-from hil.runsummary import write_outputs
 from hil.scenario import with_fields
-from hil.supervise import Progress, Supervisor
 from protocol.status import StatusWriter
 
 #: what the studies and tests use: run_hil(RunOptions(...))

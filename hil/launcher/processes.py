@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import Any
 
 from hil import lifeline
-from hil.runoptions import RunOptions
+from hil.launcher.options import RunOptions
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the folder that holds hil/ (hil/launcher/ is two down)
 
 
 def node_cmd(name: str, opts: RunOptions, iface: str, chan: str, out: Path) -> list[str]:

@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import Any
 
 from firmware.faults import Fault
-from hil.canlog import log_frames
 from hil.grid import evaluate_truth, reference_path
-from hil.nodeprocs import describe, read_json, tail
-from hil.runoptions import RunOptions
-from hil.supervise import Outcome
+from hil.launcher.canlog import log_frames
+from hil.launcher.options import RunOptions
+from hil.launcher.processes import describe, read_json, tail
+from hil.launcher.supervise import Outcome
 
 #: exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT, as a shell reports it)
 INTERRUPTED_EXIT = 130

@@ -19,8 +19,8 @@ from typing import Any
 import can
 
 from hil.framenames import log_channel
-from hil.nodeprocs import child_env, terminate
-from hil.runoptions import RunOptions
+from hil.launcher.options import RunOptions
+from hil.launcher.processes import child_env, terminate
 from protocol import codec
 from protocol.bus import RELAY, open_bus, resolve_bus
 
