@@ -137,8 +137,8 @@ def test_the_room_checker_has_teeth(tmp_path: Path) -> None:
     assert _room("hil.recording.live") == _room("hil.launcher") == "shared"
     assert _room("hil.cli.run") == CLI
     g = tmp_path / "x.py"
-    g.write_text("def f():\n    from hil.montecarlo import campaign\n    import hil.faults.fuzzrun\n")
-    assert _hil_imports(g) == {"hil.montecarlo", "hil.montecarlo.campaign", "hil.faults.fuzzrun"}
+    g.write_text("def f():\n    from hil.montecarlo import campaign\n    import hil.faults.spec\n")
+    assert _hil_imports(g) == {"hil.montecarlo", "hil.montecarlo.campaign", "hil.faults.spec"}
 
 
 # ------------------------------------------------------------ sizes a reader can hold
