@@ -79,7 +79,7 @@ def live_port(port: int | None) -> int | None:
     """``--live [PORT]`` checked: a port 0..65535 and the viz extra installed (exit 2)."""
     if port is None:
         return None
-    from hil.recording.writer import viz_available
+    from hil.recording import viz_available
 
     why = None if 0 <= port <= 65535 else f"expected a port 0..65535, got {port}"
     why = why or viz_available()

@@ -28,20 +28,11 @@ import numpy as np
 
 from firmware.core.reference import Reference
 from hil.recording import channels as vc
+from hil.recording import viz_available
 from hil.trial import pose_error_norm
 from protocol import codec
 
 RECORDING = "run.mcap"
-MISSING_EXTRA = "foxglove-sdk is not installed (pip install 'dualcan[viz]')"
-
-
-def viz_available() -> str | None:
-    """None if the recording can be written, else why not (one line)."""
-    try:
-        import foxglove  # noqa: F401
-    except ImportError:
-        return MISSING_EXTRA
-    return None
 
 
 def frame_steps(

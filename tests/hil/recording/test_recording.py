@@ -168,7 +168,8 @@ def test_replay_from_run_mcap_gives_the_can_log_verdict(lockstep_run: Path) -> N
 def test_without_the_extra_the_run_says_why(
     lockstep_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from hil.recording.writer import MISSING_EXTRA, write_run_recording
+    from hil.recording import MISSING_EXTRA
+    from hil.recording.writer import write_run_recording
     from hil.scenario import get_scenario
 
     for name in ("can.log", "truth.npz", "steps.npz", "controller.json"):
