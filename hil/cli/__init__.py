@@ -89,6 +89,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
         if only is None or name == only:
             mod = importlib.import_module(module)
+            _raise_if_interrupted()
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
     return parser
@@ -104,9 +105,23 @@ def _handled_interrupt() -> None:
         ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 0
 
 
+#: Set by the interrupt handlers below: a signal asked this command to stop.
+_interrupted = False
+
+
 def _terminated(_signum: int, _frame: object) -> None:
-    """SIGTERM, for a command that does not handle it itself: as Ctrl-C."""
+    """SIGTERM and SIGINT, for a command that does not handle them itself: as Ctrl-C,
+    and remembered, since a library's bare ``except:`` may swallow the
+    KeyboardInterrupt while the command's modules are imported."""
+    global _interrupted
+    _interrupted = True
     raise KeyboardInterrupt
+
+
+def _raise_if_interrupted() -> None:
+    """An interrupt that arrived while imports ran, and was swallowed there, still stops."""
+    if _interrupted:
+        raise KeyboardInterrupt
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -116,6 +131,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     old_term = signal.getsignal(signal.SIGTERM)
     if old_term is signal.SIG_DFL:  # as Ctrl-C: exit 130, outputs written
         signal.signal(signal.SIGTERM, _terminated)
+    old_int = signal.getsignal(signal.SIGINT)
+    if old_int is signal.default_int_handler:  # Python's own, remembered as well
+        signal.signal(signal.SIGINT, _terminated)
     try:
         code = _main(argv, chosen)
         if code == 130:  # the command handled an interrupt itself
@@ -128,6 +146,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if old_term is signal.SIG_DFL:
             signal.signal(signal.SIGTERM, old_term)
+        if old_int is signal.default_int_handler:
+            signal.signal(signal.SIGINT, old_int)
 
 
 def _main(argv: list[str], chosen: str | None) -> int:
@@ -137,6 +157,7 @@ def _main(argv: list[str], chosen: str | None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    _raise_if_interrupted()
     try:
         return int(args._run(args))
     except (ConfigError, BusOpenError) as exc:

@@ -150,3 +150,26 @@ def test_every_command_has_a_case() -> None:
     run's 130 in tests/hil/faults/test_faults_e2e.py)."""
     names = {n.split("_")[1] for n in globals() if n.startswith("test_")}
     assert set(COMMANDS) <= names, set(COMMANDS) - names
+
+
+def test_an_interrupt_swallowed_while_the_command_imports_still_stops_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A library's bare ``except:`` around an import may eat the KeyboardInterrupt of a
+    Ctrl-C that lands then; the command must stop anyway (130), not run on."""
+    import hil.cli as cli
+
+    (tmp_path / "swallower.py").write_text(
+        "import os, signal, time\n"
+        "try:\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    time.sleep(1)\n"
+        "except:  # noqa: E722 - the swallowing library\n"
+        "    pass\n"
+        "def add_arguments(p): pass\n"
+        "def run(args): return 0\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(cli.COMMANDS, "swallow", ("swallower", "swallows an interrupt"))
+    monkeypatch.setattr(cli, "_interrupted", False)
+    assert cli.main(["swallow"]) == 130
