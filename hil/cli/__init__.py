@@ -125,6 +125,8 @@ def _raise_if_interrupted() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    global _interrupted
+    _interrupted = False  # each call starts unasked (tests call main in one process)
     lifeline.from_env()  # a child of a dualcan command dies with it (hil.lifeline)
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if not a.startswith("-")), None)
