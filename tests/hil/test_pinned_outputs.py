@@ -1,6 +1,11 @@
 """What the tool computes and sends is pinned (tests/golden/README.md): a Monte Carlo
-``results.csv``, a lockstep run's frames and the replay verdict on them, as recorded
-before ``hil/`` was split into rooms. A refactoring that changes one of them is not one.
+``results.csv``, a lockstep run's frames and the replay verdict on them. A refactoring
+that changes one of them is not one.
+
+The files were written on one machine and are read on any: numbers compare within the
+tolerances of tests/pins.py (argued there, measured across CPU kernels), everything
+else as text. The replay verdict compares two computations on this machine, so it is
+exact.
 """
 
 from __future__ import annotations
@@ -11,10 +16,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+from pins import PIN_ATOL_M, close_to_pin, signals_close, wire_tolerance
 from support import ROOT, child_env
+
+from protocol import codec
 
 GOLDEN = ROOT / "tests" / "golden"
 TIMING_COLUMNS = ("wall_time", "cpu_time")  # how long a trial took, not what it computed
+#: float64 results of a trial, compared within the pin's tolerance (tests/pins.py)
+FLOAT_COLUMNS = {"cost": 0.0, "final_error": PIN_ATOL_M, "max_torque": 0.0}
 #: Frames timed by the wall clock, not by the exchange: the axes' heartbeats (every
 #: 100 ms of wall time, so their count follows the run's duration) and Controller_Timing
 #: (the loop's measured lateness and compute time).
@@ -60,7 +70,46 @@ def test_montecarlo_results_are_pinned(tmp_path: Path) -> None:
     got, want = _results(out / "results.csv"), _results(GOLDEN / "montecarlo-6x60s.csv")
     assert len(got) == len(want) == 24
     for g, w in zip(got, want, strict=True):
-        assert g == w  # every column but the timing ones, as text: bit for bit
+        assert results_differ(g, w) == [], (g, w)
+
+
+def results_differ(got: dict[str, str], want: dict[str, str]) -> list[str]:
+    """The columns of one results.csv row that differ: the float results beyond the
+    pin's tolerance, every other column (seed, mode, flags, fault) as text."""
+    if set(got) != set(want):
+        return sorted(set(got) ^ set(want))
+    bad = []
+    for col, w in want.items():
+        g = got[col]
+        if col in FLOAT_COLUMNS and g and w:
+            if not close_to_pin(float(g), float(w), atol=FLOAT_COLUMNS[col]):
+                bad.append(col)
+        elif g != w:
+            bad.append(col)
+    return bad
+
+
+def frames_differ(got: list[str], want: list[str], arb: str) -> str | None:
+    """Why one id's payloads differ from the pinned ones, or None: the same count,
+    each payload decoded with wmr.dbc and every signal within its wire tolerance
+    (tests/pins.py); payloads of an id the DBC does not define compare as text."""
+    if len(got) != len(want):
+        return f"{len(got)} frames, pinned {len(want)}"
+    db = codec.load_dbc()
+    try:
+        frame = db.get_message_by_frame_id(int(arb, 16))
+    except KeyError:
+        return None if got == want else "payloads differ (id not in wmr.dbc)"
+    tol = {s.name: wire_tolerance(s.name, s.is_float, s.scale) for s in frame.signals}
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        if len(g) != len(w):
+            return f"frame {i}: length {len(g) // 2}, pinned {len(w) // 2}"
+        dg = frame.decode(bytes.fromhex(g), decode_choices=False, scaling=True)
+        dw = frame.decode(bytes.fromhex(w), decode_choices=False, scaling=True)
+        bad = signals_close(dg, dw, tol)  # type: ignore[arg-type]
+        if bad:
+            return f"frame {i}: {', '.join(bad)}: {dg} against pinned {dw}"
+    return None
 
 
 def test_lockstep_frames_and_replay_verdict_are_pinned(tmp_path: Path) -> None:
@@ -69,11 +118,37 @@ def test_lockstep_frames_and_replay_verdict_are_pinned(tmp_path: Path) -> None:
     got, want = frames_by_id(out / "can.log"), _golden_frames()
     assert sorted(got) == sorted(want)
     for arb in sorted(set(want) - set(WALL_CLOCK_IDS)):
-        assert got[arb] == want[arb], f"frames of id {arb} differ"
+        why = frames_differ(got[arb], want[arb], arb)
+        assert why is None, f"frames of id {arb} differ: {why}"
     verdict = json.loads(_dualcan("replay", "--json", str(out / "can.log")).stdout)
     assert verdict.pop("log") == str(out / "can.log")
     assert verdict.pop("frames") == sum(len(v) for v in got.values())  # heartbeats vary
     assert verdict == json.loads((GOLDEN / "replay-lockstep-20s.json").read_text())
+
+
+def test_the_results_pin_tolerates_kernels_not_behaviour() -> None:
+    """The cost a fresh AMD EPYC gave for trial 0 HCE passes; a cost moved as a 0.1 %
+    change of a noise level moves it (4.6e-5 relative), a changed flag, do not."""
+    want = {"trial": "0", "mode": "hce", "cost": "59.422673793447004",
+            "final_error": "0.0016608932641240864", "max_torque": "199.23062133789062",
+            "diverged": "false"}  # fmt: skip
+    assert results_differ({**want, "cost": "59.422673538896525",
+                           "final_error": "0.0016608909130925579"}, want) == []  # fmt: skip
+    assert results_differ({**want, "cost": "59.42541028664639"}, want) == ["cost"]
+    assert results_differ({**want, "diverged": "true"}, want) == ["diverged"]
+    assert results_differ({**want, "max_torque": "199.25"}, want) == ["max_torque"]
+
+
+def test_the_wire_pin_tolerates_a_flipped_rounding_not_a_changed_value() -> None:
+    f32 = codec.encode_input_torque
+    pinned = [f32(bytearray(8), 1.25).hex().upper(), f32(bytearray(8), -3.0).hex().upper()]
+    one_ulp = [f32(bytearray(8), 1.2500001).hex().upper(), pinned[1]]
+    assert frames_differ(one_ulp, pinned, "00E") is None
+    moved = [f32(bytearray(8), 1.2501).hex().upper(), pinned[1]]
+    assert "Input_Torque" in str(frames_differ(moved, pinned, "00E"))
+    assert frames_differ(pinned[:1], pinned, "00E") == "1 frames, pinned 2"
+    state = ["0000000001000000", "0000000008000000"]  # Axis_State 1 -> 8: exact
+    assert "Axis_State" in str(frames_differ(state[::-1], state, "001"))
 
 
 def test_the_frame_pin_has_teeth(tmp_path: Path) -> None:

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from pins import close_to_pin
 
 from firmware.core.controller import Controller
 from hil.scenario import controller_config, get_scenario, with_fields
@@ -14,13 +15,15 @@ from plant_emulator.physics.params import RobotParams
 from protocol.configtools import ConfigError
 
 #: Costs of trial seed 3 (180 s) in the ``paper`` scenario, computed on the code before
-#: the ``paper-literal`` scenario was added: ``paper`` must stay bit for bit.
+#: the ``paper-literal`` scenario was added: ``paper`` must not change. Pinned on one
+#: machine, so compared within the pin's tolerance on any other (tests/pins.py).
 PAPER_SEED3_COST = {"dual": 67.44407015140605, "tna": 67.8502262564418}
 
 
 def test_paper_scenario_cost_is_pinned() -> None:
     for mode, cost in PAPER_SEED3_COST.items():
-        assert run_trial(mode, seed=3, scenario="paper").cost == cost  # type: ignore[arg-type]
+        got = run_trial(mode, seed=3, scenario="paper").cost  # type: ignore[arg-type]
+        assert close_to_pin(got, cost), (mode, got, cost)
 
 
 def test_paper_literal_tna_gets_nominal_values_and_no_friction() -> None:
