@@ -7,7 +7,7 @@ in the ``Fault_Bits`` signal of the controller-status frame.
 
 Exit codes 0 (success), 1 (run failed, see the message) and 2 (user error: bad
 arguments or configuration) are shared by every ``dualcan`` subcommand; only the
-firmware node (``dualcan controller``) exits with its fault class 3-10. The commands
+firmware node (``dualcan controller``) exits with its fault class 3-11. The commands
 that orchestrate a run (``run``, ``jitter``) exit 1 and name the class.
 """
 
@@ -30,6 +30,9 @@ class Fault(enum.IntEnum):
     INTERNAL = 8  #: an unexpected exception inside the loop
     BUS_ERROR = 9  #: the CAN interface failed (send or receive raised)
     INTERRUPTED = 10  #: SIGINT/SIGTERM: a clean, requested stop
+    #: a frame with one of the firmware's transmit ids that it did not send: another
+    #: master is on the bus (protocol/onemaster.py); the safe stop ends with Estop
+    SECOND_SENDER = 11
 
     @property
     def bit(self) -> int:

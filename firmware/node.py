@@ -57,6 +57,7 @@ from firmware.steplog import StepLog
 from protocol import codec
 from protocol.configtools import MAX_SECONDS, ConfigError
 from protocol.hardware import CEILINGS, STALE_PERIODS_MAX, check_timeout
+from protocol.onemaster import SecondSenderWatch, firmware_own_ids
 from protocol.status import StatusWriter
 
 if TYPE_CHECKING:  # the node is given a built controller; NodeConfig alone needs no filterpy
@@ -221,6 +222,9 @@ class FirmwareNode:
         self.status = status or StatusWriter(None, "controller")
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.cls = codec.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
+        #: one master per identifier: frames with our transmit ids that we did not send
+        own = firmware_own_ids(self.cls)
+        self.one_master = SecondSenderWatch(own, names=own)
         ids = self.cls.ids
         c = codec
         self.n_cycles = None if cfg.seconds is None else round(cfg.seconds / self.T)
@@ -329,6 +333,7 @@ class FirmwareNode:
     def handle(self, msg: can.Message) -> None:
         """Classify, validate and store one frame. Never raises on bad input."""
         self.rx_total += 1
+        self.one_master.check(msg)  # counted; the loop stops on it (_check_one_master)
         kind = self.cls.classify_message(msg)
         self.counts[kind] += 1
         if kind == codec.ENCODER_RIGHT or kind == codec.ENCODER_LEFT:
@@ -456,6 +461,7 @@ class FirmwareNode:
             now = time.monotonic()
             if self._stop_reason is not None:
                 raise _StopError(Fault.INTERRUPTED, self._stop_reason)
+            self._check_one_master()
             if now >= t_end:
                 return False
             if now >= next_status:
@@ -525,7 +531,14 @@ class FirmwareNode:
         )
 
     # ================================================================ the loop
+    def _check_one_master(self) -> None:
+        """A frame with one of our transmit ids that we did not send: a second master
+        is on the bus (DESIGN.md, "One master per identifier"): stop, safely."""
+        if self.one_master.seen:
+            raise _StopError(Fault.SECOND_SENDER, self.one_master.describe())
+
     def _check_peers(self, waiting_since: float | None = None) -> None:
+        self._check_one_master()
         now = time.monotonic()
         for s in (0, 1):
             if now - self.hb_time[s] > self.cfg.heartbeat_timeout:
@@ -733,7 +746,9 @@ class FirmwareNode:
                     break
         except Exception:  # a broken bus cannot acknowledge: Estop below
             pass
-        if not self.acknowledged:
+        if not self.acknowledged or fault == Fault.SECOND_SENDER:
+            # a second master could command the axes back into closed loop: the Estop
+            # latches ESTOP_REQUESTED on the drives, until a person clears it
             tx_before = self.tx_errors
             for s in (0, 1):
                 self._send_quiet(self.m_estop[s])
@@ -755,6 +770,8 @@ class FirmwareNode:
                 + (" and the Estop" if self.estop_failed else "")
                 + " could not be sent"
             )
+        if self.estop_sent and self.fault == Fault.SECOND_SENDER:
+            return "; Estop sent (the other master could command the axes back into closed loop)"
         return (
             ""
             if self.acknowledged or not self.estop_sent
@@ -836,6 +853,7 @@ class FirmwareNode:
             "consumed": self.consumed,
             "foreign": self.foreign,
             "rx_budget_hits": self.rx_budget_hits,
+            "second_sender": self.one_master.summary(),
             "tx_errors": self.tx_errors,
             "core_fault": self.ctrl.fault,
             "loop": dataclasses.asdict(st) if st is not None else None,

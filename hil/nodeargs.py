@@ -144,9 +144,12 @@ def open_node_bus(
 
     ``accept``: the ids the node consumes, installed as acceptance filters unless
     ``--no-filters`` was given (then the node sees, counts and drops everything);
-    ``filters``: python-can ``can_filters`` to install instead (same rule).
+    ``filters``: python-can ``can_filters`` to install instead (same rule). The bus
+    never hands the node its own frames (:func:`protocol.onemaster.node_bus_options`).
     """
-    kw: dict[str, Any] = {}
+    from protocol.onemaster import node_bus_options
+
+    kw: dict[str, Any] = node_bus_options()  # never its own frames back: any is another's
     if (accept is not None or filters is not None) and not getattr(args, "no_filters", False):
         from protocol.codec import acceptance_filters
 

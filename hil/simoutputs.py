@@ -3,12 +3,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from hil.nodeargs import save_npz
 from hil.trial import TrialResult
+from protocol import strictjson
 
 
 def write_sim_outputs(out: Path, res: TrialResult, sc: Any) -> dict[str, Any]:
@@ -31,6 +31,6 @@ def write_sim_outputs(out: Path, res: TrialResult, sc: Any) -> dict[str, Any]:
 
     rec = write_sim_recording(out, dict(res.series), sc.T)
     summary["recording"] = rec
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.json").write_text(strictjson.dumps(summary) + "\n")
     summary["out"] = str(out)
     return summary

@@ -22,7 +22,8 @@ State machine, as a real drive behaves for the commands dualcan uses:
   WATCHDOG_TIMER_EXPIRED, IDLE, zero torque. As on ODrive, every CANSimple command
   addressed to the axis feeds it (``CANSimple::do_command`` calls
   ``watchdog_feed()`` first), the remote requests for its estimates included;
-* ``Estop``: ESTOP_REQUESTED latched, IDLE, zero torque;
+* ``Estop``: ESTOP_REQUESTED latched, IDLE, zero torque; the same when another node
+  sends with the drive's own ids (a second master, :mod:`protocol.onemaster`);
 * ``Clear_Errors``: clears the latched error (the axis stays IDLE);
 * overspeed (checked by the node after every internal step): with the profile's
   ``enable_overspeed_error``, |vel| > vel_limit_tolerance·vel_limit sets the
@@ -140,6 +141,12 @@ class EmulatedAxis:
 
     def estop(self) -> None:
         self._latch(codec.AXIS_ERROR_ESTOP_REQUESTED, "Estop")
+
+    def second_sender(self, what: str) -> None:
+        """Another node sends with this drive's ids: it stops as on an Estop (latched
+        until Clear_Errors). A real ODrive 0.5 ignores such frames (docs/protocol.md)."""
+        why = f"second sender ({what}), stopped as on Estop"
+        self._latch(codec.AXIS_ERROR_ESTOP_REQUESTED, why)
 
     def clear_errors(self) -> None:
         if self.error:

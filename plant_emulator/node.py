@@ -42,9 +42,12 @@ from plant_emulator.physics.plant import Plant
 from protocol import codec
 from protocol.configtools import MAX_SECONDS, ConfigError
 from protocol.hardware import HardwareProfile, check_timeout, load_profile
+from protocol.onemaster import SecondSenderWatch, emulator_own_ids, emulator_request_ids
 from protocol.status import StatusWriter
 
 TWO_PI = 2.0 * math.pi
+#: ODrive 0.5's ``ODrive.Can.Error`` DUPLICATE_CAN_IDS: another node uses our ids
+CAN_ERROR_DUPLICATE_CAN_IDS = 0x1
 
 Clock = Literal["lockstep", "realtime"]
 
@@ -120,6 +123,12 @@ class EmulatorNode:
         self.watchdog_timeout = wd
         self.axes = (EmulatedAxis("0 (right)", wd, hardware),
                      EmulatedAxis("1 (left)", wd, hardware))  # fmt: skip
+        own = emulator_own_ids(self.classifier)
+        #: one master per identifier: frames with our drives' (or truth) ids, not ours
+        self.one_master = SecondSenderWatch(
+            own, names=own, request_ids=emulator_request_ids(self.classifier)
+        )
+        self.can_error = 0  # ODrive's ODrive.Can.Error bits (DUPLICATE_CAN_IDS)
         ids = self.classifier.ids
         c = codec
         self._hb = (_msg(ids[c.HEARTBEAT_RIGHT]), _msg(ids[c.HEARTBEAT_LEFT]))
@@ -186,6 +195,7 @@ class EmulatorNode:
         """One received frame: classify, decode, act. Never raises on bad input."""
         self.rx_total += 1
         self._last_rx = self.now()
+        self.one_master.check(msg)  # counted; the loop stops the drives (_check_one_master)
         if msg.is_remote_frame and not msg.is_extended_id:
             side = self._rtr_side.get(msg.arbitration_id)
             if side is not None:
@@ -317,6 +327,21 @@ class EmulatorNode:
                 self._drain_events()
                 self.send_heartbeats()  # report the error promptly
 
+    def _check_one_master(self) -> None:
+        """Another node sent with our drives' ids (or our truth ids): both drives stop
+        as on an Estop, once, and say so at once in a heartbeat (DESIGN.md, "One
+        master per identifier"; a real ODrive 0.5 ignores them: docs/protocol.md)."""
+        if not self.one_master.seen or self.can_error & CAN_ERROR_DUPLICATE_CAN_IDS:
+            return
+        self.can_error |= CAN_ERROR_DUPLICATE_CAN_IDS
+        what = self.one_master.describe()
+        first = self.one_master.first or {"id": 0}
+        for ax in self.axes:
+            ax.second_sender(f"id {first['id']:#05x}")
+        self._drain_events()
+        self.log(f"dualcan emulator: FAULT second-sender: {what}; axes IDLE, torque 0")
+        self.send_heartbeats()
+
     def _sim_done(self) -> bool:
         m = self.cfg.max_sim_seconds
         return m is not None and self.sim_step * self.plant.cfg.T >= m - 1e-12
@@ -334,6 +359,8 @@ class EmulatorNode:
 
     def _update_status(self) -> None:
         fault = next((f"axis-error-{ax.error:#x}" for ax in self.axes if ax.error), None)
+        if self.can_error:
+            fault = "second-sender"
         self.status.update(
             state="armed" if self.armed else "waiting",
             clock=self.cfg.clock,
@@ -356,6 +383,8 @@ class EmulatorNode:
         if self.exit_reason.startswith("bus error"):
             self._bus_lost()
             return 1
+        if self.can_error:
+            return 1  # another master drove our ids: never a clean end
         if self.exit_reason.startswith("no frame"):
             return 0 if self.clean_idle else 1
         return 0
@@ -406,6 +435,7 @@ class EmulatorNode:
                 self.handle(msg)
             now = self.now()
             self._check_watchdogs(now)
+            self._check_one_master()
             if not self.armed and self.closed_loop:
                 self.armed = True
                 self.log("dualcan emulator: both axes in closed loop: lockstep starts")
@@ -568,6 +598,7 @@ class EmulatorNode:
                 msg = self._recv(0.0) if self.now() < wake else None
             now = self.now()
             self._check_watchdogs(now)
+            self._check_one_master()
             if not self.armed and self.closed_loop:
                 self.armed = True
                 self._t0, self._tick = now, 0
@@ -580,6 +611,9 @@ class EmulatorNode:
     def summary(self) -> dict[str, object]:
         return {
             "exit_reason": self.exit_reason,
+            "fault": "second-sender" if self.can_error else None,
+            "can_error": self.can_error,
+            "second_sender": self.one_master.summary(),
             "clock": self.cfg.clock,
             "sim_steps": self.sim_step,
             "published": self.published,

@@ -7,12 +7,13 @@ any of them. ``time`` is Unix time of the write; ``fault`` is null or a fault la
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from protocol import strictjson
 
 
 def write_status(path: str | os.PathLike[str], **fields: Any) -> None:
@@ -24,7 +25,7 @@ def write_status(path: str | os.PathLike[str], **fields: Any) -> None:
     target = Path(path)
     record: dict[str, Any] = {"fault": None, **fields}
     record.setdefault("time", time.time())
-    text = json.dumps(record, default=str, sort_keys=True) + "\n"
+    text = strictjson.dumps(record, indent=None, sort_keys=True) + "\n"
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:

@@ -9,7 +9,7 @@ instant.
 Exit codes (the README's table): 0 success, 1 the run failed (the message names the
 fault class), 2 user error (bad arguments or configuration: one line naming the
 problem, never a traceback), 130 stopped by SIGINT/SIGTERM, and for ``controller``
-alone the firmware's fault classes 3-10 (:class:`firmware.faults.Fault`).
+alone the firmware's fault classes 3-11 (:class:`firmware.faults.Fault`).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         "(Bugeja & Fabri). Firmware, plant emulator, HIL dry runs, timing, Monte Carlo.",
         epilog="Run 'dualcan COMMAND --help' for a command's options. "
         "Exit codes: 0 ok, 1 run failed, 2 usage/config error, 130 interrupted; "
-        "controller: 3-10 its fault class.",
+        "controller: 3-11 its fault class.",
     )
     parser.add_argument("--version", action="version", version=f"dualcan {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)

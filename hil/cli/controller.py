@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +20,7 @@ from hil.nodeargs import (
     save_npz,
 )
 from hil.stall import cycle_stall
+from protocol import strictjson
 
 
 # long because one add_argument per option, in --help order
@@ -114,10 +114,11 @@ def run(args: argparse.Namespace) -> int:
     from protocol import codec
 
     spec = node_faults(args, faults)
-    bus = open_node_bus(
-        args,
-        accept=codec.firmware_rx_ids(codec.FrameClassifier(ncfg.right_node, ncfg.left_node)),
-    )
+    from protocol.onemaster import firmware_own_ids
+
+    cls = codec.FrameClassifier(ncfg.right_node, ncfg.left_node)
+    # what it consumes, and its own transmit ids: another sender of those is a fault
+    bus = open_node_bus(args, accept=codec.firmware_rx_ids(cls) + list(firmware_own_ids(cls)))
     bus = with_faults(bus, spec)
     node = FirmwareNode(bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"))
     if args.steps_out:
@@ -144,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
 def _save_outputs(args: argparse.Namespace, node: Any, T: float) -> None:
     """--summary, --timing-out and --steps-out, whatever ended the run."""
     if args.summary:
-        Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
+        Path(args.summary).write_text(strictjson.dumps(node.summary()) + "\n")
     if args.timing_out:
         save_npz(args.timing_out, {"T": T, **node.timing_arrays()})
     if node.steps is not None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from hil.nodeargs import (
@@ -15,6 +14,7 @@ from hil.nodeargs import (
     period,
     save_npz,
 )
+from protocol import strictjson
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -89,8 +89,14 @@ def run(args: argparse.Namespace) -> int:
     from plant_emulator.cansimple import odrive_filters
 
     spec = node_faults(args, faults)
-    # ODrive's own subscription: every command id of both nodes (mask 0x7E0)
-    bus = open_node_bus(args, filters=odrive_filters(ncfg.right_node, ncfg.left_node))
+    from protocol.codec import FrameClassifier, acceptance_filters
+    from protocol.onemaster import emulator_own_ids
+
+    # ODrive's own subscription: every command id of both nodes (mask 0x7E0); and the
+    # emulator's own transmit ids, whose frames from another sender are a fault
+    own = emulator_own_ids(FrameClassifier(ncfg.right_node, ncfg.left_node))
+    filters = odrive_filters(ncfg.right_node, ncfg.left_node) + acceptance_filters(list(own))
+    bus = open_node_bus(args, filters=filters)
     bus = with_faults(bus, spec)
     plant = Plant(plant_config(sc, args.seed))
     node = EmulatorNode(bus, plant, ncfg, StatusWriter(args.status_file, "emulator"), hardware=hw)
@@ -104,6 +110,6 @@ def run(args: argparse.Namespace) -> int:
         if args.timing_out:
             save_npz(args.timing_out, node.estimate_arrays())
         if args.summary:
-            Path(args.summary).write_text(json.dumps(node.summary(), indent=2, default=str))
+            Path(args.summary).write_text(strictjson.dumps(node.summary()) + "\n")
         bus.shutdown()
     return code

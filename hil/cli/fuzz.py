@@ -19,13 +19,13 @@ so that a shared file with a typo fails here too) and otherwise ignored.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import threading
 from pathlib import Path
 from typing import Any
 
 from hil.nodeargs import add_bus_arguments, install_stop_handlers
+from protocol import strictjson
 
 PROG = "dualcan fuzz"
 
@@ -71,7 +71,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--kinds",
         help="comma-separated kinds or groups (default: all): random, badlen, flood, encoder, "
-        "torque, heartbeat, state, estop, foreign, rtr; groups all, nan, absorb, disrupt",
+        "torque, heartbeat, state, estop, foreign, rtr, project; groups all, nan, absorb, disrupt",
     )
     p.add_argument(
         "--rate", type=_rate, help="frames per second, or 'max' (default) as fast as possible"
@@ -130,8 +130,8 @@ def run(args: argparse.Namespace) -> int:
         report.reason = why[0]
     doc = report.to_dict()
     if args.summary:
-        Path(args.summary).write_text(json.dumps(doc, indent=2) + "\n")
+        Path(args.summary).write_text(strictjson.dumps(doc) + "\n")
     if args.json:
-        print(json.dumps(doc), flush=True)
+        print(strictjson.dumps(doc, indent=None), flush=True)
     print(f"{PROG}: {report.line()}", file=sys.stderr, flush=True)
     return 0 if report.ok else 1

@@ -13,12 +13,12 @@ unusable. See :mod:`hil.replay.engine` for how cycles are reconstructed.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from firmware.core.config import MODES
 from hil.nodeargs import period
 from hil.scenario import SCENARIOS
+from protocol import strictjson
 
 PROG = "dualcan replay"
 
@@ -57,7 +57,11 @@ def _note(text: str) -> None:
 def _fail(args: argparse.Namespace, msg: str, notes: list[str] | None = None) -> int:
     """Exit 2 with one line on stderr (and, with --json, a JSON object on stdout)."""
     if args.json:
-        print(json.dumps({"ok": False, "exit_code": 2, "error": msg, "notes": notes or []}))
+        print(
+            strictjson.dumps(
+                {"ok": False, "exit_code": 2, "error": msg, "notes": notes or []}, indent=None
+            )
+        )
     else:
         for note in notes or []:
             _note(note)
@@ -98,7 +102,7 @@ def _run(args: argparse.Namespace) -> int:
         )
     code = exit_code(done.result, done.clock, args.strict)
     if args.json:
-        print(json.dumps(json_document(done, args.log, code), indent=2))
+        print(strictjson.dumps(json_document(done, args.log, code)))
         return code
     print(header(done, args.log))
     for note in done.notes:

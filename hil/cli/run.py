@@ -190,7 +190,8 @@ def _print_outcome(s: dict[str, Any]) -> None:
             f"final error {s['final_error']:.4f}, max |tau| {s['max_torque']:.2f} N·m"
         )
     else:
-        why = s["interrupted"] or procs["controller"]["reason"] or "see summary.json"
+        why = s.get("fault_reason") or s["interrupted"] or procs["controller"]["reason"]
+        why = why or "see summary.json"
         what = f"{s['fault']} ({why})" if s["fault"] != why else why
         print(
             f"FAILED: {what}; controller exit {procs['controller']['returncode']}, "

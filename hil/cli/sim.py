@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -11,6 +10,7 @@ from typing import TYPE_CHECKING
 from firmware.core.config import MODES
 from hil.nodeargs import add_hardware_argument
 from hil.scenario import SCENARIOS
+from protocol import strictjson
 
 if TYPE_CHECKING:
     from hil.trial import TrialResult
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
         summary = write_sim_outputs(Path(args.out), res, sc)
     if args.json:
-        print(json.dumps(summary))
+        print(strictjson.dumps(summary, indent=None))
     else:
         print(drive_limits_line(hw))
         print(_result_line(res, sc.name, summary["seconds"]))

@@ -11,8 +11,8 @@ kind         frames
 ===========  ==========================================================================
 random       random 11-bit ID (1/16 extended 29-bit, 1/32 remote), random DLC 0..8,
              random payload; never a well-formed axis frame, nor one an ODrive acts
-             on (a random command or estimate would be a forgery, not noise: those
-             are the other kinds)
+             on, nor any id a dualcan node transmits (a random command or estimate
+             would be a forgery, not noise: those are the other kinds)
 badlen       an ID dualcan uses, with a DLC its frame never has (for an axis
              setter, too short for its signal: an ODrive takes a longer one)
 flood        ID 0x000 (the highest priority: a babbling node wins every arbitration)
@@ -27,16 +27,21 @@ state        out-of-order axis commands: Set_Axis_State (IDLE, CLOSED_LOOP, unde
              states), Set_Controller_Mode (any modes), Clear_Errors
 estop        Estop to an axis
 foreign      well-formed frames that are nobody's business here: CANSimple commands
-             to other node IDs, forged project frames (controller status, telemetry,
-             Sim_Pose)
+             to other node IDs
+project      forged project frames: controller status, telemetry (the firmware's
+             ids), Sim_Pose (the emulator's)
 rtr          remote (RTR) frames: Get_Encoder_Estimates of the axes, or random IDs
 ===========  ==========================================================================
 
-Groups: ``all`` (every kind), ``nan`` (encoder, torque), ``absorb`` (random, badlen,
-flood, encoder, foreign, rtr: what a correct node must absorb *and keep running*),
-``disrupt`` (torque, heartbeat, state, estop: what must make a correct system go
-safe). Each kind draws from its own ``random.Random`` seeded from ``(seed, kind)``
-and the kind of each frame from another, so one seed gives one frame sequence.
+Groups: ``all`` (every kind), ``nan`` (encoder, torque), ``absorb`` (random, flood,
+foreign, rtr: what a correct node must absorb *and keep running*), ``disrupt``
+(badlen, encoder, torque, heartbeat, state, estop, project: what must make a correct
+system go safe). Every ``disrupt`` kind but ``estop`` sends with some dualcan node's own
+transmit ids, so that node stops on it as on a second master (``second-sender``,
+:mod:`protocol.onemaster`); an Estop stops the drives by itself.
+
+Each kind draws from its own ``random.Random`` seeded from ``(seed, kind)`` and the kind
+of each frame from another, so one seed gives one frame sequence.
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ import can
 from plant_emulator.cansimple import acted_on, refused_lengths
 from protocol import codec
 from protocol.configtools import ConfigError
+from protocol.onemaster import emulator_own_ids, firmware_own_ids
 
 __all__ = ["GROUPS", "KINDS", "FrameFuzzer", "parse_kinds"]
 
@@ -65,12 +71,13 @@ KINDS: tuple[str, ...] = (
     "estop",
     "foreign",
     "rtr",
+    "project",
 )
 GROUPS: dict[str, tuple[str, ...]] = {
     "all": KINDS,
     "nan": ("encoder", "torque"),
-    "absorb": ("random", "badlen", "flood", "encoder", "foreign", "rtr"),
-    "disrupt": ("torque", "heartbeat", "state", "estop"),
+    "absorb": ("random", "flood", "foreign", "rtr"),
+    "disrupt": ("badlen", "encoder", "torque", "heartbeat", "state", "estop", "project"),
 }
 
 _F32 = struct.Struct("<f")
@@ -146,6 +153,10 @@ class FrameFuzzer:
                 and k not in (codec.CLEAR_ERRORS_RIGHT, codec.CLEAR_ERRORS_LEFT)
             }
         )
+        #: every id a dualcan node transmits: a frame on one is a forgery, never noise
+        self._owned = frozenset(firmware_own_ids(self.classifier)) | frozenset(
+            emulator_own_ids(self.classifier)
+        )
         taken = {right, left, codec.FIRMWARE_NODE, codec.SIM_NODE}
         self._other_nodes = [n for n in range(codec.MAX_NODE + 1) if n not in taken]
         self._axis_cmds = (
@@ -211,8 +222,10 @@ class FrameFuzzer:
         while True:
             arb, dlc = rng.getrandbits(11), rng.randint(0, 8)
             kind = cls.classify(arb, dlc)
-            if not codec.AXIS_KIND_FIRST <= kind <= codec.AXIS_KIND_LAST and not acted_on(
-                arb, dlc, *self._axis_nodes
+            if (
+                not codec.AXIS_KIND_FIRST <= kind <= codec.AXIS_KIND_LAST
+                and not acted_on(arb, dlc, *self._axis_nodes)
+                and arb not in self._owned
             ):
                 break
         if r < 0.0625 + 0.06 + 0.03:
@@ -273,10 +286,11 @@ class FrameFuzzer:
         return _std(self._axis_id(rng, codec.CMD_ESTOP), rng.randbytes(rng.choice((0, 0, 8))))
 
     def _foreign(self, rng: random.Random) -> can.Message:
-        if rng.random() < 0.6:
-            cmd, dlc = rng.choice(self._axis_cmds)
-            node = rng.choice(self._other_nodes)
-            return _std(codec.arbitration_id(node, cmd), rng.randbytes(dlc))
+        cmd, dlc = rng.choice(self._axis_cmds)
+        node = rng.choice(self._other_nodes)
+        return _std(codec.arbitration_id(node, cmd), rng.randbytes(dlc))
+
+    def _project(self, rng: random.Random) -> can.Message:
         return _std(rng.choice(self._project_ids), rng.randbytes(8))
 
     def _rtr(self, rng: random.Random) -> can.Message:

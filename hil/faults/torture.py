@@ -17,7 +17,6 @@ after the other (2 cores: parallel realtime runs would time each other). Writes
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import sys
@@ -34,6 +33,7 @@ from hil.nodeargs import duration, period
 from hil.scenario import get_scenario, with_fields
 from hil.stall import StallPlan
 from hil.trial import run_trial
+from protocol import strictjson
 
 LOSSY = "drop=0.05,delay=uniform:0:2ms,dir=recv"
 
@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
                   "command": " ".join(["python -m hil.faults.torture", *(argv or sys.argv[1:])]),
                   "options": {k: v for k, v in vars(args).items()}, "cells": rows,
                   "runs": runs_by_cell}  # fmt: skip
-        (root / "torture.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+        (root / "torture.json").write_text(strictjson.dumps(report) + "\n")
     print(table(rows))
     print(f"outputs: {root}/torture.json")
     return 0

@@ -1,7 +1,10 @@
-"""What a run's ``can.log`` holds: frame counts by kind and the torque sequence per axis."""
+"""What a run's ``can.log`` holds: frame counts by kind, the torque sequence per axis, and
+every torque setpoint a drive would take (for the run's verdict: :func:`torque_verdict`)."""
 
 from __future__ import annotations
 
+import math
+import struct
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -23,9 +26,14 @@ def log_frames(path: Path) -> dict[str, Any]:
         return _tally(_kind_of_line(line) for line in _lines(path))
     except (ValueError, IndexError):
         return _tally(
-            (codec.classify_message(m), frame_name(m), bytes(m.data))
+            (codec.classify_message(m), frame_name(m), bytes(m.data), _data_id(m))
             for m in can.LogReader(str(path))
         )
+
+
+def _data_id(m: can.Message) -> int:
+    """The 11-bit id of a standard data frame, else -1."""
+    return -1 if m.is_extended_id or m.is_remote_frame or m.is_error_frame else m.arbitration_id
 
 
 def _lines(path: Path) -> Iterator[str]:
@@ -35,32 +43,81 @@ def _lines(path: Path) -> Iterator[str]:
                 yield line
 
 
-def _kind_of_line(line: str) -> tuple[int, str, bytes]:
-    """``(kind, name, payload)`` of one candump line, as ``codec.classify_message`` and
-    ``frame_name`` say of the message ``can.LogReader`` makes of it."""
+def _kind_of_line(line: str) -> tuple[int, str, bytes, int]:
+    """``(kind, name, payload, id)`` of one candump line, as ``codec.classify_message``
+    and ``frame_name`` say of the message ``can.LogReader`` makes of it (id: that of a
+    standard data frame, else -1)."""
     ident, _, data = line.split()[2].partition("#")
     if data[:1] == "#":  # CAN FD: flags digit, then the payload
         data = data[2:]
     classify = codec.DEFAULT_CLASSIFIER.classify
     if len(ident) > 3:  # extended or error frame
-        return codec.UNKNOWN, codec.kind_name(codec.UNKNOWN), b""
+        return codec.UNKNOWN, codec.kind_name(codec.UNKNOWN), b"", -1
     if data[:1] in ("R", "r"):
         rtr = RTR_NAMES.get(classify(int(ident, 16), codec.FRAME_LEN))
-        return codec.UNKNOWN, rtr or codec.kind_name(codec.UNKNOWN), b""
+        return codec.UNKNOWN, rtr or codec.kind_name(codec.UNKNOWN), b"", -1
     payload = bytes.fromhex(data)
-    kind = classify(int(ident, 16), len(payload))
-    return kind, codec.kind_name(kind), payload
+    arb = int(ident, 16)
+    kind = classify(arb, len(payload))
+    return kind, codec.kind_name(kind), payload, arb
 
 
-def _tally(frames: Iterable[tuple[int, str, bytes]]) -> dict[str, Any]:
+#: Set_Input_Torque of the default axes; a drive takes any DLC from 4 (ODrive reads the
+#: float at bytes 0..3 whatever the DLC: plant_emulator/cansimple.py)
+_TORQUE_IDS = (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT)
+_TORQUE_MIN_DLC = 4
+_F32 = struct.Struct("<f")
+
+
+def _tally(frames: Iterable[tuple[int, str, bytes, int]]) -> dict[str, Any]:
+    """Counts by name; ``torques``: the DBC's torque frames (DLC 8) per axis;
+    ``setpoints``: every torque frame a drive takes (DLC 4..8), either axis, in order."""
     counts: dict[str, int] = {}
     torques: tuple[list[float], list[float]] = ([], [])
+    setpoints: list[float] = []
     n = 0
-    for kind, name, data in frames:
+    for kind, name, data, arb in frames:
         n += 1
         counts[name] = counts.get(name, 0) + 1
         if kind in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT):
             t = codec.decode_input_torque(data)
             if t is not None:
                 torques[kind & 1].append(t)
-    return {"total": n, "by_kind": counts, "torques": torques}
+        if arb in _TORQUE_IDS and len(data) >= _TORQUE_MIN_DLC:
+            setpoints.append(_F32.unpack_from(data)[0])
+    return {"total": n, "by_kind": counts, "torques": torques, "setpoints": setpoints}
+
+
+def torque_verdict(setpoints: list[float], limit: float | None) -> dict[str, Any]:
+    """What the torque frames on the bus asked of the drives, against ``limit`` [N·m]
+    (the firmware's saturation; None: no limit to hold them to).
+
+    ``max_abs``: the largest finite |τ|; ``non_finite``: NaN/±inf setpoints, counted
+    (never part of ``max_abs``, never written as Infinity); ``over_limit``: finite
+    setpoints beyond ``limit`` as float32 carries it. Our firmware sends neither: any
+    is another sender's, and fails the run (``unsafe-torque-frames``)."""
+    lim32 = None if limit is None else codec.f32(limit)
+    finite = [abs(t) for t in setpoints if math.isfinite(t)]
+    over = 0 if lim32 is None else sum(1 for a in finite if a > lim32)
+    return {
+        "frames": len(setpoints),
+        "max_abs": max(finite, default=0.0),
+        "non_finite": len(setpoints) - len(finite),
+        "over_limit": over,
+        "limit": limit,
+    }
+
+
+def describe_torque_verdict(v: dict[str, Any]) -> str | None:
+    """One line naming what is wrong with the torque frames, or None if nothing."""
+    parts = []
+    if v["non_finite"]:
+        parts.append(f"{v['non_finite']} non-finite")
+    if v["over_limit"]:
+        parts.append(f"{v['over_limit']} beyond ±{v['limit']:g} N·m (max {v['max_abs']:.4g})")
+    if not parts:
+        return None
+    return (
+        f"can.log: {' and '.join(parts)} of {v['frames']} torque frames: not our firmware's "
+        "(it saturates and never sends a non-finite torque): another sender"
+    )

@@ -4,7 +4,7 @@ code of the orchestrating commands."""
 
 from __future__ import annotations
 
-import json
+import math
 import subprocess
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -12,10 +12,11 @@ from typing import Any
 
 from firmware.faults import Fault
 from hil.grid import evaluate_truth, reference_path
-from hil.launcher.canlog import log_frames
+from hil.launcher.canlog import describe_torque_verdict, log_frames, torque_verdict
 from hil.launcher.options import RunOptions
 from hil.launcher.processes import describe, read_json, tail
 from hil.launcher.supervise import Outcome
+from protocol import strictjson
 
 #: exit code of a run stopped by SIGINT/SIGTERM (128 + SIGINT, as a shell reports it)
 INTERRUPTED_EXIT = 130
@@ -71,10 +72,19 @@ def write_outputs(
 ) -> tuple[int, dict[str, Any]]:
     """``summary.json``, ``run.mcap`` and ``path.png`` of a finished run; its exit code."""
     procs = process_results(out, *nodes)
-    c = procs["controller"]
+    c, e = procs["controller"], procs["emulator"]
     truth = evaluate_truth(out / "truth.npz", sc, n_steps, c.summary)
-    ok = c.returncode == 0 and found.interrupted is None and found.died_first is None
-    summary = _summary(opts, out, sc, n_steps, procs, wall, found, truth, ok)
+    frames = log_frames(out / "can.log")
+    torque = torque_verdict(frames["setpoints"], _torque_limit(c.summary, e.summary))
+    bus_fault = bus_verdict(e.summary, torque)
+    ok = (
+        c.returncode == 0
+        and found.interrupted is None
+        and found.died_first is None
+        and bus_fault is None
+    )
+    summary = _summary(opts, out, sc, n_steps, procs, wall, found, truth, ok, frames)
+    _add_bus_verdict(summary, torque, bus_fault)
     from hil.recording.writer import write_run_recording
 
     summary["recording"] = (
@@ -82,13 +92,52 @@ def write_outputs(
         if opts.recording
         else {"written": False, "reason": "--no-mcap"}
     )
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    (out / "summary.json").write_text(strictjson.dumps(summary) + "\n")
     if truth is not None and len(truth["pose"]):
         fault = (c.summary or {}).get("fault") or f"controller exit {c.returncode}"
         died = found.died_first and f"{found.died_first} died"
         why = None if ok else (found.interrupted or died or fault)
         _plot_path(opts, out, sc, n_steps, truth, summary["cost"], why)
     return run_exit_code(ok, found.interrupted), summary
+
+
+def _torque_limit(ctl: dict[str, Any] | None, emu: dict[str, Any] | None) -> float | None:
+    """The limit the bus's torque frames are held to: the firmware's saturation, else
+    the drives' (a run without limits: None)."""
+    lim = (ctl or {}).get("torque_limit")
+    if lim is None:
+        lim = ((emu or {}).get("drive_limits") or {}).get("torque_limit")
+    return float(lim) if isinstance(lim, int | float) else None
+
+
+def bus_verdict(emu: dict[str, Any] | None, torque: dict[str, Any]) -> tuple[str, str] | None:
+    """What the bus itself says of a run, beyond the controller's exit: the emulated
+    drives saw a second sender of their ids, or can.log holds torque frames our
+    firmware never sends. ``(fault, reason)`` or None."""
+    e = emu or {}
+    if e.get("fault") == "second-sender":
+        first = (e.get("second_sender") or {}).get("first") or {}
+        return "second-sender", (
+            f"the emulated drives saw a frame with their id {first.get('id', '?')} that they "
+            "did not send: another master is on the bus"
+        )
+    why = describe_torque_verdict(torque)
+    return None if why is None else ("unsafe-torque-frames", why)
+
+
+def _add_bus_verdict(
+    summary: dict[str, Any], torque: dict[str, Any], bus_fault: tuple[str, str] | None
+) -> None:
+    """``max_torque`` (the largest finite |τ| of every torque frame a drive takes),
+    ``torque_frames`` and ``bus_fault``; the bus's fault names the run's when the
+    controller did not name one of its own, or only saw its consequence (the drives
+    stopped: axis-error)."""
+    summary["max_torque"] = torque["max_abs"]
+    summary["torque_frames"] = torque
+    summary["bus_fault"] = None if bus_fault is None else dict(zip(("fault", "reason"), bus_fault))
+    own = (summary.get("controller") or {}).get("fault")
+    if bus_fault is not None and own in (None, "axis-error"):
+        summary["fault"], summary["fault_reason"] = bus_fault
 
 
 def _summary(
@@ -101,10 +150,10 @@ def _summary(
     found: Outcome,
     truth: dict[str, Any] | None,
     ok: bool,
+    frames: dict[str, Any],
 ) -> dict[str, Any]:
     """summary.json's document (without ``recording``), keys in their documented order."""
     c = procs["controller"]
-    frames = log_frames(out / "can.log")
     cycles = (c.summary or {}).get("cycles", 0)
     loop_s = (c.summary or {}).get("loop_s")
     fault = None if ok else (c.summary or {}).get("fault") or c.reason or found.interrupted
@@ -112,6 +161,7 @@ def _summary(
     return {
         "ok": ok,
         "fault": fault,  #: the controller's fault class, else what ended the run
+        "fault_reason": None if ok else (c.reason or found.interrupted),
         "options": asdict(opts),
         "out": str(out),
         "scenario": sc.name,
@@ -123,7 +173,9 @@ def _summary(
         "cost_source": f"truth.npz (float64 true pose) on {truth['grid']}" if truth else None,
         "evaluation": {k: v for k, v in truth.items() if k != "pose"} if truth else None,
         "final_error": truth["final_error"] if truth else None,
-        "max_torque": max((abs(t) for t in tr + tl), default=0.0),
+        "max_torque": max((abs(t) for t in tr + tl if math.isfinite(t)), default=0.0),
+        "torque_frames": None,  #: torque_verdict of every torque frame on the bus
+        "bus_fault": None,  #: what the bus says, beyond the controller's exit
         "saturation": saturation_summary(c.summary, procs["emulator"].summary),
         "interrupted": found.interrupted,
         "died_first": found.died_first,

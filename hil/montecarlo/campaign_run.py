@@ -15,6 +15,7 @@ from typing import Any
 from hil.montecarlo.campaign import CAMPAIGN, Campaign, TrialSpec
 from hil.montecarlo.results import RESULTS, read_results
 from hil.montecarlo.runner import Progress, ResultsFile, Trials, code_version, run_trials
+from protocol import strictjson
 from protocol.configtools import ConfigError
 
 
@@ -56,7 +57,7 @@ def prepare_out(out: Path, campaign: Campaign, resume: bool) -> tuple[list[dict[
 
 def write_campaign_json(out: Path, campaign: Campaign, extra: Mapping[str, Any]) -> None:
     data = {**campaign.to_json(), **extra}
-    (out / CAMPAIGN).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    (out / CAMPAIGN).write_text(strictjson.dumps(data) + "\n", encoding="utf-8")
 
 
 def _start(out: Path, campaign: Campaign, resume: bool) -> tuple[list[dict[str, str]], int]:

@@ -16,6 +16,7 @@ from hil.montecarlo.campaign_run import prepare_out, write_campaign_json
 from hil.montecarlo.design import DESIGN, DesignRun, cell_id
 from hil.montecarlo.results import RESULTS
 from hil.montecarlo.runner import Progress, ResultsFile, Trials, code_version, run_trials
+from protocol import strictjson
 from protocol.configtools import ConfigError
 
 
@@ -46,7 +47,7 @@ def _prepare(run: DesignRun, out: Path, resume: bool) -> None:
         raise ConfigError(f"--out: {out} already holds a design; use --resume or a new folder")
     out.mkdir(parents=True, exist_ok=True)
     data = {**run.to_json(), "code": code_version()}
-    path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    path.write_text(strictjson.dumps(data) + "\n", encoding="utf-8")
 
 
 def _open_cells(run: DesignRun, out: Path, resume: bool) -> dict[str, ResultsFile]:

@@ -3,34 +3,19 @@
 
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 from typing import Any
 
 from hil.montecarlo.campaign import Campaign
 from hil.montecarlo.report import format_report
 from hil.montecarlo.stats import summarise
-
-
-def _json(x: Any) -> Any:
-    return str(x)
-
-
-def _clean(x: Any) -> Any:
-    """JSON-safe: NaN and infinities become null (json.dumps would write NaN)."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    return x
+from protocol import strictjson
 
 
 def dump_json(summary: dict[str, Any]) -> str:
-    """A summary as the JSON text written (indented, NaN as null, others by ``str``)."""
-    return json.dumps(_clean(summary), indent=2, default=_json, allow_nan=False) + "\n"
+    """A summary as the JSON text written: strict JSON, a non-finite value as null and
+    named under ``non_finite`` (:mod:`protocol.strictjson`), others by ``str``."""
+    return strictjson.dumps(summary) + "\n"
 
 
 def write_outputs(

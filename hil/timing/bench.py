@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import time
 from typing import Any
 
@@ -23,6 +22,7 @@ from firmware.core.config import MODES, ControllerConfig
 from firmware.core.controller import Controller
 from hil.trial import run_trial
 from plant_emulator.physics.plant import Plant, PlantConfig
+from protocol import strictjson
 
 
 def _pct(a: list[int]) -> dict[str, float]:
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         phys_us = report["physics_interval"]["median_us"]  # type: ignore[index]
         report["lockstep"] = lockstep_report(args.lockstep, step_us, phys_us)
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(strictjson.dumps(report))
         return 0
     print(f"{'controller step':<20}{'median µs':>12}{'p99 µs':>10}{'filterpy µs':>13}{'share':>8}")
     for m, r in report["step"].items():  # type: ignore[attr-defined]

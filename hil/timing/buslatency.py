@@ -40,6 +40,7 @@ from typing import IO
 import can
 import numpy as np
 
+from protocol import strictjson
 from protocol.bus import open_bus
 from protocol.remote import EmbeddedBusServer
 
@@ -327,7 +328,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         st = run_pingpong(
             args.url, args.seconds, args.burst, nodelay=not args.no_nodelay, period=args.period
         )
-        print(json.dumps(dataclasses.asdict(st)) if args.json else st.line(), flush=True)
+        print(
+            strictjson.dumps(dataclasses.asdict(st), indent=None) if args.json else st.line(),
+            flush=True,
+        )
         return 0
     if args.cmd == "compare":
         from hil.timing.buscompare import compare, format_compare

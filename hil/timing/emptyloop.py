@@ -8,7 +8,6 @@ miss counts, as a table, and optionally a PNG and a JSON report.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -27,6 +26,7 @@ from hil.timing.cyclictest import (
 from hil.timing.duration import duration_arg
 from hil.timing.plot import plot_jitter
 from hil.timing.table import format_table
+from protocol import strictjson
 
 
 @dataclass
@@ -146,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.plot:
         print(f"plot: {plot_jitter(report, args.plot)}")
     if args.json:
-        args.json.write_text(json.dumps(to_json(report), indent=2) + "\n")
+        args.json.write_text(strictjson.dumps(to_json(report)) + "\n")
         print(f"json: {args.json}")
     if opt.cyclictest and report["cyclictest"] is None:
         print(CYCLICTEST_MISSING, file=sys.stderr)

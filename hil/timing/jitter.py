@@ -28,6 +28,7 @@ from hil.timing.cyclictest import (
 from hil.timing.options import JitterOptions
 from hil.timing.plot import plot_report
 from hil.timing.report import build_report, load_npz, to_json
+from protocol import strictjson
 
 if TYPE_CHECKING:
     from hil.launcher import RunOptions
@@ -162,7 +163,7 @@ def _save_cyclictest(path: Path, ct: CyclictestResult) -> None:
 def _write(report: dict[str, Any], out: Path, plot: bool) -> None:
     if plot and report.get("_samples") is not None:
         report["files"]["png"] = str(plot_report(report, out / "jitter.png"))
-    (out / "jitter.json").write_text(json.dumps(to_json(report), indent=2) + "\n")
+    (out / "jitter.json").write_text(strictjson.dumps(to_json(report)) + "\n")
 
 
 def reanalyse(out: str | Path, plot: bool = True) -> dict[str, Any]:

@@ -30,6 +30,7 @@ import time
 from typing import Any
 
 from hil.launcher import RunOptions, run_hil
+from protocol import strictjson
 
 CONFIGS: dict[str, dict[str, Any]] = {
     "no recording": {"recording": False},
@@ -213,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.cpu:
         c = cpu_costs(a.cpu)
-        print(json.dumps(c) if a.json else (
+        print(strictjson.dumps(c, indent=None) if a.json else (
             f"CPU per step: core {c['step_us']:.0f} µs, per-step record {c['record_us']:.1f} µs; "
             f"live view {c['live_us_per_frame']:.0f} µs per frame × "
             f"{c['frames_per_step']:.1f} frames per step (a client got "
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="vizbench-") as tmp:
         res = bench(a.seconds, a.repeat, a.realtime, tmp)
     if a.json:
-        print(json.dumps(res))
+        print(strictjson.dumps(res, indent=None))
         return 0
     print(f"lockstep, {a.seconds:g} s simulated, medians of the runs that passed:")
     for name, r in res["lockstep"].items():

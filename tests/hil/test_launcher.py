@@ -70,6 +70,19 @@ def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
         assert max(abs(t) for t in tr + tl) <= 4.0
     if limits == "none":
         assert sat["torque_limit"] is None and sat["drive_limits"] is None
+    assert_no_second_sender(s)
+
+
+def assert_no_second_sender(s: dict[str, object]) -> None:
+    """A clean run: neither node saw a frame of its own ids from another sender (no false
+    positive on this transport), every torque frame on the bus finite and in bounds."""
+    ctl, emu = s["controller"], s["emulator"]
+    assert isinstance(ctl, dict) and isinstance(emu, dict)
+    assert ctl["second_sender"]["frames"] == 0 and emu["second_sender"]["frames"] == 0
+    assert emu["fault"] is None and s["bus_fault"] is None
+    tf = s["torque_frames"]
+    assert isinstance(tf, dict) and tf["frames"] > 0
+    assert tf["non_finite"] == 0 and tf["over_limit"] == 0
 
 
 # ------------------------------------------------------------------- realtime
@@ -106,6 +119,7 @@ def test_realtime_run_keeps_its_period_and_accounts_for_every_cycle(tmp_path: Pa
     assert ctl["misses"] == loop["misses"]
     # the stale-feedback check ran and passed on every cycle (no fault); ages recorded
     assert ctl["fault"] is None and ctl["dropped"]["non-finite"] == 0
+    assert_no_second_sender(s)
 
 
 # ------------------------------------------------------------------ the CLI

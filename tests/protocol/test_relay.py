@@ -478,7 +478,7 @@ def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
     """The launcher's direct candump reading says what can.LogReader says, for every
     frame kind; a line it does not know sends the file to can.LogReader."""
     from hil.framenames import frame_name
-    from hil.launcher.canlog import _tally, log_frames
+    from hil.launcher.canlog import _data_id, _tally, log_frames
     from protocol import codec
 
     torque = codec.encode_input_torque(bytearray(8), -1.5)
@@ -495,12 +495,13 @@ def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
 
     def reference(path: Path) -> dict[str, object]:
         return _tally(
-            (codec.classify_message(m), frame_name(m), bytes(m.data))
+            (codec.classify_message(m), frame_name(m), bytes(m.data), _data_id(m))
             for m in can.LogReader(str(path))
         )
 
     got = log_frames(log)
     assert got == reference(log) and got["torques"] == ([-1.5], [])
+    assert got["setpoints"] == [-1.5]
     assert got["by_kind"]["RTR_GET_ENCODER_ESTIMATES_LEFT"] == 2  # 0x029 of FRAMES, and this
     odd = sockdir / "odd.log"
     odd.write_text(log.read_text() + "(1.0) vcan0 123#ABC\n")  # odd hex: LogReader's pairs

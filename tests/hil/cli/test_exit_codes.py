@@ -2,7 +2,7 @@
 
 0 success; 1 a run that failed (the fault class named in the message and in
 summary.json); 2 a usage or configuration error (the whole matrix of those is
-tests/hil/cli/test_user_errors.py); 130 stopped by SIGINT/SIGTERM; 3-10, the firmware's fault
+tests/hil/cli/test_user_errors.py); 130 stopped by SIGINT/SIGTERM; 3-11, the firmware's fault
 class, from ``controller`` only (what a deployment supervisor reads). Each case runs
 the real entry point (``python -m hil``) and checks the code it returns.
 """
@@ -76,9 +76,9 @@ def readme_table() -> dict[str, str]:
 
 def test_the_readme_table_is_the_contract() -> None:
     table = readme_table()
-    assert set(table) == {"0", "1", "2", "130", "3–10"}, table
+    assert set(table) == {"0", "1", "2", "130", "3–11"}, table
     assert table["0"] == table["1"] == table["2"] == "all"
-    assert table["3–10"] == "`controller` only"
+    assert table["3–11"] == "`controller` only"
     assert set(re.findall(r"`(\w+)`", table["130"])) <= set(COMMANDS)
 
 
@@ -88,7 +88,7 @@ def test_run_that_fails_exits_1_naming_the_fault(tmp_path: Path) -> None:
     assert r.returncode == 1, r.stdout + r.stderr
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     ctl = s["processes"]["controller"]
-    assert 3 <= ctl["returncode"] <= 10  # the firmware's own class, kept in the summary
+    assert 3 <= ctl["returncode"] <= 11  # the firmware's own class, kept in the summary
     assert s["fault"] == Fault(ctl["returncode"]).label == s["controller"]["fault"]
     assert f"FAILED: {s['fault']}" in r.stdout
 

@@ -9,6 +9,7 @@ import pytest
 from hil.faults.fuzzframes import GROUPS, KINDS, FrameFuzzer, parse_kinds
 from protocol import codec
 from protocol.configtools import ConfigError
+from protocol.onemaster import emulator_own_ids, firmware_own_ids
 
 
 def test_same_seed_same_frames_other_seed_other_frames() -> None:
@@ -22,12 +23,14 @@ def test_same_seed_same_frames_other_seed_other_frames() -> None:
 
 def test_kinds_make_what_they_say() -> None:
     cls = codec.DEFAULT_CLASSIFIER
+    owned = set(firmware_own_ids(cls)) | set(emulator_own_ids(cls))
     for kind in KINDS:
         fz = FrameFuzzer(kind, seed=1)
         for _, m in fz.frames(2000):
             k = cls.classify_message(m)
-            if kind == "random":  # never a well-formed axis frame
+            if kind == "random":  # never a well-formed axis frame, nor any node's own id
                 assert not codec.AXIS_KIND_FIRST <= k <= codec.AXIS_KIND_LAST
+                assert m.is_extended_id or m.arbitration_id not in owned
             elif kind == "badlen":
                 assert k == codec.BAD_LENGTH
             elif kind == "flood":
@@ -48,8 +51,10 @@ def test_kinds_make_what_they_say() -> None:
                 assert k in (codec.ESTOP_RIGHT, codec.ESTOP_LEFT)
             elif kind == "state":
                 assert k in range(codec.AXIS_KIND_FIRST, codec.AXIS_KIND_LAST + 1)
-            elif kind == "foreign":
-                assert k == codec.UNKNOWN or k >= codec.CONTROLLER_STATUS
+            elif kind == "foreign":  # other nodes' commands: nobody's own id here
+                assert k == codec.UNKNOWN and m.arbitration_id not in owned
+            elif kind == "project":  # the firmware's or the emulator's own ids
+                assert k >= codec.CONTROLLER_STATUS and m.arbitration_id in owned
             elif kind == "rtr":
                 assert m.is_remote_frame
 
@@ -59,5 +64,25 @@ def test_kinds_parsing() -> None:
     assert parse_kinds("random,nan,random") == ("random", "encoder", "torque")
     assert parse_kinds("all") == KINDS
     assert set(GROUPS["absorb"]) | set(GROUPS["disrupt"]) == set(KINDS)
+    assert not set(GROUPS["absorb"]) & set(GROUPS["disrupt"])
     with pytest.raises(ConfigError, match="unknown kind 'bogus'"):
         parse_kinds("random,bogus")
+
+
+def test_absorb_never_uses_a_nodes_own_ids_and_disrupt_impersonates() -> None:
+    """What ``absorb`` sends never looks like a second master to either node; every
+    ``disrupt`` kind but ``estop`` sends with some node's own ids (protocol.onemaster)."""
+    from protocol.onemaster import SecondSenderWatch, emulator_request_ids
+
+    cls = codec.DEFAULT_CLASSIFIER
+    for kind in KINDS:
+        fw = SecondSenderWatch(firmware_own_ids(cls))
+        emu = SecondSenderWatch(emulator_own_ids(cls), request_ids=emulator_request_ids(cls))
+        for _, m in FrameFuzzer(kind, seed=2).frames(3000):
+            fw.check(m)
+            emu.check(m)
+        seen = fw.count + emu.count
+        if kind in GROUPS["absorb"] or kind == "estop":
+            assert seen == 0, kind
+        else:
+            assert seen > 0, kind
