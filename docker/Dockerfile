@@ -27,12 +27,14 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     MPLBACKEND=Agg \
     MPLCONFIGDIR=/tmp/matplotlib
 
-# A fixed, unprivileged user; /run/dualcan (status files) and /data (outputs) are its own.
-# A named volume mounted on /data starts as a copy of this directory, owner included.
+# A fixed, unprivileged user; /run/dualcan (status files), /data (outputs) and
+# /run/dualcan-token (the bus token, 0700) are its own. A named volume mounted on one
+# of them starts as a copy of this directory, owner and mode included.
 RUN groupadd --system --gid 10001 dualcan \
  && useradd --system --uid 10001 --gid dualcan --home-dir /home/dualcan --create-home \
         --shell /usr/sbin/nologin dualcan \
- && install -d -o dualcan -g dualcan -m 0755 /run/dualcan /data
+ && install -d -o dualcan -g dualcan -m 0755 /run/dualcan /data \
+ && install -d -o dualcan -g dualcan -m 0700 /run/dualcan-token
 
 # Only what the package needs (see .dockerignore), the metadata first.
 WORKDIR /opt/dualcan/src

@@ -9,7 +9,9 @@
 # internal network `canbus`: the bus server binds 0.0.0.0 *inside its container*
 # so the other containers can reach it as ws://bus:54701/, but no port is published
 # to the host (`expose` only, never `ports`) and the network is `internal` (no route
-# to the outside). The vcan profile uses the host's network namespace, because a
+# to the outside). Every client presents the bus's token (docs/protocol.md): the bus
+# writes it, mode 0600, to the volume `bus-token`, which the nodes mount read-only and
+# name in $DUALCAN_BUS_TOKEN_FILE. The vcan profile uses the host's network namespace, because a
 # kernel vcan/can interface lives there; it opens no socket but raw CAN.
 # See README.md beside this file.
 
@@ -41,10 +43,14 @@ services:
       - 0.0.0.0
       - --port
       - "54701"
+      - --token-file
+      - /run/dualcan-token/bus.token
       - --status-file
       - /run/dualcan/status.json
     expose: ["54701"]
     networks: [canbus]
+    volumes:
+      - bus-token:/run/dualcan-token
     tmpfs: [/data]  # writes nothing there: no anonymous volume for the image's VOLUME
     healthcheck:
       <<: *node-health
@@ -66,8 +72,12 @@ services:
       - "1"
       - --status-file
       - /run/dualcan/status.json
+    environment:
+      DUALCAN_BUS_TOKEN_FILE: /run/dualcan-token/bus.token
     networks: [canbus]
     tmpfs: [/data]
+    volumes:
+      - bus-token:/run/dualcan-token:ro
     depends_on:
       bus:
         condition: service_healthy
@@ -95,9 +105,12 @@ services:
       - "1"
       - --status-file
       - /run/dualcan/status.json
+    environment:
+      DUALCAN_BUS_TOKEN_FILE: /run/dualcan-token/bus.token
     networks: [canbus]
     volumes:
       - dualcan-data:/data
+      - bus-token:/run/dualcan-token:ro
     depends_on:
       bus:
         condition: service_healthy
@@ -186,4 +199,5 @@ networks:
     internal: true
 
 volumes:
+  bus-token:
   dualcan-data:

@@ -51,6 +51,9 @@ def apply_bus_config(args: argparse.Namespace) -> None:
         raise ConfigError(f"--host/--port are for --interface remote (the {RELAY} relay is a "
                           "Unix socket: give its path with --channel)")  # fmt: skip
     _check_served(args.interface, args.channel)
+    if getattr(args, "token_file", None) is not None and args.interface != "remote":
+        raise ConfigError("--token-file is for --interface remote (the relay's socket is "
+                          "user-only: it needs no token)")  # fmt: skip
     if args.log is not None and args.interface != RELAY:
         raise ConfigError(f"--log is for --interface {RELAY} (with remote, log with a client: "
                           "python -m can.logger -i remote -c URL)")  # fmt: skip
@@ -84,7 +87,8 @@ def exposure_warning(args: argparse.Namespace) -> str | None:
             and not args.host.startswith("127."):  # fmt: skip
         return (
             f"{PROG}: warning: listening on {args.host}: anyone who can reach port "
-            f"{args.port} can send frames to the robot (no authentication)"
+            f"{args.port} and has the token can send frames to the robot, and the token "
+            "crosses the network in the clear (ws://, no TLS)"
         )
     return None
 
@@ -123,7 +127,9 @@ def bus_server(args: argparse.Namespace) -> Any:
         return RelayServer(args.channel, args.log)
     from protocol.remote import EmbeddedBusServer
 
-    return EmbeddedBusServer(args.host, args.port, args.channel)
+    return EmbeddedBusServer(
+        args.host, args.port, args.channel, token_file=getattr(args, "token_file", None)
+    )
 
 
 def _write_status(path: Path, status: dict[str, Any]) -> None:
@@ -165,6 +171,9 @@ class BusStatus:
             "pid": os.getpid(),
             "channel": self.args.channel,
         }
+        token_file = getattr(self.server, "token_file", None)
+        if token_file is not None:  # where the token is (this file is 0644: never the token)
+            doc["token_file"] = str(token_file)
         try:
             _write_status(self.path, doc)
         except OSError as exc:

@@ -40,6 +40,15 @@ from can_remote.server import (
 )
 from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
 
+from protocol.bustoken import (
+    TOKEN_HEADER,
+    client_token,
+    default_token_path,
+    request_token,
+    server_token,
+    token_matches,
+    write_token,
+)
 from protocol.errors import BusOpenError
 
 __all__ = ["DEFAULT_CHANNEL", "DEFAULT_HOST", "EmbeddedBusServer", "RemoteBus"]
@@ -55,9 +64,16 @@ _WS_PROTOCOLS: Final = ["can.binary+json.v1", "can.json.v1"]
 class _TimeoutWebSocket(WebSocket):  # type: ignore[misc]
     """python-can-remote's WebSocket with a connect timeout and no ``assert`` checks."""
 
-    def __init__(self, url: str, protocols: list[str], ssl_context: Any, timeout: float):
+    def __init__(
+        self,
+        url: str,
+        protocols: list[str],
+        ssl_context: Any,
+        timeout: float,
+        headers: dict[str, str] | None = None,
+    ):
         self._timeout = timeout
-        super().__init__(url, protocols, ssl_context=ssl_context)
+        super().__init__(url, protocols, headers=headers, ssl_context=ssl_context)
 
     def connect(
         self, protocols: list[str], headers: dict[str, str] | None = None, ssl_context: Any = None
@@ -83,8 +99,15 @@ class _TimeoutWebSocket(WebSocket):  # type: ignore[misc]
                 "Sec-WebSocket-Protocol": ",".join(protocols),
             }
         )
-        conn.request("GET", o.path or "/", headers=hdrs)
+        conn.request("GET", (o.path or "/") + (f"?{o.query}" if o.query else ""), headers=hdrs)
         res = conn.getresponse()
+        if res.status == 401:
+            sent = "a token it did not accept" if TOKEN_HEADER in hdrs else "no token"
+            raise RemoteError(
+                f"HTTP 401: the bus server wants its token and got {sent} (this user's "
+                "clients find it in the server's token file; others: $DUALCAN_BUS_TOKEN or "
+                "$DUALCAN_BUS_TOKEN_FILE, docs/protocol.md)"
+            )
         if res.status != 101:
             raise RemoteError(
                 f"HTTP {res.status} {res.reason} instead of a WebSocket upgrade "
@@ -114,7 +137,10 @@ class RemoteBus(can_remote.RemoteBus):  # type: ignore[misc]
     read back (:attr:`nodelay`); ``send``/``recv`` on a lost connection raise
     :class:`can.CanOperationError` instead of ``WebsocketClosed`` or dropping frames;
     ``shutdown()`` waits at most ``close_timeout`` for the server's close reply.
-    Failures to connect raise :class:`BusOpenError`.
+    The server's token (:mod:`protocol.bustoken`) goes in the ``X-Dualcan-Token``
+    header: ``token``, else ``$DUALCAN_BUS_TOKEN``, ``$DUALCAN_BUS_TOKEN_FILE`` or the
+    server's default token file for the URL's port. Failures to connect raise
+    :class:`BusOpenError`.
     """
 
     def __init__(
@@ -125,11 +151,14 @@ class RemoteBus(can_remote.RemoteBus):  # type: ignore[misc]
         nodelay: bool = True,
         close_timeout: float = 1.0,
         ssl_context: Any = None,
+        token: str | None = None,
         **config: Any,
     ) -> None:
         self._is_shutdown = True  # until fully open: no "not properly shut down" warning
         url = channel if "://" in channel else "ws://" + channel
         self.close_timeout = close_timeout
+        tok = client_token(url, token)
+        headers = {TOKEN_HEADER: tok} if tok else None
         ws = None
         try:
             ws = _TimeoutWebSocket(
@@ -137,6 +166,7 @@ class RemoteBus(can_remote.RemoteBus):  # type: ignore[misc]
                 _WS_PROTOCOLS,
                 DEFAULT_SSL_CONTEXT if ssl_context is None else ssl_context,
                 connect_timeout,
+                headers,
             )
             ws.socket.settimeout(connect_timeout)
             self.remote_protocol = RemoteClientProtocol(config, ws)
@@ -219,7 +249,9 @@ class _RelayProtocol(RemoteServerProtocol):  # type: ignore[misc]
     and the virtual bus is always shut down when the connection ends.
     """
 
-    def __init__(self, config: dict[str, Any], websocket: WebSocket) -> None:
+    def __init__(
+        self, config: dict[str, Any], websocket: WebSocket, token: str | None = None
+    ) -> None:
         RemoteProtocolBase.__init__(self, websocket)
         event = self.recv(HANDSHAKE_TIMEOUT)
         if not isinstance(event, dict) or event.get("type") != "bus_request":
@@ -227,6 +259,17 @@ class _RelayProtocol(RemoteServerProtocol):  # type: ignore[misc]
         client_config = (event.get("payload") or {}).get("config") or {}
         if not isinstance(client_config, dict):
             raise RemoteServerError("client bus request config is not a mapping")
+        client_config = dict(client_config)
+        given = client_config.pop("token", None)  # python-can's own client: a config key
+        if token is not None and not token_matches(
+            token, given if isinstance(given, str) else None
+        ):
+            exc = RemoteServerError(
+                "this bus needs its token: $DUALCAN_BUS_TOKEN(_FILE) or bus config token "
+                "(docs/protocol.md)"
+            )
+            self.terminate(exc)
+            raise exc
         self.config = {**client_config, **config}  # the server's interface/channel win
         try:
             self.bus = can.Bus(**self.config)
@@ -262,7 +305,8 @@ class _QuietHandler(ClientRequestHandler):  # type: ignore[misc]
     Over the library's handler: no per-request logging; TCP_NODELAY is read back
     after ``setup()`` (the library sets it through ``disable_nagle_algorithm``);
     WebSocket upgrades from a browser page of another origin are refused (any web page
-    could otherwise drive the robot through ws://127.0.0.1); the trace web page is
+    could otherwise drive the robot through ws://127.0.0.1), and so are those without
+    the server's token (any local user could: :mod:`protocol.bustoken`); the trace web page is
     served only from the library's ``web`` folder (no ``..`` traversal).
     """
 
@@ -282,8 +326,9 @@ class _QuietHandler(ClientRequestHandler):  # type: ignore[misc]
         finally:
             self.server.forget_connection(self.connection)
 
-    def start_websocket(self) -> None:
-        # as the library's, with our protocol class and a client list kept exact
+    def start_websocket(self, authenticated: bool = False) -> None:
+        # as the library's, with our protocol class and a client list kept exact; a
+        # client that did not present the token in the upgrade must in its bus request
         self.send_response(101)
         self.send_header("Upgrade", "WebSocket")
         self.send_header("Connection", "Upgrade")
@@ -294,9 +339,12 @@ class _QuietHandler(ClientRequestHandler):  # type: ignore[misc]
         self.end_headers()
         websocket = WebSocket(None, chosen, sock=self.request)
         try:
-            protocol = _RelayProtocol(self.server.config, websocket)
+            token = None if authenticated else self.server.token
+            protocol = _RelayProtocol(self.server.config, websocket, token)
         except Exception:
             logger.debug("bus server: rejected a client", exc_info=True)
+            if not authenticated:
+                self.server.refused += 1
             return
         self.server.clients.append(protocol)
         try:
@@ -310,7 +358,12 @@ class _QuietHandler(ClientRequestHandler):  # type: ignore[misc]
             if origin is not None and origin not in self.server.allowed_origins():
                 self.send_error(403, "cross-origin WebSocket refused")
                 return
-            self.start_websocket()
+            given = request_token(self.headers, self.path)
+            if given is not None and not token_matches(self.server.token, given):
+                self.server.refused += 1
+                self.send_error(401, "wrong bus token (X-Dualcan-Token)")
+                return
+            self.start_websocket(authenticated=given is not None)
         else:
             self.send_trace_webpage()
 
@@ -334,9 +387,11 @@ class _RelayServer(RemoteServer):  # type: ignore[misc]
     daemon_threads = True
     allow_reuse_address = True
 
-    def __init__(self, host: str, port: int, handler: type, **config: Any) -> None:
+    def __init__(self, host: str, port: int, handler: type, token: str, **config: Any) -> None:
         # RemoteServer.__init__ would hard-code its own handler; do its work here.
         self.config = config
+        self.token = token
+        self.refused = 0  #: WebSocket upgrades refused for a missing or wrong token
         self.clients: list[Any] = []
         self._conns: set[socket.socket] = set()
         self._conns_lock = threading.Lock()
@@ -384,8 +439,13 @@ class EmbeddedBusServer:
     bus with ``can.Bus(interface="virtual", channel=channel)`` (virtual channels are
     process-global: two servers in one process need different channel names).
 
+    Every client must present the server's token (:mod:`protocol.bustoken`): ``token``,
+    else ``$DUALCAN_BUS_TOKEN``, else a random one; :meth:`start` writes it to
+    ``token_file`` (default :func:`protocol.bustoken.default_token_path` of the bound
+    port), mode 0600, which :meth:`stop` removes.
+
     ``tuned=False`` runs the library's own server class unchanged (still on ``host``),
-    for latency comparisons.
+    for latency comparisons only: it has no token (nor any other of our checks).
 
     >>> with EmbeddedBusServer(port=0) as srv:  # doctest: +SKIP
     ...     bus = open_bus(channel=srv.url)
@@ -399,7 +459,12 @@ class EmbeddedBusServer:
         *,
         tuned: bool = True,
         poll_interval: float = 0.05,
+        token: str | None = None,
+        token_file: str | os.PathLike[str] | None = None,
     ) -> None:
+        self.token = token or server_token()
+        self._token_file = token_file
+        self.token_file: Path | None = None  #: where the token was written, once started
         self.host = host
         self.port = port
         self.channel = channel
@@ -444,7 +509,9 @@ class EmbeddedBusServer:
         config = {"interface": "virtual", "channel": self.channel, "ignore_config": True}
         try:
             if self.tuned:
-                self._server = _RelayServer(self.host, self.port, _QuietHandler, **config)
+                self._server = _RelayServer(
+                    self.host, self.port, _QuietHandler, self.token, **config
+                )
             else:
                 self._server = RemoteServer(host=self.host, port=self.port, **config)
         except OSError as exc:
@@ -455,6 +522,14 @@ class EmbeddedBusServer:
                 f"cannot listen on {self.host}:{self.port}: {why}"
                 + (" (another 'dualcan bus' running?)" if "in use" in why else "")
             ) from exc
+        if self.tuned:
+            try:
+                path = self._token_file or default_token_path(self.address[1])
+                self.token_file = write_token(path, self.token)
+            except (OSError, BusOpenError) as exc:
+                self._server.server_close()
+                self._server = None
+                raise BusOpenError(f"cannot write the bus token file: {exc}") from exc
         self._thread = threading.Thread(
             target=self._server.serve_forever,
             kwargs={"poll_interval": self.poll_interval},
@@ -469,6 +544,7 @@ class EmbeddedBusServer:
         srv, self._server = self._server, None
         if srv is None:
             return
+        self._remove_token_file()
         srv.shutdown()
         srv.server_close()
         if isinstance(srv, _RelayServer):
@@ -479,6 +555,18 @@ class EmbeddedBusServer:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+
+    def _remove_token_file(self) -> None:
+        """Remove our token file (not one another server wrote there since)."""
+        p, self.token_file = self.token_file, None
+        with contextlib.suppress(OSError, ValueError):
+            if p is not None and p.read_text(encoding="ascii").strip() == self.token:
+                p.unlink()
+
+    @property
+    def refused(self) -> int:
+        """Connections refused for a missing or wrong token."""
+        return int(getattr(self._server, "refused", 0))
 
     def __enter__(self) -> EmbeddedBusServer:
         self.start()

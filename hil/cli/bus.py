@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help=f"address to listen on (default: {DEFAULT_HOST}). WARNING: anything but a loopback "
         "address exposes the bus, and so the robot's motors, to everyone who can reach "
-        "the port: there is no authentication",
+        "the port and has the token (sent in the clear: ws://, no TLS)",
     )
     parser.add_argument(
         "--port",
@@ -84,6 +84,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"{RELAY}: the socket path (default: $DUALCAN_BUS, else "
         "$XDG_RUNTIME_DIR/dualcan/bus.sock or /tmp/dualcan-UID/bus.sock); remote: the "
         f"server's python-can virtual channel (default: {DEFAULT_CHANNEL})",
+    )
+    parser.add_argument(
+        "--token-file",
+        type=Path,
+        metavar="PATH",
+        help="remote: write the token every client must present here, mode 0600 "
+        "($DUALCAN_BUS_TOKEN, else a random one; default: remote-PORT.token beside the "
+        "relay's default socket, where this user's clients find it; docs/protocol.md)",
     )
     parser.add_argument(
         "--status-file",
@@ -116,19 +124,25 @@ def run(args: argparse.Namespace) -> int:
     warning = exposure_warning(args)
     if warning is not None:
         print(warning, file=sys.stderr)
-    try:
-        server = bus_server(args)
-        url = server.start()
-    except BusOpenError as exc:
-        print(f"dualcan bus: error: {exc}", file=sys.stderr)
-        return 2
-
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
+    # before the server starts: a stop asked for while it starts is a clean stop
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        server = bus_server(args)
+        url = server.start()
+    except BusOpenError as exc:
+        for s, h in old.items():
+            signal.signal(s, h)
+        print(f"dualcan bus: error: {exc}", file=sys.stderr)
+        return 2
+    token_file = getattr(server, "token_file", None)
+    if token_file is not None:
+        print(f"dualcan bus: clients must present the token in {token_file} (mode 0600; "
+              "this user's clients find it)", file=sys.stderr, flush=True)  # fmt: skip
     status = BusStatus(args, url, server)
     try:
         if not status.begin():

@@ -169,6 +169,9 @@ def test_misbehaving_peers_are_dropped_quietly(
     with socket.create_connection((host, port), timeout=2) as s:  # a foreign web page
         s.sendall((upgrade + "Origin: http://evil.example\r\n\r\n").encode())
         assert s.recv(100).startswith(b"HTTP/1.1 403")
+    with socket.create_connection((host, port), timeout=2) as s:  # a wrong token: refused
+        s.sendall((upgrade + "X-Dualcan-Token: guess\r\n\r\n").encode())
+        assert s.recv(200).startswith(b"HTTP/1.1 401")
     with socket.create_connection((host, port), timeout=2) as s:  # upgrade, then nonsense
         s.sendall((upgrade + "\r\n").encode())
         assert s.recv(200).startswith(b"HTTP/1.1 101")
