@@ -166,10 +166,13 @@ def test_a_second_sender_of_torques_stops_the_run_naming_it(tmp_path: Path, cloc
     assert loads_strict(text) and "Infinity" not in text and "NaN" not in text
     for node in ("controller", "emulator"):
         loads_strict((out / f"{node}.json").read_text())
-    # the safe stop: the last torque of each axis on the bus is zero, the drives are left
-    # IDLE with the Estop latched (a second master must not re-arm them)
+    # the safe stop: the firmware's last torque to each axis is zero (its frames are the
+    # finite ones within the limit: the rogue's are ±1e6 and ±inf, and may still arrive
+    # after it), the drives are left IDLE with the Estop latched (a second master must
+    # not re-arm them)
     tr, tl = log_frames(out / "can.log")["torques"]
-    assert tr[-1] == 0.0 and tl[-1] == 0.0
+    ours = [[t for t in side if math.isfinite(t) and abs(t) <= 12.0] for side in (tr, tl)]
+    assert ours[0][-1] == 0.0 and ours[1][-1] == 0.0
     assert s["controller"]["estop_sent"] is True
     e = s["emulator"]
     assert e["axis_states"] == [codec.IDLE, codec.IDLE]
