@@ -15,7 +15,9 @@ the last flush even after ``kill -9``.
 Hostile clients: a record that is not a valid hello or frame disconnects its sender
 (counted in :attr:`Relay.rejected`); a client is served at most ``BATCH`` records per
 wake-up, so a flooder cannot starve the others; a receiver whose socket buffer is full
-loses that frame (counted per client, as a CAN controller's receive overrun); a
+loses that frame (counted per client, as a CAN controller's receive overrun) and is told
+how many it lost by an overrun record before the next frame that fits (the relay never
+waits for a slow reader: see docs/protocol.md, "A slow reader"); a
 client that disconnects is dropped; connections beyond ``MAX_CLIENTS`` are closed at
 once (counted in :attr:`Relay.refused`).
 """
@@ -36,11 +38,14 @@ from typing import IO, Final
 
 from protocol.errors import BusOpenError
 from protocol.relayrecord import (
+    F_OWN,
     FRAME_SIZE,
     KIND_ACK,
     KIND_FRAME,
     KIND_HELLO,
+    KIND_OVERRUN,
     MAX_RECORD,
+    OVERRUN,
     TIMESTAMP_OFFSET,
     candump_line,
     frame_problem,
@@ -60,7 +65,7 @@ _F64: Final = struct.Struct("<d")
 class _Client:
     """One connected client: its socket, acceptance filters and counters."""
 
-    __slots__ = ("dropped", "exact", "fd", "gone", "masks", "own", "reset", "sock")
+    __slots__ = ("dropped", "exact", "fd", "gone", "masks", "owed", "own", "reset", "sock")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
@@ -69,6 +74,7 @@ class _Client:
         self.exact: frozenset[tuple[int, bool]] | None = None  #: None = accept all
         self.masks: tuple[tuple[int, int, int], ...] = ()  #: the filters that are not exact
         self.dropped = 0  #: frames lost because its socket buffer was full
+        self.owed = 0  #: of those, how many it has not been told of yet (an overrun record)
         self.reset = False  #: it closed with frames unread (ECONNRESET seen)
         #: a forward to it found the peer closed: nothing more is sent to it, and what it
         #: sent before closing is still read (and logged) before it is dropped
@@ -95,6 +101,23 @@ class _Client:
             if (ext == -1 or ext == extended) and (arb ^ can_id) & mask == 0:
                 return True
         return False
+
+
+def _tell_overrun(c: _Client) -> None:
+    """The overrun record: ``c`` lost ``c.owed`` frames to its full receive buffer since
+    the last record it got. Raises BlockingIOError if that buffer is still full."""
+    c.sock.send(OVERRUN.pack(KIND_OVERRUN, min(c.owed, 0xFFFFFFFF)))
+    c.owed = 0
+
+
+def _send_echo(c: _Client, buf: bytearray, rec: memoryview) -> None:
+    """The sender's own frame back to it (``receive_own_messages``), flagged ``F_OWN``
+    so that it reads ``is_rx=False``, as socketcan's echo; ``rec`` views ``buf``."""
+    buf[1] |= F_OWN
+    try:
+        c.sock.send(rec)
+    finally:
+        buf[1] &= ~F_OWN & 0xFF
 
 
 def prepare_socket_dir(path: str | os.PathLike[str]) -> Path:
@@ -283,9 +306,15 @@ class Relay:
             if (c is sender and not c.own) or c.gone or not c.accepts(arb, ext):
                 continue
             try:
-                c.sock.send(rec)
+                if c.owed:
+                    _tell_overrun(c)
+                if c is sender:
+                    _send_echo(c, self._buf, rec)
+                else:
+                    c.sock.send(rec)
             except (BlockingIOError, InterruptedError):
                 c.dropped += 1  # a receive overrun, as a CAN controller's
+                c.owed += 1
             except (BrokenPipeError, ConnectionResetError):
                 # the peer has closed; records it sent before closing may still be queued
                 # here (a node's safe-stop frames): _service reads them, then drops it

@@ -9,17 +9,33 @@ program joins the relay unchanged::
 
 One frame is one 80-byte record and one ``send``/``recv`` syscall on a Unix
 ``SOCK_SEQPACKET`` socket (:mod:`protocol.relayrecord`). Acceptance filters
-(``can_filters``) are applied by the relay: the client never wakes up for a frame it
-did not ask for. :meth:`RelayBus.fileno` lets a :class:`can.Notifier` select on it.
+(``can_filters``) are applied by the relay when it can hold them (at most 64, each
+with ``can_id`` and ``can_mask``): the client never wakes up for a frame it did not ask
+for; other filters are python-can's software filtering. :meth:`RelayBus.fileno` lets a
+:class:`can.Notifier` select on it.
+
+It keeps python-can's :class:`can.BusABC` contract as socketcan does (docs/protocol.md,
+"The dualcan interface and python-can's contract"): an invalid frame raises on its
+``send`` (:class:`InvalidFrameError`) and the bus goes on; own frames echoed with
+``receive_own_messages`` read ``is_rx=False``; ``fd=True`` reports ``CanProtocol.CAN_FD``;
+frames lost because this client read too slowly are counted (:attr:`RelayBus.frames_lost`)
+and the next ``recv`` warns (:class:`RelayOverrunWarning`); a shut-down bus raises
+:class:`can.CanOperationError`; ``can.detect_available_configs(interfaces=["dualcan"])``
+finds the relays listening.
 """
 
 from __future__ import annotations
 
 import collections
+import glob
 import os
 import select
 import socket
+import stat
+import struct
+import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Final
 
@@ -32,17 +48,28 @@ from protocol.relayrecord import (
     F_ESI,
     F_EXTENDED,
     F_FD,
+    F_OWN,
     F_REMOTE,
     FRAME,
     FRAME_SIZE,
     HELLO,
     KIND_ACK,
+    KIND_OVERRUN,
     MAX_RECORD,
+    OVERRUN,
     pack_frame,
     pack_hello,
 )
 
-__all__ = ["ENV_BUS", "RelayBus", "RelayOpenError", "default_socket_path"]
+__all__ = [
+    "ENV_BUS",
+    "InvalidFrameError",
+    "RelayBus",
+    "RelayOpenError",
+    "RelayOverrunWarning",
+    "default_socket_path",
+    "message_problem",
+]
 
 ENV_BUS: Final = "DUALCAN_BUS"  #: a socket path (or, with ``://``, a python-can-remote URL)
 SOCKET_NAME: Final = "bus.sock"
@@ -51,6 +78,35 @@ ACK_SIZE: Final = HELLO.size
 
 class RelayOpenError(BusOpenError, can.CanInitializationError):
     """The relay cannot be joined: one line, for dualcan and python-can tools alike."""
+
+
+class InvalidFrameError(can.CanOperationError, ValueError):
+    """``send`` of a frame no CAN bus can carry (socketcan's kernel refuses it with
+    EINVAL); the bus goes on. Both a :class:`can.CanOperationError` and a ValueError."""
+
+
+class RelayOverrunWarning(RuntimeWarning):
+    """Frames for this client were lost: its receive buffer was full (it reads too
+    slowly). :attr:`RelayBus.frames_lost` counts them."""
+
+
+def message_problem(msg: can.Message) -> str | None:
+    """Why ``msg`` is not a frame a CAN bus can carry, or None: python-can's own rules
+    (``can.Message._check``) on what the relay record holds."""
+    arb, ext = msg.arbitration_id, msg.is_extended_id
+    if not isinstance(arb, int) or not 0 <= arb <= (0x1FFFFFFF if ext else 0x7FF):
+        kind = "extended (29-bit)" if ext else "standard (11-bit)"
+        return f"arbitration id {arb!r} out of range for a {kind} frame"
+    n, limit = len(msg.data), 64 if msg.is_fd else 8
+    if n > limit:
+        return f"{n} data bytes in a {'CAN FD' if msg.is_fd else 'classic CAN'} frame (max {limit})"
+    if not isinstance(msg.dlc, int) or not 0 <= msg.dlc <= limit:
+        return f"DLC {msg.dlc!r} out of range (0..{limit})"
+    if msg.is_remote_frame and (msg.is_fd or msg.is_error_frame):
+        return "a remote frame cannot be CAN FD or an error frame"
+    if not msg.is_fd and (msg.bitrate_switch or msg.error_state_indicator):
+        return "bit-rate switch and error-state indicator are CAN FD only"
+    return None
 
 
 def default_socket_path() -> str:
@@ -72,9 +128,14 @@ class RelayBus(can.BusABC):
     :param can_filters: python-can acceptance filters, applied by the relay.
     :param receive_own_messages: the relay echoes this client's own frames back.
     :param connect_timeout: bound on connecting [s].
+    :param fd: report ``CanProtocol.CAN_FD`` (the relay carries FD frames either way).
     Other python-can options (``bitrate``, ...) are accepted and ignored: the relay
     has no bit timing.
     """
+
+    #: frames lost to this client's full receive buffer (it read too slowly), as the relay
+    #: told; each new loss also warns on the next ``recv`` (:class:`RelayOverrunWarning`)
+    frames_lost: int = 0
 
     def __init__(
         self,
@@ -82,9 +143,11 @@ class RelayBus(can.BusABC):
         can_filters: can.typechecking.CanFilters | None = None,
         receive_own_messages: bool = False,
         connect_timeout: float = 5.0,
+        fd: bool = False,
         **kwargs: Any,
     ) -> None:
         self._is_shutdown = True  # until open: no "not properly shut down" warning
+        self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         path = str(channel) if channel else default_socket_path()
         self.channel = path
         self.channel_info = f"dualcan relay {path}"
@@ -103,19 +166,26 @@ class RelayBus(can.BusABC):
         self._poll_in.register(sock.fileno(), select.POLLIN)
         self._lost: str | None = None
         self._early: collections.deque[can.Message] = collections.deque()
+        self._in_relay = True  #: the relay applies the filters (else python-can's software)
+        self.frames_lost = 0
         self._ack_timeout = connect_timeout
         try:
-            super().__init__(path, can_filters=can_filters, **kwargs)  # sends the hello
+            super().__init__(path, can_filters=can_filters, fd=fd, **kwargs)  # sends the hello
         except BaseException:
             sock.close()
             raise
 
     # ---------------------------------------------------------------- python-can API
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """The relay holds at most 64 filters, each with ``can_id`` and ``can_mask``; any
+        other set passes everything from the relay and ``_recv_internal`` says "not
+        filtered", so python-can's software filtering (``BusABC._matches_filters``) runs."""
         try:
             hello = pack_hello(filters, self.receive_own_messages)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise can.CanInterfaceNotImplementedError(f"bad can_filters: {exc}") from exc
+            self._in_relay = True
+        except (KeyError, TypeError, ValueError, OverflowError, struct.error):
+            hello = pack_hello(None, self.receive_own_messages)
+            self._in_relay = False
         self._send_record(hello, None)
         self._await_ack()
 
@@ -133,30 +203,47 @@ class RelayBus(can.BusABC):
                 return
             if n == FRAME_SIZE:
                 self._early.append(unpack_frame(self._buf, self.channel))
+            elif n == OVERRUN.size and self._buf[0] == KIND_OVERRUN:
+                self._overrun(OVERRUN.unpack_from(self._buf)[1])
         raise RelayOpenError(f"no answer from the bus relay at {self.channel} (not a relay?)")
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self._early:
-            return self._early.popleft(), True
+        if self._early:  # taken under the filters before: python-can checks the new ones
+            return self._early.popleft(), False
         if self._lost is not None:
             raise can.CanOperationError(self._lost)
-        try:
-            n = self._sock.recv_into(self._buf, MAX_RECORD, socket.MSG_DONTWAIT)
-        except BlockingIOError:
-            if timeout is not None and timeout <= 0:
-                return None, True
-            if not self._poll_in.poll(None if timeout is None else timeout * 1000.0):
-                return None, True
-            n = self._recv_now()
-            if n < 0:
-                return None, True
-        except OSError as exc:
-            raise self._fail(f"bus relay connection lost: {exc}") from exc
-        if n == 0:
-            raise self._fail("bus relay closed the connection")
-        if n != FRAME_SIZE:
+        while True:
+            try:
+                n = self._sock.recv_into(self._buf, MAX_RECORD, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                if timeout is not None and timeout <= 0:
+                    return None, self._in_relay
+                if not self._poll_in.poll(None if timeout is None else timeout * 1000.0):
+                    return None, self._in_relay
+                n = self._recv_now()
+                if n < 0:
+                    return None, self._in_relay
+            except OSError as exc:
+                raise self._fail(f"bus relay connection lost: {exc}") from exc
+            if n == FRAME_SIZE:
+                return unpack_frame(self._buf, self.channel), self._in_relay
+            if n == OVERRUN.size and self._buf[0] == KIND_OVERRUN:
+                self._overrun(OVERRUN.unpack_from(self._buf)[1])
+                continue  # the frame that follows it, if any
+            if n == 0:
+                raise self._fail("bus relay closed the connection")
             raise self._fail(f"bus relay sent a record of {n} bytes")
-        return unpack_frame(self._buf, self.channel), True
+
+    def _overrun(self, lost: int) -> None:
+        """The relay lost ``lost`` frames for us (our receive buffer was full): counted,
+        and said once per loss as a warning (``-W error::...`` makes it an error)."""
+        self.frames_lost += lost
+        warnings.warn(
+            f"dualcan bus {self.channel}: {lost} frames lost because this client read too "
+            f"slowly (receive buffer full; {self.frames_lost} lost so far)",
+            RelayOverrunWarning,
+            stacklevel=4,
+        )
 
     def _recv_now(self) -> int:
         try:
@@ -167,7 +254,19 @@ class RelayBus(can.BusABC):
             raise self._fail(f"bus relay connection lost: {exc}") from exc
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._send_record(pack_frame(msg), timeout)
+        """Send ``msg``; an invalid frame raises :class:`InvalidFrameError` here and is
+        not sent (the bus goes on)."""
+        why = message_problem(msg)
+        if why is None:
+            try:
+                rec = pack_frame(msg)
+            except (struct.error, TypeError, ValueError) as exc:
+                why = f"cannot encode the frame: {exc}"
+        if why is not None:
+            if self._lost is not None:
+                raise can.CanOperationError(self._lost)
+            raise InvalidFrameError(f"not sent on {self.channel}: {why}")
+        self._send_record(rec, timeout)
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -175,8 +274,20 @@ class RelayBus(can.BusABC):
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
+        self._lost = f"Cannot operate on a closed bus (dualcan relay {self.channel} was shut down)"
+        self._early.clear()
         self._sock.close()
         super().shutdown()
+
+    @staticmethod
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
+        """The relays listening now on this user's sockets: the default path and the
+        private run buses (``dualcan-run-*/bus.sock`` in the temporary directory)."""
+        return [
+            {"interface": "dualcan", "channel": path}
+            for path in _candidate_sockets()
+            if _relay_listens(path)
+        ]
 
     # ---------------------------------------------------------------- internals
     def _send_record(self, rec: bytes, timeout: float | None) -> None:
@@ -206,9 +317,40 @@ class RelayBus(can.BusABC):
         return can.CanOperationError(why)
 
 
+def _candidate_sockets() -> list[str]:
+    """This user's relay sockets that may be listening (their order of discovery)."""
+    found = [default_socket_path()]
+    for d in {tempfile.gettempdir(), "/tmp"}:
+        found += sorted(glob.glob(os.path.join(d, "dualcan-run-*", SOCKET_NAME)))
+        found += sorted(glob.glob(os.path.join(d, f"dualcan-{os.getuid()}", "*.sock")))
+    runtime = os.environ.get("XDG_RUNTIME_DIR", "")
+    if runtime:
+        found += sorted(glob.glob(os.path.join(runtime, "dualcan", "*.sock")))
+    return list(dict.fromkeys(found))
+
+
+def _relay_listens(path: str) -> bool:
+    """A socket of this user at ``path`` accepts a connection (a relay serves it)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    if not stat.S_ISSOCK(st.st_mode) or st.st_uid != os.getuid():
+        return False
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        probe.settimeout(0.5)
+        probe.connect(path)
+        return True
+    except OSError:
+        return False
+    finally:
+        probe.close()
+
+
 def unpack_frame(rec: bytes | bytearray | memoryview, channel: str | None = None) -> can.Message:
     """The :class:`can.Message` of a frame record (:mod:`protocol.relayrecord`); the relay
-    checked it."""
+    checked it. Its own frame echoed back (``F_OWN``) reads ``is_rx=False``, as socketcan's."""
     _kind, flags, dlc, n, arb, ts, data = FRAME.unpack_from(rec)
     return can.Message(
         timestamp=ts,
@@ -222,7 +364,7 @@ def unpack_frame(rec: bytes | bytearray | memoryview, channel: str | None = None
         dlc=dlc,
         data=data[:n],
         channel=channel,
-        is_rx=True,
+        is_rx=not flags & F_OWN,
     )
 
 

@@ -28,6 +28,15 @@ filters are in effect::
 
 Filters mean what python-can's ``can_filters`` mean: a frame passes if any filter has
 ``id & can_mask == can_id & can_mask`` (and the id type matches ``extended`` if given).
+
+Relay to client only:
+
+* a frame record that is the client's own frame echoed back (``receive_own_messages``)
+  carries flag 64 (``F_OWN``), so the client can mark it ``is_rx=False`` as socketcan does;
+  a client may not set it;
+* overrun record, 8 bytes (``OVERRUN``): ``u8 kind = 4``, 3 zero bytes, ``u32 lost``: this
+  many frames for this client were lost since the last record it got, because its
+  receive buffer was full (it reads too slowly); sent before the next frame that fits.
 """
 
 from __future__ import annotations
@@ -45,6 +54,8 @@ FILTER: Final = struct.Struct("<IIi")
 KIND_FRAME: Final = 1
 KIND_HELLO: Final = 2
 KIND_ACK: Final = 3
+KIND_OVERRUN: Final = 4
+OVERRUN: Final = struct.Struct("<BxxxI")
 MAX_FILTERS: Final = 64
 MAX_RECORD: Final = HELLO.size + MAX_FILTERS * FILTER.size  #: the largest valid record
 
@@ -55,6 +66,7 @@ F_FD: Final = 8
 F_BRS: Final = 16
 F_ESI: Final = 32
 _KNOWN_FLAGS: Final = 63
+F_OWN: Final = 64  #: relay to client only: the client's own frame, echoed
 HELLO_OWN: Final = 1
 TIMESTAMP_OFFSET: Final = 8
 

@@ -271,6 +271,8 @@ def raw(relay: Relay) -> socket.socket:
         b"\x01" + bytes(10),  # a frame record of the wrong size
         b"\x07" + bytes(79),  # an unknown kind
         pack_frame(FRAMES[1])[:1] + b"\x80" + pack_frame(FRAMES[1])[2:],  # unknown flag
+        pack_frame(FRAMES[1])[:1] + b"\x40" + pack_frame(FRAMES[1])[2:],  # F_OWN: relay's only
+        b"\x04" + bytes(7),  # an overrun record: the relay's to send, not a client's
         b"\x01\x00\x08\x09" + bytes(76),  # classic frame with 9 data bytes
         b"\x01\x00\x00\x00\x00\x08\x00\x00" + bytes(72),  # standard id 0x800
         pack_hello([], False) + b"x",  # hello with a trailing byte
