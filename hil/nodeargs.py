@@ -132,6 +132,16 @@ def check_bus_arguments(args: argparse.Namespace) -> None:
     """Fail fast, before anything starts, on a bus the options cannot name."""
     if args.interface == "socketcan" and not args.channel:
         raise ConfigError("--interface socketcan needs --channel (e.g. vcan0)")
+    from protocol.bus import IN_PROCESS_ONLY, resolve_bus
+
+    iface = args.interface
+    if iface is None and args.channel:  # a bare channel: python-can's config may name one
+        iface = resolve_bus(None, args.channel)[0]
+    if iface in IN_PROCESS_ONLY:
+        raise ConfigError(
+            f"--interface {iface}: python-can's {iface} bus only works inside one process, "
+            "and the nodes are processes (use the embedded default bus, or socketcan on vcan0)"
+        )
 
 
 def open_node_bus(

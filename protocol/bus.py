@@ -43,6 +43,7 @@ __all__ = [
     "DEFAULT_PORT",
     "DEFAULT_URL",
     "ENV_URL",
+    "IN_PROCESS_ONLY",
     "RELAY",
     "BusOpenError",
     "default_url",
@@ -57,6 +58,9 @@ DEFAULT_CHANNEL: Final = "dualcan"  #: name of the remote server's python-can vi
 ENV_URL: Final = "DUALCAN_BUS"  #: overrides the embedded default (a socket path or a URL)
 REMOTE: Final = "remote"
 RELAY: Final = "dualcan"  #: the relay bus' python-can interface name
+#: python-can interfaces whose buses exist inside one process only (``virtual``: a
+#: module-level dict of queues); commands that run nodes as processes refuse them
+IN_PROCESS_ONLY: Final = frozenset({"virtual"})
 
 
 def __getattr__(name: str) -> Any:

@@ -93,7 +93,12 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
     p.add_argument("--seed", type=int, default=0, help="trial seed")
     add_scenario_argument(p)
-    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
+    p.add_argument(
+        "--interface",
+        "-i",
+        help="python-can interface (default: embedded bus); one that lives inside one "
+        "process (virtual) is refused: the nodes are processes",
+    )
     p.add_argument(
         "--channel",
         "-c",

@@ -35,7 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--period", type=period, help="sampling interval T, 1ms..1s (default: the scenario's, 50ms)"
     )
-    p.add_argument("--interface", "-i", help="python-can interface (default: embedded bus)")
+    p.add_argument(
+        "--interface",
+        "-i",
+        help="python-can interface (default: embedded bus); one that lives inside one "
+        "process (virtual) is refused: the nodes are processes",
+    )
     p.add_argument(
         "--channel",
         "-c",

@@ -284,3 +284,16 @@ def test_the_real_entry_point_exits_2_with_one_line(tmp_path: Path) -> None:
             if p.poll() is None:
                 p.kill()
                 p.wait(5)
+
+
+@pytest.mark.parametrize("name", ["run", "jitter"])
+@pytest.mark.parametrize("bus", [["--interface", "virtual"], ["-i", "virtual", "-c", "x"]])
+def test_an_in_process_only_bus_is_refused_at_once(
+    name: str, bus: list[str], tmp_path: Path, capsys, monkeypatch
+) -> None:
+    """python-can's virtual bus lives in one process; the nodes are processes: exit 2
+    before anything starts (no output folder, no child), one line saying why."""
+    monkeypatch.chdir(tmp_path)
+    code, err = call(argv_for(name, tmp_path, *bus), capsys)
+    assert_one_clear_line(code, err, ["virtual", "only works inside one process"])
+    assert not (tmp_path / "out").exists() and not (tmp_path / "jitter").exists()
