@@ -14,6 +14,15 @@ child; the child then checks that its parent is still the one that started it
 * other programs (cyclictest) get :func:`preexec` as ``preexec_fn``.
 
 Elsewhere (not Linux) these do nothing and say so by returning False.
+
+**The launcher's death is a bounded, ordered stop** (``kill -9`` of ``dualcan run``):
+the nodes hear SIGTERM and make their safe stop (zero torques, IDLE, Estop if the drives
+do not acknowledge) and write their summaries, over a bus that outlives them: the bus
+process serves on until its clients have left, at most :data:`BUS_LINGER` seconds; the
+recorder follows ``can.log`` until it is quiet, at most :data:`RECORDER_LINGER`. Each
+child that finds its parent gone when SIGTERM arrives arms a hard bound
+(:func:`bound_if_orphaned`: SIGALRM, whose default action ends the process, after its
+own grace), so no child outlives the command by more than :data:`ORPHAN_BOUND`.
 """
 
 from __future__ import annotations
@@ -27,6 +36,17 @@ from collections.abc import Callable
 ENV = "DUALCAN_DIE_WITH_PARENT"
 PR_SET_PDEATHSIG = 1
 
+#: after the launcher's death: a node's safe stop and summary must be done by then [s]
+NODE_GRACE = 3.0
+#: ... the bus serves until its clients have left, at most this long [s]
+BUS_LINGER = 3.5
+#: ... the recorder follows can.log until it is quiet, at most this long [s]
+RECORDER_LINGER = 4.5
+#: no child outlives the command by more than this [s] (each grace, plus a hard bound)
+ORPHAN_BOUND = 5.0
+
+_parent: int | None = None  #: the pid that started this process (from_env / die_with_parent)
+
 
 def die_with_parent(sig: int = signal.SIGTERM, parent: int | None = None) -> bool:
     """Have the kernel send ``sig`` to this process when its parent dies.
@@ -35,6 +55,9 @@ def die_with_parent(sig: int = signal.SIGTERM, parent: int | None = None) -> boo
     process (the starter died first, this process was re-parented), ``sig`` is sent
     now. Returns whether the request is in place.
     """
+    global _parent
+    if parent is not None:
+        _parent = parent
     if sys.platform != "linux":
         return False
     import ctypes
@@ -47,6 +70,22 @@ def die_with_parent(sig: int = signal.SIGTERM, parent: int | None = None) -> boo
     if ok and parent is not None and os.getppid() != parent:
         os.kill(os.getpid(), sig)
     return ok
+
+
+def parent_gone() -> bool:
+    """The process that started this one has died (this one was re-parented)."""
+    return _parent is not None and os.getppid() != _parent
+
+
+def bound_if_orphaned(seconds: float) -> bool:
+    """If the parent is gone: end this process by SIGALRM (default action: terminate)
+    ``seconds`` from now, whatever it is doing then. Call it from a SIGTERM handler, so a
+    safe stop that hangs still ends. Returns whether the bound was armed."""
+    if not parent_gone():
+        return False
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    signal.setitimer(signal.ITIMER_REAL, max(seconds, 0.01))
+    return True
 
 
 def child_env(env: dict[str, str], sig: int = signal.SIGTERM) -> dict[str, str]:

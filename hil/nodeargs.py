@@ -168,9 +168,14 @@ def open_node_bus(
 
 
 def install_stop_handlers(stop: Callable[[str], Any]) -> None:
-    """SIGTERM and SIGINT ask ``stop(reason)``: a clean stop, reasons recorded."""
+    """SIGTERM and SIGINT ask ``stop(reason)``: a clean stop, reasons recorded. A SIGTERM
+    after the launcher's death (hil.lifeline) also bounds the stop: the node has
+    ``lifeline.NODE_GRACE`` seconds for its safe stop and summary."""
+    from hil import lifeline
 
     def handler(signum: int, _frame: object) -> None:
+        if signum == signal.SIGTERM:
+            lifeline.bound_if_orphaned(lifeline.NODE_GRACE)
         stop(signal.Signals(signum).name)
 
     signal.signal(signal.SIGTERM, handler)

@@ -45,6 +45,8 @@ RUN_FILES = (
     "controller.out",
     "emulator.out",
     "bus.out",
+    "recorder.out",
+    "run.mcap",
 )
 
 #: how many ``-N`` suffixes a default name may take before giving up

@@ -13,13 +13,17 @@ URL as one line on stdout, then serves until SIGTERM/SIGINT (exit 0).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 
+from hil import lifeline
 from hil.busnode import STATUS_PERIOD, BusStatus, apply_bus_config, bus_server, exposure_warning
 from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, RELAY, BusOpenError
 
@@ -41,6 +45,16 @@ def _seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
     if not 0 < value < 1e6:
         raise argparse.ArgumentTypeError(f"seconds must be > 0, got {text}")
+    return value
+
+
+def _linger(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not 0 <= value <= 60:
+        raise argparse.ArgumentTypeError(f"linger must be 0..60 s, got {text}")
     return value
 
 
@@ -94,6 +108,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "relay's default socket, where this user's clients find it; docs/protocol.md)",
     )
     parser.add_argument(
+        "--linger",
+        type=_linger,
+        default=0.0,
+        metavar="SECONDS",
+        help="on SIGTERM, serve on until every client has left, at most SECONDS (so the nodes' "
+        "safe-stop frames still reach the bus and the log; the launcher of 'dualcan run' "
+        f"uses {lifeline.BUS_LINGER:g}; default: stop at once)",
+    )
+    parser.add_argument(
+        "--remove-dir",
+        action="store_true",
+        help=f"with {RELAY}: remove the socket's directory on exit if it is then empty "
+        "(a private run directory; default: keep it)",
+    )
+    parser.add_argument(
         "--status-file",
         type=Path,
         metavar="PATH",
@@ -126,7 +155,12 @@ def run(args: argparse.Namespace) -> int:
         print(warning, file=sys.stderr)
     stop = threading.Event()
 
+    lingering = [0.0]  #: how long to serve on after the stop was asked
+
     def on_signal(signum: int, frame: FrameType | None) -> None:
+        if signum == signal.SIGTERM:
+            lingering[0] = args.linger
+            lifeline.bound_if_orphaned(args.linger + 1.0)
         stop.set()
 
     # before the server starts: a stop asked for while it starts is a clean stop
@@ -153,12 +187,24 @@ def run(args: argparse.Namespace) -> int:
             return _measure(url, args, stop, lambda: status.write("running"))
         while not stop.wait(STATUS_PERIOD):
             status.write("running")
+        _linger_for_clients(server, lingering[0])
         return 0
     finally:
         server.stop()
         status.write("stopped")
         for s, h in old.items():
             signal.signal(s, h)
+        if args.remove_dir and args.interface == RELAY:
+            with contextlib.suppress(OSError):
+                os.rmdir(Path(args.channel).parent)  # only if empty: nothing else is lost
+
+
+def _linger_for_clients(server: object, seconds: float) -> None:
+    """Serve on while clients are connected, at most ``seconds``: after the launcher's
+    death the nodes' safe stops are still sent (zero torque, IDLE, Estop) and logged."""
+    t_end = time.monotonic() + seconds
+    while getattr(server, "clients", 0) > 0 and time.monotonic() < t_end:
+        time.sleep(0.02)
 
 
 def _measure(

@@ -18,9 +18,18 @@ folder:
 * the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true
   pose and its instant, from which the cost is computed on the firmware's grid:
   :mod:`hil.grid`) and, in realtime, ``timing.npz``.
-* ``run.mcap``: the recording of all of it for Foxglove (:mod:`hil.recording.writer`,
-  written after the run from ``can.log``, ``truth.npz`` and the firmware's per-step
-  record ``steps.npz``), unless ``recording`` is off or the viz extra is missing.
+* ``run.mcap``: the recording of all of it for Foxglove, unless ``recording`` is off or
+  the viz extra is missing. While the run goes a recorder process writes the frames of
+  ``can.log`` to it, a chunk at least every second (:mod:`hil.recording.stream`: a
+  ``kill -9`` leaves a readable file); when the run ends it is replaced by the full
+  recording (:mod:`hil.recording.writer`, from ``can.log``, ``truth.npz`` and the
+  firmware's per-step record ``steps.npz``).
+
+If the launcher itself dies (``kill -9``), the kernel tells every child (SIGTERM,
+:mod:`hil.lifeline`): the nodes make their safe stop and write their summaries over a
+bus that serves on until they have left (at most ``lifeline.BUS_LINGER`` s), the
+recorder finishes ``run.mcap``, the bus removes its private socket directory, and
+nothing outlives the command by more than ``lifeline.ORPHAN_BOUND`` s.
 
 The pieces, one module each in this package: the options (:mod:`.options`), the bus
 (:mod:`.bus`), the node processes (:mod:`.processes`), watching them (:mod:`.supervise`)
@@ -39,7 +48,14 @@ from typing import Any
 
 from hil.launcher.bus import open_run_bus
 from hil.launcher.options import RunOptions, default_out
-from hil.launcher.processes import node_cmd, spawn, start_live, terminate
+from hil.launcher.processes import (
+    finish_recorder,
+    node_cmd,
+    spawn,
+    start_live,
+    start_recorder,
+    terminate,
+)
 from hil.launcher.summary import write_outputs
 from hil.launcher.supervise import Progress, Supervisor
 from hil.outdir import new_run_dir
@@ -91,6 +107,7 @@ def _run(
     bus = open_run_bus(opts, out)
     progress = Progress()
     bus.follow(progress)
+    recorder = start_recorder(opts, out, sc.T)
     live = start_live(opts, bus.interface, bus.channel, out)
     emu = spawn(node_cmd("emulator", opts, bus.interface, bus.channel, out), out / "emulator.out")
     ctl = spawn(
@@ -108,6 +125,7 @@ def _run(
         if live is not None:
             terminate(live, 3.0)
         bus.close()
+        finish_recorder(recorder)  # can.log is complete
     wall = time.monotonic() - t_wall0
     code, summary = write_outputs(opts, out, sc, n_steps, (ctl, emu), wall, sup.found)
     status.update(

@@ -18,6 +18,7 @@ from typing import Any
 
 import can
 
+from hil import lifeline
 from hil.framenames import log_channel
 from hil.launcher.options import RunOptions
 from hil.launcher.processes import child_env, terminate
@@ -41,10 +42,11 @@ def start_bus_process(
     cmd = [sys.executable, "-m", "hil", "bus"]
     if kind == RELAY:  # a private 0700 directory: only this user joins this run's bus
         sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
-        cmd += ["--interface", RELAY, "--channel", str(sockdir / "bus.sock")]
+        cmd += ["--interface", RELAY, "--channel", str(sockdir / "bus.sock"), "--remove-dir"]
         cmd += ["--log", str(out / "can.log")]
     else:
         cmd += ["--interface", "remote", "--port", "0"]
+    cmd += ["--linger", f"{lifeline.BUS_LINGER:g}"]  # it outlives a killed launcher's nodes
     p = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=open(out / "bus.out", "wb"),  # noqa: SIM115
         env=child_env(), process_group=0,

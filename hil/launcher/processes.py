@@ -87,6 +87,32 @@ def start_live(
     return p
 
 
+def start_recorder(opts: RunOptions, out: Path, period: float) -> subprocess.Popen[bytes] | None:
+    """``run.mcap`` written while the run goes (:mod:`hil.recording.stream`), from
+    ``can.log`` as the bus writes it; None without recording or the viz extra."""
+    from hil.recording import viz_available
+
+    if not opts.recording or viz_available() is not None:
+        return None
+    cmd = [sys.executable, "-m", "hil.recording.stream", str(out / "can.log"),
+           str(out / "run.mcap"), "--clock", opts.clock, "--period", repr(period)]  # fmt: skip
+    return spawn(cmd, out / "recorder.out")
+
+
+def finish_recorder(p: subprocess.Popen[bytes] | None, grace: float = 10.0) -> None:
+    """The log is complete: SIGINT has the recorder read the rest and finish its file
+    (the launcher then replaces it by the full recording)."""
+    if p is None or p.poll() is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        p.send_signal(signal.SIGINT)
+    try:
+        p.wait(grace)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(5)
+
+
 def describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
     if p is None or p.returncode is None:
         return None, None

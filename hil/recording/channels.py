@@ -46,9 +46,16 @@ def grid_time_ns(k: int, t0_ns: int, T: float) -> int:
     """Log time of instant k on the firmware's grid: t0 + k·T [ns].
 
     Lockstep: t0 = 0, so this is sim time. Realtime: t0 is the loop's first deadline
-    on the monotonic clock (``loop.t0_ns`` of the controller's summary).
+    on the wall clock, Unix ns (:func:`log_origin_ns`).
     """
     return int(t0_ns) + round(k * T * 1e9)
+
+
+def log_origin_ns(clock: str, t0_ns: int, clock_offset_ns: int) -> int:
+    """t0 of the log times. Lockstep: the loop's t0 (0: sim time). Realtime: the loop's
+    first deadline (``loop.t0_ns``, monotonic) moved onto the wall clock with the offset
+    the firmware measured (wall − monotonic), so a viewer shows the date of the run."""
+    return int(t0_ns) + (int(clock_offset_ns) if clock == "realtime" else 0)
 
 
 def _object(name: str, props: dict[str, Any], doc: str) -> dict[str, Any]:
@@ -67,7 +74,11 @@ CAN_FRAME_SCHEMA = _object(
         "data": {"type": "array", "items": _INT, "description": "payload bytes 0..255"},
         "direction": {"type": "string", "enum": ["rx", "tx"], "description": "as in can.log"},
         "channel": {"type": "string"},
-        "step": {**_INT, "description": "the instant k the frame was placed on"},
+        "step": {
+            **_INT,
+            "description": "the instant k the frame was placed on (-1: "
+            "recorded while a realtime run went, before the grid was known)",
+        },
     },
     "One CAN frame, bit for bit as in can.log.",
 )

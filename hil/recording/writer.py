@@ -1,5 +1,9 @@
 """``run.mcap``: the recording of a run, written after it from its files.
 
+While the run goes, :mod:`hil.recording.stream` writes the frames to ``run.mcap`` as
+they are logged (a ``kill -9`` leaves a readable file); when the run ends, this module
+replaces that file by the full recording.
+
 Nothing here touches the control loop: :func:`write_run_recording` reads what a
 ``dualcan run`` left (``can.log`` through python-can's ``LogReader``, whoever wrote
 it; ``truth.npz``; the firmware's per-step record ``steps.npz``; ``controller.json``)
@@ -29,8 +33,8 @@ import numpy as np
 from firmware.core.reference import Reference
 from hil.recording import channels as vc
 from hil.recording import viz_available
+from hil.recording.stream import FramePlacer
 from hil.trial import pose_error_norm
-from protocol import codec
 
 RECORDING = "run.mcap"
 
@@ -43,17 +47,16 @@ def frame_steps(
     ``grid``: ``t0_ns``, ``T`` and ``clock_offset_ns`` (wall − monotonic) of the
     firmware; realtime without it falls back on the lockstep rule.
     """
-    enc_right = codec.ID_ENCODER_RIGHT
-    count, k = 0, 0
+    lockstep = FramePlacer()
+    k = 0
     realtime = clock == "realtime" and grid is not None and grid.get("clock_offset_ns")
     for msg in frames:
         if realtime:
             assert grid is not None
             mono = round(msg.timestamp * 1e9) - int(grid["clock_offset_ns"])
             k = max(k, math.floor((mono - int(grid["t0_ns"])) / (float(grid["T"]) * 1e9)))
-        elif msg.arbitration_id == enc_right and not msg.is_remote_frame:
-            count += 1
-            k = count - 1
+        else:
+            k = lockstep.place(msg.arbitration_id, msg.is_remote_frame)
         yield msg, k
 
 
@@ -184,18 +187,19 @@ def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
     t0 = int(loop.get("t0_ns") or (steps["t0_ns"] if steps is not None else 0))
     offset = int(steps["clock_offset_ns"]) if steps is not None else 0
     grid = {"t0_ns": t0, "T": T, "clock_offset_ns": offset}
+    t_log0 = vc.log_origin_ns(clock, t0, offset)
     path, part = out / RECORDING, out / (RECORDING + ".part")
     _, writer, ch = _open(part)
-    st = _Streams(ch, sc, t0, T)
+    st = _Streams(ch, sc, t_log0, T)
     st.truth, st.steps = _truth_on_grid(out, sc, n_steps, ctl), steps
     driven = st.truth["pose"][:, :2] if st.truth is not None else np.zeros((0, 2))
-    ch.log_paths({"reference": reference_path(sc, n_steps), "driven": driven}, t0)
+    ch.log_paths({"reference": reference_path(sc, n_steps), "driven": driven}, t_log0)
     n_frames, read_error = 0, None
     reader = can.LogReader(str(out / "can.log"))
     try:
         for msg, k in frame_steps(iter(reader), clock, grid):
             st.until(k)
-            ch.log_frame(msg, k, vc.grid_time_ns(k, t0, T))
+            ch.log_frame(msg, k, vc.grid_time_ns(k, t_log0, T))
             n_frames += 1
     except Exception as exc:  # a log cut mid-line (a killed run): it ends there
         read_error = f"{type(exc).__name__}: {exc}"

@@ -9,6 +9,7 @@ emulator and controller of ``run``; the same and cyclictest for ``jitter``.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -132,3 +133,80 @@ def test_jitter_nodes_bus_and_cyclictest_die_with_it(tmp_path: Path) -> None:
          "--out", str(tmp_path / "jitter")],
         tmp_path, ready=4,
     )  # fmt: skip
+
+
+def _frames_after(log: Path, t: float) -> list[tuple[int, bytes]]:
+    """(id, payload) of the frames can.log stamped after ``t`` (Unix s)."""
+    import can
+
+    return [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(log)) if m.timestamp > t]
+
+
+def test_a_killed_run_stops_in_order_and_leaves_its_records(tmp_path: Path) -> None:
+    """``kill -9`` of ``dualcan run`` mid-run (realtime): the nodes' safe stop reaches
+    the bus after the kill (zero torques, IDLE, Estop if the drives do not acknowledge),
+    both nodes write their summaries, run.mcap reads to within 1.5 s of the kill,
+    the private socket directory is gone, and no child outlives the command."""
+    mcap_reader = pytest.importorskip("mcap.reader", reason="mcap (the viz extra) is absent")
+    from hil import lifeline
+    from protocol import codec
+
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "hil", "run", "--clock", "realtime",
+                          "--seconds", "600", "--no-progress", "--out", str(out)],
+                         cwd=tmp_path, env=child_env(), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)  # fmt: skip
+    procs: dict[int, int] = {}
+    try:
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end and b"00E#" not in _read(out / "can.log"):
+            time.sleep(0.2)  # the loop commands torques
+        time.sleep(3.0)  # a few seconds of run, more than one recorder chunk
+        procs = descendants(p.pid)
+        assert len(procs) >= 4, procs  # bus, recorder, emulator, controller
+        t_kill = time.time()
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+        t_dead = time.monotonic()
+        while alive(procs) and time.monotonic() < t_dead + GRACE:
+            time.sleep(0.05)
+        gone_after = time.monotonic() - t_dead
+        assert not alive(procs), f"outlived the command: {alive(procs)}"
+    finally:
+        for pid in alive(procs):
+            os.kill(pid, signal.SIGKILL)
+    print(f"children gone {gone_after:.2f} s after the kill (bound {lifeline.ORPHAN_BOUND} s)")
+    after = _frames_after(out / "can.log", t_kill)
+    zero = bytes(4)
+    ctl = json.loads((out / "controller.json").read_text())
+    for torque, state, estop in (
+        (codec.ID_TORQUE_RIGHT, codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_ESTOP_RIGHT),
+        (codec.ID_TORQUE_LEFT, codec.ID_SET_AXIS_STATE_LEFT, codec.ID_ESTOP_LEFT),
+    ):
+        assert (torque, zero) in [(i, d[:4]) for i, d in after], "no zero torque after the kill"
+        assert (state, codec.IDLE.to_bytes(4, "little") + bytes(4)) in after, "no IDLE after it"
+        assert ctl["acknowledged"] or (estop, b"") in after, "neither IDLE acknowledged nor Estop"
+    for node in ("controller", "emulator"):
+        summary = out / f"{node}.json"
+        assert summary.stat().st_mtime > t_kill, f"{node}.json was not written at the stop"
+        assert json.loads(summary.read_text())  # whole, strict JSON
+    assert ctl["reason"] == "SIGTERM" and ctl["safe_frames_failed"] == 0
+    with open(out / "run.mcap", "rb") as fh:
+        times = [json.loads(m.data)["timestamp"]
+                 for _s, c, m in mcap_reader.make_reader(fh).iter_messages(log_time_order=False)
+                 if c.topic == "/can/frames"]  # fmt: skip
+    assert times and max(times) >= t_kill - 1.5, max(times, default=0) - t_kill
+    channel = next(iter(can_log_channels(out / "can.log")))
+    assert not Path(channel).parent.exists(), f"left behind: {Path(channel).parent}"
+
+
+def _read(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError:
+        return b""
+
+
+def can_log_channels(log: Path) -> set[str]:
+    """The channel field of can.log's lines: the relay's socket path."""
+    return {line.split()[1] for line in log.read_text().splitlines() if line.strip()}

@@ -6,6 +6,7 @@ import json
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -114,8 +115,11 @@ def test_log_times_are_on_the_realtime_firmware_grid(tmp_path: Path) -> None:
     # a realtime run may end in a timing fault on a loaded machine: its recording is
     # on the grid all the same, which is what this test is about
     assert s["cycles"] >= 10 and s["recording"]["written"], s["processes"]
-    t0 = int(s["controller"]["loop"]["t0_ns"])
-    assert t0 > 0
+    offset = int(np.load(tmp_path / "steps.npz")["clock_offset_ns"])  # wall − monotonic
+    t0 = int(s["controller"]["loop"]["t0_ns"]) + offset
+    # wall-clock (Unix) time, as a viewer shows dates: the run started minutes ago, not
+    # at the boot clock's origin
+    assert abs(t0 * 1e-9 - time.time()) < 600, t0
     _assert_on_grid(tmp_path, t0)
 
 
