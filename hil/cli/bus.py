@@ -6,7 +6,9 @@ default path needs no option at all). ``--log FILE`` has the relay write the bus
 log itself. ``--interface remote`` (implied by ``--host``/``--port``) runs
 python-can-remote's server relaying a python-can ``virtual`` bus on 127.0.0.1 instead,
 for its browser view and for other machines or containers. Prints the socket path or
-URL as one line on stdout, then serves until SIGTERM/SIGINT (exit 0).
+URL as one line on stdout, then serves until SIGTERM/SIGINT (exit 0); with
+``--linger S`` a SIGTERM lets the clients finish first (at most S seconds: what
+``dualcan run`` uses so that its nodes' safe stop is still relayed after its death).
 ``--measure SECONDS`` instead measures the round-trip latency through it and exits.
 """
 

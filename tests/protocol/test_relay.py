@@ -476,6 +476,36 @@ def test_dualcan_bus_rejects_tcp_options_for_the_relay(sockdir: Path) -> None:
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
 
 
+def test_dualcan_bus_lingers_for_its_clients_on_sigterm_then_removes_its_dir(
+    sockdir: Path,
+) -> None:
+    """--linger: after SIGTERM the relay serves (and logs) until its clients have left;
+    --remove-dir: then its private directory goes too. Without clients it stops at once."""
+    private = sockdir / "run"
+    private.mkdir(mode=0o700)
+    path, log = private / "bus.sock", sockdir / "can.log"
+    p = subprocess.Popen([sys.executable, "-m", "hil", "bus", "--channel", str(path), "--log",
+                          str(log), "--linger", "30", "--remove-dir"], env=child_env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        assert p.stdout is not None and p.stdout.readline().strip() == str(path).encode()
+        a, b = RelayBus(str(path)), RelayBus(str(path))
+        p.send_signal(signal.SIGTERM)
+        time.sleep(0.5)
+        a.send(FRAMES[1])  # a safe-stop frame, after the stop was asked
+        m = b.recv(5)
+        assert m is not None and same(m, FRAMES[1]) and p.poll() is None
+        a.shutdown()
+        b.shutdown()
+        assert p.wait(20) == 0  # the last client left: it stops long before 30 s
+        assert FRAMES[1].data.hex().upper() in log.read_text()  # logged
+        assert not private.exists()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+
+
 def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
     """The launcher's direct candump reading says what can.LogReader says, for every
     frame kind; a line it does not know sends the file to can.LogReader."""
