@@ -55,7 +55,13 @@ from firmware.sampling import DEFAULT_TOLERANCE, REGULAR, SamplingPolicy, contro
 from firmware.scheduler import FixedRateLoop, GcPolicy
 from firmware.steplog import StepLog
 from protocol import codec
-from protocol.configtools import MAX_SECONDS, ConfigError
+from protocol.configtools import (
+    MAX_RECORD_ROWS,
+    MAX_SECONDS,
+    ConfigError,
+    check_positive,
+    check_record_rows,
+)
 from protocol.hardware import CEILINGS, STALE_PERIODS_MAX, check_timeout
 from protocol.onemaster import SecondSenderWatch, firmware_own_ids
 from protocol.status import StatusWriter
@@ -109,6 +115,7 @@ class NodeConfig:
     left_node: int = codec.AXIS_LEFT
     startup_timeout: float = 5.0
     stale_periods: int = 5
+    #: [s] the stale limit's floor: 0 (none: a real board, docs/hardware.md) up to 2 s
     stale_floor: float = 0.5
     lockstep_timeout: float = 1.0
     heartbeat_timeout: float = 1.0
@@ -118,7 +125,11 @@ class NodeConfig:
     #: realtime: the drain at the start of a cycle stops after this fraction of T (a
     #: flood cannot take the loop; frames left queued age, and the stale check sees it)
     rx_budget: float = 0.4
+    #: a wheel estimate faster than this [turns/s] is implausible (a fault); positive,
+    #: at most 1000 turns/s (docs/hardware.md, "Bounds of every number")
     max_speed: float = 200.0
+    #: a wheel position beyond ± this [turns] is implausible (a fault); positive, at
+    #: most 2^24 turns, the last whole turn CANSimple's float32 carries exactly
     max_position: float = 1e7
     spin_margin: float = 200e-6
     gc_policy: GcPolicy = "freeze"
@@ -160,6 +171,21 @@ class NodeConfig:
                 "regular_tolerance: expected a fraction of T in (0, 1), "
                 f"got {self.regular_tolerance!r}"
             )
+        check_plausibility_bounds(self)
+
+
+#: ceilings of the encoder plausibility bounds (docs/hardware.md)
+MAX_SPEED_CEILING, MAX_POSITION_CEILING = 1000.0, float(2**24)
+
+
+def check_plausibility_bounds(cfg: NodeConfig) -> None:
+    """The encoder plausibility bounds (a fault detector: loosened, never off) and the
+    preallocated records' rows, bounded before anything is allocated."""
+    check_positive("max_speed", cfg.max_speed, MAX_SPEED_CEILING, "turns/s")
+    check_positive("max_position", cfg.max_position, MAX_POSITION_CEILING, "turns")
+    check_record_rows(cfg.record_capacity, "record_capacity")
+    if cfg.rx_record_capacity is not None:
+        check_record_rows(cfg.rx_record_capacity, "rx_record_capacity")
 
 
 def check_node_timeouts(cfg: NodeConfig) -> None:
@@ -172,8 +198,14 @@ def check_node_timeouts(cfg: NodeConfig) -> None:
         raise ConfigError(
             f"stale_periods: expected an integer >= 1 and <= {STALE_PERIODS_MAX}, got {sp!r}"
         )
-    if cfg.stale_floor != 0:
-        check_timeout("stale_floor", cfg.stale_floor)
+    sf = cfg.stale_floor
+    if isinstance(sf, int | float) and not isinstance(sf, bool) and sf < 0:
+        raise ConfigError(
+            "stale_floor: expected 0 (no floor: the limit is stale_periods·T) or a positive "
+            f"number of seconds, got {sf!r}"
+        )
+    if sf != 0:
+        check_timeout("stale_floor", sf)
     if cfg.sample_timeout is not None:
         check_timeout("sample_timeout", cfg.sample_timeout)
 
@@ -289,7 +321,7 @@ class FirmwareNode:
         # every valid encoder estimate received: side, payload, bus and read time (wall)
         m = cfg.rx_record_capacity
         if m is None:
-            m = n * (2 + math.ceil(2 * self.T / 0.005)) if n else 0
+            m = min(n * (2 + math.ceil(2 * self.T / 0.005)), MAX_RECORD_ROWS) if n else 0
         self.rx_side = np.zeros(m, dtype=np.int8)
         self.rx_data = np.zeros(m, dtype=np.uint64)
         self.rx_bus_ns = np.zeros(m, dtype=np.int64)

@@ -38,16 +38,22 @@ def duration_or_zero(text: str) -> float:
 
 
 def period(text: str) -> float:
-    """A control period: a duration between 1 ms and 1 s."""
+    """A control period: a duration between 1 ms and 1 s, the bound a config file's
+    ``[scenario] T`` meets too (:func:`protocol.configtools.check_period`)."""
+    from protocol.configtools import check_period
+
     value = duration(text)
-    if not 1e-3 - 1e-12 <= value <= 1.0:
+    try:
+        return check_period(value)
+    except ConfigError:
         m = _DURATION.match(text)
         if m is not None and m.group(2) is None and value > 1.0:  # 50 meant 50ms?
             raise argparse.ArgumentTypeError(
                 f"{text.strip()}: a period needs a unit (50ms) or seconds (0.05)"
-            )
-        raise argparse.ArgumentTypeError(f"period must be between 1ms and 1s, got {text!r}")
-    return value
+            ) from None
+        raise argparse.ArgumentTypeError(
+            f"period must be between 1ms and 1s, got {text!r}"
+        ) from None
 
 
 def add_scenario_argument(p: argparse.ArgumentParser) -> None:

@@ -35,7 +35,7 @@ def controller_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any, An
 
 def _node_changes(args: argparse.Namespace, ncfg: Any, T: float) -> dict[str, object]:
     """The firmware node's settings the command line changes (``T``: the period)."""
-    from protocol.configtools import check_seconds
+    from protocol.configtools import check_record_rows, check_seconds
 
     changes: dict[str, object] = {"clock": args.clock}
     if args.seconds is not None:
@@ -52,7 +52,7 @@ def _node_changes(args: argparse.Namespace, ncfg: Any, T: float) -> dict[str, ob
         changes["sched_fifo_priority"] = args.fifo
     if args.timing_out and not ncfg.record_capacity:
         secs = args.seconds or 600.0
-        changes["record_capacity"] = round(secs / T) + 16
+        changes["record_capacity"] = check_record_rows(round(secs / T) + 16, "--seconds/--period")
     if args.inject_stall:
         changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
     return changes
@@ -62,7 +62,7 @@ def emulator_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any]:
     """(scenario, EmulatorNodeConfig, hardware profile) of ``dualcan emulator``: the
     file's tables, the command line winning, all checked."""
     from plant_emulator.node import EmulatorNodeConfig
-    from protocol.configtools import check_seconds
+    from protocol.configtools import check_record_rows, check_seconds
 
     sc, _ = load_run_config(args.config, args.scenario, period=args.period)
     if args.period is not None:
@@ -82,7 +82,8 @@ def emulator_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any]:
         # cyclic estimates of both axes plus the RTR replies at every T, with room
         enc = args.encoder_period or ncfg.encoder_period or sc.T
         per_s = 2 / enc + 2 / sc.T
-        changes["estimate_capacity"] = round(args.timing_seconds * per_s * 1.25) + 256
+        rows = round(args.timing_seconds * per_s * 1.25) + 256
+        changes["estimate_capacity"] = check_record_rows(rows, "--timing-seconds")
     hw = hardware_profile(args, drive_facing=True)
     ncfg = dataclasses.replace(ncfg, **changes)
     return sc, ncfg, hw

@@ -29,7 +29,7 @@ from firmware.core.config import (
 from plant_emulator.physics.params import ParameterSpread, RobotParams
 from plant_emulator.physics.plant import DEFAULT_H, PlantConfig
 from plant_emulator.physics.sensors import EncoderConfig
-from protocol.configtools import ConfigError, check_seconds, from_mapping
+from protocol.configtools import ConfigError, check_period, check_seconds, from_mapping
 
 TWO_PI = 2.0 * np.pi
 
@@ -40,7 +40,7 @@ class Scenario:
 
     name: str = "paper"  #: the named scenario these values start from (paper, circle)
     seconds: float = 180.0  #: duration of a trial [s], at least one period T
-    T: float = 0.05  #: sampling interval T [s] (the paper's 50 ms)
+    T: float = 0.05  #: sampling interval T [s] (the paper's 50 ms), 1 ms .. 1 s as --period
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     #: the robot's known start pose (x, y, φ) [m, m, rad]
     initial_pose: tuple[float, float, float] = (-0.5, -0.5, 0.0)
@@ -69,8 +69,7 @@ class Scenario:
     def __post_init__(self) -> None:
         if not self.seconds > 0.0:
             raise ConfigError(f"seconds: expected a positive number, got {self.seconds!r}")
-        if not self.T > 0.0:
-            raise ConfigError(f"T: expected a positive number, got {self.T!r}")
+        check_period(self.T)  # 1 ms .. 1 s, as --period
         check_seconds(self.seconds, self.T)  # one period .. 24 h
 
     @property

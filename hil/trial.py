@@ -26,6 +26,7 @@ from firmware.core.kinematic import wrap_angle
 from firmware.core.reference import Reference
 from hil.scenario import Scenario, controller_config, get_scenario, plant_config, with_fields
 from plant_emulator.physics.plant import Plant
+from protocol.configtools import check_record_rows
 from protocol.hardware import HardwareProfile
 
 F64 = npt.NDArray[np.float64]
@@ -139,6 +140,7 @@ class _Series:
     """The recorded time series of a trial, one row per step k."""
 
     def __init__(self, n: int, L2: int) -> None:
+        check_record_rows(n, "seconds/T")  # bounded before it is allocated
         self.L2 = L2  # ĝ1, ĝ2 are ŵ's last two components
         self.S = {
             "t": np.zeros(n),

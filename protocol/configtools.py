@@ -163,8 +163,56 @@ def replace_checked(obj: T, where: str = "", **changes: Any) -> T:
         raise ConfigError(f"{prefix}{exc}") from None
 
 
+# The bounds of a user's numbers. Every key, from a TOML file or the command line,
+# is checked by these same functions (docs/hardware.md, "Bounds of every number").
+
 #: the longest run any command accepts: 24 h of (simulated or wall) time [s]
 MAX_SECONDS = 86400.0
+#: the sampling interval T [s] every command accepts, 1 ms .. 1 s: faster, Python's
+#: loop misses most deadlines (docs/timing.md); slower, the paper's discretisation
+#: of the dynamics (5) no longer holds for a robot at 1.8 m/s
+PERIOD_MIN, PERIOD_MAX = 1e-3, 1.0
+#: rows of any record preallocated from a run's length (the step log, the timing
+#: records): those of a 24 h run at the paper's 50 ms, 1 728 000 (the step log is then
+#: ~290 MB); a longer record is refused before anything is allocated
+MAX_RECORD_ROWS = round(MAX_SECONDS / 0.05)
+
+
+def check_period(T: object, where: str = "T") -> float:
+    """A sampling interval T [s] in [:data:`PERIOD_MIN`, :data:`PERIOD_MAX`]."""
+    if isinstance(T, bool) or not isinstance(T, int | float) or not math.isfinite(T) or T <= 0:
+        raise ConfigError(f"{where}: expected a positive number, got {T!r}")
+    if not PERIOD_MIN - 1e-12 <= T <= PERIOD_MAX:
+        raise ConfigError(f"{where}: expected a period between 1 ms and 1 s, got {T!r}")
+    return float(T)
+
+
+def check_record_rows(rows: object, where: str) -> int:
+    """Rows of a preallocated record: an integer 0 .. :data:`MAX_RECORD_ROWS`, checked
+    before the memory is asked for."""
+    if isinstance(rows, bool) or not isinstance(rows, int) or rows < 0:
+        raise ConfigError(f"{where}: expected an integer >= 0, got {rows!r}")
+    if rows > MAX_RECORD_ROWS:
+        raise ConfigError(
+            f"{where}: expected at most {MAX_RECORD_ROWS} rows to preallocate (a 24 h run at "
+            f"T = 50 ms; shorten the run or lengthen T), got {rows} rows"
+        )
+    return rows
+
+
+def check_positive(name: str, value: object, ceiling: float, unit: str) -> float:
+    """``value`` positive, finite and at most ``ceiling`` [``unit``]; else ConfigError
+    (a limit or a detector a configuration may loosen, never switch off)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{name}: expected a number of {unit}, got {value!r}")
+    if not (math.isfinite(value) and value > 0.0):
+        raise ConfigError(f"{name}: expected a positive, finite number of {unit}, got {value!r}")
+    if value > ceiling:
+        raise ConfigError(
+            f"{name}: expected at most {ceiling:.10g} {unit} (its ceiling, docs/hardware.md), "
+            f"got {value:g}"
+        )
+    return float(value)
 
 
 def check_seconds(seconds: float, T: float, where: str = "seconds") -> float:

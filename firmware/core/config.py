@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from protocol.configtools import ConfigError
+from protocol.configtools import ConfigError, check_period
 
 Mode = Literal["hce", "cautious", "dual", "tna"]
 MODES: tuple[Mode, ...] = ("hce", "cautious", "dual", "tna")
@@ -208,7 +208,7 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
-        _positive("T", self.T)
+        check_period(self.T)  # 1 ms .. 1 s, as the scenario's T and --period
         if not -1.0 < self.kd < 1.0:
             raise ConfigError(f"kd: expected -1 < kd < 1 (law (7)), got {self.kd!r}")
         for i, q in enumerate(self.q1):

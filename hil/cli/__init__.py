@@ -69,9 +69,12 @@ def package_version() -> str:
 
 
 class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors one line (``dualcan run: error: ...``, exit 2) like
+    every other user error, instead of the whole usage before it."""
+
     def error(self, message: str) -> None:  # type: ignore[override]
-        self.print_usage(sys.stderr)
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        text = " ".join(message.split())  # argparse may wrap a long message
+        self.exit(2, f"{self.prog}: error: {text} (see '{self.prog} --help')\n")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -155,7 +158,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: list[str], chosen: str | None) -> int:
     only = chosen if chosen in COMMANDS else "__none__"
     parser = build_parser(only=only)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # named by the command's parser, not the top one
+        name = f"dualcan {args.command}" if getattr(args, "command", None) else "dualcan"
+        print(
+            f"{name}: error: unrecognized arguments: {' '.join(unknown)} (see '{name} --help')",
+            file=sys.stderr,
+        )
+        return 2
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 0 if not argv or argv[0] in ("-h", "--help") else 2

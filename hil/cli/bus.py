@@ -96,6 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--channel",
+        "-c",
         default=None,
         help=f"{RELAY}: the socket path (default: $DUALCAN_BUS, else "
         "$XDG_RUNTIME_DIR/dualcan/bus.sock or /tmp/dualcan-UID/bus.sock); remote: the "

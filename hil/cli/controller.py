@@ -106,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
     from protocol.status import StatusWriter
 
     sc, ccfg, ncfg, hw = controller_configs(args)
+    step_rows = _step_log_rows(args, sc.T)  # bounded before anything is allocated
     faults = load_table(args.config, "faults").get("spec")
     live_port = _live_checked(args)
     from hil.outdir import check_status_file
@@ -124,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     if args.steps_out:
         from firmware.steplog import StepLog
 
-        node.steps = StepLog(round((args.seconds or 600.0) / sc.T) + 16)
+        node.steps = StepLog(step_rows)
     live = _start_live(args, live_port, sc.T)
     node.log(
         f"dualcan controller: {drive_limits_line(hw)}; torque saturation "
@@ -140,6 +141,16 @@ def run(args: argparse.Namespace) -> int:
             live.terminate()
             live.wait(5)
     return int(fault)
+
+
+def _step_log_rows(args: argparse.Namespace, T: float) -> int:
+    """Rows of the ``--steps-out`` log: one per step of the run (600 s without
+    ``--seconds``), bounded by :data:`protocol.configtools.MAX_RECORD_ROWS`."""
+    from protocol.configtools import check_record_rows
+
+    if not args.steps_out:
+        return 0
+    return check_record_rows(round((args.seconds or 600.0) / T) + 16, "--seconds/--period")
 
 
 def _save_outputs(args: argparse.Namespace, node: Any, T: float) -> None:

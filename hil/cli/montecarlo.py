@@ -21,9 +21,18 @@ from hil.nodeargs import add_hardware_argument
 
 # long because it is the table of the subcommand's options, in --help order
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from hil.montecarlo.stats import MIN_TRIALS_SPREAD, MIN_TRIALS_VARIANCE, MIN_TRIALS_Z
     from hil.scenario import SCENARIOS
 
-    p.add_argument("--trials", type=int, default=None, help="number of trials (default: 100)")
+    p.add_argument(
+        "--trials",
+        type=int,
+        default=None,
+        help=f"number of trials (default: 100; per cell with --design, 20). Statistics need at "
+        f"least: a variance {MIN_TRIALS_SPREAD}, a paired z and the orderings of means "
+        f"{MIN_TRIALS_Z}, the orderings of variances {MIN_TRIALS_VARIANCE}; below that they "
+        "print 'n/a (needs >= N trials)', never a verdict (docs/reproduction.md)",
+    )
     p.add_argument(
         "--seconds", type=float, default=None, help="duration of a trial [s] (default: 180)"
     )

@@ -122,9 +122,11 @@ def run(args: argparse.Namespace) -> int:
     from hil.nodeargs import drive_limits_line, hardware_profile
     from hil.outdir import check_status_file, prepare_out
     from hil.runconfig import check_run_config, load_run_config
+    from protocol.configtools import check_record_rows
     from protocol.hardware import check_timeout
 
     sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)
+    check_record_rows(sc.steps + 16, "--seconds/--period")  # the controller's step log
     # fail fast: a bad file or flag is one line, here, not a failed run
     hw = hardware_profile(args, drive_facing=True)
     limit = check_run_config(

@@ -14,6 +14,7 @@ from hil.montecarlo.design import DesignRun
 from hil.montecarlo.design_run import DesignResult
 from hil.montecarlo.design_stats import ORDERINGS, OTHERS, analyse, divergences
 from hil.montecarlo.outputs import dump_json
+from hil.montecarlo.stats import MIN_TRIALS_SPREAD, MIN_TRIALS_VARIANCE, MIN_TRIALS_Z, not_enough
 
 SHORT = dict(
     zip(ORDERINGS, ("d<caut", "d<tna", "d<hce", "var d lowest", "var h>=10d"), strict=True)
@@ -22,6 +23,38 @@ SHORT = dict(
 
 def _z(x: float) -> str:
     return "    n/a" if not math.isfinite(x) else f"{x:+7.1f}"
+
+
+def _detect(x: float) -> str:
+    return f"{x:.3g}" if math.isfinite(x) else "n/a"
+
+
+def _short_of_trials(trials: int) -> list[str]:
+    """The line saying which statistics the design has too few trials for, if any."""
+    short = [
+        f"{what}: {why}"
+        for what, minimum in (("orderings of means and z", MIN_TRIALS_Z),
+                              ("orderings of variances", MIN_TRIALS_VARIANCE))
+        if (why := not_enough(trials, minimum))
+    ]  # fmt: skip
+    return ["; ".join(short) + " (no verdict)"] if short else []
+
+
+def _cell_line(c: Mapping[str, Any]) -> str:
+    """One cell: each ordering's verdict and z (n/a below its trials), power, divergences."""
+    o = c["orderings"]
+    cols = []
+    for name in ORDERINGS:
+        if name in o:
+            h = o[name]["holds"]
+            verdict = f"{'yes' if h else 'NO':>5} {_z(o[name]['z'])}"
+            cols.append(f"{'n/a':>13}" if h is None else verdict)
+        else:
+            cols.append(f"{'':>13}")
+    det = "/".join(_detect(c["diff"][m]["detectable"]) for m in OTHERS if m in c["diff"])
+    dv = "/".join(str(c["diverged"].get(m, 0)) for m in ("hce", "cautious", "dual", "tna"))
+    peak = c["max_torque"].get("hce", math.nan)
+    return f"{c['cell']:<8} " + " ".join(cols) + f"   {det:<24} {dv:<17} {peak:8.0f}"
 
 
 def format_design_table(summary: Mapping[str, Any]) -> str:
@@ -47,29 +80,22 @@ def format_design_table(summary: Mapping[str, Any]) -> str:
         "",
         "z > 0: the paper's ordering holds; |z| >= 2: resolved. 'detect' = smallest paired "
         "difference the cell resolves at z = 2 (dual vs cautious / tna / hce).",
+        *_short_of_trials(d["trials"]),
         "orderings: " + "; ".join(f"{SHORT[o]} = {o}" for o in ORDERINGS),
         "",
         f"{'cell':<8} "
         + " ".join(f"{SHORT[o]:>13}" for o in ORDERINGS)
         + "   detect c/t/h            diverged h/c/d/t  peak tau hce",
     ]
-    for c in summary["cells"]:
-        o = c["orderings"]
-        cols = []
-        for name in ORDERINGS:
-            if name in o:
-                cols.append(f"{'yes' if o[name]['holds'] else 'NO':>5} {_z(o[name]['z'])}")
-            else:
-                cols.append(f"{'':>13}")
-        det = "/".join(f"{c['diff'][m]['detectable']:.3g}" for m in OTHERS if m in c["diff"])
-        dv = "/".join(str(c["diverged"].get(m, 0)) for m in ("hce", "cautious", "dual", "tna"))
-        peak = c["max_torque"].get("hce", math.nan)
-        lines.append(f"{c['cell']:<8} " + " ".join(cols) + f"   {det:<24} {dv:<17} {peak:8.0f}")
+    lines += [_cell_line(c) for c in summary["cells"]]
     lines += [
         "",
         "MAIN EFFECTS on cost(other) - cost(dual) (high minus low level), z in brackets",
         "",
     ]
+    short = not_enough(d["trials"], MIN_TRIALS_SPREAD)
+    if short:  # no spread, no standard error
+        return "\n".join([*lines, f"main effects: {short}"])
     others = [m for m in OTHERS if m in d["modes"]]
     lines.append(f"{'factor':<16}" + "".join(f"{m:>22}" for m in others))
     for f in names:

@@ -20,6 +20,12 @@ freedom when the trials are few) and as if the cells were independent (every
 cell's spread; conservative under the positive correlation the shared random
 numbers give).
 Power: the smallest mean paired difference a cell detects at z = 2 is 2·sd(d)/√n.
+
+Below the trials a statistic needs (:mod:`hil.montecarlo.stats`: 10 for a cell's
+paired z and orderings of means, 11 for its orderings of variances, 2 for a main
+effect, whose conservative standard error rests on every cell's spread, cells × (n − 1)
+degrees of freedom) the statistic is NaN and the verdict None: the outputs print
+"n/a (needs ≥ N trials)".
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.montecarlo.design import DesignRun, cell_id
+from hil.montecarlo.stats import MIN_TRIALS_SPREAD, MIN_TRIALS_VARIANCE, MIN_TRIALS_Z
 
 F64 = npt.NDArray[np.float64]
 OTHERS: tuple[str, ...] = ("cautious", "tna", "hce")
@@ -81,31 +88,55 @@ def pitman_morgan(x: F64, y: F64) -> float:
     return r * math.sqrt((n - 2) / (1.0 - r * r))
 
 
+def _sample_variance(x: F64) -> float:
+    """ddof = 1 over the finite entries; NaN below the two a variance needs."""
+    x = x[np.isfinite(x)]
+    return float(np.var(x, ddof=1)) if x.size >= MIN_TRIALS_SPREAD else math.nan
+
+
+def _ordering(holds: bool, z: float, n: int, minimum: int) -> dict[str, Any]:
+    """An ordering's verdict and statistic; below ``minimum`` trials neither (None, NaN)."""
+    if n < minimum:
+        return {"holds": None, "z": math.nan, "min_trials": minimum}
+    return {"holds": holds, "z": z, "min_trials": minimum}
+
+
 def cell_orderings(costs: F64, modes: Sequence[str]) -> dict[str, Any]:
-    """The five orderings (holds, z) and the power of one cell."""
+    """The five orderings (holds, z) and the power of one cell; no verdict below the
+    trials each needs (:data:`hil.montecarlo.stats.MIN_TRIALS_Z`, ``_VARIANCE``)."""
     j = {m: k for k, m in enumerate(modes)}
     dual = costs[:, j["dual"]]
-    out: dict[str, Any] = {"n": int(np.isfinite(dual).sum()), "orderings": {}, "diff": {}}
+    n = int(np.isfinite(dual).sum())
+    out: dict[str, Any] = {"n": n, "orderings": {}, "diff": {}}
     for m in OTHERS:
         if m in j:
             mean, se, z = paired_z(costs[:, j[m]] - dual)
+            if n < MIN_TRIALS_Z:
+                se = z = math.nan
             out["diff"][m] = {"mean": mean, "se": se, "z": z, "detectable": 2.0 * se}
-            out["orderings"][f"dual < {m}"] = {"holds": bool(mean > 0), "z": z}
+            out["orderings"][f"dual < {m}"] = _ordering(bool(mean > 0), z, n, MIN_TRIALS_Z)
     others = [m for m in modes if m != "dual"]
-    var = {m: float(np.nanvar(costs[:, j[m]], ddof=1)) for m in modes}
+    var = {m: _sample_variance(costs[:, j[m]]) for m in modes}
     zs = [pitman_morgan(costs[:, j[m]], dual) for m in others]
-    out["orderings"]["variance of dual lowest"] = {
-        "holds": all(var[m] > var["dual"] for m in others),
-        "z": min(zs) if zs else math.nan,
-    }
+    out["orderings"]["variance of dual lowest"] = _ordering(
+        all(var[m] > var["dual"] for m in others), min(zs) if zs else math.nan, n,
+        MIN_TRIALS_VARIANCE,
+    )  # fmt: skip
     if "hce" in j:
-        out["orderings"]["hce variance >= 10 x dual"] = {
-            "holds": bool(var["hce"] >= 10.0 * var["dual"]),
-            "z": pitman_morgan(costs[:, j["hce"]], math.sqrt(10.0) * dual),
-        }
+        out["orderings"]["hce variance >= 10 x dual"] = _ordering(
+            bool(var["hce"] >= 10.0 * var["dual"]),
+            pitman_morgan(costs[:, j["hce"]], math.sqrt(10.0) * dual),
+            n,
+            MIN_TRIALS_VARIANCE,
+        )
     out["variance"] = var
-    out["mean"] = {m: float(np.nanmean(costs[:, j[m]])) for m in modes}
+    out["mean"] = {m: _mean(costs[:, j[m]]) for m in modes}
     return out
+
+
+def _mean(x: F64) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else math.nan
 
 
 def main_effects(run: DesignRun, costs: Mapping[str, F64]) -> dict[str, dict[str, Any]]:
@@ -132,7 +163,7 @@ def main_effects(run: DesignRun, costs: Mapping[str, F64]) -> dict[str, dict[str
             var_cells = dk.var(axis=0, ddof=1) / n if n > 1 else np.full(dk.shape[1], np.nan)
             se_cells = float(np.sqrt(var_cells.sum()) / hi.sum())
             se = max(se_paired, se_cells)
-            z = mean / se if se > 0 else math.nan
+            z = mean / se if se > 0 else math.nan  # NaN below MIN_TRIALS_SPREAD trials
             out[f.name][m] = {
                 "effect": mean,
                 "se": se,

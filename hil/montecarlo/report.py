@@ -10,7 +10,13 @@ from typing import Any
 
 from hil.montecarlo.campaign import DEFAULT_MODES, Campaign
 from hil.montecarlo.protocol import caveat
-from hil.montecarlo.stats import PAPER_TABLE_I
+from hil.montecarlo.stats import (
+    MIN_TRIALS_SPREAD,
+    MIN_TRIALS_Z,
+    PAPER_TABLE_I,
+    check_minimum,
+    not_enough,
+)
 from hil.trial import DIVERGENCE_NORM
 
 W0 = 22  #: width of the row labels
@@ -31,19 +37,18 @@ def _row(label: str, vals: Iterable[float | None]) -> str:
 
 
 def _paired_rows(modes: Mapping[str, Mapping[str, Any]], cols: list[str]) -> list[str]:
-    """Each mode's paired difference with dual, its z, and in how many trials dual won."""
+    """Each mode's paired difference with dual, its z (n/a below the trials a z
+    needs), and in how many trials dual won."""
     diffs, zs = [], []
     for m in cols:
         p = modes[m].get("paired_vs_dual")
-        if p and p["z"] is not None:
-            diffs.append(f"{p['mean_diff']:+.3g}".rjust(11))
-            zs.append(f"{p['z']:+.1f}".rjust(11))
-        else:
-            diffs.append("—".rjust(11))
-            zs.append("—".rjust(11))
+        diffs.append((f"{p['mean_diff']:+.3g}" if p else "—").rjust(11))
+        zs.append((f"{p['z']:+.1f}" if p and p["z"] is not None else "—").rjust(11))
+    ns = [p["n"] for m in cols if (p := modes[m].get("paired_vs_dual"))]
+    short = not_enough(max(ns, default=0), MIN_TRIALS_Z)
     return [
         "Paired - dual".ljust(W0) + "".join(diffs),
-        "  z (paired)".ljust(W0) + "".join(zs),
+        "  z (paired)".ljust(W0) + (" " + short if short else "".join(zs)),
         "Dual lower in".ljust(W0)
         + "".join(
             (
@@ -61,7 +66,7 @@ def _means_and_variances(modes: Mapping[str, Mapping[str, Any]], cols: list[str]
     lines = [
         _row("Mean cost     ours", (modes[m]["mean"] for m in cols)),
         _row("              paper", (PAPER_TABLE_I.get(m, (None,))[0] for m in cols)),
-        _row("Variance      ours", (modes[m]["variance"] for m in cols)),
+        _variance_row(modes, cols),
         _row("              paper", (PAPER_TABLE_I.get(m, (0, None))[1] for m in cols)),
     ]
     if dual:
@@ -78,6 +83,21 @@ def _means_and_variances(modes: Mapping[str, Mapping[str, Any]], cols: list[str]
             )
         )
     return lines
+
+
+def _variance_row(modes: Mapping[str, Mapping[str, Any]], cols: list[str]) -> str:
+    """Our sample variances, or n/a below the two trials a variance needs."""
+    n = max((modes[m].get("n", modes[m]["trials"]) for m in cols), default=0)
+    short = not_enough(n, MIN_TRIALS_SPREAD)
+    if short:
+        return "Variance      ours".ljust(W0) + " " + short
+    return _row("Variance      ours", (modes[m]["variance"] for m in cols))
+
+
+def _verdict(name: str, ok: bool | None, trials: int, yes: str = "yes", no: str = "NO") -> str:
+    """An ordering's verdict, or "n/a (needs ≥ N trials)" below its minimum."""
+    short = not_enough(trials, check_minimum(name))
+    return short or (yes if ok else no if ok is False else "—")
 
 
 def format_table_i(
@@ -136,11 +156,13 @@ def format_q3_sweep(summary: Mapping[str, Any], campaign: Campaign) -> str:
 
         def pz(key: str, st: Mapping[str, Any] = st) -> str:
             p = st.get(key)
-            return (
-                "—" if not p or p["z"] is None else f"{p['mean_diff']:+.3g} ({p['z']:+.1f})"
-            ).rjust(16)
+            if not p:
+                return "—".rjust(16)
+            z = "—" if p["z"] is None else f"{p['z']:+.1f}"
+            return f"{p['mean_diff']:+.3g} ({z})".rjust(16)
 
-        mark = " <- lowest mean" if st["mean"] is not None and st["mean"] == best else ""
+        lowest = st["mean"] is not None and st["mean"] == best
+        mark = " <- lowest mean" if lowest and st.get("n", 0) >= MIN_TRIALS_Z else ""
         lines.append(
             f"{v['value']:9.3g}"
             + _num(st["mean"])
@@ -150,8 +172,10 @@ def format_q3_sweep(summary: Mapping[str, Any], campaign: Campaign) -> str:
             + pz("paired_vs_q3_scale=0")
             + mark
         )
+    short = not_enough(campaign.trials, MIN_TRIALS_Z)
     lines += [
         "",
+        *([f"vs -1 / vs 0 (z): {short}; the paired mean is shown, '—' for its z"] if short else []),
         "vs -1 / vs 0: paired mean of cost(this) - cost(q3_scale = -1 or 0) on the same trials,",
         "with z = mean / standard error; negative = this setting is better. Sample variance",
         "(ddof = 1); diverged trials kept and capped.",
@@ -175,7 +199,7 @@ def format_field_sweep(summary: Mapping[str, Any], campaign: Campaign) -> str:
         parts.append(
             "paper's orderings: "
             + ", ".join(
-                f"{k}: {'yes' if ok else 'no' if ok is False else '—'}" for k, ok in checks.items()
+                f"{k}: {_verdict(k, ok, campaign.trials, no='no')}" for k, ok in checks.items()
             )
         )
         parts.append("")
@@ -195,7 +219,7 @@ def format_report(summary: Mapping[str, Any], campaign: Campaign) -> str:
         text = format_table_i(summary["modes"], campaign)
         checks = summary["checks"]
         text += "\n\nThe paper's orderings on our numbers:\n" + "\n".join(
-            f"  {k:28s} {'yes' if ok else 'NO' if ok is False else '—'}" for k, ok in checks.items()
+            f"  {k:28s} {_verdict(k, ok, campaign.trials)}" for k, ok in checks.items()
         )
         return text
     if campaign.sweep.is_q3:

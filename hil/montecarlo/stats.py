@@ -23,6 +23,28 @@ PAPER_TABLE_I: dict[str, tuple[float, float]] = {
 }
 
 
+#: The fewest trials each statistic needs (docs/reproduction.md, "Trials a statistic
+#: needs"); below them the outputs say "n/a (needs ≥ N trials)" and give no verdict.
+#: A paired z = mean/se read as a normal deviate, and any ordering of two means: at
+#: n − 1 = 9 degrees of freedom Student's 97.5 % point is 2.26, within 15 % of the
+#: normal's 1.96, so "|z| >= 2" still means about what it says.
+MIN_TRIALS_Z = 10
+#: An ordering of variances (Pitman–Morgan's t has n − 2 degrees of freedom: 9 at 11).
+MIN_TRIALS_VARIANCE = 11
+#: A sample variance (ddof = 1) at all.
+MIN_TRIALS_SPREAD = 2
+
+
+def not_enough(n: int, minimum: int) -> str | None:
+    """ "n/a (needs ≥ N trials)" if ``n`` trials are fewer than ``minimum``, else None."""
+    return f"n/a (needs ≥ {minimum} trials)" if n < minimum else None
+
+
+def check_minimum(name: str) -> int:
+    """The trials one of the paper's orderings (:func:`paper_checks`) needs."""
+    return MIN_TRIALS_VARIANCE if "variance" in name else MIN_TRIALS_Z
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -74,12 +96,14 @@ def paired(a: Sequence[Row], b: Sequence[Row]) -> dict[str, Any] | None:
     )
     if d.size == 0:
         return None
-    se = float(d.std(ddof=1) / math.sqrt(d.size)) if d.size > 1 else None
+    enough = d.size >= MIN_TRIALS_Z  # below it: no se, no z (never a verdict)
+    se = float(d.std(ddof=1) / math.sqrt(d.size)) if enough else None
     return {
         "n": int(d.size),
         "mean_diff": float(d.mean()),
         "se": se,
         "z": float(d.mean() / se) if se else None,
+        "min_trials": MIN_TRIALS_Z,
         "other_lower_in": int((d > 0).sum()),
         "ties": int((d == 0).sum()),
     }
@@ -135,6 +159,12 @@ def _definitions() -> dict[str, Any]:
         "paired_vs_dual": "per trial cost(mode) - cost(dual) on the same robot, noise and w0: "
         "mean, standard error, z = mean/se, and in how many trials dual was lower",
         "paper_table_i": {m: {"mean": v[0], "variance": v[1]} for m, v in PAPER_TABLE_I.items()},
+        "min_trials": {
+            "variance": MIN_TRIALS_SPREAD,
+            "paired z and orderings of means": MIN_TRIALS_Z,
+            "orderings of variances": MIN_TRIALS_VARIANCE,
+            "below": "the statistic is null (n/a) and no ordering is judged",
+        },
     }
 
 
@@ -164,13 +194,16 @@ def summarise(campaign: Campaign, rows: Sequence[Mapping[str, str]]) -> dict[str
 
 
 def paper_checks(modes: Mapping[str, Mapping[str, Any]]) -> dict[str, bool | None]:
-    """The orderings Table I shows, on our numbers (None where a mode is missing)."""
+    """The orderings Table I shows, on our numbers (None where a mode is missing or
+    has fewer trials than the ordering needs, :func:`check_minimum`)."""
 
     def mean(m: str) -> float | None:
-        return modes[m]["mean"] if m in modes else None
+        ok = m in modes and modes[m].get("n", modes[m].get("trials", 0)) >= MIN_TRIALS_Z
+        return modes[m]["mean"] if ok else None
 
     def var(m: str) -> float | None:
-        return modes[m]["variance"] if m in modes else None
+        ok = m in modes and modes[m].get("n", modes[m].get("trials", 0)) >= MIN_TRIALS_VARIANCE
+        return modes[m]["variance"] if ok else None
 
     def lt(a: float | None, b: float | None) -> bool | None:
         return None if a is None or b is None else bool(a < b)

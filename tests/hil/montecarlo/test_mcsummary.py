@@ -46,8 +46,8 @@ def test_summary_sample_variance_and_capped_count() -> None:
     assert h["mean_not_diverged"] == pytest.approx(np.mean([12.0, 13.0, 10.0]))
     p = h["paired_vs_dual"]
     assert p["n"] == 4 and p["other_lower_in"] == 4
-    assert s["checks"]["mean dual < hce"] is True
-    assert s["checks"]["variance hce >= 10 x dual"] is True
+    # four trials are fewer than an ordering needs (test_min_trials.py): no verdict
+    assert s["checks"]["mean dual < hce"] is None and p["z"] is None
     assert "ddof = 1" in s["variance"]
     table = format_table_i(s["modes"], camp)
     assert "1602" in table and "6.20e+07" in table and "1/4" in table
