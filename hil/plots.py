@@ -31,15 +31,26 @@ def path_title(
     cost: float,
     failed: str | None = None,
     steps: tuple[int, int] | None = None,
+    T: float | None = None,
 ) -> str:
-    """The one title of every path plot: ``run lockstep · paper · dual · seed 0: cost 34.5``,
-    prefixed ``FAILED (why):`` when the run failed; ``steps`` = (evaluated, planned) says
-    what a partial cost covers."""
+    """The one title of every path plot: ``run lockstep · paper · dual · seed 0: cost 34.5
+    (a sum over steps of T = 50 ms)``, prefixed ``FAILED (why):`` when the run failed;
+    ``steps`` = (evaluated, planned) says what a partial cost covers. The cost is a sum
+    over steps, so it is comparable only between runs of the same T: the title says T."""
     text = f"{source} · {scenario} · {mode} · seed {seed}: cost {cost:.1f}"
+    if T is not None:
+        text += f" (a sum over steps of T = {T * 1000:g} ms)"
     if steps is not None and steps[0] != steps[1]:
         text += f" over {steps[0]} of {steps[1]} steps"
     return f"FAILED ({failed}): {text}" if failed else text
 
+
+#: the pose-error norm of the paper's cost: √(Δx² + Δy² + Δφ²), metres and radians
+#: added as numbers (1 rad of heading weighs as 1 m of position), the paper's choice
+POSE_ERROR_LABEL = "‖p_r − p‖ = √(Δx² + Δy² + Δφ²)  [m and rad, mixed]"
+#: the cost: that norm summed over the steps of a run (so it grows with the steps: at
+#: another T the same run has another cost)
+COST_LABEL = "cost Σ_k ‖p_r,k − p_k‖  [m and rad, mixed; per step of T]"
 
 #: the start transient [s] left out of the worst distance on long runs (the paper's Fig. 2
 #: shows the first 10 s apart); runs shorter than twice this are taken whole
@@ -58,6 +69,12 @@ def worst_error(
     d = np.where(np.isfinite(d), d, -1.0)
     k = int(np.argmax(d))
     return first + k, float(d[k])
+
+
+def distance_text(d: float) -> str:
+    """A distance with the digits it needs: ``0.72 m`` from 10 cm up, ``4.3 mm`` below
+    (a converged run's few millimetres are not "0.00 m")."""
+    return f"{d:.2f} m" if d >= 0.1 else f"{d * 1000:.2g} mm" if d < 1e-3 else f"{d * 1000:.1f} mm"
 
 
 def plot_path(
@@ -94,7 +111,7 @@ def plot_path(
             seg = np.array([ref_xy[k], xy[k]])
             ax.plot(seg[:, 0], seg[:, 1], "-", color="red", lw=1.5, zorder=5)
             ax.plot(*xy[k], "x", ms=9, mew=2, color="red", zorder=5,
-                    label=f"worst distance {dist:.2f} m{when}")  # fmt: skip
+                    label=f"worst distance {distance_text(dist)}{when}")  # fmt: skip
     ax.plot(ref_xy[:, 0], ref_xy[:, 1], "-", color="black", lw=0.7, zorder=3,
             label="reference (virtual vehicle)")  # fmt: skip
     ax.set_xlabel("x [m]")
@@ -128,12 +145,17 @@ def plot_fig2(
     styles = {"dual": "C0", "hce": "C3", "cautious": "C2", "tna": "C1"}
     fig, axes = plt.subplots(2, 2, figsize=(11, 9))
     (a, b), (c, d) = axes
-    for ax, modes, tag in ((a, ("dual",), "(a)"), (b, ("dual", "hce"), "(b)")):
+    # (b): HCE first, wide and translucent, DUAL thin on top: where they coincide both
+    # stay visible (drawn the other way round, HCE hid DUAL)
+    width = {"hce": (3.0, 0.45)}
+    for ax, modes, tag in ((a, ("dual",), "(a)"), (b, ("hce", "dual"), "(b)")):
         ax.plot(ref_xy[:, 0], ref_xy[:, 1], "k--", lw=1.0, label="reference")
         for m in modes:
             if m in paths:
                 xy = paths[m]
-                ax.plot(xy[:, 0], xy[:, 1], lw=0.9, color=styles.get(m), label=m.upper())
+                lw, alpha = width.get(m, (0.9, 1.0)) if len(modes) > 1 else (0.9, 1.0)
+                ax.plot(xy[:, 0], xy[:, 1], lw=lw, alpha=alpha, color=styles.get(m),
+                        label=m.upper())  # fmt: skip
                 if len(xy):
                     ax.plot(xy[0, 0], xy[0, 1], "o", ms=4, color=styles.get(m))
         ax.set_aspect("equal", adjustable="datalim")
@@ -141,7 +163,8 @@ def plot_fig2(
         ax.set_ylabel("y [m]")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        ax.set_title(f"{tag} reference & " + " & ".join(m.upper() for m in modes if m in paths))
+        shown = sorted((m for m in modes if m in paths), key=lambda m: m != "dual")
+        ax.set_title(f"{tag} reference & " + " & ".join(m.upper() for m in shown))
     for ax, (lo, hi), tag in ((c, transient, "(c) transient"), (d, steady, "(d) steady state")):
         for m, e in errors.items():
             tt = t[: len(e)]
@@ -149,7 +172,7 @@ def plot_fig2(
             ax.plot(tt[sel], e[sel], lw=0.9, color=styles.get(m), label=m.upper())
         ax.set_xlim(lo, hi)
         ax.set_xlabel("t [s]")
-        ax.set_ylabel("‖p_r − p‖")
+        ax.set_ylabel(POSE_ERROR_LABEL)
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
         ax.set_title(f"{tag}: pose-error norm, {lo:.0f}–{hi:.0f} s")
@@ -190,7 +213,7 @@ def plot_cost_distribution(
         ax.plot(pos, [np.log10(v) if log else v for v in pm], "x", color="C3", ms=8,
                 label="paper's mean")  # fmt: skip
     ax.set_xticks(pos, [k.upper() for k in labels])
-    ax.set_ylabel("log10 cost" if log else "cost")
+    ax.set_ylabel(f"log10 of {COST_LABEL}" if log else COST_LABEL, fontsize=9)
     ax.grid(True, axis="y", alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title, fontsize=10)
@@ -211,7 +234,7 @@ def plot_sweep(
         ax.errorbar(values, m, yerr=sems[label], marker="o", capsize=3, lw=1.0,
                     label=label.upper())  # fmt: skip
     ax.set_xlabel(param)
-    ax.set_ylabel("mean cost (± 1 s.e.)")
+    ax.set_ylabel(f"mean {COST_LABEL} (± 1 s.e.)", fontsize=9)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title or f"mean cost against {param}", fontsize=10)

@@ -23,7 +23,7 @@ def write_sim_outputs(out: Path, res: TrialResult, sc: Any) -> dict[str, Any]:
         res.series["ref"][:, :2],
         {f"robot ({res.mode})": res.series["pose"][:, :2]},
         out / "path.png",
-        title=path_title("sim", sc.name, res.mode, res.seed, res.cost, failed),
+        title=path_title("sim", sc.name, res.mode, res.seed, res.cost, failed, T=sc.T),
         failed=failed is not None,
         T=sc.T,
     )

@@ -184,7 +184,19 @@ def run(args: argparse.Namespace) -> int:
             f"{proc.get('returncode')}: {proc.get('reason')})",
             file=sys.stderr,
         )
-    return code
+        return code
+    return _acceptance_code(report)
+
+
+def _acceptance_code(report: dict[str, object]) -> int:
+    """1, naming every failed acceptance rule on stderr, if any failed; else 0."""
+    from hil.timing.compare import failed_rules
+
+    failed = failed_rules(report.get("acceptance") or {})  # type: ignore[arg-type]
+    if failed:
+        print(f"dualcan jitter: acceptance failed: {'; '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _reanalyse(args: argparse.Namespace) -> int:
@@ -198,7 +210,7 @@ def _reanalyse(args: argparse.Namespace) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     print(format_report(rep))
-    return 0 if not rep.get("error") else 1
+    return 1 if rep.get("error") else _acceptance_code(rep)
 
 
 def _check(args: argparse.Namespace) -> int:

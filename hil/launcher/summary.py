@@ -213,7 +213,7 @@ def _plot_path(
         {f"robot ({opts.mode}, over CAN)": truth["pose"][:, :2]},
         out / "path.png",
         title=path_title(f"run {opts.clock}", sc.name, opts.mode, opts.seed,
-                         cost, why, (truth["steps_evaluated"], n_steps)),
+                         cost, why, (truth["steps_evaluated"], n_steps), sc.T),
         failed=why is not None,
         T=sc.T,
     )  # fmt: skip

@@ -73,7 +73,8 @@ def _campaign_plots(
     plot_cost_distribution(
         costs,
         out / "cost_per_mode.png",
-        title=f"Cost per mode, {camp.trials} trials x {sc.seconds:g} s ('{sc.name}')",
+        title=f"Cost per mode, {camp.trials} trials x {sc.seconds:g} s at "
+        f"T = {sc.T * 1000:g} ms ('{sc.name}')",
         paper_means=None,
     )
     made = ["cost_per_mode.png"]

@@ -214,3 +214,21 @@ def acceptance(
         "p99_ratio_target": 2.0,
         "p99_ratio_holds": None if p99 is None else p99 <= 2.0,
     }
+
+
+def failed_rules(acc: dict[str, Any]) -> list[str]:
+    """The acceptance rules a run failed, each named with its numbers (empty: none
+    failed; a rule without a verdict, e.g. without cyclictest, fails nothing). A
+    ``dualcan jitter`` whose acceptance failed exits 1 naming them."""
+    out = []
+    for key in ("like_for_like", "events", "work_adjusted"):
+        r = acc.get(key) or {}
+        if r.get("holds") is False:
+            out.append(f"{key}: {r['ours']}, the rule allows {r['bound']} ({r['rule']})")
+    if acc.get("no_drift") is False:
+        out.append("no_drift (the deadlines left the grid or drift accumulates)")
+    if acc.get("accounting_ok") is False:
+        out.append("accounting (deadlines != cycles run + skipped)")
+    if acc.get("p99_ratio_holds") is False:
+        out.append(f"p99_ratio (ours/cyclictest {acc['p99_ratio']:.2f} > target 2)")
+    return out

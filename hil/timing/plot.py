@@ -68,7 +68,8 @@ def plot_report(report: dict[str, Any], path: str | Path) -> Path:
     fig = Figure(figsize=(15, 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     ax1, ax2, ax3 = fig.subplots(1, 3)
-    _lateness_axes(ax1, smp, T_us, report["cyclictest"].get("message", ""))
+    spin_us = report["loop"].get("spin_margin_ns", 0) / 1e3
+    _lateness_axes(ax1, smp, T_us, report["cyclictest"].get("message", ""), spin_us)
     _compute_axes(ax2, smp, T_us)
     _latency_axes(ax3, smp, T_us)
     opts = report["options"]
@@ -89,20 +90,32 @@ def _logbins(arrays: list[np.ndarray], T_us: float, lo_floor: float = 1e-3) -> n
     return np.logspace(math.log10(lo), math.log10(hi) + 0.05, 90)
 
 
-def _lateness_axes(ax1: Any, smp: dict[str, Any], T_us: float, message: str) -> None:
+def _lateness_axes(
+    ax1: Any, smp: dict[str, Any], T_us: float, message: str, spin_us: float = 0.0
+) -> None:
+    """Our lateness beside cyclictest's, each labelled with how it waits: ours sleeps to
+    ``spin_us`` before the deadline and busy-waits the rest (its median is the spin's,
+    tens of ns), cyclictest only sleeps; ``--spin-margin 0`` compares like with like."""
     ours = np.maximum(np.asarray(smp["lateness"]) / 1e3, 1e-3)
     ctl = smp.get("cyclictest_lateness")
-    series = [("ours", ours)]
+    how = f"sleep, then a {spin_us:g}-µs busy-wait" if spin_us > 0 else "pure sleep"
+    series = [(f"ours: {how}", ours)]
     if ctl is not None:
-        series.append(("cyclictest", np.maximum(np.asarray(ctl) / 1e3, 1e-3)))
+        series.append(("cyclictest: pure sleep", np.maximum(np.asarray(ctl) / 1e3, 1e-3)))
     bins = _logbins([s for _, s in series], T_us)
     for name, v in series:
         ax1.hist(v, bins=bins, histtype="step", label=f"{name} (n={v.size})")
     if ctl is None:
         ax1.text(0.5, 0.9, message, ha="center", transform=ax1.transAxes, fontsize=8)
     ax1.axvline(T_us, color="k", ls="--", lw=0.8, label="one period")
+    title = "wake-up lateness" + (
+        "\n(not like with like: the busy-wait hides our sleep's latency; see --spin-margin 0)"
+        if spin_us > 0 and ctl is not None
+        else ""
+    )
     ax1.set(xscale="log", yscale="log", xlabel="wake-up lateness [µs] (< 1 ns shown at 1 ns)",
-            ylabel="wake-ups", title="wake-up lateness")  # fmt: skip
+            ylabel="wake-ups")  # fmt: skip
+    ax1.set_title(title, fontsize=9)
     ax1.legend(fontsize=8)
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from hil.timing import report
+from hil.timing.compare import failed_rules
 from hil.timing.cyclictest import CYCLICTEST_MISSING, find_cyclictest
 from hil.timing.summary import COMPARED
 
@@ -66,8 +67,11 @@ def test_cli_jitter_10ms_3s_writes_the_documented_report(tmp_path: Path) -> None
     r = _dualcan("jitter", "--seconds", "3", "--period", "10ms", "--out", str(out),
                  "--no-progress")  # fmt: skip
     rep = json.loads((out / "jitter.json").read_text())
-    # a fault of the controller (not of the timing) is reported with the figures so far
-    assert r.returncode == 0 or rep["run"]["fault"], r.stdout + r.stderr
+    # a fault of the controller (not of the timing) is reported with the figures so far;
+    # a failed acceptance rule (this machine under load) is exit 1, named
+    failed = failed_rules(rep["acceptance"])
+    assert r.returncode == (1 if failed else 0) or rep["run"]["fault"], r.stdout + r.stderr
+    assert bool(failed) == ("acceptance failed: " in r.stderr), r.stderr
     _common_report_checks(out, rep)
     assert rep["options"]["period"] == 0.01 and rep["options"]["seconds"] == 3
     assert rep["loop"]["period_ns"] == 10 * MS
@@ -88,7 +92,7 @@ def test_cli_jitter_10ms_3s_writes_the_documented_report(tmp_path: Path) -> None
     assert "ratio ours/cyclictest" in r.stdout
     # the report can be rebuilt from the run's records alone, to the same figures
     again = _dualcan("jitter", "--reanalyse", str(out), "--no-plot", timeout=60)
-    assert again.returncode == 0, again.stdout + again.stderr
+    assert again.returncode == (1 if failed else 0), again.stdout + again.stderr
     rep2 = json.loads((out / "jitter.json").read_text())
     assert rep2["metrics"] == rep["metrics"] and rep2["accounting"] == rep["accounting"]
     assert rep2["comparison"] == rep["comparison"]
