@@ -131,6 +131,7 @@ class NodeConfig:
     #: a wheel position beyond ± this [turns] is implausible (a fault); positive, at
     #: most 2^24 turns, the last whole turn CANSimple's float32 carries exactly
     max_position: float = 1e7
+    #: [s] busy-wait this long before each deadline (0: pure sleep); at most T
     spin_margin: float = 200e-6
     gc_policy: GcPolicy = "freeze"
     cpu_affinity: tuple[int, ...] | None = None
@@ -183,6 +184,9 @@ def check_plausibility_bounds(cfg: NodeConfig) -> None:
     preallocated records' rows, bounded before anything is allocated."""
     check_positive("max_speed", cfg.max_speed, MAX_SPEED_CEILING, "turns/s")
     check_positive("max_position", cfg.max_position, MAX_POSITION_CEILING, "turns")
+    sm = cfg.spin_margin
+    if isinstance(sm, bool) or not isinstance(sm, int | float) or not 0.0 <= sm <= 1.0:
+        raise ConfigError(f"spin_margin: expected 0 .. 1 s (and at most T), got {sm!r}")
     check_record_rows(cfg.record_capacity, "record_capacity")
     if cfg.rx_record_capacity is not None:
         check_record_rows(cfg.rx_record_capacity, "rx_record_capacity")
@@ -220,6 +224,9 @@ def check_period_timeouts(cfg: NodeConfig, T: float) -> float:
             f"{limit:g} s is above its safety ceiling of {CEILINGS['stale_limit']:g} s "
             "(docs/hardware.md)"
         )
+    sm = cfg.spin_margin
+    if not (isinstance(sm, int | float) and 0.0 <= sm <= T):  # also rejects NaN
+        raise ConfigError(f"spin_margin: expected 0 .. T = {T:g} s of busy-wait, got {sm!r}")
     st = cfg.sample_timeout
     if st is not None and st > T / 2:
         raise ConfigError(f"sample_timeout: {st:g} s is more than half the period T = {T:g} s")

@@ -78,18 +78,23 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    from hil.docpaths import docs_line
+
+    docs = docs_line()
     parser = _Parser(
         prog="dualcan",
         description="Dual adaptive control of a differential-drive robot over CAN "
         "(Bugeja & Fabri). Firmware, plant emulator, HIL dry runs, timing, Monte Carlo.",
         epilog="Run 'dualcan COMMAND --help' for a command's options. "
         "Exit codes: 0 ok, 1 run failed, 2 usage/config error, 130 interrupted; "
-        "controller: 3-11 its fault class.",
+        f"controller: 3-11 its fault class. {docs}.",
     )
     parser.add_argument("--version", action="version", version=f"dualcan {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
+        p = sub.add_parser(
+            name, help=help_, description=help_, epilog=f"{docs}.", formatter_class=HelpFormatter
+        )
         if only is None or name == only:
             mod = importlib.import_module(module)
             _raise_if_interrupted()

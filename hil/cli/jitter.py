@@ -219,10 +219,15 @@ def _check(args: argparse.Namespace) -> int:
 
     if args.faults:
         parse_faults(args.faults)
-    from protocol.configtools import check_record_rows, check_seconds
+    from protocol.configtools import ConfigError, check_record_rows, check_seconds
 
     check_seconds(args.seconds, args.period, "--seconds")
     check_record_rows(round(args.seconds / args.period) + 16, "--seconds/--period")
+    if args.spin_margin is not None and args.spin_margin > args.period:
+        raise ConfigError(
+            f"--spin-margin: expected 0 .. T = {args.period:g} s of busy-wait, "
+            f"got {args.spin_margin!r}"
+        )
     # every table the dry run's nodes read, and the limits, checked before anything starts
     from hil.faults.nodebus import check_faults_table
     from hil.nodeargs import drive_limits_line, hardware_profile

@@ -3,7 +3,9 @@ into a fresh virtual environment outside it (no system site-packages: the editab
 of the repository would hide a broken wheel), and run from an empty directory.
 
 - every package and subpackage is in the wheel, with its package data (protocol/wmr.dbc and
-  any ``*.toml`` beside it), and nothing from tests/, docs/ or docker/;
+  any ``*.toml`` beside it), and nothing from tests/ or docker/; the docs ``--help``
+  points at and the Foxglove layout as data files (``share/doc/dualcan/docs``), and the
+  installed ``dualcan --help`` names the directory that holds them;
 - ``dualcan sim --seconds 5`` and a lockstep ``dualcan run --seconds 5`` complete with the
   venv's interpreter importing the installed files, not the repository's.
 
@@ -25,6 +27,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 ROOMS = ("firmware", "plant_emulator", "protocol", "hil")
 PROBE = "package-data-probe.toml"
+DATA = "dualcan-0.1.0.data"  #: the wheel's data-files, installed under the prefix
+DOCS = "share/doc/dualcan/docs"
 COPY_IGNORE = shutil.ignore_patterns(
     ".git", ".venv", "build", "runs", "*.egg-info", "__pycache__", "*.pyc", ".*_cache"
 )
@@ -102,8 +106,10 @@ def test_the_wheel_holds_every_package_its_data_and_no_tests(wheel: Path) -> Non
     for name in data | {PROBE}:
         assert f"protocol/{name}" in names, f"the wheel lacks the package data protocol/{name}"
     tops = {n.split("/")[0] for n in names}
-    assert tops - {"dualcan-0.1.0.dist-info"} == set(ROOMS), tops
+    assert tops - {"dualcan-0.1.0.dist-info", DATA} == set(ROOMS), tops
     assert not any(n.startswith(("tests/", "docs/", "docker/")) for n in names)
+    for doc in [*(p.name for p in (REPO / "docs").glob("*.md")), "dualcan-layout.json"]:
+        assert f"{DATA}/data/{DOCS}/{doc}" in names, f"the wheel lacks docs/{doc}"
     entry_points = zipfile.ZipFile(wheel).read("dualcan-0.1.0.dist-info/entry_points.txt")
     assert b"dualcan = hil.cli:main" in entry_points
 
@@ -116,6 +122,10 @@ def test_the_installed_commands_run_from_an_empty_directory(venv: Path, tmp_path
     )
     assert Path(where.stdout.strip()).is_relative_to(venv), where.stdout  # not the repository's
     dualcan = venv / "bin" / "dualcan"
+    helptext = " ".join(run([dualcan, "--help"], tmp_path, 120).stdout.split())
+    where_docs = venv / DOCS
+    assert f"docs/… named here are in {where_docs}" in helptext, helptext
+    assert (where_docs / "config.md").is_file() and (where_docs / "dualcan-layout.json").is_file()
     sim = run([dualcan, "sim", "--seconds", "5", "--out", tmp_path / "sim"], tmp_path, 300)
     assert "final error" in sim.stdout, sim.stdout
     assert (tmp_path / "sim" / "summary.json").exists()

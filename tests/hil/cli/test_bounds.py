@@ -138,6 +138,15 @@ def test_a_limit_or_detector_cannot_be_switched_off(
     from_mapping(cls, {key: 0.5}, table)  # a sensible value stays accepted
 
 
+def test_a_spin_margin_is_at_most_one_period(tmp_path: Path, capsys) -> None:
+    with pytest.raises(ConfigError, match=r"^node\.spin_margin: "):
+        from_mapping(NodeConfig, {"spin_margin": 1e300}, "node")
+    argv = ["controller", "--period", "10ms", "--spin-margin", "20ms", "--seconds", "1",
+            "--interface", "virtual"]  # fmt: skip
+    assert main(argv) == 2
+    one_line(capsys.readouterr().err, "spin_margin", "T = 0.01 s")
+
+
 def test_overspeed_1e300_is_refused_by_a_run_before_it_starts(tmp_path: Path, capsys) -> None:
     cfg = toml(tmp_path, "[emulator]\noverspeed = 1e300\n")
     argv = ["run", "--config", cfg, "--seconds", "1", "--no-progress", "--out", str(tmp_path / "o")]
