@@ -42,6 +42,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _fill_whole_words(text: str, width: int, indent: str) -> str:
+    """argparse's paragraph fill, but never breaking a word at a hyphen (a path such as
+    /tmp/pytest-of-root/... stays whole, to be copied)."""
+    import textwrap
+
+    text = " ".join(text.split())
+    return textwrap.fill(
+        text, width, initial_indent=indent, subsequent_indent=indent, break_on_hyphens=False
+    )
+
+
+class _TopFormatter(argparse.HelpFormatter):
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return _fill_whole_words(text, width, indent)
+
+
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Every option's default in its help, the cantools way.
 
@@ -50,6 +66,9 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     computed, ``None`` in argparse, must say it in words) and flags that are off
     unless given.
     """
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return _fill_whole_words(text, width, indent)
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
@@ -83,6 +102,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     docs = docs_line()
     parser = _Parser(
         prog="dualcan",
+        formatter_class=_TopFormatter,
         description="Dual adaptive control of a differential-drive robot over CAN "
         "(Bugeja & Fabri). Firmware, plant emulator, HIL dry runs, timing, Monte Carlo.",
         epilog="Run 'dualcan COMMAND --help' for a command's options. "
