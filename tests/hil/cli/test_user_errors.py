@@ -167,8 +167,8 @@ def call(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]
 def assert_one_clear_line(code: int, err: str, needles: list[str]) -> None:
     assert code == 2, err
     assert "Traceback" not in err
-    # argparse puts its usage (possibly wrapped) before the error line; nothing else
-    lines = [x for x in err.splitlines() if x.strip() and not x.startswith(("usage:", " "))]
+    # one line, argparse's errors included (hil.cli._Parser prints no usage)
+    lines = [x for x in err.splitlines() if x.strip()]
     assert len(lines) == 1, err
     line = lines[0]
     assert line.startswith("dualcan") and " error: " in line, line
