@@ -12,6 +12,7 @@ import math
 from plant_emulator.physics.model import ReducedDynamics
 
 State = tuple[float, float, float, float, float, float, float]
+Rates = tuple[float, float, float, float, float]
 
 
 class RK4:
@@ -29,9 +30,8 @@ class RK4:
         self._cs = p.coulomb_speed
         self.friction = True
 
-    def deriv(self, s: State, tau_r: float, tau_l: float) -> State:
-        """ṡ = (S(q)ν, M̄⁻¹(τ − V̄ν − F̄))."""
-        phi, nr, nl = s[2], s[5], s[6]
+    def rates(self, phi: float, nr: float, nl: float, tau_r: float, tau_l: float) -> Rates:
+        """The non-trivial part of ṡ: (ẋ, ẏ, φ̇, ν̇_r, ν̇_l); θ̇_r, θ̇_l are ν_r, ν_l."""
         v = self._hr * (nr + nl)
         w = self._wr * (nr - nl)
         cw = self._c * w
@@ -44,26 +44,44 @@ class RK4:
             v * math.cos(phi),
             v * math.sin(phi),
             w,
-            nr,
-            nl,
             self._m11 * a0 + self._m12 * a1,
             self._m21 * a0 + self._m22 * a1,
         )
 
+    def deriv(self, s: State, tau_r: float, tau_l: float) -> State:
+        """ṡ = (S(q)ν, M̄⁻¹(τ − V̄ν − F̄))."""
+        dx, dy, dphi, dnr, dnl = self.rates(s[2], s[5], s[6], tau_r, tau_l)
+        return dx, dy, dphi, s[5], s[6], dnr, dnl
+
+    # long because the four stages are written out, one line per state, in scalars
     def step(self, s: State, tau_r: float, tau_l: float) -> State:
-        """One classical RK4 step of length h with the torque held."""
+        """One classical RK4 step of length h with the torque held.
+
+        Written out in scalars: a stage needs only φ, ν_r, ν_l of the state before it
+        (ṡ does not depend on x, y, θ), so the other four intermediate states are never
+        formed. Every value is the same expression, in the same order, as the tuple
+        form s_i = s + c·h·k_i, s' = s + h/6·(k1 + 2k2 + 2k3 + k4): the same bits.
+        """
         h = self.h
-        d = self.deriv
-        k1 = d(s, tau_r, tau_l)
-        s2 = tuple(a + 0.5 * h * b for a, b in zip(s, k1))
-        k2 = d(s2, tau_r, tau_l)  # type: ignore[arg-type]
-        s3 = tuple(a + 0.5 * h * b for a, b in zip(s, k2))
-        k3 = d(s3, tau_r, tau_l)  # type: ignore[arg-type]
-        s4 = tuple(a + h * b for a, b in zip(s, k3))
-        k4 = d(s4, tau_r, tau_l)  # type: ignore[arg-type]
+        hh = 0.5 * h  # the value of ``0.5 * h`` in ``a + 0.5 * h * b``
+        f = self.rates
+        x, y, ph, tr, tl, nr, nl = s
+        x1, y1, p1, r1, l1 = f(ph, nr, nl, tau_r, tau_l)
+        ph2, nr2, nl2 = ph + hh * p1, nr + hh * r1, nl + hh * l1
+        x2, y2, p2, r2, l2 = f(ph2, nr2, nl2, tau_r, tau_l)
+        ph3, nr3, nl3 = ph + hh * p2, nr + hh * r2, nl + hh * l2
+        x3, y3, p3, r3, l3 = f(ph3, nr3, nl3, tau_r, tau_l)
+        ph4, nr4, nl4 = ph + h * p3, nr + h * r3, nl + h * l3
+        x4, y4, p4, r4, l4 = f(ph4, nr4, nl4, tau_r, tau_l)
         h6 = h / 6.0
-        return tuple(  # type: ignore[return-value]
-            a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)
+        return (
+            x + h6 * (x1 + 2.0 * x2 + 2.0 * x3 + x4),
+            y + h6 * (y1 + 2.0 * y2 + 2.0 * y3 + y4),
+            ph + h6 * (p1 + 2.0 * p2 + 2.0 * p3 + p4),
+            tr + h6 * (nr + 2.0 * nr2 + 2.0 * nr3 + nr4),
+            tl + h6 * (nl + 2.0 * nl2 + 2.0 * nl3 + nl4),
+            nr + h6 * (r1 + 2.0 * r2 + 2.0 * r3 + r4),
+            nl + h6 * (l1 + 2.0 * l2 + 2.0 * l3 + l4),
         )
 
     def advance(self, s: State, tau_r: float, tau_l: float, duration: float) -> State:

@@ -79,10 +79,11 @@ class Plant:
         if s == 0.0:
             self.eps, self._td = (0.0, 0.0), (0.0, 0.0)
             return
-        e0, e1 = self._rng.standard_normal(2) * s
+        # Python floats (exact): numpy scalars would carry into every RK4 operation
+        e0, e1 = (self._rng.standard_normal(2) * s).tolist()
         (m11, m12), (m21, m22) = self.dynamics.M_bar.tolist()
         T = self.cfg.T
-        self.eps = (float(e0), float(e1))
+        self.eps = (e0, e1)
         self._td = ((m11 * e0 + m12 * e1) / T, (m21 * e0 + m22 * e1) / T)
 
     def advance(self, tau_r: float, tau_l: float, n_steps: int | None = None) -> None:

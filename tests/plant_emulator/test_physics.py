@@ -80,17 +80,17 @@ def test_energy_test_would_catch_the_printed_symmetric_V_bar() -> None:
     plant = Plant(cfg)
     plant.state = (0.0, 0.0, 0.0, 0.0, 0.0, 9.0, 3.0)
     rk = plant.rk4
-    orig = rk.deriv
+    orig = rk.rates
 
-    def symmetric_V(s, tr, tl):  # type: ignore[no-untyped-def]
+    def symmetric_V(phi, nr, nl, tr, tl):  # type: ignore[no-untyped-def]
         # V̄ν = (cω ν_l, +cω ν_r) instead of (cω ν_l, −cω ν_r): row l changes by −2cω ν_r
-        d = list(orig(s, tr, tl))
-        extra = -2.0 * rk._c * rk._wr * (s[5] - s[6]) * s[5]
-        d[5] += rk._m12 * extra
-        d[6] += rk._m22 * extra
+        d = list(orig(phi, nr, nl, tr, tl))
+        extra = -2.0 * rk._c * rk._wr * (nr - nl) * nr
+        d[3] += rk._m12 * extra
+        d[4] += rk._m22 * extra
         return tuple(d)
 
-    rk.deriv = symmetric_V  # type: ignore[method-assign]
+    rk.rates = symmetric_V  # type: ignore[method-assign]
     E0 = plant.kinetic_energy()
     for _ in range(40):
         plant.advance(0.0, 0.0)
@@ -169,3 +169,24 @@ def test_encoder_quantises_positions_and_rounds_to_float32() -> None:
     pr, _pl, vr, _vl = plant.encoders()
     assert vr == float(np.float32(plant.nu[0] / (2 * math.pi)))
     assert pr == float(np.float32(pr))
+
+
+def test_rk4_step_written_out_equals_the_tuple_form_bit_for_bit() -> None:
+    """The scalar RK4 step is s + h/6·(k1 + 2k2 + 2k3 + k4) of ``deriv``, to the bit."""
+    plant = Plant(PlantConfig(robot_seed=5, noise_seed=6))
+    rk = plant.rk4
+    s = (0.3, -0.2, 1.1, 4.0, 5.5, 7.5, -3.25)
+    for k in range(50):
+        tr, tl = 2.0 * math.sin(0.3 * k), -1.5 + 0.1 * k
+        h, d = rk.h, rk.deriv
+        k1 = d(s, tr, tl)
+        k2 = d(tuple(a + 0.5 * h * b for a, b in zip(s, k1)), tr, tl)  # type: ignore[arg-type]
+        k3 = d(tuple(a + 0.5 * h * b for a, b in zip(s, k2)), tr, tl)  # type: ignore[arg-type]
+        k4 = d(tuple(a + h * b for a, b in zip(s, k3)), tr, tl)  # type: ignore[arg-type]
+        want = tuple(
+            a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+            for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)
+        )
+        got = rk.step(s, tr, tl)
+        assert got == want  # exact equality, every component
+        s = got
