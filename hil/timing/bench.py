@@ -2,16 +2,18 @@
 
 Median and p99 wall time of one controller ``step()`` per mode (steady state, a
 realistic input), the share of it spent inside filterpy's ``KalmanFilter.update``,
-one sampling interval of physics, and the wall time of one 180-s trial. With
-``--lockstep SECONDS``: lockstep steps/s of whole ``dualcan run`` s over the relay bus
-and over python-can-remote, on python-can's in-process ``virtual`` bus, and the
-projected limit 1 / (controller step + physics + relay round trip of one exchange).
+one sampling interval of physics, one cycle's CANSimple codec work, and the wall time
+of one 180-s trial. With ``--lockstep SECONDS``: lockstep steps/s of whole ``dualcan
+run`` s over the relay bus and over python-can-remote, on python-can's in-process
+``virtual`` bus (``--buses``, ``--runs``), beside the floor model of
+:mod:`hil.timing.floor`: 1 / (core step + physics + relay round trip + codec).
 The machine is shared: read medians and percentiles, and ratios within one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import time
 from typing import Any
@@ -20,9 +22,12 @@ import numpy as np
 
 from firmware.core.config import MODES, ControllerConfig
 from firmware.core.controller import Controller
+from hil.timing.floor import CyclePieces, codec_cycle_us
 from hil.trial import run_trial
 from plant_emulator.physics.plant import Plant, PlantConfig
 from protocol import strictjson
+
+BUSES = ("relay", "remote", "virtual")
 
 
 def _pct(a: list[int]) -> dict[str, float]:
@@ -137,29 +142,47 @@ def bench_relay_round_trip(seconds: float = 5.0) -> dict[str, float]:
     return dataclasses.asdict(st)
 
 
-def lockstep_report(seconds: float, step_us: float, physics_us: float) -> dict[str, Any]:
-    """Steps/s over the relay, python-can-remote and the in-process virtual bus (3 runs
-    each, alternated), and the projected limit 1 / (controller + physics + round trip)."""
-    runs: dict[str, list[dict[str, float]]] = {"relay": [], "remote": [], "virtual": []}
+def lockstep_report(
+    seconds: float, pieces: CyclePieces, buses: tuple[str, ...] = BUSES, runs: int = 3
+) -> dict[str, Any]:
+    """Steps/s over each bus of ``buses`` (``runs`` runs each, alternated, with a relay
+    round trip measured between them) beside the floor model of :mod:`hil.timing.floor`:
+    ``pieces`` with the median of those round trips as its relay piece."""
+    bench = {
+        "relay": lambda: bench_lockstep_run(seconds),
+        "remote": lambda: bench_lockstep_run(seconds, interface="remote"),
+        "virtual": lambda: bench_lockstep_virtual(seconds),
+    }
+    out_runs: dict[str, list[dict[str, float]]] = {b: [] for b in buses}
     rtt: list[float] = []
-    for _ in range(3):  # alternate, so load drifts hit all alike
-        runs["relay"].append(bench_lockstep_run(seconds))
-        runs["remote"].append(bench_lockstep_run(seconds, interface="remote"))
-        runs["virtual"].append(bench_lockstep_virtual(seconds))
+    for _ in range(runs):  # alternate, so load drifts hit all alike
+        for b in buses:
+            out_runs[b].append(bench[b]())
         rtt.append(bench_relay_round_trip()["median_us"])
     out: dict[str, Any] = {
         k: {"median_steps_per_second": float(np.median([r["steps_per_second"] for r in v])),
             "runs": v}
-        for k, v in runs.items()
+        for k, v in out_runs.items()
     }  # fmt: skip
-    per_step = step_us + physics_us + float(np.median(rtt))
-    out["limit"] = {
-        "controller_us": step_us, "physics_us": physics_us,
-        "relay_round_trip_us": float(np.median(rtt)), "round_trip_runs_us": rtt,
-        "median_steps_per_second": 1e6 / per_step,
-    }  # fmt: skip
-    out["relay_share_of_limit"] = out["relay"]["median_steps_per_second"] / (1e6 / per_step)
+    floor = dataclasses.replace(pieces, relay_round_trip_us=float(np.median(rtt)))
+    out["floor"] = {**dataclasses.asdict(floor), "round_trip_runs_us": rtt,
+                    "cycle_us": floor.cycle_us,
+                    "steps_per_second": floor.steps_per_second}  # fmt: skip
+    if "relay" in out:
+        out["relay_share_of_floor"] = floor.share(out["relay"]["median_steps_per_second"])
     return out
+
+
+def _print_lockstep(lock: dict[str, Any]) -> None:
+    for k in BUSES:
+        if k in lock:
+            r = lock[k]
+            sps = [round(x["steps_per_second"]) for x in r["runs"]]
+            print(f"lockstep over {k:<8}: median {r['median_steps_per_second']:.0f} steps/s {sps}")
+    f = lock["floor"]
+    floor = CyclePieces(f["core_us"], f["physics_us"], f["relay_round_trip_us"], f["codec_us"])
+    share = lock.get("relay_share_of_floor")
+    print(floor.line() + ("" if share is None else f"; the relay loop reaches {share:.0%} of it"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,25 +191,45 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--lockstep", type=float, metavar="SECONDS", default=0.0,
                     help="also measure lockstep steps/s over CAN for a run this long "
-                    "(relay bus, python-can-remote, in-process virtual bus; 3 alternated "
-                    "runs each) and the projected limit")  # fmt: skip
+                    "and print the floor model beside it")  # fmt: skip
+    ap.add_argument("--buses", default=",".join(BUSES),
+                    help="with --lockstep: the buses to measure, comma-separated "
+                    "(relay, remote, virtual; default all)")  # fmt: skip
+    ap.add_argument(
+        "--runs", type=int, default=3, help="with --lockstep: alternated runs per bus (default 3)"
+    )
+    ap.add_argument("--no-trial", action="store_true", help="skip the 180-s in-process trials")
     args = ap.parse_args(argv)
-    report: dict[str, object] = {"step": {m: bench_step(m, args.steps) for m in MODES}}
+    buses = tuple(b.strip() for b in args.buses.split(",") if b.strip())
+    bad = [b for b in buses if b not in BUSES]
+    if bad or not buses or args.runs < 1 or args.steps < 1:
+        ap.error(f"--buses: choose from {', '.join(BUSES)}; --runs and --steps >= 1")
+    report: dict[str, Any] = {"step": {m: bench_step(m, args.steps) for m in MODES}}
     report["physics_interval"] = bench_physics(args.steps)
+    report["codec_cycle_us"] = codec_cycle_us(args.steps)
     trial: dict[str, dict[str, Any]] = {}
-    for m in ("dual", "tna"):
+    for m in () if args.no_trial else ("dual", "tna"):
         walls = [run_trial(m, 0, seconds=180).wall_time for _ in range(3)]
         trial[m] = {"median_s": float(np.median(walls)), "runs": walls}
     report["trial_180s"] = trial
     if args.lockstep:
-        step_us = report["step"]["dual"]["median_us"]  # type: ignore[index]
-        phys_us = report["physics_interval"]["median_us"]  # type: ignore[index]
-        report["lockstep"] = lockstep_report(args.lockstep, step_us, phys_us)
+        pieces = CyclePieces(
+            core_us=report["step"]["dual"]["median_us"],
+            physics_us=report["physics_interval"]["median_us"],
+            relay_round_trip_us=0.0,  # measured between the runs
+            codec_us=report["codec_cycle_us"],
+        )
+        report["lockstep"] = lockstep_report(args.lockstep, pieces, buses, args.runs)
     if args.json:
         print(strictjson.dumps(report))
         return 0
+    _print_report(report)
+    return 0
+
+
+def _print_report(report: dict[str, Any]) -> None:
     print(f"{'controller step':<20}{'median µs':>12}{'p99 µs':>10}{'filterpy µs':>13}{'share':>8}")
-    for m, r in report["step"].items():  # type: ignore[attr-defined]
+    for m, r in report["step"].items():
         fp = r.get("filterpy_update_median_us")
         share = r.get("filterpy_share_of_median")
         print(
@@ -194,24 +237,12 @@ def main(argv: list[str] | None = None) -> int:
             + (f"{fp:>13.1f}{share:>8.0%}" if fp is not None else f"{'-':>13}{'-':>8}")
         )
     ph = report["physics_interval"]
-    print(f"{'physics (T=50 ms)':<20}{ph['median_us']:>12.1f}{ph['p99_us']:>10.1f}")  # type: ignore[index]
-    for m, r in trial.items():
+    print(f"{'physics (T=50 ms)':<20}{ph['median_us']:>12.1f}{ph['p99_us']:>10.1f}")
+    print(f"{'codec (one cycle)':<20}{report['codec_cycle_us']:>12.1f}")
+    for m, r in report["trial_180s"].items():
         print(f"180-s trial {m}: median {r['median_s']:.2f} s over {len(r['runs'])} runs")
-    lock: dict[str, Any] = report.get("lockstep", {})  # type: ignore[assignment]
-    for k in ("relay", "remote", "virtual"):
-        if k in lock:
-            r = lock[k]
-            sps = [round(x["steps_per_second"]) for x in r["runs"]]
-            print(f"lockstep over {k:<8}: median {r['median_steps_per_second']:.0f} steps/s {sps}")
-    if "limit" in lock:
-        lim = lock["limit"]
-        print(
-            f"projected limit      : {lim['median_steps_per_second']:.0f} steps/s = 1 / "
-            f"({lim['controller_us']:.0f} controller + {lim['physics_us']:.0f} physics + "
-            f"{lim['relay_round_trip_us']:.0f} relay round trip µs); relay reaches "
-            f"{lock['relay_share_of_limit']:.0%} of it"
-        )
-    return 0
+    if "lockstep" in report:
+        _print_lockstep(report["lockstep"])
 
 
 if __name__ == "__main__":
