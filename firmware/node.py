@@ -717,6 +717,7 @@ class FirmwareNode:
             gc_policy=cfg.gc_policy,
             cpu_affinity=affinity,
             sched_fifo_priority=cfg.sched_fifo_priority,
+            warm=self.ctrl.warm,
         )
         self.loop = loop
         last_k = -1

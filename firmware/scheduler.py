@@ -272,6 +272,9 @@ class FixedRateLoop:
     ``overflow``: ``"stop"`` (keep the first ``capacity`` cycles) | ``"ring"``.
     ``cpu_affinity``, ``sched_fifo_priority``: optional; failures are reported in
     :attr:`realtime_report`, never raised.
+    ``warm``: called once at the start of each spin (never when the wake is already at
+    or past the deadline): read-only work that brings the step's data and code back
+    into the caches after the sleep; its time counts as spin.
     """
 
     __slots__ = (
@@ -313,6 +316,7 @@ class FixedRateLoop:
         "_stop",
         "_t0",
         "_wake",
+        "_warm",
     )
 
     def __init__(
@@ -325,6 +329,7 @@ class FixedRateLoop:
         overflow: Overflow = "stop",
         cpu_affinity: set[int] | frozenset[int] | None = None,
         sched_fifo_priority: int | None = None,
+        warm: Callable[[], None] | None = None,
     ) -> None:
         period_ns = round(period_s * 1e9)
         if period_ns < MIN_PERIOD_NS:
@@ -339,6 +344,7 @@ class FixedRateLoop:
             raise ValueError(f"overflow must be 'stop' or 'ring', got {overflow!r}")
         self._period_ns = period_ns
         self._margin_ns = round(spin_margin_s * 1e9)
+        self._warm = warm
         self._gc_policy: GcPolicy = gc_policy
         self._ring = overflow == "ring"
         self._capacity = capacity
@@ -515,6 +521,9 @@ class FixedRateLoop:
                     sleep((target - now) * 1e-9)
                     now = mono()
                 spin_start = now
+                if self._warm is not None and now < deadline:
+                    self._warm()  # the step's data and kernels back in cache
+                    now = mono()
                 while now < deadline:
                     now = mono()
                 spin = now - spin_start

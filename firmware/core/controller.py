@@ -203,6 +203,13 @@ class Controller:
         self.phi_prev, self.phi_k = self.phi_k, self.phi_prev
         return tau
 
+    def warm(self) -> None:
+        """Bring the next step's largest data back into cache (the estimator's P);
+        read-only, so calling it or not changes no result (a realtime loop calls it
+        while it spins onto the deadline)."""
+        if self.adaptive and self.fault is None:
+            self.estimator.warm()
+
     def skip(self, n: int) -> None:
         """Instants k … k+n−1 passed without a step (a realtime stall).
 

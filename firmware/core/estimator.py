@@ -66,6 +66,7 @@ class WeightEstimator:
         self.H = np.zeros((2, n))  # H_k−1, rewritten in place each step
         self._z = np.zeros((2, 1))  # y_k as filterpy's column vector
         self._sym = np.zeros((n, n))  # scratch for the re-symmetrisation
+        self._pht = np.zeros((n, 2))  # scratch of warm()
 
     @property
     def w(self) -> F64:
@@ -90,6 +91,17 @@ class WeightEstimator:
         P = self.kf.P
         np.add(P, P.T, out=self._sym)
         np.multiply(self._sym, 0.5, out=P)
+
+    def warm(self) -> None:
+        """Read what the next :meth:`update` reads, into scratch only: P (through P Hᵀ
+        and the re-symmetrisation's sum), filterpy's identity and H. After a sleep of
+        one period the caches hold other processes' data; this brings the update's
+        3·n² doubles back, for ~20 µs. Changes no state (``_sym`` is rewritten in
+        full before each use)."""
+        kf = self.kf
+        np.dot(kf.P, self.H.T, out=self._pht)
+        np.dot(kf._I, self.H.T, out=self._pht)
+        np.add(kf.P, kf.P.T, out=self._sym)
 
     def innovation(self) -> tuple[float, float]:
         """i_k = y_k − H_k−1 ŵ_k of the last update."""
