@@ -51,7 +51,14 @@ import can
 import numpy as np
 
 from firmware.faults import Fault
-from firmware.sampling import DEFAULT_TOLERANCE, REGULAR, SamplingPolicy, control_instant
+from firmware.sampling import (
+    DEFAULT_TOLERANCE,
+    REGULAR,
+    SamplingPolicy,
+    control_instant,
+    instant_flags,
+    skip_to,
+)
 from firmware.scheduler import FixedRateLoop, GcPolicy
 from firmware.steplog import StepLog
 from protocol import codec
@@ -299,12 +306,15 @@ class FirmwareNode:
         self.m_track = _msg(codec.ID_TRACKING_ERROR)
         self.m_health = _msg(codec.ID_ESTIMATOR_HEALTH)
         self.m_timing = _msg(codec.ID_CONTROLLER_TIMING)
+        self.m_instant = _msg(codec.ID_CONTROLLER_INSTANT)
         # -- preallocated receive state -------------------------------------------
         self.enc_pos = [0.0, 0.0]
         self.enc_vel = [0.0, 0.0]
         self.enc_time = [0.0, 0.0]  # wall time (msg timestamp) of the newest estimate
         self.enc_count = [0, 0]
         self.enc_used = [0, 0]
+        self.enc_digest = [0, 0]  # codec.sample_digest of the newest estimate's payload
+        self.used_digest = [0, 0]  # ... of the estimates the core last ran on
         self.hb_state = [codec.AXIS_STATE_UNDEFINED, codec.AXIS_STATE_UNDEFINED]
         self.hb_error = [0, 0]
         self.hb_time = [0.0, 0.0]  # monotonic receipt time
@@ -394,6 +404,7 @@ class FirmwareNode:
             ts = msg.timestamp
             self.enc_time[side] = ts if 0.0 < now_wall - ts < 10.0 else now_wall
             self.enc_count[side] += 1
+            self.enc_digest[side] = codec.sample_digest(msg.data)
             self.consumed += 1
             self.t_last_feedback = time.monotonic()
             j = self.rx_rows
@@ -490,6 +501,20 @@ class FirmwareNode:
         self._send(self.m_track)
         self._send(self.m_health)
         self._send(self.m_timing)
+
+    def _send_instant(self, k: int, reason: int) -> None:
+        """Controller_Instant of the instant just sent (realtime; DESIGN.md "Replayable
+        realtime"): the deadline k, the sampling decision, what the core did, and
+        which estimates it ran on, so that a log of the bus alone replays it."""
+        codec.encode_controller_instant(
+            self.m_instant.data,
+            k,
+            reason,
+            instant_flags(self.ctrl, reason),
+            self.used_digest[0],
+            self.used_digest[1],
+        )
+        self._send(self.m_instant)
 
     # ================================================================== start-up
     def _wait(self, until: Callable[[], bool], timeout: float, period: float = 0.1) -> bool:
@@ -650,6 +675,7 @@ class FirmwareNode:
         else:
             age_ns = 0
         self.enc_used[0], self.enc_used[1] = self.enc_count[0], self.enc_count[1]
+        self.used_digest[0], self.used_digest[1] = self.enc_digest[0], self.enc_digest[1]
         t0 = time.perf_counter_ns()
         if self.cycles == self.cfg.inject_stall_at:
             time.sleep(self.cfg.inject_stall_s)
@@ -729,8 +755,7 @@ class FirmwareNode:
                 if loop.stopped or self._stop_reason is not None or (n is not None and k >= n):
                     loop.cancel_cycle()  # woken to stop, or a stall skipped past the end
                     break
-                if k > last_k + 1:  # also deadlines skipped before the first cycle
-                    self.ctrl.skip(k - last_k - 1)
+                skip_to(self.ctrl, k, last_k)  # also deadlines skipped before the first cycle
                 last_k = k
                 try:
                     self._drain()
@@ -741,6 +766,7 @@ class FirmwareNode:
                     self._check_peers()
                     reason = self.sampling.classify(k, deadline, self.sample_fresh, self.sample_ns)
                     self._cycle(lateness, reason)
+                    self._send_instant(k, reason)
                 finally:
                     loop.done_cycle()
                     self.misses = loop.misses

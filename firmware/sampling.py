@@ -19,6 +19,10 @@ on a stale sample the core *coasts*: zero torque for the period (it still feeds 
 drives' watchdogs), the reference advances as for a skipped instant, and the stale
 limit faults the run if staleness persists. :func:`classify_interval` is pure;
 :class:`SamplingPolicy` keeps the previous instant and the counts (preallocated).
+
+Each decision, with the deadline k and what the core did (:func:`instant_flags`),
+goes on the bus in the node's Controller_Instant frame, and ``dualcan replay`` runs
+a realtime log through :func:`skip_to` and :func:`control_instant` as the node does.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
+
+from protocol import codec
 
 if TYPE_CHECKING:  # the launcher imports the node's config: not filterpy with it
     from firmware.core.controller import Controller
@@ -62,6 +68,28 @@ def classify_interval(
     ``send_delay_previous_ns``: τ_k−1 handed to the bus minus deadline k−1;
     ``spacing_ns``: sample time at k minus sample time at k−1 (monotonic).
     """
+    reason = structural_reason(
+        has_previous=has_previous,
+        skipped=skipped,
+        fresh_previous=fresh_previous,
+        fresh_now=fresh_now,
+    )
+    if reason is not None:
+        return reason
+    slack = tolerance * period_ns
+    if send_delay_previous_ns > slack:
+        return LATE_TORQUE
+    if abs(spacing_ns - period_ns) > slack:
+        return SPACING
+    return REGULAR
+
+
+def structural_reason(
+    *, has_previous: bool, skipped: int, fresh_previous: bool, fresh_now: bool
+) -> int | None:
+    """The reason the sequence of instants alone decides (the first four rules of
+    :func:`classify_interval`), or None when the clock decides (regular, late torque,
+    irregular spacing). Replay checks a recorded decision with it."""
     if not fresh_now:
         return STALE_SAMPLE
     if not has_previous:
@@ -70,12 +98,28 @@ def classify_interval(
         return SKIPPED
     if not fresh_previous:
         return STALE_PREVIOUS
-    slack = tolerance * period_ns
-    if send_delay_previous_ns > slack:
-        return LATE_TORQUE
-    if abs(spacing_ns - period_ns) > slack:
-        return SPACING
-    return REGULAR
+    return None
+
+
+def skip_to(ctrl: Controller, k: int, last_k: int) -> None:
+    """Before instant k: move the core over the deadlines skipped since ``last_k``
+    (the previous executed instant; −1 before the first, so deadlines skipped before
+    it count too) with :meth:`Controller.skip`. The core's k is then the loop's k,
+    and the reference is sampled at k·T."""
+    if k > last_k + 1:
+        ctrl.skip(k - last_k - 1)
+
+
+def instant_flags(ctrl: Controller, reason: int) -> int:
+    """What the core did at the instant just run (Controller_Instant ``Flags``): the
+    law ran or coasted, the estimator learnt, each wheel's torque was clipped."""
+    r, l_ = ctrl.clipped
+    return (
+        (codec.INSTANT_LAW_RAN if reason != STALE_SAMPLE else 0)
+        | (codec.INSTANT_LEARNT if ctrl.learnt else 0)
+        | (codec.INSTANT_SATURATED_RIGHT if r else 0)
+        | (codec.INSTANT_SATURATED_LEFT if l_ else 0)
+    )
 
 
 def control_instant(

@@ -30,6 +30,7 @@ Kinds of axis frames come in pairs ``X_RIGHT = 2n, X_LEFT = 2n + 1``: for an axi
 
 from __future__ import annotations
 
+import binascii
 import functools
 import math
 import struct
@@ -64,6 +65,7 @@ CMD_CONTROLLER_STATUS: Final = 0x01
 CMD_TRACKING_ERROR: Final = 0x02
 CMD_ESTIMATOR_HEALTH: Final = 0x03
 CMD_CONTROLLER_TIMING: Final = 0x04
+CMD_CONTROLLER_INSTANT: Final = 0x05
 # ------------------------------------------------------------------- sim command ids
 CMD_SIM_POSE_XY: Final = 0x01
 CMD_SIM_POSE_PHI: Final = 0x02
@@ -93,6 +95,14 @@ MODE_TNA: Final = 3
 MODE_NAMES: Final = ("hce", "cautious", "dual", "tna")  #: index = Mode signal value
 STATE_NAMES: Final = ("INIT", "STARTUP", "RUNNING", "FAULT", "STOPPED")
 
+# ------------------------------------------------------------ Controller_Instant flags
+INSTANT_LAW_RAN: Final = 0x1  #: the law (14)/(7) ran on the sample (clear: coasted)
+INSTANT_LEARNT: Final = 0x2  #: the estimator (12) was updated at this instant
+INSTANT_SATURATED_RIGHT: Final = 0x4  #: the right torque was clipped at the limit
+INSTANT_SATURATED_LEFT: Final = 0x8  #: the left torque was clipped at the limit
+INSTANT_FLAGS: Final = 0xF  #: every defined flag bit; others are zero on the wire
+DEADLINE_WRAP: Final = 1 << 16  #: Controller_Instant's Deadline is k mod this
+
 EMPTY: Final = b""  #: payload of Estop and Clear_Errors
 FRAME_LEN: Final = 8  #: DLC of every non-empty frame
 
@@ -121,6 +131,7 @@ _STATUS: Final = struct.Struct("<BBHI")
 _TRACKING: Final = struct.Struct("<hhhH")
 _TIMING: Final = struct.Struct("<HHI")
 _POSE_PHI: Final = struct.Struct("<fI")
+_INSTANT: Final = struct.Struct("<HBBHH")
 _F32: Final = struct.Struct("<f")
 
 _U32_MAX: Final = 0xFFFFFFFF
@@ -257,6 +268,22 @@ def encode_controller_timing(
     return buf
 
 
+def encode_controller_instant(
+    buf: bytearray, deadline: int, reason: int, flags: int, sample_right: int, sample_left: int
+) -> bytearray:
+    """Controller_Instant: Deadline u16 @0 (k, wraps at 2**16), Reason u8 @16, Flags u8
+    @24, Sample_Right u16 @32, Sample_Left u16 @48 (:func:`sample_digest` of the
+    estimates the core ran on)."""
+    _INSTANT.pack_into(buf, 0, deadline & 0xFFFF, reason, flags, sample_right, sample_left)
+    return buf
+
+
+def sample_digest(data: Buffer) -> int:
+    """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) of a frame payload: which
+    ``Get_Encoder_Estimates`` frame a Controller_Instant names, without its 8 bytes."""
+    return binascii.crc_hqx(data, 0xFFFF)
+
+
 def encode_sim_pose_xy(buf: bytearray, x_m: float, y_m: float) -> bytearray:
     """Sim_Pose_XY: X f32 @0 [m], Y f32 @32 [m]."""
     try:
@@ -286,6 +313,7 @@ _unpack_status = _STATUS.unpack_from
 _unpack_tracking = _TRACKING.unpack_from
 _unpack_timing = _TIMING.unpack_from
 _unpack_pose_phi = _POSE_PHI.unpack_from
+_unpack_instant = _INSTANT.unpack_from
 
 
 def decode_heartbeat(data: Buffer) -> tuple[int, int] | None:
@@ -370,6 +398,13 @@ def decode_controller_timing(data: Buffer) -> tuple[int, int, int] | None:
     return _unpack_timing(data)
 
 
+def decode_controller_instant(data: Buffer) -> tuple[int, int, int, int, int] | None:
+    """``(deadline mod 2**16, reason, flags, sample_right, sample_left)``."""
+    if len(data) != 8:
+        return None
+    return _unpack_instant(data)
+
+
 def decode_sim_pose_xy(data: Buffer) -> tuple[float, float] | None:
     """``(x_m, y_m)``."""
     if len(data) != 8:
@@ -407,7 +442,8 @@ ESTIMATOR_HEALTH: Final = 18
 CONTROLLER_TIMING: Final = 19
 SIM_POSE_XY: Final = 20
 SIM_POSE_PHI: Final = 21
-N_KINDS: Final = 22
+CONTROLLER_INSTANT: Final = 22
+N_KINDS: Final = 23
 AXIS_KIND_FIRST: Final = HEARTBEAT_RIGHT
 AXIS_KIND_LAST: Final = CLEAR_ERRORS_LEFT
 
@@ -434,6 +470,7 @@ KIND_NAMES: Final = (
     "CONTROLLER_TIMING",
     "SIM_POSE_XY",
     "SIM_POSE_PHI",
+    "CONTROLLER_INSTANT",
 )
 
 ANY_LENGTH: Final = -1  #: expected DLC of frames whose payload is ignored
@@ -455,6 +492,7 @@ _FIRMWARE_FRAMES: Final = (
     (CMD_TRACKING_ERROR, TRACKING_ERROR, 8),
     (CMD_ESTIMATOR_HEALTH, ESTIMATOR_HEALTH, 8),
     (CMD_CONTROLLER_TIMING, CONTROLLER_TIMING, 8),
+    (CMD_CONTROLLER_INSTANT, CONTROLLER_INSTANT, 8),
 )
 _SIM_FRAMES: Final = (
     (CMD_SIM_POSE_XY, SIM_POSE_XY, 8),
@@ -579,6 +617,7 @@ ID_CONTROLLER_STATUS: Final = arbitration_id(FIRMWARE_NODE, CMD_CONTROLLER_STATU
 ID_TRACKING_ERROR: Final = arbitration_id(FIRMWARE_NODE, CMD_TRACKING_ERROR)
 ID_ESTIMATOR_HEALTH: Final = arbitration_id(FIRMWARE_NODE, CMD_ESTIMATOR_HEALTH)
 ID_CONTROLLER_TIMING: Final = arbitration_id(FIRMWARE_NODE, CMD_CONTROLLER_TIMING)
+ID_CONTROLLER_INSTANT: Final = arbitration_id(FIRMWARE_NODE, CMD_CONTROLLER_INSTANT)
 ID_SIM_POSE_XY: Final = arbitration_id(SIM_NODE, CMD_SIM_POSE_XY)
 ID_SIM_POSE_PHI: Final = arbitration_id(SIM_NODE, CMD_SIM_POSE_PHI)
 

@@ -94,6 +94,10 @@ class Controller:
         self.saturated = [0, 0]  #: steps whose law output exceeded the limit, per wheel
         self.max_abs_law = 0.0  #: largest |τ| the law asked for (before saturation)
         self._resync = False  # after skipped instants: y_k would span several T
+        #: what the last step did, for the node's Controller_Instant frame and replay:
+        #: the Kalman update (12) ran; each wheel's torque was clipped at the limit
+        self.learnt = False
+        self.clipped = (False, False)
 
     # ------------------------------------------------------------------ step
     def step(
@@ -109,6 +113,8 @@ class Controller:
             return 0.0, 0.0
         if not learn:
             self._resync = True
+        self.learnt = False
+        self.clipped = (False, False)
         cfg, T = self.cfg, self.T
         nu = (TWO_PI * vel_r, TWO_PI * vel_l)
         if not (math.isfinite(nu[0]) and math.isfinite(nu[1])):
@@ -159,6 +165,7 @@ class Controller:
         if lim is None:
             return tau
         r, l_ = tau
+        self.clipped = (bool(abs(r) > lim), bool(abs(l_) > lim))
         if abs(r) > lim:
             self.saturated[0] += 1
             r = lim if r > 0 else -lim
@@ -181,6 +188,7 @@ class Controller:
                 nu[1] - self.nu[1],
             )
             self.innovation = est.innovation()
+            self.learnt = True
         w, P = est.w, est.P
         phi = self.rbf.phi(nu[0], nu[1], self.phi_k)
         # (9): f̂_k = [φ_fᵀ(ν_k) ŵ_1, φ_fᵀ(ν_k) ŵ_2]; (10): Ĝ_k from ĝ1, ĝ2
@@ -232,6 +240,8 @@ class Controller:
             self.k += 1
             self._resync = True
         self.tau = (0.0, 0.0)
+        self.learnt = False
+        self.clipped = (False, False)
         return 0.0, 0.0
 
     def _latch(self, why: str) -> tuple[float, float]:

@@ -5,9 +5,12 @@ The regression check for firmware changes: record a run (``dualcan run`` writes
 lockstep log must match bit for bit; ``--config FILE`` replays it with other
 settings (gains, ...), so the first step they change is reported. The run settings
 (mode, seed, scenario, period, clock, config) come from ``summary.json`` beside the
-log when there is one; options given here override them. Exit codes: 0 match (or a
-realtime comparison without ``--strict``), 1 mismatch, 2 the log or an option is
-unusable. See :mod:`hil.replay.engine` for how cycles are reconstructed.
+log when there is one; options given here override them. A realtime log replays bit
+for bit too, on the firmware's Controller_Instant frames (deadline, sampling
+decision, the estimates it ran on); one without them (an older firmware) is only
+compared. Exit codes: 0 match (or a realtime comparison without ``--strict``), 1
+mismatch, 2 the log or an option is unusable. See :mod:`hil.replay.engine` for how
+cycles are reconstructed.
 """
 
 from __future__ import annotations
@@ -45,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--strict",
         action="store_true",
-        help="realtime logs: exit 1 unless every step is bit-identical too",
+        help="realtime logs without Controller_Instant frames (only compared): exit 1 "
+        "unless every step is bit-identical too",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 

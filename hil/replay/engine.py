@@ -12,9 +12,13 @@ Pairing (what a "step" is)
 The log is cut to one run, from the start-up handshake to the safe stop
 (:mod:`hil.replay.log`). A **lockstep** log is replayed exactly: a cycle runs on each
 new pair of valid estimates, and bit-identical torques are expected
-(:mod:`hil.replay.lockstep`). A **realtime** log is a comparison: each cycle torque
-pair is a step, on the input the node had by its rule or, while every step so far
-reproduced, the one that reproduces the logged torques (:mod:`hil.replay.realtime`).
+(:mod:`hil.replay.lockstep`). A **realtime** log is replayed exactly too when the
+firmware sent its ``Controller_Instant`` frames (deadline, sampling decision, the
+estimates the core ran on): each instant is a step, run by the node's own policy,
+and bit-identical torques are expected (:mod:`hil.replay.instants`). A realtime log
+without them (an older firmware) is a comparison: each cycle torque pair is a step,
+on the input the node had by its rule or, while every step so far reproduced, the
+one that reproduces the logged torques (:mod:`hil.replay.realtime`).
 
 :func:`replay` does the work on a :class:`~hil.replay.log.ReplayInput`;
 :func:`~hil.replay.log.load_log` reads a file into one;
@@ -33,6 +37,7 @@ from dataclasses import dataclass
 
 from firmware.core.config import ControllerConfig
 from firmware.core.controller import Controller
+from hil.replay.instants import has_instants, replay_instants
 from hil.replay.lockstep import replay_lockstep
 from hil.replay.log import ENC, TORQUE, ReplayInput, load_log, segment
 from hil.replay.realtime import replay_realtime
@@ -53,7 +58,15 @@ def replay(inp: ReplayInput, cfg: ControllerConfig, clock: str) -> ReplayResult:
     ctrl = Controller(cfg)
     if clock == "lockstep":
         res = replay_lockstep(inp.events, start, end, stop, ctrl, notes)
+    elif has_instants(inp.events, start, end):
+        res = replay_instants(inp.events, start, end, stop, ctrl, cfg.T, notes)
     else:
+        notes.append(
+            "the log has no Controller_Instant frames (a firmware that did not send them, "
+            "or a logger that filtered them): the deadline of each cycle, the sampling "
+            "decision and the estimates the core ran on are inferred from the frames, so "
+            "bit-identity cannot be expected"
+        )
         res = replay_realtime(inp.events, start, end, stop, ctrl, cfg.T, notes)
     if inp.invalid_estimates:
         notes.append(
@@ -71,6 +84,8 @@ def detect_clock(inp: ReplayInput, T: float) -> tuple[str, str]:
     """
     notes: list[str] = []
     start, end, stop = segment(inp.events, notes)
+    if has_instants(inp.events, start, end):
+        return "realtime", "the firmware's Controller_Instant frames (its realtime loop)"
     new = [0, 0]
     strict = True
     times: list[float] = []

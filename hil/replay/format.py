@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from hil.replay.engine import Replayed
-from hil.replay.verdict import to_json
+from hil.replay.verdict import by_reason, reason_name, to_json
 
 
 def fmt_torque(x: float) -> str:
@@ -45,7 +45,16 @@ def verdict_lines(run: Replayed, strict: bool) -> list[str]:
     mm = res.mismatches
     n = len(res.steps)
     lines: list[str] = []
-    if clock == "realtime":
+    if clock == "realtime" and res.exact:
+        counts = ", ".join(f"{v} {k}" for k, v in by_reason(res).items())
+        lines.append(
+            f"realtime log: {n} steps replayed on the firmware's Controller_Instant frames "
+            f"(deadline, sampling decision, the estimates it ran on): {counts}; "
+            f"{res.skipped_deadlines} deadline(s) skipped"
+        )
+        if not mm:
+            lines.append(f"match: {n} steps, torques and decisions bit-identical")
+    elif clock == "realtime":
         ident = f" ({res.identified} with the node's input identified from the log)"
         lines.append(
             f"realtime log: {n} steps; bit-identity is not expected (the core ran on the "
@@ -58,14 +67,18 @@ def verdict_lines(run: Replayed, strict: bool) -> list[str]:
     if not mm:
         if clock == "lockstep":
             lines.append(f"match: {n} steps, torques bit-identical")
-    elif clock == "lockstep" or strict:
+    elif clock == "lockstep" or res.exact or strict:
         s = mm[0]
         exp = tuple(fmt_torque(v) for v in summary["first_mismatch"]["expected"])
         got = tuple(fmt_torque(v) for v in summary["first_mismatch"]["got"])
         lines.append(
             f"mismatch at step {s.k}: expected (τr, τl) = ({exp[0]}, {exp[1]}), "
-            f"got ({got[0]}, {got[1]})" + (f" [replayed core fault: {s.fault}]" if s.fault else "")
+            f"got ({got[0]}, {got[1]})"
+            + (f" at deadline {s.deadline} ({reason_name(s)})" if res.exact else "")
+            + (f" [replayed core fault: {s.fault}]" if s.fault else "")
         )
+        if s.why:
+            lines.append(f"why: {s.why}")
         lines.append(
             f"{len(mm)} of {n} steps differ; max |Δτ| {summary['max_abs_diff']:.4g} N·m "
             "(expected: the torques in the log; got: this firmware's)"

@@ -24,7 +24,7 @@ import can
 from protocol import codec
 
 #: event codes of :class:`ReplayInput` ``events``
-ENC, TORQUE, AXIS_STATE, RTR = 0, 1, 2, 3
+ENC, TORQUE, AXIS_STATE, RTR, INSTANT, BAD_INSTANT = 0, 1, 2, 3, 4, 5
 _F32 = struct.Struct("<f")
 _U32 = struct.Struct("<I")
 
@@ -49,15 +49,19 @@ def bits_f32(bits: int) -> float:
 class ReplayInput:
     """The frames of a log that matter, in log order.
 
-    ``events``: ``(ENC, side, pos, vel, t, valid)``, ``(TORQUE, side, bits, value, t)``,
-    ``(AXIS_STATE, side, requested_state, 0, t)``, ``(RTR, side, 0, 0, t)`` (a remote
-    request for the axis' encoder estimates); side 0 right, 1 left.
+    ``events``: ``(ENC, side, pos, vel, t, valid, digest)`` (``digest``:
+    :func:`protocol.codec.sample_digest` of the payload), ``(TORQUE, side, bits, value,
+    t)``, ``(AXIS_STATE, side, requested_state, 0, t)``, ``(RTR, side, 0, 0, t)`` (a
+    remote request for the axis' encoder estimates), ``(INSTANT, deadline mod 2**16,
+    reason, flags, t, sample_right, sample_left)`` (the firmware's Controller_Instant),
+    ``(BAD_INSTANT, dlc, 0, 0, t)`` (one with the wrong length); side 0 right, 1 left.
     """
 
     events: list[tuple[Any, ...]] = field(default_factory=list)
     frames: int = 0
     encoder_frames: int = 0
     torque_frames: int = 0
+    instant_frames: int = 0  #: Controller_Instant frames (well-formed or not)
     invalid_estimates: int = 0
     status_modes: Counter[str] = field(default_factory=Counter)
     read_error: str | None = None  #: why reading stopped early (a truncated file)
@@ -142,6 +146,7 @@ class _Frames:
         self.max_speed = max_speed
         self.max_position = max_position
         self.rtr_ids = {cls.ids[codec.ENCODER_RIGHT]: 0, cls.ids[codec.ENCODER_LEFT]: 1}
+        self.instant_id = cls.ids[codec.CONTROLLER_INSTANT]
         self.out = ReplayInput()
 
     def add(self, msg: can.Message) -> None:
@@ -167,7 +172,7 @@ class _Frames:
             )
             out.encoder_frames += 1
             out.invalid_estimates += not valid
-            ev.append((ENC, kind & 1, pos, vel, t, valid))
+            ev.append((ENC, kind & 1, pos, vel, t, valid, codec.sample_digest(msg.data)))
         elif kind == codec.TORQUE_RIGHT or kind == codec.TORQUE_LEFT:
             bits = _U32.unpack_from(bytes(msg.data), 0)[0]
             out.torque_frames += 1
@@ -176,6 +181,14 @@ class _Frames:
             state = codec.decode_set_axis_state(msg.data)
             if state is not None:
                 ev.append((AXIS_STATE, kind & 1, state, 0, t))
+        elif kind == codec.CONTROLLER_INSTANT:
+            ins = codec.decode_controller_instant(msg.data)
+            if ins is not None:  # pragma: no branch - classify checked the length
+                out.instant_frames += 1
+                ev.append((INSTANT, ins[0], ins[1], ins[2], t, ins[3], ins[4]))
+        elif kind == codec.BAD_LENGTH and msg.arbitration_id == self.instant_id:
+            out.instant_frames += 1
+            ev.append((BAD_INSTANT, len(msg.data), 0, 0, t))
         elif kind == codec.CONTROLLER_STATUS:
             st = codec.decode_controller_status(msg.data)
             if st is not None and 0 <= st[1] < len(codec.MODE_NAMES):

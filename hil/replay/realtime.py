@@ -1,4 +1,13 @@
-"""Realtime replay (a comparison): each logged torque pair a step, its input inferred.
+"""Realtime replay of a log without Controller_Instant frames (a comparison): each
+logged torque pair a step, its input inferred.
+
+A log of a firmware that sends Controller_Instant frames replays exactly
+(:mod:`hil.replay.instants`); this is what is left for one that does not: the node's
+deadline index, sampling decision and sample are not in the frames, so they are
+inferred here, and bit-identity cannot be expected (the core also learns on every
+interval here, where the node skips learning after an irregular one and coasts on a
+stale sample). Torque pairs before the first deadline's requests (the drives'
+watchdog keep-alive) are not steps.
 
 Each cycle torque pair is a step. The node sees the frames in the log's order, so
 its input was the newest valid estimates after some log event j. By the node's rule
@@ -92,7 +101,15 @@ def _cycles(
     unpaired = by_rtr = rtr_cycles = 0
     lo = start + 1  # the window since the previous cycle's torques
     open_: Cycle | None = None
-    for i in range(start + 1, end):
+    # torques before the first deadline's requests: the drives' watchdog keep-alive
+    first_rtr = next((j for j in range(start + 1, end) if events[j][0] == RTR), start)
+    keep_alive = sum(1 for j in range(start + 1, first_rtr) if events[j][0] == TORQUE)
+    if keep_alive:
+        notes.append(
+            f"{keep_alive // 2} torque pair(s) before the first deadline's requests (the "
+            "drives' watchdog keep-alive) are not steps"
+        )
+    for i in range(max(start, first_rtr) + 1, end):
         e = events[i]
         if e[0] != TORQUE or i in stop:
             continue

@@ -21,10 +21,13 @@ class Step:
     fault: str | None = None  #: the replayed core latched a fault here
     deadline: int = -1  #: realtime: the deadline index k the core ran at
     seen_upto: int = -1  #: realtime: the node had handled the log up to this event
+    reason: int = -1  #: realtime with Controller_Instant: the sampling decision applied
+    #: what differs besides the torques (a decision, a missing or corrupt frame)
+    why: str | None = None
 
     @property
     def identical(self) -> bool:
-        return self.fault is None and tuple(self.expected) == self.got
+        return self.fault is None and tuple(self.expected) == self.got and self.why is None
 
 
 @dataclass
@@ -35,6 +38,9 @@ class ReplayResult:
     skipped_deadlines: int = 0  #: realtime: deadlines inferred as skipped
     identified: int = 0  #: realtime: steps whose input was not the first candidate
     unanswered: int = 0  #: lockstep: cycles whose torques are not in the log
+    #: realtime: replayed on the firmware's Controller_Instant frames (bit-identity
+    #: expected, as for lockstep); False: inferred from the frames (a comparison)
+    exact: bool = False
 
     @property
     def mismatches(self) -> list[Step]:

@@ -5,15 +5,17 @@ from __future__ import annotations
 import statistics
 from typing import Any
 
+from firmware.sampling import INTERVAL_REASONS
 from hil.replay.engine import Replayed
 from hil.replay.log import bits_f32
-from hil.replay.steps import ReplayResult
+from hil.replay.steps import ReplayResult, Step
 
 
 def exit_code(res: ReplayResult, clock: str, strict: bool) -> int:
     """1 if the torques differ and that is a regression, else 0."""
-    # lockstep: any difference is a regression; realtime: only with --strict
-    return 1 if res.mismatches and (clock == "lockstep" or strict) else 0
+    # lockstep, and realtime on Controller_Instant frames: any difference is a
+    # regression; realtime inferred from the frames alone: only with --strict
+    return 1 if res.mismatches and (clock == "lockstep" or res.exact or strict) else 0
 
 
 def to_json(res: ReplayResult, limit: int = 100) -> dict[str, Any]:
@@ -40,14 +42,33 @@ def to_json(res: ReplayResult, limit: int = 100) -> dict[str, Any]:
             "got_bits": [f"{b:08x}" for b in first.got],
             "inputs": list(first.inputs),
             "core_fault": first.fault,
+            "deadline": first.deadline,
+            "reason": reason_name(first),
+            "why": first.why,
         },
         "mismatch_steps": [s.k for s in mm[:limit]],
         "max_abs_diff": max(d) if d else 0.0,
         "median_abs_diff": statistics.median(d) if d else 0.0,
+        "exact": res.exact or res.clock == "lockstep",
+        "by_reason": by_reason(res) if res.exact else None,
         "skipped_deadlines": res.skipped_deadlines,
         "identified_steps": res.identified,
         "notes": res.notes,
     }
+
+
+def reason_name(step: Step) -> str | None:
+    """The sampling decision a realtime step was replayed with, by name."""
+    return INTERVAL_REASONS[step.reason] if 0 <= step.reason < len(INTERVAL_REASONS) else None
+
+
+def by_reason(res: ReplayResult) -> dict[str, int]:
+    """Steps per sampling decision (realtime on Controller_Instant frames)."""
+    out: dict[str, int] = {}
+    for s in res.steps:
+        name = reason_name(s) or "unknown"
+        out[name] = out.get(name, 0) + 1
+    return out
 
 
 def json_document(run: Replayed, log: str, code: int) -> dict[str, Any]:

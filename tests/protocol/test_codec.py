@@ -61,6 +61,9 @@ PROJECT = {
     "Controller_Timing": (c.encode_controller_timing, c.decode_controller_timing,
                           ("Compute_Time", "Wake_Lateness", "Deadline_Misses"), (u16, u16, u32),
                           c.CONTROLLER_TIMING),
+    "Controller_Instant": (c.encode_controller_instant, c.decode_controller_instant,
+                           ("Deadline", "Reason", "Flags", "Sample_Right", "Sample_Left"),
+                           (u16, u8, u8, u16, u16), c.CONTROLLER_INSTANT),
     "Sim_Pose_XY": (c.encode_sim_pose_xy, c.decode_sim_pose_xy, ("X", "Y"), (f32s, f32s),
                     c.SIM_POSE_XY),
     "Sim_Pose_Phi": (c.encode_sim_pose_phi, c.decode_sim_pose_phi, ("Phi", "Step"), (f32s, u32),
@@ -72,7 +75,8 @@ EXPECTED_IDS = {
         ("Get_Encoder_Estimates", 0x09), ("Set_Controller_Mode", 0x0B),
         ("Set_Input_Torque", 0x0E), ("Clear_Errors", 0x18))},
     "Controller_Status": 0x201, "Tracking_Error": 0x202, "Estimator_Health": 0x203,
-    "Controller_Timing": 0x204, "Sim_Pose_XY": 0x221, "Sim_Pose_Phi": 0x222,
+    "Controller_Timing": 0x204, "Controller_Instant": 0x205, "Sim_Pose_XY": 0x221,
+    "Sim_Pose_Phi": 0x222,
 }  # fmt: skip
 
 
@@ -127,7 +131,8 @@ def test_codec_constants_match_the_dbc() -> None:
         "Axis1_Clear_Errors": c.ID_CLEAR_ERRORS_LEFT,
         "Controller_Status": c.ID_CONTROLLER_STATUS, "Tracking_Error": c.ID_TRACKING_ERROR,
         "Estimator_Health": c.ID_ESTIMATOR_HEALTH, "Controller_Timing": c.ID_CONTROLLER_TIMING,
-        "Sim_Pose_XY": c.ID_SIM_POSE_XY, "Sim_Pose_Phi": c.ID_SIM_POSE_PHI,
+        "Controller_Instant": c.ID_CONTROLLER_INSTANT, "Sim_Pose_XY": c.ID_SIM_POSE_XY,
+        "Sim_Pose_Phi": c.ID_SIM_POSE_PHI,
     }  # fmt: skip
     assert ids == EXPECTED_IDS
     assert (c.AXIS_RIGHT, c.AXIS_LEFT, c.FIRMWARE_NODE, c.SIM_NODE) == (0, 1, 0x10, 0x11)
@@ -181,6 +186,7 @@ def enc(fn, *args) -> bytes:  # type: ignore[no-untyped-def]
         (c.encode_tracking_error, (0.001, -0.002, 0.0003, 1.0), "0100feff0300e803"),
         (c.encode_estimator_health, (1.0, 0.5), "0000803f0000003f"),
         (c.encode_controller_timing, (100, 65536, 7), "6400ffff07000000"),
+        (c.encode_controller_instant, (0x10203, 5, 0x0B, 0xBEEF, 0x1234), "0302050befbe3412"),
         (c.encode_sim_pose_xy, (1.5, -1.0), "0000c03f000080bf"),
         (c.encode_sim_pose_phi, (3.0, 20), "0000404014000000"),
     ],
@@ -330,6 +336,37 @@ def test_f32_known_values() -> None:
     assert c.is_finite(1.0) and not c.is_finite(math.inf) and not c.is_finite(math.nan)
 
 
+# ------------------------------------------------------------ Controller_Instant
+@settings(max_examples=200, deadline=None)
+@given(k=st.integers(0, 2**40), reason=u8, flags=u8, sr=u16, sl=u16)
+def test_controller_instant_round_trip_deadline_wraps(
+    k: int, reason: int, flags: int, sr: int, sl: int
+) -> None:
+    payload = enc(c.encode_controller_instant, k, reason, flags, sr, sl)
+    assert c.decode_controller_instant(payload) == (k % c.DEADLINE_WRAP, reason, flags, sr, sl)
+
+
+def test_controller_instant_reasons_and_flags_match_the_firmware() -> None:
+    from firmware.sampling import INTERVAL_REASONS
+
+    sig = DB.get_message_by_name("Controller_Instant").get_signal_by_name("Reason")
+    assert sig.choices is not None
+    assert {int(v): str(n) for v, n in sig.choices.items()} == dict(enumerate(INTERVAL_REASONS))
+    bits = (c.INSTANT_LAW_RAN, c.INSTANT_LEARNT, c.INSTANT_SATURATED_RIGHT,
+            c.INSTANT_SATURATED_LEFT)  # fmt: skip
+    assert sum(bits) == c.INSTANT_FLAGS and len(set(bits)) == 4
+
+
+def test_sample_digest_is_crc16_ccitt_false() -> None:
+    # the standard check value of CRC-16/CCITT-FALSE, and one bit changes it
+    assert c.sample_digest(b"123456789") == 0x29B1
+    a = enc(c.encode_encoder_estimates, 1.0, 2.0)
+    b = bytearray(a)
+    b[7] ^= 1
+    assert c.sample_digest(a) != c.sample_digest(b)
+    assert c.sample_digest(memoryview(a)) == c.sample_digest(bytes(a))
+
+
 # -------------------------------------------------------------- integer frames
 @settings(max_examples=200, deadline=None)
 @given(err=u32, state=u8, tail=st.binary(min_size=3, max_size=3))
@@ -400,7 +437,8 @@ DECODERS = [
     c.decode_heartbeat, c.decode_set_axis_state, c.decode_encoder_estimates,
     c.decode_encoder_estimates_checked, c.decode_set_controller_mode, c.decode_input_torque,
     c.decode_input_torque_checked, c.decode_controller_status, c.decode_tracking_error,
-    c.decode_estimator_health, c.decode_controller_timing, c.decode_sim_pose_xy,
+    c.decode_estimator_health, c.decode_controller_timing, c.decode_controller_instant,
+    c.decode_sim_pose_xy,
     c.decode_sim_pose_phi,
 ]  # fmt: skip
 

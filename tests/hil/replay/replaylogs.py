@@ -142,3 +142,86 @@ def synthetic_realtime(seed: int = 0, lag_at=(3, 11), skip_after: int = 6) -> li
         for m in range(1, 5):  # the drives' cyclic estimates until the next deadline
             out += [enc(s, d + 0.01 * m + 0.0001 * s) for s in (0, 1)]
     return out
+
+
+#: one planned realtime instant: (k, reason, which estimates the node ran on:
+#: "reply" the RTR answers, "race" cyclic estimates stamped just after its request)
+Plan = tuple[int, int, str]
+
+
+def instant_plan(k0: int = 0) -> list[Plan]:
+    """Instants with every kind of decision: first, regular, a cyclic estimate that
+    raced the reply, a stale sample (coasted) and the one after it, a stall that
+    skips two deadlines, late torque, irregular spacing."""
+    from firmware.sampling import (
+        FIRST,
+        LATE_TORQUE,
+        REGULAR,
+        SKIPPED,
+        SPACING,
+        STALE_PREVIOUS,
+        STALE_SAMPLE,
+    )
+
+    reasons = [FIRST, REGULAR, REGULAR, REGULAR, STALE_SAMPLE, STALE_PREVIOUS, REGULAR,
+               SKIPPED, REGULAR, LATE_TORQUE, SPACING, REGULAR, REGULAR, REGULAR]  # fmt: skip
+    ks = [0, 1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 14, 15]
+    use = ["reply"] * len(ks)
+    use[2] = use[8] = use[12] = "race"
+    return [(k0 + k, r, u) for k, r, u in zip(ks, reasons, use)]
+
+
+def synthetic_instants(plan: list[Plan], seed: int = 0) -> list[can.Message]:
+    """A realtime session as the node writes it, with its Controller_Instant frames.
+
+    Start-up, two zero-torque keep-alive pairs before the first deadline, then per
+    planned instant: the drives' cyclic estimates, the RTR requests, their answers,
+    the torque pair from the real core (run by the node's policy) and the
+    Controller_Instant naming the estimates it ran on; then the safe stop. No drive
+    limits (a clipped torque would hide a changed controller)."""
+    from firmware.sampling import control_instant, instant_flags, skip_to
+
+    st, _ = resolve_settings("/nonexistent/x.log", mode="dual", seed=seed)
+    ctrl = Controller(build_controller_config(unlimited(st)))
+    T, t0 = 0.05, 100.0
+    buf = bytearray(8)
+    ids = (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)
+
+    def enc(side: int, t: float) -> can.Message:
+        vel = 0.5 + 0.3 * math.sin(3 * t + side)
+        pos = 0.5 * (t - t0) + 0.1 * side
+        return msg(ids[side], codec.encode_encoder_estimates(buf, pos, vel), t)
+
+    def torques(tau: tuple[float, float], t: float) -> list[can.Message]:
+        r = msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), t)
+        return [r, msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), t + 1e-4)]
+
+    out = [msg(a, codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL), t0 - 0.3)
+           for a in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT)]  # fmt: skip
+    out += [enc(s, t0 - 0.25 + 1e-4 * s) for s in (0, 1)]
+    out += torques((0.0, 0.0), t0 - 0.2) + torques((0.0, 0.0), t0 - 0.1)
+    last = -1
+    for k, reason, use in plan:
+        d = t0 + (k - plan[0][0]) * T
+        race = [enc(s, d + 0.0009 + 1e-5 * s) for s in (0, 1)]
+        rtr = [can.Message(arbitration_id=a, is_extended_id=False, is_remote_frame=True,
+                           dlc=8, timestamp=d + 0.0010) for a in ids]  # fmt: skip
+        answers = [enc(s, d + 0.0015 + 2e-4 * s) for s in (0, 1)]
+        used = race if use == "race" else answers
+        vals = [codec.decode_encoder_estimates(m.data) for m in used]
+        skip_to(ctrl, k, last)
+        last = k
+        tau = control_instant(ctrl, reason, vals[0][0], vals[1][0], vals[0][1], vals[1][1])
+        out += race + rtr + answers + torques(tau, d + 0.003)
+        digests = [codec.sample_digest(m.data) for m in used]
+        frame = codec.encode_controller_instant(
+            bytearray(8), k, reason, instant_flags(ctrl, reason), *digests
+        )
+        out.append(msg(codec.ID_CONTROLLER_INSTANT, frame, d + 0.0032))
+        for m in range(1, 5):  # the drives' cyclic estimates until the next deadline
+            out += [enc(s, d + 0.01 * m + 0.0001 * s) for s in (0, 1)]
+    t_end = t0 + (plan[-1][0] - plan[0][0] + 1) * T
+    out += torques((0.0, 0.0), t_end)
+    out += [msg(a, codec.encode_set_axis_state(buf, codec.IDLE), t_end + 1e-3)
+            for a in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT)]  # fmt: skip
+    return out

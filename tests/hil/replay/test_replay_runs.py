@@ -7,8 +7,9 @@ does not.
   another seed reports the first mismatching step, what the log has and what the
   firmware now computes, and exits 1;
 - a log cut mid-run (even mid-line) replays up to where it stops;
-- a realtime run is compared, not expected to match (exit 0; ``--strict`` exits 1
-  on any difference).
+- a realtime run (4 s), clean or with its controller frozen for 200 ms every second,
+  replays bit for bit on its Controller_Instant frames, from can.log alone too; a
+  changed gain gives the first differing step and exits 1.
 """
 
 from __future__ import annotations
@@ -154,32 +155,81 @@ def test_every_log_format_python_can_reads(lockstep_run, tmp_path, suffix):
     assert r.stdout.strip().splitlines()[-1] == "match: 200 steps, torques bit-identical"
 
 
-# --------------------------------------------------------------------- a realtime run
+# -------------------------------------------------------------------- realtime runs
+
+
+@pytest.fixture(scope="module")
+def realtime_runs(tmp_path_factory) -> dict[str, Path]:
+    """Two short realtime dry runs: a clean one, and one whose controller process is
+    frozen for 200 ms every second (deadlines skipped, stale samples)."""
+    base = tmp_path_factory.mktemp("rt")
+    runs = {"clean": (), "stalled": ("--stall", "controller:200ms/1s")}
+    out = {}
+    for name, extra in runs.items():
+        d = base / name
+        r = dualcan("run", "--seconds", "4", "--clock", "realtime", "--out", str(d),
+                    "--no-progress", *extra)  # fmt: skip
+        assert r.returncode == 0, r.stdout + r.stderr
+        out[name] = d
+    return out
+
+
+def instant_torques(log: Path) -> list[tuple[float, float]]:
+    """The torque pair before each Controller_Instant frame, in order: the steps."""
+    pairs, last = [], [0.0, 0.0]
+    for msg in can.LogReader(str(log)):
+        kind = codec.classify_message(msg)
+        if kind in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT):
+            last[kind & 1] = codec.decode_input_torque(msg.data)  # type: ignore[call-overload]
+        elif kind == codec.CONTROLLER_INSTANT:
+            pairs.append((last[0], last[1]))
+    return pairs
 
 
 @pytest.mark.slow
-def test_a_realtime_run_is_compared_not_matched(tmp_path):
-    out = tmp_path / "rt"
-    # limits too wide to bind: a changed gain must show from the first step on (a
-    # saturated torque is the same for both gains)
-    wide = tmp_path / "wide.toml"
-    wide.write_text("torque_limit = 1000.0\nvel_limit = 100.0\n", encoding="utf-8")
-    r = dualcan("run", "--seconds", "3", "--clock", "realtime", "--out", str(out),
-                "--no-progress", "--hardware", str(wide))  # fmt: skip
+@pytest.mark.parametrize("name", ["clean", "stalled"])
+def test_a_realtime_run_replays_bit_for_bit(realtime_runs, name, tmp_path):
+    run = realtime_runs[name]
+    ctl = json.loads((run / "summary.json").read_text())["controller"]
+    r = dualcan("replay", str(run / "can.log"))
     assert r.returncode == 0, r.stdout + r.stderr
-    rep = dualcan("replay", str(out / "can.log"))
-    assert rep.returncode == 0, rep.stdout + rep.stderr
-    assert "realtime log:" in rep.stdout and "bit-identity is not expected" in rep.stdout
-    assert re.search(r"max [0-9.e+-]+ N·m, median [0-9.e+-]+ N·m", rep.stdout), rep.stdout
-    doc = json.loads(dualcan("replay", str(out / "can.log"), "--json").stdout)
-    assert doc["settings"]["clock"] == "realtime" and doc["steps"] > 40
-    strict = dualcan("replay", str(out / "can.log"), "--strict")
-    assert strict.returncode == (1 if doc["mismatching_steps"] else 0), strict.stdout
-    # another gain: compared, different from the first step on; --strict fails it
-    cfg = tmp_path / "kd.toml"
-    cfg.write_text("[controller]\nkd = 0.3\n", encoding="utf-8")
-    changed = dualcan("replay", str(out / "can.log"), "--config", str(cfg), "--json")
-    assert changed.returncode == 0, changed.stderr
-    assert json.loads(changed.stdout)["first_mismatch"]["step"] == 0
-    strict = dualcan("replay", str(out / "can.log"), "--config", str(cfg), "--strict")
-    assert strict.returncode == 1 and MISMATCH.search(strict.stdout), strict.stdout
+    n = ctl["cycles"]
+    assert r.stdout.strip().splitlines()[-1] == (
+        f"match: {n} steps, torques and decisions bit-identical"
+    ), r.stdout
+    doc = json.loads(dualcan("replay", str(run / "can.log"), "--json").stdout)
+    assert doc["exact"] is True and doc["bit_identical"] is True and doc["steps"] == n
+    # every instant replayed with the decision the node counted
+    counted = {k: v for k, v in ctl["intervals"]["by_reason"].items() if v}
+    assert doc["by_reason"] == counted
+    assert doc["skipped_deadlines"] == ctl["loop"]["skipped"]
+    if name == "stalled":
+        assert counted.get("skipped-deadline", 0) > 0 and doc["skipped_deadlines"] > 0
+    # the log alone (as from a real can0: no summary.json, no timing.npz beside it)
+    alone = tmp_path / "session.log"
+    alone.write_bytes((run / "can.log").read_bytes())
+    r = dualcan("replay", str(alone))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip().splitlines()[-1].startswith(f"match: {n} steps"), r.stdout
+    assert "realtime (detected: the firmware's Controller_Instant frames" in r.stdout
+
+
+@pytest.mark.slow
+def test_a_changed_gain_gives_the_first_differing_realtime_step(realtime_runs, tmp_path):
+    log = realtime_runs["stalled"] / "can.log"
+    cfg = tmp_path / "k1.toml"
+    cfg.write_text("[scenario.gains]\nk1 = 1.0\n", encoding="utf-8")
+    r = dualcan("replay", str(log), "--config", str(cfg))
+    assert r.returncode == 1, r.stdout + r.stderr  # exact: a difference is a regression
+    m = MISMATCH.search(r.stdout)
+    assert m, r.stdout
+    step = int(m.group(1))
+    assert (float(m.group(2)), float(m.group(3))) == pytest.approx(
+        instant_torques(log)[step], rel=1e-6
+    )
+    assert re.search(r"at deadline \d+ \(\S+\)", r.stdout), r.stdout
+    doc = json.loads(dualcan("replay", str(log), "--config", str(cfg), "--json").stdout)
+    first = doc["first_mismatch"]
+    assert doc["exit_code"] == 1 and first["step"] == step and first["reason"] is not None
+    # the first steps coincide only while both gains' torques are clipped at the limit
+    assert step < 10, first
