@@ -49,8 +49,13 @@ def to_json(res: ReplayResult, limit: int = 100) -> dict[str, Any]:
         "mismatch_steps": [s.k for s in mm[:limit]],
         "max_abs_diff": max(d) if d else 0.0,
         "median_abs_diff": statistics.median(d) if d else 0.0,
-        "exact": res.exact or res.clock == "lockstep",
-        "by_reason": by_reason(res) if res.exact else None,
+        # realtime: on Controller_Instant frames (exact) or inferred (a comparison);
+        # a lockstep replay is always exact
+        **(
+            {"exact": res.exact, "by_reason": by_reason(res) if res.exact else None}
+            if res.clock == "realtime"
+            else {}
+        ),
         "skipped_deadlines": res.skipped_deadlines,
         "identified_steps": res.identified,
         "notes": res.notes,
