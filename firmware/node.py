@@ -2,11 +2,19 @@
 
 Start-up, as on real hardware (docs/hardware.md):
 
-1. wait for a heartbeat from both axes (``startup_timeout``); an axis that reports an
-   error is a fault (errors are cleared on the drive by a person, not by us);
-2. ``Set_Controller_Mode`` torque/passthrough, ``Set_Input_Torque`` 0 and
-   ``Set_Axis_State`` CLOSED_LOOP_CONTROL to both axes;
-3. confirm CLOSED_LOOP_CONTROL in a later heartbeat of each axis.
+1. wait for a heartbeat from both axes (``startup_timeout``);
+2. pre-flight (:meth:`FirmwareNode._preflight`): no latched axis, motor or encoder
+   error, the bus voltage within the profile's range, encoder estimates arriving and
+   finite (RTR requests, each wait bounded); a failed check is a named reason and
+   exit 6, and errors are cleared on the drive by a person, not by us;
+3. ``Set_Limits`` (the profile's vel_limit and current_lim), ``Set_Controller_Mode``
+   torque/passthrough, ``Set_Input_Torque`` 0 and ``Set_Axis_State``
+   CLOSED_LOOP_CONTROL to both axes;
+4. confirm CLOSED_LOOP_CONTROL in a later heartbeat of each axis.
+
+Units: the frames carry the motor shaft's (turns, turns/s, N·m at the motor), as an
+ODrive does; :class:`protocol.hardware.WireUnits` converts them at this edge, from
+the hardware profile (gear ratio and efficiency), and the core stays at the wheel.
 
 Then one cycle per sampling instant k:
 
@@ -45,7 +53,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, NoReturn
 
 import can
 import numpy as np
@@ -62,7 +70,13 @@ from protocol.configtools import (
     check_positive,
     check_record_rows,
 )
-from protocol.hardware import CEILINGS, STALE_PERIODS_MAX, check_timeout
+from protocol.hardware import (
+    CEILINGS,
+    STALE_PERIODS_MAX,
+    HardwareProfile,
+    WireUnits,
+    check_timeout,
+)
 from protocol.onemaster import SecondSenderWatch, firmware_own_ids
 from protocol.status import StatusWriter
 
@@ -146,6 +160,8 @@ class NodeConfig:
     #: torque was sent, and the samples are spaced, within this fraction of T
     #: (firmware/sampling.py, docs/architecture.md "Irregular sampling")
     regular_tolerance: float = DEFAULT_TOLERANCE
+    #: pre-flight: how long to wait for the replies to each request [s] (ceiling 5 s)
+    preflight_timeout: float = 1.0
     inject_stall_at: int | None = None
     inject_stall_s: float = 0.0
 
@@ -195,7 +211,8 @@ def check_plausibility_bounds(cfg: NodeConfig) -> None:
 def check_node_timeouts(cfg: NodeConfig) -> None:
     """Every safety timeout positive, finite and under its ceiling (protocol.hardware);
     ``stale_floor`` may be 0 (no floor: the limit is then stale_periods·T alone)."""
-    for name in ("startup_timeout", "lockstep_timeout", "heartbeat_timeout", "ack_timeout"):
+    for name in ("startup_timeout", "lockstep_timeout", "heartbeat_timeout", "ack_timeout",
+                 "preflight_timeout"):  # fmt: skip
         check_timeout(name, getattr(cfg, name))
     sp = cfg.stale_periods
     if isinstance(sp, bool) or not isinstance(sp, int) or not 1 <= sp <= STALE_PERIODS_MAX:
@@ -233,6 +250,11 @@ def check_period_timeouts(cfg: NodeConfig, T: float) -> float:
     return limit
 
 
+#: what pre-flight requests of each axis (RTR), in this order
+_PREFLIGHT_GETS = (codec.CMD_GET_MOTOR_ERROR, codec.CMD_GET_ENCODER_ERROR,
+                   codec.CMD_GET_BUS_VOLTAGE_CURRENT, codec.CMD_GET_ENCODER_ESTIMATES)  # fmt: skip
+
+
 class _StopError(Exception):
     """Internal: leave the loop with a fault (or a clean end)."""
 
@@ -255,8 +277,13 @@ class FirmwareNode:
         cfg: NodeConfig,
         status: StatusWriter | None = None,
         log: Callable[[str], None] | None = None,
+        hardware: HardwareProfile | None = None,
     ) -> None:
         self.bus, self.ctrl, self.cfg = bus, controller, cfg
+        #: the drives' profile (None: no limits, the wire carries wheel units)
+        self.hardware = hardware
+        #: the one conversion wire (motor shaft) <-> wheel; the core is in wheel units
+        self.units = WireUnits(hardware)
         self.T = controller.T
         self.status = status or StatusWriter(None, "controller")
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
@@ -282,6 +309,20 @@ class FirmwareNode:
             _msg(ids[c.SET_CONTROLLER_MODE_LEFT]),
         )
         self.m_estop = (_msg(ids[c.ESTOP_RIGHT], 0), _msg(ids[c.ESTOP_LEFT], 0))
+        self.m_limits = (_msg(self.cls.axis_id(0, c.CMD_SET_LIMITS)),
+                         _msg(self.cls.axis_id(1, c.CMD_SET_LIMITS)))  # fmt: skip
+        self.m_get = {
+            cmd: tuple(
+                can.Message(
+                    arbitration_id=self.cls.axis_id(side, cmd),
+                    is_extended_id=False,
+                    is_remote_frame=True,
+                    dlc=8,
+                )
+                for side in (0, 1)
+            )
+            for cmd in _PREFLIGHT_GETS
+        }
         self.m_rtr = tuple(
             can.Message(arbitration_id=ids[k], is_extended_id=False, is_remote_frame=True, dlc=8)
             for k in (c.ENCODER_RIGHT, c.ENCODER_LEFT)
@@ -309,6 +350,12 @@ class FirmwareNode:
         self.hb_error = [0, 0]
         self.hb_time = [0.0, 0.0]  # monotonic receipt time
         self.hb_count = [0, 0]
+        self.enc_nonfinite = [0, 0]  # non-finite estimates received (dropped)
+        # pre-flight replies: motor error, encoder error, (bus voltage, current), count
+        self.motor_error: list[int | None] = [None, None]
+        self.encoder_error: list[int | None] = [None, None]
+        self.bus_vi: list[tuple[float, float] | None] = [None, None]
+        self.preflight: list[dict[str, object]] = [{}, {}]  #: what pre-flight found
         self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)
         self.dropped = np.zeros(len(DROP_REASONS), dtype=np.int64)
         self.foreign = 0
@@ -383,6 +430,7 @@ class FirmwareNode:
             pos, vel = v
             if not (math.isfinite(pos) and math.isfinite(vel)):
                 self.dropped[NON_FINITE] += 1
+                self.enc_nonfinite[kind & 1] += 1
                 return
             if abs(vel) > self.cfg.max_speed or abs(pos) > self.cfg.max_position:
                 self.dropped[OUT_OF_RANGE] += 1
@@ -416,6 +464,16 @@ class FirmwareNode:
             self.hb_error[side], self.hb_state[side] = hb
             self.hb_time[side] = time.monotonic()
             self.hb_count[side] += 1
+            self.consumed += 1
+        elif codec.MOTOR_ERROR_RIGHT <= kind <= codec.ENCODER_ERROR_LEFT:
+            side = kind & 1
+            if kind & ~1 == codec.MOTOR_ERROR_RIGHT:
+                self.motor_error[side] = codec.decode_motor_error(msg.data)
+            else:
+                self.encoder_error[side] = codec.decode_u32_reply(msg.data)
+            self.consumed += 1
+        elif kind == codec.BUS_VOLTAGE_CURRENT_RIGHT or kind == codec.BUS_VOLTAGE_CURRENT_LEFT:
+            self.bus_vi[kind & 1] = codec.decode_two_f32(msg.data)
             self.consumed += 1
         elif kind == codec.BAD_LENGTH:
             self.dropped[BAD_LENGTH] += 1
@@ -459,8 +517,10 @@ class FirmwareNode:
             self.tx_errors += 1
 
     def _send_torques(self, tau_r: float, tau_l: float) -> None:
-        codec.encode_input_torque(self.m_torque[0].data, tau_r)
-        codec.encode_input_torque(self.m_torque[1].data, tau_l)
+        """Both wheel torques [N·m], sent as the motors' (the wire's units)."""
+        u = self.units
+        codec.encode_input_torque(self.m_torque[0].data, u.motor_torque(tau_r))
+        codec.encode_input_torque(self.m_torque[1].data, u.motor_torque(tau_l))
         self._send(self.m_torque[0])
         self._send(self.m_torque[1])
         self.torques_sent += 1
@@ -512,6 +572,86 @@ class FirmwareNode:
                 self.handle(msg)
         return True
 
+    def _preflight(self) -> None:
+        """What a careful engineer checks on a bench before torque, each a named reason
+        and exit 6 (start-up) when it fails; nothing but zero/IDLE is ever commanded
+        before it passes. Both heartbeats are present (the caller waited); then per
+        axis: no latched axis error (its heartbeat), motor error and encoder error
+        (RTR Get_Motor_Error, Get_Encoder_Error), the bus voltage within the profile's
+        vbus_min..vbus_max (RTR Get_Bus_Voltage_Current), an encoder estimate that
+        answers this request and is finite (RTR Get_Encoder_Estimates); every wait at
+        most ``preflight_timeout``. Then the profile's limits (Set_Limits: vel_limit,
+        current_lim) go to both axes. ``preflight`` records what it found."""
+        c = codec
+        for s in (0, 1):
+            self.preflight[s]["axis_error"] = self.hb_error[s]
+            if self.hb_error[s]:
+                self._refuse(
+                    s, f"latched axis error: {describe_axis(self.hb_state[s], self.hb_error[s])}"
+                )
+        self.motor_error = [None, None]
+        self.encoder_error = [None, None]
+        self.bus_vi = [None, None]
+        seen, bad = list(self.enc_count), list(self.enc_nonfinite)
+        for cmd in _PREFLIGHT_GETS:
+            for s in (0, 1):
+                self._send(self.m_get[cmd][s])
+
+        def answered(s: int) -> bool:
+            return (
+                self.motor_error[s] is not None
+                and self.encoder_error[s] is not None
+                and self.bus_vi[s] is not None
+                and (self.enc_count[s] > seen[s] or self.enc_nonfinite[s] > bad[s])
+            )
+
+        self._wait(lambda: answered(0) and answered(1), self.cfg.preflight_timeout)
+        for s in (0, 1):
+            self._check_axis(s, self.enc_count[s] > seen[s], self.enc_nonfinite[s] > bad[s])
+        self.enc_used[0], self.enc_used[1] = self.enc_count[0], self.enc_count[1]
+        hw = self.hardware
+        if hw is not None:
+            vel_limit, current_lim = hw.wire_limits
+            for s in (0, 1):
+                c.encode_set_limits(self.m_limits[s].data, vel_limit, current_lim)
+                self._send(self.m_limits[s])
+                self.preflight[s]["limits_sent"] = {
+                    "vel_limit": vel_limit, "current_lim": current_lim
+                }  # fmt: skip
+
+    def _check_axis(self, s: int, estimate: bool, nonfinite: bool) -> None:
+        """One axis' pre-flight replies against the profile; records them."""
+        rec, t = self.preflight[s], self.cfg.preflight_timeout
+        me, ee, vi = self.motor_error[s], self.encoder_error[s], self.bus_vi[s]
+        rec.update(motor_error=me, encoder_error=ee)
+        if me is None:
+            self._refuse(s, f"no reply to Get_Motor_Error within {t:g} s")
+        if me:
+            self._refuse(s, f"latched motor error {me:#x}")
+        if ee is None:
+            self._refuse(s, f"no reply to Get_Encoder_Error within {t:g} s")
+        if ee:
+            self._refuse(s, f"latched encoder error {ee:#x}")
+        if vi is None:
+            self._refuse(s, f"no reply to Get_Bus_Voltage_Current within {t:g} s")
+        rec.update(bus_voltage=vi[0], bus_current=vi[1])
+        hw = self.hardware
+        if hw is not None and not hw.vbus_min <= vi[0] <= hw.vbus_max:  # also NaN
+            self._refuse(
+                s,
+                f"bus voltage {vi[0]:.2f} V outside the profile's "
+                f"{hw.vbus_min:g}..{hw.vbus_max:g} V",
+            )
+        if not estimate:
+            why = "non-finite" if nonfinite else f"no encoder estimate within {t:g} s"
+            self._refuse(s, f"{why} (Get_Encoder_Estimates)" if nonfinite else why)
+        rec["estimate"] = [self.enc_pos[s], self.enc_vel[s]]
+
+    def _refuse(self, s: int, why: str) -> NoReturn:
+        """A failed pre-flight check: recorded, and start-up stops (exit 6)."""
+        self.preflight[s]["refused"] = why
+        raise _StopError(Fault.STARTUP, f"pre-flight: axis {SIDE[s]}: {why}")
+
     def startup(self) -> None:
         cfg = self.cfg
         if cfg.clock == "realtime" and cfg.gc_policy != "off":
@@ -529,13 +669,7 @@ class FirmwareNode:
                 Fault.STARTUP,
                 f"no heartbeat from axis {' and '.join(missing)} within {cfg.startup_timeout:g} s",
             )
-        for s in (0, 1):
-            if self.hb_error[s]:
-                raise _StopError(
-                    Fault.AXIS_ERROR,
-                    f"axis {SIDE[s]} reports error {self.hb_error[s]:#x} at start-up "
-                    "(clear it on the drive first)",
-                )
+        self._preflight()
         for s in (0, 1):
             codec.encode_set_controller_mode(
                 self.m_mode[s].data, codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH
@@ -653,8 +787,8 @@ class FirmwareNode:
         t0 = time.perf_counter_ns()
         if self.cycles == self.cfg.inject_stall_at:
             time.sleep(self.cfg.inject_stall_s)
-        pos, vel = self.enc_pos, self.enc_vel
-        tau = control_instant(ctrl, reason, pos[0], pos[1], vel[0], vel[1])
+        pos, vel, w = self.enc_pos, self.enc_vel, self.units.wheel
+        tau = control_instant(ctrl, reason, w(pos[0]), w(pos[1]), w(vel[0]), w(vel[1]))
         t1 = time.perf_counter_ns()
         if ctrl.fault is not None:
             raise _StopError(Fault.NON_FINITE, f"core fault: {ctrl.fault}")
@@ -896,6 +1030,8 @@ class FirmwareNode:
             "second_sender": self.one_master.summary(),
             "tx_errors": self.tx_errors,
             "core_fault": self.ctrl.fault,
+            "preflight": self.preflight,
+            "gear_ratio": self.units.ratio,
             "loop": dataclasses.asdict(st) if st is not None else None,
             "config": dataclasses.asdict(self.cfg),
         }

@@ -208,15 +208,18 @@ def add_hardware_argument(p: argparse.ArgumentParser, drive_facing: bool) -> Non
     """``--hardware FILE|default|none``: the drives' hardware profile (docs/hardware.md)."""
     if drive_facing:
         text = (
-            "hardware profile TOML of the drives (default: the packaged one, "
-            "protocol/hardware.toml); 'none': no drive limits, lockstep dry runs only"
+            "the drives' hardware profile: a TOML FILE, 'default' (packaged: an ODrive with "
+            "a D5065 behind a 10:1 gearbox, protocol/hardware.toml, the default) or 'hub' "
+            "(packaged: direct-drive hub motors, protocol/hardware-hub.toml); 'none': no "
+            "drive limits and wheel units on the wire, lockstep dry runs only"
         )
     else:
         text = (
-            "apply a hardware profile's drive limits: FILE, or 'default' for the packaged "
-            "one (default: none, as in the paper's simulation)"
+            "apply a hardware profile's drives (limits, gearbox, motor-shaft units): FILE, "
+            "'default' (10:1 geared) or 'hub' (direct drive) (default: none, as in the "
+            "paper's simulation)"
         )
-    p.add_argument("--hardware", metavar="FILE|default|none", help=text)
+    p.add_argument("--hardware", metavar="FILE|default|hub|none", help=text)
 
 
 def hardware_profile(args: argparse.Namespace, drive_facing: bool) -> Any:

@@ -2,11 +2,14 @@
 
 The loop is exactly what the two nodes do over CAN in lockstep: at each k the
 plant reports its encoders, the core computes τ_k, the plant integrates T with
-τ_k held. With a hardware profile (``hardware``) the firmware saturates at the
-profile's torque limit and the plant is driven, internal step by internal step,
-through the drives' limits exactly as the emulated axes apply them
-(:meth:`protocol.hardware.HardwareProfile.applied_torque`); a drive's overspeed
-trip ends the trial with a fault. Without one (the default, the paper's setting)
+τ_k held. With a hardware profile (``hardware``) the wire is the motor shaft's, as
+on an ODrive: the encoders are read through the gearbox
+(:class:`plant_emulator.gearbox.Gearbox`), the firmware's edge converts them to the
+wheel and the wheel torques to the motors' (:class:`protocol.hardware.WireUnits`),
+the firmware saturates at the profile's torque limit, and the plant is driven,
+internal step by internal step, through the drives' limits and the gearbox exactly
+as the emulated axes apply them (:meth:`protocol.hardware.HardwareProfile.applied_torque`);
+a drive's overspeed trip ends the trial with a fault. Without one (the default, the paper's setting)
 nothing is limited. The cost is the paper's: the accumulated Euclidean norm of the pose
 error p_r,k − p_k over the run, from the *true* pose, heading error wrapped.
 """
@@ -25,9 +28,10 @@ from firmware.core.config import Mode
 from firmware.core.kinematic import wrap_angle
 from firmware.core.reference import Reference
 from hil.scenario import Scenario, controller_config, get_scenario, plant_config, with_fields
+from plant_emulator.gearbox import Gearbox
 from plant_emulator.physics.plant import Plant
 from protocol.configtools import check_record_rows
-from protocol.hardware import HardwareProfile
+from protocol.hardware import HardwareProfile, WireUnits
 
 F64 = npt.NDArray[np.float64]
 TWO_PI = 2.0 * math.pi
@@ -182,6 +186,8 @@ def _close_the_loop(
     n = sc.steps
     rk = np.zeros(5)
     run = _Run()
+    gear, units = Gearbox(hardware), WireUnits(hardware)
+    w, m = units.wheel, units.motor_torque
     for k in range(n):
         ref.sample(k * sc.T, rk)
         pose = plant.true_pose
@@ -193,15 +199,15 @@ def _close_the_loop(
             return run
         run.cost += err
         run.err = err
-        enc = plant.encoders()
-        tau = ctrl.step(*enc)
+        pr, pl, vr, vl = gear.encoders(plant)  # the wire: motor shaft units
+        tau = ctrl.step(w(pr), w(pl), w(vr), w(vl))
         run.max_tau = max(run.max_tau, abs(tau[0]), abs(tau[1]))
         if series is not None:
             series.put(k, k * sc.T, rk, pose, ctrl, tau, err, plant.nu)
         if hardware is None:
             plant.advance(tau[0], tau[1])
         else:
-            run.drive_fault = advance_through_drives(plant, hardware, tau)
+            run.drive_fault = advance_through_drives(plant, hardware, (m(tau[0]), m(tau[1])))
             if run.drive_fault is not None:
                 run.diverged_at = k + 1
                 run.cost += DIVERGENCE_NORM * (n - k - 1)
@@ -221,18 +227,23 @@ def _limit_under(hw: HardwareProfile, asked: Any) -> float:
 def advance_through_drives(
     plant: Plant, hw: HardwareProfile, tau: tuple[float, float]
 ) -> str | None:
-    """One interval T with setpoints ``tau`` held, internal step by internal step,
-    through the drives' limits as the emulated axes apply them (the same arithmetic,
-    the same order, so lockstep runs match bit for bit). Returns the overspeed trip,
-    if any: the drive disarms there, and a trial stops."""
-    trip = hw.overspeed
+    """One interval T with motor setpoints ``tau`` [N·m at the motor, as on the wire]
+    held, internal step by internal step, through the drives' limits at the motors'
+    rates and the gearbox, as the emulated axes apply them (the same arithmetic, the
+    same order, so lockstep runs match bit for bit). Returns the overspeed trip, if
+    any: the drive disarms there, and a trial stops."""
+    trip = hw.overspeed_at()
+    gear = Gearbox(hw)
+    rate, wheel = gear.motor_rate, gear.wheel_torque
     for _ in range(round(plant.cfg.T / plant.cfg.h)):
         nr, nl = plant.nu
         plant.advance(
-            hw.applied_torque(tau[0], nr / TWO_PI), hw.applied_torque(tau[1], nl / TWO_PI), 1
+            wheel(hw.applied_torque(tau[0], rate(nr))),
+            wheel(hw.applied_torque(tau[1], rate(nl))),
+            1,
         )
         if trip is not None:
             for side, nu in enumerate(plant.nu):
-                if not abs(nu / TWO_PI) <= trip:
-                    return f"drive {side}: overspeed ({abs(nu) / TWO_PI:.2f} turns/s)"
+                if not abs(rate(nu)) <= trip:
+                    return f"drive {side}: overspeed ({abs(rate(nu)):.2f} turns/s at the motor)"
     return None

@@ -10,12 +10,13 @@ examples send ``Set_Axis_State`` as ``struct.pack('<I', 8)`` (DLC 4) and
 The emulator accepts a command whose DLC covers the signals it uses
 (:data:`SIGNAL_BYTES`, from ODrive's DBC) and refuses a shorter one as bad-length:
 there an ODrive would act on whatever bytes the receive buffer held, which no
-client can mean. ``Get_Encoder_Estimates`` with DLC 0 is answered like its RTR. The
+client can mean. Every ``Get_`` request ODrive 0.5.x answers (:data:`codec.GET_COMMANDS`)
+is answered for a remote frame or a DLC-0 data frame, as ``do_command`` does. The
 CANSimple commands the emulator does not emulate (velocity and position setpoints,
-gains, limits, the other ``Get_`` requests, ...) are counted by name and otherwise
+gains, trajectory limits, Get_ADC_Voltage, ...) are counted by name and otherwise
 ignored; an ODrive in torque mode would still take ``Set_Input_Vel``'s and
-``Set_Input_Pos``'s torque feed-forward as its torque setpoint, and answer the
-``Get_`` requests: docs/protocol.md, "ODrive's own clients".
+``Set_Input_Pos``'s torque feed-forward as its torque setpoint: docs/protocol.md,
+"ODrive's own clients".
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ SIGNAL_BYTES: Final[dict[int, int]] = {
     codec.CMD_SET_AXIS_STATE: 4,  # Axis_Requested_State u32 @0
     codec.CMD_SET_INPUT_TORQUE: 4,  # Input_Torque f32 @0
     codec.CMD_SET_CONTROLLER_MODE: 8,  # Control_Mode u32 @0, Input_Mode u32 @32
+    codec.CMD_SET_LIMITS: 8,  # Velocity_Limit f32 @0, Current_Limit f32 @32
 }
 
 #: the emulated commands whose kind the classifier knows (right wheel; left is +1)
@@ -71,16 +73,19 @@ _KIND_OF_CMD: Final[dict[int, int]] = {
     codec.CMD_SET_AXIS_STATE: codec.SET_AXIS_STATE_RIGHT,
     codec.CMD_SET_INPUT_TORQUE: codec.TORQUE_RIGHT,
     codec.CMD_SET_CONTROLLER_MODE: codec.SET_CONTROLLER_MODE_RIGHT,
+    codec.CMD_SET_LIMITS: codec.SET_LIMITS_RIGHT,
 }
 
 #: commands the emulator acts on (or, for the heartbeat, that are not commands)
-EMULATED: Final = frozenset(
-    (codec.CMD_HEARTBEAT, codec.CMD_ESTOP, codec.CMD_GET_ENCODER_ESTIMATES, codec.CMD_CLEAR_ERRORS)
-) | frozenset(SIGNAL_BYTES)
+EMULATED: Final = (
+    frozenset((codec.CMD_HEARTBEAT, codec.CMD_ESTOP, codec.CMD_CLEAR_ERRORS))
+    | frozenset(SIGNAL_BYTES)
+    | frozenset(codec.GET_COMMANDS)
+)
 
 #: what :func:`odrive_frame` found
 ACCEPT: Final = 0  #: an emulated command, padded to its DBC length: classify it again
-REQUEST: Final = 1  #: a DLC-0 Get_Encoder_Estimates request: answer it like an RTR
+REQUEST: Final = 1  #: a DLC-0 Get_ request: answer it like an RTR
 NOT_EMULATED: Final = 2  #: a CANSimple command the emulator does not emulate: count it
 REFUSE: Final = 3  #: too short for its signals, or not a CANSimple command: drop it
 
@@ -121,7 +126,7 @@ def odrive_frame(cmd: int, dlc: int) -> int:
     need = SIGNAL_BYTES.get(cmd)
     if need is not None:
         return ACCEPT if need <= dlc <= 8 else REFUSE
-    if cmd == codec.CMD_GET_ENCODER_ESTIMATES:
+    if cmd in codec.GET_COMMANDS:
         return REQUEST if dlc == 0 else REFUSE
     if cmd in ODRIVE_COMMANDS and cmd not in EMULATED:
         return NOT_EMULATED

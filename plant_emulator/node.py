@@ -38,6 +38,7 @@ import numpy as np
 
 from plant_emulator import cansimple
 from plant_emulator.axis import EmulatedAxis
+from plant_emulator.gearbox import Gearbox, battery
 from plant_emulator.physics.plant import Plant
 from protocol import codec
 from protocol.configtools import MAX_SECONDS, ConfigError, check_positive, check_record_rows
@@ -115,6 +116,25 @@ def check_emulator_bounds(cfg: EmulatorNodeConfig) -> None:
     check_record_rows(cfg.estimate_capacity, "estimate_capacity")
 
 
+#: kinds of the commands an emulated axis acts on (right wheel; left is +1)
+_COMMAND_KINDS = frozenset(
+    (codec.ESTOP_RIGHT, codec.SET_AXIS_STATE_RIGHT, codec.SET_CONTROLLER_MODE_RIGHT,
+     codec.TORQUE_RIGHT, codec.CLEAR_ERRORS_RIGHT, codec.SET_LIMITS_RIGHT)
+)  # fmt: skip
+#: the kind each Get_ request is counted under (its reply's kind, right wheel)
+_GET_KIND = {
+    codec.CMD_GET_MOTOR_ERROR: codec.MOTOR_ERROR_RIGHT,
+    codec.CMD_GET_ENCODER_ERROR: codec.ENCODER_ERROR_RIGHT,
+    codec.CMD_GET_SENSORLESS_ERROR: codec.SENSORLESS_ERROR_RIGHT,
+    codec.CMD_GET_ENCODER_ESTIMATES: codec.ENCODER_RIGHT,
+    codec.CMD_GET_ENCODER_COUNT: codec.ENCODER_COUNT_RIGHT,
+    codec.CMD_GET_IQ: codec.IQ_RIGHT,
+    codec.CMD_GET_SENSORLESS_ESTIMATES: codec.SENSORLESS_ESTIMATES_RIGHT,
+    codec.CMD_GET_BUS_VOLTAGE_CURRENT: codec.BUS_VOLTAGE_CURRENT_RIGHT,
+    codec.CMD_GET_CONTROLLER_ERROR: codec.CONTROLLER_ERROR_RIGHT,
+}
+
+
 def _msg(arb_id: int, dlc: int = 8) -> can.Message:
     return can.Message(arbitration_id=arb_id, is_extended_id=False, data=bytearray(dlc))
 
@@ -150,11 +170,24 @@ class EmulatorNode:
             own, names=own, request_ids=emulator_request_ids(self.classifier)
         )
         self.can_error = 0  # ODrive's ODrive.Can.Error bits (DUPLICATE_CAN_IDS)
+        #: the gearbox between each axis and its wheel (identity without a profile)
+        self.gearbox = Gearbox(hardware)
+        #: the battery behind both axes (the packaged profile's without a profile)
+        self.supply = hardware or load_profile()
         ids = self.classifier.ids
         c = codec
         self._hb = (_msg(ids[c.HEARTBEAT_RIGHT]), _msg(ids[c.HEARTBEAT_LEFT]))
         self._enc = (_msg(ids[c.ENCODER_RIGHT]), _msg(ids[c.ENCODER_LEFT]))
-        self._rtr_side = {ids[c.ENCODER_RIGHT]: 0, ids[c.ENCODER_LEFT]: 1}
+        #: arbitration id of a Get_ request -> (side, command): answered as an ODrive does
+        self._get_of = {
+            self.classifier.axis_id(side, cmd): (side, cmd)
+            for side in (0, 1)
+            for cmd in codec.GET_COMMANDS
+        }
+        self._reply = {cmd: _msg(0) for cmd in codec.GET_COMMANDS}  # data set at reply
+        #: Get_ requests answered, by ODrive name
+        self.answered: dict[str, int] = {}
+        self._alive = self.now()  # the last instant this process ran (freeze detection)
         self._node_side = {cfg.right_node: 0, cfg.left_node: 1}
         #: CANSimple commands received that the emulator does not emulate, by ODrive name
         self.not_emulated: dict[str, int] = {}
@@ -217,13 +250,11 @@ class EmulatorNode:
         self.rx_total += 1
         self._last_rx = self.now()
         self.one_master.check(msg)  # counted; the loop stops the drives (_check_one_master)
+        self._wake(self._last_rx)
         if msg.is_remote_frame and not msg.is_extended_id:
-            side = self._rtr_side.get(msg.arbitration_id)
-            if side is not None:
-                self.counts[codec.ENCODER_RIGHT + side] += 1
-                self.consumed += 1
-                self.axes[side].feed(self._last_rx)
-                self.reply_rtr(side)
+            got = self._get_of.get(msg.arbitration_id)
+            if got is not None:
+                self._answer(*got)
                 return
         kind = self.classifier.classify_message(msg)
         data: bytes | bytearray = msg.data
@@ -237,8 +268,8 @@ class EmulatorNode:
             return
         side = kind & 1
         base = kind & ~1
-        axis = self.axes[side] if base <= codec.CLEAR_ERRORS_RIGHT else None
-        if axis is not None and base != codec.HEARTBEAT_RIGHT and base != codec.ENCODER_RIGHT:
+        axis = self.axes[side] if base in _COMMAND_KINDS else None
+        if axis is not None:
             self.consumed += 1  # a command to one of our axes (the classifier checked the DLC)
             axis.feed(self._last_rx)
         if base == codec.TORQUE_RIGHT and axis is not None:
@@ -259,6 +290,10 @@ class EmulatorNode:
             axis.estop()
         elif base == codec.CLEAR_ERRORS_RIGHT and axis is not None:
             axis.clear_errors()
+        elif base == codec.SET_LIMITS_RIGHT and axis is not None:
+            lims = codec.decode_set_limits(data)
+            if lims is not None:
+                axis.set_limits(*lims)
         else:  # heartbeats/encoders from someone else, telemetry, truth: not ours
             self.foreign += 1
         self._drain_events()
@@ -274,12 +309,10 @@ class EmulatorNode:
         verdict = cansimple.odrive_frame(cmd, len(msg.data))
         if verdict == cansimple.ACCEPT:
             return cansimple.kind_of(cmd, side), cansimple.padded(msg.data)
-        if verdict in (cansimple.REQUEST, cansimple.NOT_EMULATED):
+        if verdict == cansimple.NOT_EMULATED:
             self.axes[side].feed(self._last_rx)  # any command feeds ODrive's watchdog
         if verdict == cansimple.REQUEST:
-            self.counts[codec.ENCODER_RIGHT + side] += 1
-            self.consumed += 1
-            self.reply_rtr(side)
+            self._answer(side, cmd)
             return -1, msg.data
         if verdict == cansimple.NOT_EMULATED:
             name = cansimple.ODRIVE_COMMANDS[cmd]
@@ -287,6 +320,82 @@ class EmulatorNode:
             self.foreign += 1  # well-formed, not a command this emulator acts on
             return -1, msg.data
         return kind, msg.data
+
+    def _answer(self, side: int, cmd: int) -> None:
+        """A Get_ request (RTR or DLC 0) to one axis: it feeds the watchdog
+        (``do_command`` calls ``watchdog_feed()`` first) and is answered as
+        can_simple.cpp's ``get_*_callback`` does, in motor-shaft units."""
+        ax = self.axes[side]
+        self.counts[_GET_KIND[cmd] + side] += 1
+        self.consumed += 1
+        ax.feed(self._last_rx)
+        name = cansimple.ODRIVE_COMMANDS[cmd]
+        self.answered[name] = self.answered.get(name, 0) + 1
+        if cmd == codec.CMD_GET_ENCODER_ESTIMATES:
+            self.reply_rtr(side)
+            return
+        msg = self._reply[cmd]
+        msg.arbitration_id = self.classifier.axis_id(side, cmd)
+        self._encode_reply(side, cmd, msg.data)
+        self._send(msg)
+
+    def _encode_reply(self, side: int, cmd: int, buf: bytearray) -> None:
+        ax, c = self.axes[side], codec
+        if cmd == c.CMD_GET_MOTOR_ERROR:
+            c.encode_motor_error(buf, ax.motor_error)
+        elif cmd == c.CMD_GET_ENCODER_ERROR:
+            c.encode_u32_reply(buf, ax.encoder_error)
+        elif cmd == c.CMD_GET_SENSORLESS_ERROR:
+            c.encode_u32_reply(buf, ax.sensorless_error)
+        elif cmd == c.CMD_GET_CONTROLLER_ERROR:
+            c.encode_u32_reply(buf, ax.controller_error)
+        elif cmd == c.CMD_GET_IQ:
+            iq = ax.iq()  # ideal current control: measured = setpoint
+            c.encode_iq(buf, iq, iq)
+        elif cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:
+            c.encode_bus_voltage_current(
+                buf, *battery(self.supply, sum(a.electrical_power() for a in self.axes))
+            )
+        else:  # the encoder's count and the sensorless PLL: from the state now
+            self._sync()
+            theta, nu = self.plant.state[3 + side], self.plant.state[5 + side]
+            turns = theta / TWO_PI * self.gearbox.ratio
+            if cmd == c.CMD_GET_ENCODER_COUNT:
+                cpr = self.gearbox.cpr or self.plant.cfg.encoder.cpr
+                shadow = math.floor(turns * cpr + 0.5)
+                c.encode_encoder_count(buf, shadow, shadow % cpr)
+            else:  # Get_Sensorless_Estimates: electrical phase [rad], rate [turns/s]
+                phase = math.remainder(TWO_PI * self.supply.pole_pairs * turns, TWO_PI)
+                c.encode_sensorless_estimates(buf, phase, self.gearbox.motor_rate(nu))
+
+    def _sync(self) -> None:
+        """Realtime: the robot integrated up to now before a reading."""
+        if self.cfg.clock == "realtime" and self.armed:
+            self._catch_up(self.now())
+
+    def _wake(self, now: float) -> bool:
+        """A drive's watchdog runs on the drive. If this process did not run for longer
+        than the watchdog (a freeze: SIGSTOP, a stalled VM), the twin froze with it
+        and comes back as a drive whose watchdog expired: trip every axis whose last
+        feed is older than the watchdog NOW, before any queued command is taken or
+        any torque applied. True if a freeze was detected."""
+        frozen = now - self._alive > self.watchdog_timeout
+        self._alive = now
+        if frozen:
+            for ax in self.axes:
+                if ax.check_watchdog(now):
+                    self._drain_events()
+                    self.send_heartbeats()
+        return frozen
+
+    def _settle(self) -> None:
+        """After a freeze: the commands queued behind it, in order, before the robot
+        is integrated again (at most 1000: a flood cannot hold the loop)."""
+        for _ in range(1000):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            self.handle(msg)
 
     def _drain_events(self) -> None:
         for ax in self.axes:
@@ -330,6 +439,9 @@ class EmulatorNode:
         return all(ax.state == codec.CLOSED_LOOP_CONTROL for ax in self.axes)
 
     def _check_watchdogs(self, now: float) -> None:
+        if self._wake(now):
+            self._settle()
+            now = self.now()
         wd = self.watchdog_timeout
         if any(
             ax.state == codec.CLOSED_LOOP_CONTROL and now - ax.last_torque_time > wd
@@ -486,6 +598,7 @@ class EmulatorNode:
         at most one second of them (a longer stall skips the rest, counted).
         Returns True if at least one step was integrated.
         """
+        self._wake(now)  # a freeze trips the watchdogs before a step is integrated
         due = int((now - self._t0) / self._h) - self._tick
         if due <= 0:
             return False
@@ -518,16 +631,17 @@ class EmulatorNode:
             self._substep(i == 0)
 
     def _substep(self, record: bool) -> None:
-        """One internal step h with the torques the drives apply at the wheels' rates."""
+        """One internal step h: the drives apply their torques at the motors' rates,
+        the gearbox turns them into the wheels' (hil.trial does the same arithmetic)."""
         nr, nl = self.plant.nu
-        ax = self.axes
-        tr = ax[0].applied_torque_counted(nr / TWO_PI)
-        tl = ax[1].applied_torque_counted(nl / TWO_PI)
+        ax, gear = self.axes, self.gearbox
+        tr = gear.wheel_torque(ax[0].applied_torque_counted(gear.motor_rate(nr)))
+        tl = gear.wheel_torque(ax[1].applied_torque_counted(gear.motor_rate(nl)))
         if record:
             self._record_torque(tr, tl)
         self.plant.advance(tr, tl, n_steps=1)
         nr, nl = self.plant.nu
-        if ax[0].check_overspeed(nr / TWO_PI) | ax[1].check_overspeed(nl / TWO_PI):
+        if ax[0].check_overspeed(gear.motor_rate(nr)) | ax[1].check_overspeed(gear.motor_rate(nl)):
             self._drain_events()
             self.send_heartbeats()  # report the error promptly, as the drive would
         self._guard_overspeed()
@@ -551,13 +665,17 @@ class EmulatorNode:
             self.truth_rows = i + 1
 
     def reply_rtr(self, side: int) -> None:
-        """Answer a remote (RTR) request for Get_Encoder_Estimates of one axis."""
+        """Answer a remote (RTR) request for Get_Encoder_Estimates of one axis, in motor
+        units. Lockstep, once stepping: ignored (the node publishes by step; an extra
+        pair would desync). Before the robot runs (the firmware's pre-flight) the wheels
+        rest and the reading draws no noise, so the run's seeded noise stream is the
+        same whoever asked."""
         if self.cfg.clock == "realtime" and self.armed:
             self._catch_up(self.now())
-        elif self.cfg.clock == "lockstep":
-            self.rtr_ignored += 1  # lockstep publishes by step; an extra pair would desync
+        elif self.cfg.clock == "lockstep" and self.armed:
+            self.rtr_ignored += 1
             return
-        pr, pl, vr, vl = self.plant.encoders()
+        pr, pl, vr, vl = self.gearbox.encoders(self.plant, noise=self.armed)
         msg = self._enc[side]
         codec.encode_encoder_estimates(msg.data, pl if side else pr, vl if side else vr)
         self._record_estimate(side, msg)
@@ -565,7 +683,7 @@ class EmulatorNode:
         self.rtr_replies += 1
 
     def _publish_estimates(self) -> None:
-        pr, pl, vr, vl = self.plant.encoders()
+        pr, pl, vr, vl = self.gearbox.encoders(self.plant)
         codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
         codec.encode_encoder_estimates(self._enc[1].data, pl, vl)
         self._record_estimate(0, self._enc[0])
@@ -596,6 +714,8 @@ class EmulatorNode:
         next_hb = next_enc = next_truth = self.now()
         while not self._stop:
             now = self.now()
+            if self._wake(now):  # a freeze: watchdogs and queued commands first
+                self._settle()
             if now >= next_hb:
                 self.send_heartbeats()
                 next_hb = max(next_hb + cfg.heartbeat_period, now)
@@ -647,6 +767,13 @@ class EmulatorNode:
             "consumed": self.consumed,
             "foreign": self.foreign,
             "not_emulated": dict(self.not_emulated),
+            "answered": dict(self.answered),
+            "limits": [
+                {"vel_limit": ax.vel_limit, "current_lim": ax.current_lim} for ax in self.axes
+            ],
+            "refused_limits": [ax.refused_limits for ax in self.axes],
+            "motor_errors": [ax.motor_error for ax in self.axes],
+            "gear_ratio": self.gearbox.ratio,
             "tx_errors": self.tx_errors,
             "axis_errors": [ax.error for ax in self.axes],
             "axis_states": [ax.state for ax in self.axes],

@@ -59,6 +59,20 @@ CMD_GET_ENCODER_ESTIMATES: Final = 0x09
 CMD_SET_CONTROLLER_MODE: Final = 0x0B
 CMD_SET_INPUT_TORQUE: Final = 0x0E
 CMD_CLEAR_ERRORS: Final = 0x18
+CMD_GET_MOTOR_ERROR: Final = 0x03
+CMD_GET_ENCODER_ERROR: Final = 0x04
+CMD_GET_SENSORLESS_ERROR: Final = 0x05
+CMD_GET_ENCODER_COUNT: Final = 0x0A
+CMD_SET_LIMITS: Final = 0x0F
+CMD_GET_IQ: Final = 0x14
+CMD_GET_SENSORLESS_ESTIMATES: Final = 0x15
+CMD_GET_BUS_VOLTAGE_CURRENT: Final = 0x17
+CMD_GET_CONTROLLER_ERROR: Final = 0x1D
+#: the Get_ requests an ODrive 0.5.x answers (RTR or DLC 0) with a frame of the same id
+GET_COMMANDS: Final = (CMD_GET_MOTOR_ERROR, CMD_GET_ENCODER_ERROR, CMD_GET_SENSORLESS_ERROR,
+                       CMD_GET_ENCODER_ESTIMATES, CMD_GET_ENCODER_COUNT, CMD_GET_IQ,
+                       CMD_GET_SENSORLESS_ESTIMATES, CMD_GET_BUS_VOLTAGE_CURRENT,
+                       CMD_GET_CONTROLLER_ERROR)  # fmt: skip
 # -------------------------------------------------------------- firmware command ids
 CMD_CONTROLLER_STATUS: Final = 0x01
 CMD_TRACKING_ERROR: Final = 0x02
@@ -122,6 +136,9 @@ _TRACKING: Final = struct.Struct("<hhhH")
 _TIMING: Final = struct.Struct("<HHI")
 _POSE_PHI: Final = struct.Struct("<fI")
 _F32: Final = struct.Struct("<f")
+_U64: Final = struct.Struct("<Q")  # Get_Motor_Error (ODrive 0.5.x writes 64 bits)
+_U32_PAD8: Final = struct.Struct("<I4x")  # Get_Encoder_Error, Get_Controller_Error, ...
+_2I32: Final = struct.Struct("<ii")  # Get_Encoder_Count
 
 _U32_MAX: Final = 0xFFFFFFFF
 _INF: Final = math.inf
@@ -275,6 +292,54 @@ def encode_sim_pose_phi(buf: bytearray, phi_rad: float, step: int) -> bytearray:
     return buf
 
 
+def encode_set_limits(buf: bytearray, vel_limit: float, current_limit: float) -> bytearray:
+    """Set_Limits: Velocity_Limit f32 @0 [turns/s at the motor], Current_Limit f32 @32 [A]."""
+    try:
+        _2F32.pack_into(buf, 0, vel_limit, current_limit)
+    except OverflowError:
+        _2F32.pack_into(buf, 0, f32(vel_limit), f32(current_limit))
+    return buf
+
+
+def encode_motor_error(buf: bytearray, motor_error: int) -> bytearray:
+    """Get_Motor_Error reply: Motor_Error u64 @0 (ODrive 0.5.x; the DBC's u32 is its low half)."""
+    _U64.pack_into(buf, 0, motor_error)
+    return buf
+
+
+def encode_u32_reply(buf: bytearray, value: int) -> bytearray:
+    """Get_Encoder_Error, Get_Sensorless_Error, Get_Controller_Error reply: u32 @0."""
+    _U32_PAD8.pack_into(buf, 0, value)
+    return buf
+
+
+def encode_encoder_count(buf: bytearray, shadow_count: int, count_in_cpr: int) -> bytearray:
+    """Get_Encoder_Count reply: Shadow_Count i32 @0, Count_in_CPR i32 @32 [counts at the
+    motor]; the shadow count wraps as ODrive's int32 does."""
+    _2I32.pack_into(buf, 0, _wrap_i32(shadow_count), _wrap_i32(count_in_cpr))
+    return buf
+
+
+def _wrap_i32(n: int) -> int:
+    return (n + 0x80000000) % 0x100000000 - 0x80000000
+
+
+def encode_two_f32(buf: bytearray, a: float, b: float) -> bytearray:
+    """Two f32 signals @0 and @32: Get_IQ (Iq_Setpoint, Iq_Measured [A]),
+    Get_Sensorless_Estimates (pos [rad, electrical], vel [turns/s at the motor]),
+    Get_Bus_Voltage_Current (Bus_Voltage [V], Bus_Current [A])."""
+    try:
+        _2F32.pack_into(buf, 0, a, b)
+    except OverflowError:
+        _2F32.pack_into(buf, 0, f32(a), f32(b))
+    return buf
+
+
+encode_iq = encode_two_f32
+encode_sensorless_estimates = encode_two_f32
+encode_bus_voltage_current = encode_two_f32
+
+
 # ======================================================================== decoders
 # Every decoder returns None when len(data) is not the frame's DBC length.
 _unpack_heartbeat = _HEARTBEAT.unpack_from
@@ -384,6 +449,41 @@ def decode_sim_pose_phi(data: Buffer) -> tuple[float, int] | None:
     return _unpack_pose_phi(data)
 
 
+def decode_set_limits(data: Buffer) -> tuple[float, float] | None:
+    """``(vel_limit, current_limit)``; may be non-finite."""
+    if len(data) != 8:
+        return None
+    return _unpack_2f32(data)
+
+
+def decode_motor_error(data: Buffer) -> int | None:
+    """``motor_error`` (u64)."""
+    if len(data) != 8:
+        return None
+    return _U64.unpack_from(data)[0]  # type: ignore[no-any-return]
+
+
+def decode_u32_reply(data: Buffer) -> int | None:
+    """The u32 @0 of Get_Encoder_Error / Get_Sensorless_Error / Get_Controller_Error."""
+    if len(data) != 8:
+        return None
+    return _U32_PAD8.unpack_from(data)[0]  # type: ignore[no-any-return]
+
+
+def decode_encoder_count(data: Buffer) -> tuple[int, int] | None:
+    """``(shadow_count, count_in_cpr)``."""
+    if len(data) != 8:
+        return None
+    return _2I32.unpack_from(data)
+
+
+def decode_two_f32(data: Buffer) -> tuple[float, float] | None:
+    """Get_IQ, Get_Sensorless_Estimates, Get_Bus_Voltage_Current: two f32."""
+    if len(data) != 8:
+        return None
+    return _unpack_2f32(data)
+
+
 # ====================================================================== classifier
 UNKNOWN: Final = 0  #: not a dualcan frame (or extended / remote / error frame)
 BAD_LENGTH: Final = 1  #: a dualcan id with the wrong DLC: count and drop
@@ -401,15 +501,33 @@ TORQUE_RIGHT: Final = 12
 TORQUE_LEFT: Final = 13
 CLEAR_ERRORS_RIGHT: Final = 14
 CLEAR_ERRORS_LEFT: Final = 15
-CONTROLLER_STATUS: Final = 16
-TRACKING_ERROR: Final = 17
-ESTIMATOR_HEALTH: Final = 18
-CONTROLLER_TIMING: Final = 19
-SIM_POSE_XY: Final = 20
-SIM_POSE_PHI: Final = 21
-N_KINDS: Final = 22
+SET_LIMITS_RIGHT: Final = 16
+SET_LIMITS_LEFT: Final = 17
+MOTOR_ERROR_RIGHT: Final = 18  #: Get_Motor_Error replies (requests are RTR)
+MOTOR_ERROR_LEFT: Final = 19
+ENCODER_ERROR_RIGHT: Final = 20
+ENCODER_ERROR_LEFT: Final = 21
+SENSORLESS_ERROR_RIGHT: Final = 22
+SENSORLESS_ERROR_LEFT: Final = 23
+ENCODER_COUNT_RIGHT: Final = 24
+ENCODER_COUNT_LEFT: Final = 25
+IQ_RIGHT: Final = 26
+IQ_LEFT: Final = 27
+SENSORLESS_ESTIMATES_RIGHT: Final = 28
+SENSORLESS_ESTIMATES_LEFT: Final = 29
+BUS_VOLTAGE_CURRENT_RIGHT: Final = 30
+BUS_VOLTAGE_CURRENT_LEFT: Final = 31
+CONTROLLER_ERROR_RIGHT: Final = 32
+CONTROLLER_ERROR_LEFT: Final = 33
+CONTROLLER_STATUS: Final = 34
+TRACKING_ERROR: Final = 35
+ESTIMATOR_HEALTH: Final = 36
+CONTROLLER_TIMING: Final = 37
+SIM_POSE_XY: Final = 38
+SIM_POSE_PHI: Final = 39
+N_KINDS: Final = 40
 AXIS_KIND_FIRST: Final = HEARTBEAT_RIGHT
-AXIS_KIND_LAST: Final = CLEAR_ERRORS_LEFT
+AXIS_KIND_LAST: Final = CONTROLLER_ERROR_LEFT
 
 KIND_NAMES: Final = (
     "UNKNOWN",
@@ -428,6 +546,24 @@ KIND_NAMES: Final = (
     "TORQUE_LEFT",
     "CLEAR_ERRORS_RIGHT",
     "CLEAR_ERRORS_LEFT",
+    "SET_LIMITS_RIGHT",
+    "SET_LIMITS_LEFT",
+    "MOTOR_ERROR_RIGHT",
+    "MOTOR_ERROR_LEFT",
+    "ENCODER_ERROR_RIGHT",
+    "ENCODER_ERROR_LEFT",
+    "SENSORLESS_ERROR_RIGHT",
+    "SENSORLESS_ERROR_LEFT",
+    "ENCODER_COUNT_RIGHT",
+    "ENCODER_COUNT_LEFT",
+    "IQ_RIGHT",
+    "IQ_LEFT",
+    "SENSORLESS_ESTIMATES_RIGHT",
+    "SENSORLESS_ESTIMATES_LEFT",
+    "BUS_VOLTAGE_CURRENT_RIGHT",
+    "BUS_VOLTAGE_CURRENT_LEFT",
+    "CONTROLLER_ERROR_RIGHT",
+    "CONTROLLER_ERROR_LEFT",
     "CONTROLLER_STATUS",
     "TRACKING_ERROR",
     "ESTIMATOR_HEALTH",
@@ -449,6 +585,15 @@ _AXIS_FRAMES: Final = (
     (CMD_SET_CONTROLLER_MODE, SET_CONTROLLER_MODE_RIGHT, 8),
     (CMD_SET_INPUT_TORQUE, TORQUE_RIGHT, 8),
     (CMD_CLEAR_ERRORS, CLEAR_ERRORS_RIGHT, ANY_LENGTH),
+    (CMD_SET_LIMITS, SET_LIMITS_RIGHT, 8),
+    (CMD_GET_MOTOR_ERROR, MOTOR_ERROR_RIGHT, 8),
+    (CMD_GET_ENCODER_ERROR, ENCODER_ERROR_RIGHT, 8),
+    (CMD_GET_SENSORLESS_ERROR, SENSORLESS_ERROR_RIGHT, 8),
+    (CMD_GET_ENCODER_COUNT, ENCODER_COUNT_RIGHT, 8),
+    (CMD_GET_IQ, IQ_RIGHT, 8),
+    (CMD_GET_SENSORLESS_ESTIMATES, SENSORLESS_ESTIMATES_RIGHT, 8),
+    (CMD_GET_BUS_VOLTAGE_CURRENT, BUS_VOLTAGE_CURRENT_RIGHT, 8),
+    (CMD_GET_CONTROLLER_ERROR, CONTROLLER_ERROR_RIGHT, 8),
 )
 _FIRMWARE_FRAMES: Final = (
     (CMD_CONTROLLER_STATUS, CONTROLLER_STATUS, 8),
@@ -538,14 +683,20 @@ def acceptance_filters(ids: list[int] | tuple[int, ...]) -> list[dict[str, int |
 
 
 def firmware_rx_ids(cls: FrameClassifier) -> list[int]:
-    """Ids the firmware consumes: both axes' heartbeats and encoder estimates."""
-    return [cls.ids[k] for k in (HEARTBEAT_RIGHT, HEARTBEAT_LEFT, ENCODER_RIGHT, ENCODER_LEFT)]
+    """Ids the firmware consumes: both axes' heartbeats and encoder estimates, and the
+    replies its pre-flight asks for (motor and encoder errors, bus voltage)."""
+    kinds = (HEARTBEAT_RIGHT, ENCODER_RIGHT, MOTOR_ERROR_RIGHT, ENCODER_ERROR_RIGHT,
+             BUS_VOLTAGE_CURRENT_RIGHT)  # fmt: skip
+    return [cls.ids[k + side] for k in kinds for side in (0, 1)]
 
 
 def emulator_rx_ids(cls: FrameClassifier) -> list[int]:
-    """Ids the emulated axes consume: their commands, and (RTR) encoder requests."""
+    """Ids the emulated axes consume: their commands, and (RTR) Get_ requests."""
     kinds = (ESTOP_RIGHT, SET_AXIS_STATE_RIGHT, SET_CONTROLLER_MODE_RIGHT, TORQUE_RIGHT,
-             CLEAR_ERRORS_RIGHT, ENCODER_RIGHT)  # fmt: skip
+             CLEAR_ERRORS_RIGHT, SET_LIMITS_RIGHT, ENCODER_RIGHT, MOTOR_ERROR_RIGHT,
+             ENCODER_ERROR_RIGHT, SENSORLESS_ERROR_RIGHT, ENCODER_COUNT_RIGHT, IQ_RIGHT,
+             SENSORLESS_ESTIMATES_RIGHT, BUS_VOLTAGE_CURRENT_RIGHT,
+             CONTROLLER_ERROR_RIGHT)  # fmt: skip
     return [cls.ids[k + side] for k in kinds for side in (0, 1)]
 
 

@@ -146,6 +146,20 @@ FIRMWARE_AXIS_COMMANDS = (
     codec.SET_CONTROLLER_MODE_RIGHT,
     codec.TORQUE_RIGHT,
     codec.CLEAR_ERRORS_RIGHT,
+    codec.SET_LIMITS_RIGHT,
+)
+#: what the drives send: heartbeats, encoder estimates and every Get_ reply
+DRIVE_FRAMES = (
+    codec.HEARTBEAT_RIGHT,
+    codec.ENCODER_RIGHT,
+    codec.MOTOR_ERROR_RIGHT,
+    codec.ENCODER_ERROR_RIGHT,
+    codec.SENSORLESS_ERROR_RIGHT,
+    codec.ENCODER_COUNT_RIGHT,
+    codec.IQ_RIGHT,
+    codec.SENSORLESS_ESTIMATES_RIGHT,
+    codec.BUS_VOLTAGE_CURRENT_RIGHT,
+    codec.CONTROLLER_ERROR_RIGHT,
 )
 
 
@@ -159,14 +173,14 @@ def firmware_own_ids(cls: codec.FrameClassifier) -> dict[int, str]:
 
 
 def emulator_own_ids(cls: codec.FrameClassifier) -> dict[int, str]:
-    """The emulator's transmit ids, named: what its drives send (heartbeat and encoder
-    estimates, both axes) and its own node's truth frames (Sim_Pose)."""
-    kinds = [k + side for k in (codec.HEARTBEAT_RIGHT, codec.ENCODER_RIGHT) for side in (0, 1)]
+    """The emulator's transmit ids, named: what its drives send (heartbeat, encoder
+    estimates and the Get_ replies, both axes) and its own node's truth frames."""
+    kinds = [k + side for k in DRIVE_FRAMES for side in (0, 1)]
     kinds += [k for k in range(codec.N_KINDS) if k > codec.BAD_LENGTH
               and cls.ids[k] >> 5 == codec.SIM_NODE]  # fmt: skip
     return _named(cls, kinds)
 
 
 def emulator_request_ids(cls: codec.FrameClassifier) -> list[int]:
-    """Drive ids whose DLC-0 data frame is a CANSimple request (Get_Encoder_Estimates)."""
-    return [cls.ids[codec.ENCODER_RIGHT], cls.ids[codec.ENCODER_LEFT]]
+    """Drive ids whose DLC-0 data frame is a CANSimple request (every Get_)."""
+    return [cls.axis_id(side, cmd) for cmd in codec.GET_COMMANDS for side in (0, 1)]

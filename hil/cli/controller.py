@@ -121,7 +121,9 @@ def run(args: argparse.Namespace) -> int:
     # what it consumes, and its own transmit ids: another sender of those is a fault
     bus = open_node_bus(args, accept=codec.firmware_rx_ids(cls) + list(firmware_own_ids(cls)))
     bus = with_faults(bus, spec)
-    node = FirmwareNode(bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"))
+    node = FirmwareNode(
+        bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"), hardware=hw
+    )
     if args.steps_out:
         from firmware.steplog import StepLog
 

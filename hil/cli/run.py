@@ -194,7 +194,8 @@ def _print_outcome(s: dict[str, Any]) -> None:
         print(
             f"ok: {s['cycles']} steps, {s['wall_time_s']:.1f} s wall "
             f"(loop {s['steps_per_second']:.0f} steps/s); cost {s['cost']:.2f}, "
-            f"final error {s['final_error']:.4f}, max |tau| {s['max_torque']:.2f} N·m"
+            f"final error {s['final_error']:.4f}, "
+            f"max torque frame {s['max_torque']:.2f} N·m (wire units)"
         )
     else:
         why = s.get("fault_reason") or s["interrupted"] or procs["controller"]["reason"]

@@ -173,6 +173,7 @@ def _summary(
         "cost_source": f"truth.npz (float64 true pose) on {truth['grid']}" if truth else None,
         "evaluation": {k: v for k, v in truth.items() if k != "pose"} if truth else None,
         "final_error": truth["final_error"] if truth else None,
+        # the largest Set_Input_Torque frame, in wire units (at the motor with a profile)
         "max_torque": max((abs(t) for t in tr + tl if math.isfinite(t)), default=0.0),
         "torque_frames": None,  #: torque_verdict of every torque frame on the bus
         "bus_fault": None,  #: what the bus says, beyond the controller's exit

@@ -37,11 +37,15 @@ from hil.replay.lockstep import replay_lockstep
 from hil.replay.log import ENC, TORQUE, ReplayInput, load_log, segment
 from hil.replay.realtime import replay_realtime
 from hil.replay.settings import Settings, build_controller_config, node_limits, resolve_settings
-from hil.replay.steps import ReplayResult
+from hil.replay.steps import ReplayResult, WiredCore
+from protocol.hardware import WireUnits
 
 
-def replay(inp: ReplayInput, cfg: ControllerConfig, clock: str) -> ReplayResult:
-    """Feed ``inp`` to a fresh core with ``cfg``; ``clock`` 'lockstep' or 'realtime'."""
+def replay(
+    inp: ReplayInput, cfg: ControllerConfig, clock: str, units: WireUnits | None = None
+) -> ReplayResult:
+    """Feed ``inp`` to a fresh core with ``cfg`` behind the firmware's edge ``units``
+    (None: the identity, a wire in wheel units); ``clock`` 'lockstep' or 'realtime'."""
     if clock not in ("lockstep", "realtime"):
         raise ValueError(clock)
     notes: list[str] = []
@@ -50,7 +54,7 @@ def replay(inp: ReplayInput, cfg: ControllerConfig, clock: str) -> ReplayResult:
         notes.append(f"the log is truncated ({inp.read_error}): replayed up to there")
     elif end == len(inp.events):
         notes.append("the log ends before the firmware's safe stop (cut mid-run?)")
-    ctrl = Controller(cfg)
+    ctrl = WiredCore(Controller(cfg), units or WireUnits(None))
     if clock == "lockstep":
         res = replay_lockstep(inp.events, start, end, stop, ctrl, notes)
     else:
@@ -137,6 +141,8 @@ def replay_file(
     if clk is None:
         clk, why = detect_clock(inp, cfg.T)
         st.sources["clock"] = f"detected: {why}"
-    res = replay(inp, cfg, clk)
+    from protocol.hardware import resolve_profile
+
+    res = replay(inp, cfg, clk, WireUnits(resolve_profile(st.hardware, default_on=True)))
     notes += res.notes
     return Replayed(inp, st, cfg, clk, res, notes)

@@ -12,9 +12,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from firmware.core.controller import Controller
 from hil.replay.log import ENC, TORQUE
-from hil.replay.steps import ReplayResult, Step, run_core
+from hil.replay.steps import ReplayResult, Step, WiredCore, run_core
 
 
 def replay_lockstep(
@@ -22,7 +21,7 @@ def replay_lockstep(
     start: int,
     end: int,
     stop: set[int],
-    ctrl: Controller,
+    ctrl: WiredCore,
     notes: list[str],
 ) -> ReplayResult:
     """Replay the run in ``events[start:end]`` (``stop``: its safe-stop torques) on

@@ -22,9 +22,8 @@ import math
 import statistics
 from typing import Any
 
-from firmware.core.controller import Controller
 from hil.replay.log import ENC, RTR, TORQUE
-from hil.replay.steps import Inputs, ReplayResult, Step, run_core
+from hil.replay.steps import Inputs, ReplayResult, Step, WiredCore, run_core
 
 #: a cycle: (j by the node's rule, recorded bits, time, index of the right torque)
 Cycle = tuple[int, list[int | None], float, int]
@@ -35,7 +34,7 @@ def replay_realtime(
     start: int,
     end: int,
     stop: set[int],
-    ctrl: Controller,
+    ctrl: WiredCore,
     T: float,
     notes: list[str],
 ) -> ReplayResult:
@@ -139,7 +138,7 @@ def _steps(
     cycles: list[Cycle],
     deadlines: list[int],
     newest: list[Inputs | None],
-    ctrl: Controller,
+    ctrl: WiredCore,
 ) -> tuple[list[Step], int, int]:
     """(steps, deadlines skipped, steps identified) of replaying ``cycles`` on ``ctrl``."""
     steps: list[Step] = []
@@ -212,12 +211,12 @@ def _first_both(events: list[tuple[Any, ...]], lo: int, hi: int) -> int | None:
 
 
 def _identify(
-    ctrl: Controller,
+    ctrl: WiredCore,
     last_k: int,
     ks: list[int],
     cands: list[Inputs],
     expected: list[int | None],
-) -> tuple[Controller, int, int, tuple[int, int]] | None:
+) -> tuple[WiredCore, int, int, tuple[int, int]] | None:
     """(core after the step, k, candidate index, torques) of the first (deadline,
     input) that reproduces ``expected`` bit for bit, else None."""
     want = tuple(expected)

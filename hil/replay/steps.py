@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from firmware.core.controller import Controller
 from hil.replay.log import bits_f32, f32_bits
+from protocol.hardware import WireUnits
 
 Inputs = tuple[float, float, float, float]
 
@@ -50,8 +51,28 @@ class ReplayResult:
         return out
 
 
+class WiredCore:
+    """The core behind the firmware's edge: wire (motor) inputs in, the wire torques
+    out (:class:`protocol.hardware.WireUnits`, the same conversion as the node)."""
+
+    def __init__(self, ctrl: Controller, units: WireUnits) -> None:
+        self.ctrl, self.units = ctrl, units
+
+    @property
+    def fault(self) -> str | None:
+        return self.ctrl.fault
+
+    def skip(self, n: int) -> None:
+        self.ctrl.skip(n)
+
+    def step(self, pr: float, pl: float, vr: float, vl: float) -> tuple[float, float]:
+        w, m = self.units.wheel, self.units.motor_torque
+        tau = self.ctrl.step(w(pr), w(pl), w(vr), w(vl))
+        return m(tau[0]), m(tau[1])
+
+
 def run_core(
-    ctrl: Controller, pos: list[float], vel: list[float]
+    ctrl: WiredCore, pos: list[float], vel: list[float]
 ) -> tuple[tuple[int, int], str | None]:
     """One step of ``ctrl``: its torques as float32 bits and its latched fault (zero
     torques, and no step, once it has faulted)."""

@@ -98,12 +98,20 @@ class Plant:
         self.state = s
         self.t = self.steps * self.cfg.h
 
-    def encoders(self) -> tuple[float, float, float, float]:
-        """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]), float32-valued."""
-        z0, z1 = self._rng.standard_normal(2)
+    def encoders(
+        self, ratio: float = 1.0, cpr: int = 0, noise: bool = True
+    ) -> tuple[float, float, float, float]:
+        """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]), float32-valued: the wheels'
+        encoders, or through a gearbox (``ratio``, ``cpr`` per motor turn) the motors'
+        (:func:`encoder_reading`). ``noise=False``: a reading off the run's grid that
+        draws no noise (the seeded noise stream stays the run's)."""
+        if noise:
+            z0, z1 = self._rng.standard_normal(2)
+        else:
+            z0 = z1 = 0.0
         s, enc = self.state, self.cfg.encoder
-        pr, vr = encoder_reading(s[3], s[5], enc, float(z0))
-        pl, vl = encoder_reading(s[4], s[6], enc, float(z1))
+        pr, vr = encoder_reading(s[3], s[5], enc, float(z0), ratio, cpr)
+        pl, vl = encoder_reading(s[4], s[6], enc, float(z1), ratio, cpr)
         return pr, pl, vr, vl
 
     def stop_wheels(self) -> None:

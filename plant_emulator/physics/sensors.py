@@ -46,6 +46,17 @@ def velocity_estimate(nu: float, noise: float) -> float:
     return f32(nu / TWO_PI + noise)
 
 
-def encoder_reading(theta: float, nu: float, cfg: EncoderConfig, z: float) -> tuple[float, float]:
-    """(Pos_Estimate [turns], Vel_Estimate [turns/s]) for one wheel; z ~ N(0, 1)."""
-    return quantise_position(theta, cfg.cpr), velocity_estimate(nu, cfg.vel_noise * z)
+def encoder_reading(
+    theta: float, nu: float, cfg: EncoderConfig, z: float, ratio: float = 1.0, cpr: int = 0
+) -> tuple[float, float]:
+    """(Pos_Estimate [turns], Vel_Estimate [turns/s]) for one wheel; z ~ N(0, 1).
+
+    With a gearbox the encoder sits on the motor: ``ratio`` motor turns per wheel turn,
+    ``cpr`` counts per motor turn (0: the wheel encoder's ``cfg.cpr``); the estimate is
+    the motor's (turns and turns/s at the motor), its noise the wheel's times the ratio
+    (the same robot seen through the gearbox). Ratio 1 is the wheel encoder exactly.
+    """
+    if ratio == 1.0 and cpr == 0:
+        return quantise_position(theta, cfg.cpr), velocity_estimate(nu, cfg.vel_noise * z)
+    pos = quantise_position(theta * ratio, cpr or cfg.cpr)
+    return pos, f32(ratio * (nu / TWO_PI + cfg.vel_noise * z))

@@ -18,7 +18,7 @@ from hil.launcher.canlog import log_frames
 from hil.scenario import get_scenario
 from hil.trial import run_trial
 from protocol import codec
-from protocol.hardware import load_profile
+from protocol.hardware import WireUnits, load_profile
 
 # ------------------------------------------------------------- lockstep equality
 
@@ -34,9 +34,12 @@ def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
     and over python-can-remote (a logger client writes it): torques, cost and saturation
     counts bit for bit against the in-process trial with the same drive limits: the
     packaged profile (the run's default), none (the paper's simulation), and a profile
-    whose limits bind often (its torque limit, velocity limiter and all)."""
-    hw_file = tmp_path / "tight.toml"
-    hw_file.write_text('name = "tight"\ntorque_limit = 4.0\nvel_limit = 2.0\nvel_gain = 10.0\n')
+    whose limits bind often (its torque limit, velocity limiter and all). The frames
+    carry the motor's units: the trial's wheel torques through the firmware's edge."""
+    hw_file = tmp_path / "tight.toml"  # 4 N·m and 2 turns/s at the wheel, through 10:1 at 0.9
+    hw_file.write_text(
+        'name = "tight"\ntorque_lim = 0.44445\nvel_limit = 20.0\nvel_gain = 0.11111\n'
+    )
     flag = {"profile": (), "none": ("--hardware", "none"), "tight": ("--hardware", str(hw_file))}
     hw = {"profile": load_profile(), "none": None, "tight": load_profile(hw_file)}[limits]
     out = tmp_path / "run"
@@ -51,14 +54,17 @@ def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
     first = (out / "can.log").read_text().split("\n", 1)[0].split()
     assert first[1].endswith("/bus.sock") if interface is None else first[1].startswith("ws://")
     assert interface is not None or f"relay bus on {first[1]}" in (out / "bus.out").read_text()
-    trial = run_trial("dual", seed=3, seconds=seconds, record=True, hardware=hw)
+    over = {"torque_limit": 4.0} if limits == "tight" else None
+    trial = run_trial("dual", seed=3, seconds=seconds, record=True, hardware=hw,
+                      controller_overrides=over)  # fmt: skip
     assert trial.series is not None
     assert s["cost"] == trial.cost
     tr, tl = log_frames(out / "can.log")["torques"]
     n = trial.steps
     # start-up zero, the n commanded torques, the safe-stop zero
     assert len(tr) == len(tl) == n + 2
-    assert np.array_equal(np.array([tr[1 : n + 1], tl[1 : n + 1]]).T, trial.series["tau"])
+    to_wire = np.vectorize(WireUnits(hw).motor_torque)
+    assert np.array_equal(np.array([tr[1 : n + 1], tl[1 : n + 1]]).T, to_wire(trial.series["tau"]))
     assert s["cycles"] == n
     sat = s["saturation"]
     assert sat["torque_limit"] == trial.torque_limit
@@ -67,7 +73,9 @@ def test_lockstep_over_the_default_bus_equals_the_in_process_trial(
     assert sat["max_abs_law_torque"] == pytest.approx(trial.max_abs_law_torque, rel=1e-12)
     if limits == "tight":  # the case is not vacuous: the limits did bind
         assert min(trial.saturated_steps) > 0 and max(sat["vel_limited_steps"]) > 0
-        assert max(abs(t) for t in tr + tl) <= 4.0
+        assert hw is not None and trial.torque_limit is not None
+        assert max(abs(t) for t in tr + tl) <= hw.max_available_torque()
+        assert trial.torque_limit == 4.0 < hw.torque_limit < 4.0002  # at the wheel
     if limits == "none":
         assert sat["torque_limit"] is None and sat["drive_limits"] is None
     assert_no_second_sender(s)

@@ -111,8 +111,22 @@ def test_a_limit_float32_cannot_represent_is_never_exceeded_on_the_wire() -> Non
 # ----------------------------------------------------------------- the ODrive semantics
 
 
+def direct(**kw: object) -> HardwareProfile:
+    """A direct-drive profile (ratio 1, η 1: the motor is the wheel) whose torque limit
+    is 12 N·m: the drive's semantics seen without a gearbox."""
+    base: dict[str, object] = {
+        "gear_ratio": 1.0,
+        "gear_efficiency": 1.0,
+        "torque_lim": 12.0,
+        "torque_constant": 0.5,
+        "vel_limit": 4.0,
+        "vel_gain": 15.0,
+    }
+    return HardwareProfile(**{**base, **kw})  # type: ignore[arg-type]
+
+
 def test_profile_applies_odrive_clamp_and_torque_mode_velocity_limiter() -> None:
-    hw = HardwareProfile(torque_limit=12.0, vel_limit=4.0, vel_gain=15.0)
+    hw = direct()
     assert hw.applied_torque(1e6, 0.0) == 12.0 and hw.applied_torque(-1e6, 0.0) == -12.0
     assert hw.applied_torque(math.inf, 0.0) == 12.0  # std::clamp takes ±inf to the bound
     # limitVel: Tmax = (vel_limit − v)·vel_gain, Tmin = (−vel_limit − v)·vel_gain
@@ -120,9 +134,16 @@ def test_profile_applies_odrive_clamp_and_torque_mode_velocity_limiter() -> None
     assert hw.applied_torque(12.0, 4.0) == 0.0
     assert hw.applied_torque(12.0, 4.5) == pytest.approx(-0.5 * 15.0)  # beyond: it brakes
     assert hw.applied_torque(-12.0, 3.6) == -12.0  # braking is never limited
-    off = HardwareProfile(enable_torque_mode_vel_limit=False)
+    off = direct(enable_torque_mode_vel_limit=False)
     assert off.applied_torque(12.0, 4.5) == 12.0
     assert hw.overspeed == pytest.approx(4.8)
+    # motor.cpp max_available_torque: the current limit binds when current_lim·Kt is lower
+    assert direct(current_lim=10.0).applied_torque(1e6, 0.0) == 5.0
+    # geared (the default): all at the motor; the wheel's limits through N and η
+    g = load_profile()
+    assert g.applied_torque(1e6, 0.0) == g.torque_lim == pytest.approx(1.3334)
+    assert g.applied_torque(1.0, 40.0) == 0.0  # vel_limit 40 turns/s at the motor
+    assert g.torque_limit == pytest.approx(0.9 * 10 * 1.3334) and g.overspeed == pytest.approx(4.8)
     assert HardwareProfile(enable_overspeed_error=False).overspeed is None
 
 
@@ -166,16 +187,17 @@ def test_emulator_clamps_a_forged_1e6_torque_frame_and_disarms_on_nan() -> None:
         ax0, ax1 = emu.axes
         host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), 1e6)))
         assert _wait(lambda: ax0.torque_commands == 1)
-        assert ax0.applied_torque() == hw.torque_limit and ax0.clamped_commands == 1
+        lim = hw.max_available_torque()  # N·m at the motor
+        assert ax0.applied_torque() == lim and ax0.clamped_commands == 1
         host.send(msg(0x02E, codec.encode_input_torque(bytearray(8), -math.inf)))
         assert _wait(lambda: ax1.torque_commands == 1)
-        assert ax1.applied_torque() == -hw.torque_limit and ax1.state == 8  # clamped
+        assert ax1.applied_torque() == -lim and ax1.state == 8  # clamped
         host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), math.nan)))
         assert _wait(lambda: ax0.error & AXIS_ERROR_MOTOR_FAILED)
         assert ax0.state == codec.IDLE and ax0.applied_torque() == 0.0
         s = emu.summary()
         assert s["clamped_commands"] == [1, 1]
-        assert s["drive_limits"]["torque_limit"] == hw.torque_limit
+        assert s["drive_limits"]["torque_lim"] == hw.torque_lim
     finally:
         emu.stop()
         et.join(5)
@@ -195,7 +217,7 @@ def _armed_node(hw: HardwareProfile, log: list[str] | None = None) -> EmulatorNo
 
 
 def test_overspeed_trips_the_axis_as_odrive_does_and_the_wheel_coasts() -> None:
-    hw = HardwareProfile(vel_limit=0.5, enable_torque_mode_vel_limit=False)
+    hw = direct(vel_limit=0.5, enable_torque_mode_vel_limit=False)
     log: list[str] = []
     node = _armed_node(hw, log)
     node.axes[0].set_input_torque(3.0, 0.0)  # the right wheel only
@@ -220,7 +242,7 @@ def test_overspeed_trips_the_axis_as_odrive_does_and_the_wheel_coasts() -> None:
 
 
 def test_torque_mode_velocity_limit_holds_the_wheel_below_the_trip() -> None:
-    hw = HardwareProfile(vel_limit=0.5, vel_gain=15.0)
+    hw = direct(vel_limit=0.5)
     node = _armed_node(hw)
     node.axes[0].set_input_torque(12.0, 0.0)
     for _ in range(100):
@@ -228,8 +250,8 @@ def test_torque_mode_velocity_limit_holds_the_wheel_below_the_trip() -> None:
     assert node.axes[0].error == 0
     assert abs(node.plant.nu[0] / (2 * math.pi)) <= 0.5 * 1.2
     assert node.axes[0].vel_limited_steps > 0
-    off = _armed_node(HardwareProfile(vel_limit=0.5, enable_overspeed_error=False,
-                                      enable_torque_mode_vel_limit=False))  # fmt: skip
+    off = _armed_node(direct(vel_limit=0.5, enable_overspeed_error=False,
+                             enable_torque_mode_vel_limit=False))  # fmt: skip
     off.axes[0].set_input_torque(3.0, 0.0)
     for _ in range(40):
         off._advance_T()
@@ -323,7 +345,7 @@ def test_bad_flags_exit_2_with_one_line(
 
 def test_profile_file_is_checked_strictly(tmp_path: Path) -> None:
     bad = tmp_path / "hw.toml"
-    for text, key in (("torque_limit = inf", "torque_limit"), ("vel_limit = 0", "vel_limit"),
+    for text, key in (("torque_lim = inf", "torque_lim"), ("vel_limit = 0", "vel_limit"),
                       ("watchdog_timeout = 5.0", "watchdog_timeout"),
                       ("vel_limit_tolerance = 0.9", "vel_limit_tolerance"),
                       ("enable_watchdog = false", "enable_watchdog")):  # fmt: skip

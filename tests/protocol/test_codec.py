@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 from protocol import codec as c
 
 REPO = Path(__file__).resolve().parents[2]
-REFERENCE_DBC = Path(__file__).resolve().parents[3] / "shared" / "reference"
-REFERENCE_DBC = REFERENCE_DBC / "odrive-cansimple-v0.5.dbc"
+#: ODrive's own CANSimple DBC (firmware 0.5.x), a copy kept with the tests
+REFERENCE_DBC = Path(__file__).resolve().parents[1] / "reference" / "odrive-cansimple-v0.5.dbc"
 
 DB = c.load_dbc()
 
@@ -45,6 +45,28 @@ AXIS = {
     "Set_Input_Torque": (c.encode_input_torque, c.decode_input_torque, ("Input_Torque",),
                          (f32s,), c.TORQUE_RIGHT),
     "Clear_Errors": (None, None, (), (), c.CLEAR_ERRORS_RIGHT),
+    "Set_Limits": (c.encode_set_limits, c.decode_set_limits,
+                   ("Velocity_Limit", "Current_Limit"), (f32s, f32s), c.SET_LIMITS_RIGHT),
+    "Get_Motor_Error": (c.encode_motor_error, c.decode_motor_error, ("Motor_Error",), (u32,),
+                        c.MOTOR_ERROR_RIGHT),
+    "Get_Encoder_Error": (c.encode_u32_reply, c.decode_u32_reply, ("Encoder_Error",), (u32,),
+                          c.ENCODER_ERROR_RIGHT),
+    "Get_Sensorless_Error": (c.encode_u32_reply, c.decode_u32_reply, ("Sensorless_Error",),
+                             (u32,), c.SENSORLESS_ERROR_RIGHT),
+    "Get_Controller_Error": (c.encode_u32_reply, c.decode_u32_reply, ("Controller_Error",),
+                             (u32,), c.CONTROLLER_ERROR_RIGHT),
+    "Get_Encoder_Count": (c.encode_encoder_count, c.decode_encoder_count,
+                          ("Shadow_Count", "Count_in_CPR"),
+                          (st.integers(0, 2**31 - 1), st.integers(0, 2**31 - 1)),
+                          c.ENCODER_COUNT_RIGHT),
+    "Get_Iq": (c.encode_iq, c.decode_two_f32, ("Iq_Setpoint", "Iq_Measured"), (f32s, f32s),
+               c.IQ_RIGHT),
+    "Get_Sensorless_Estimates": (c.encode_sensorless_estimates, c.decode_two_f32,
+                                 ("Sensorless_Pos_Estimate", "Sensorless_Vel_Estimate"),
+                                 (f32s, f32s), c.SENSORLESS_ESTIMATES_RIGHT),
+    "Get_Bus_Voltage_Current": (c.encode_bus_voltage_current, c.decode_two_f32,
+                                ("Vbus_Voltage", "Bus_Current"), (f32s, f32s),
+                                c.BUS_VOLTAGE_CURRENT_RIGHT),
 }  # fmt: skip
 PROJECT = {
     "Controller_Status": (c.encode_controller_status, c.decode_controller_status,
@@ -70,7 +92,10 @@ EXPECTED_IDS = {
     **{f"Axis{n}_{name}": (n << 5) | cmd for n in (0, 1) for name, cmd in (
         ("Heartbeat", 0x01), ("Estop", 0x02), ("Set_Axis_State", 0x07),
         ("Get_Encoder_Estimates", 0x09), ("Set_Controller_Mode", 0x0B),
-        ("Set_Input_Torque", 0x0E), ("Clear_Errors", 0x18))},
+        ("Set_Input_Torque", 0x0E), ("Clear_Errors", 0x18), ("Set_Limits", 0x0F),
+        ("Get_Motor_Error", 0x03), ("Get_Encoder_Error", 0x04), ("Get_Sensorless_Error", 0x05),
+        ("Get_Encoder_Count", 0x0A), ("Get_Iq", 0x14), ("Get_Sensorless_Estimates", 0x15),
+        ("Get_Bus_Voltage_Current", 0x17), ("Get_Controller_Error", 0x1D))},
     "Controller_Status": 0x201, "Tracking_Error": 0x202, "Estimator_Health": 0x203,
     "Controller_Timing": 0x204, "Sim_Pose_XY": 0x221, "Sim_Pose_Phi": 0x222,
 }  # fmt: skip
@@ -129,6 +154,16 @@ def test_codec_constants_match_the_dbc() -> None:
         "Estimator_Health": c.ID_ESTIMATOR_HEALTH, "Controller_Timing": c.ID_CONTROLLER_TIMING,
         "Sim_Pose_XY": c.ID_SIM_POSE_XY, "Sim_Pose_Phi": c.ID_SIM_POSE_PHI,
     }  # fmt: skip
+    for n in (0, 1):
+        for name, cmd in (("Set_Limits", c.CMD_SET_LIMITS),
+                          ("Get_Motor_Error", c.CMD_GET_MOTOR_ERROR),
+                          ("Get_Encoder_Error", c.CMD_GET_ENCODER_ERROR),
+                          ("Get_Sensorless_Error", c.CMD_GET_SENSORLESS_ERROR),
+                          ("Get_Encoder_Count", c.CMD_GET_ENCODER_COUNT), ("Get_Iq", c.CMD_GET_IQ),
+                          ("Get_Sensorless_Estimates", c.CMD_GET_SENSORLESS_ESTIMATES),
+                          ("Get_Bus_Voltage_Current", c.CMD_GET_BUS_VOLTAGE_CURRENT),
+                          ("Get_Controller_Error", c.CMD_GET_CONTROLLER_ERROR)):  # fmt: skip
+            ids[f"Axis{n}_{name}"] = c.arbitration_id(n, cmd)
     assert ids == EXPECTED_IDS
     assert (c.AXIS_RIGHT, c.AXIS_LEFT, c.FIRMWARE_NODE, c.SIM_NODE) == (0, 1, 0x10, 0x11)
     hb = DB.get_message_by_name("Axis0_Heartbeat").get_signal_by_name("Axis_State").choices
@@ -149,7 +184,12 @@ def test_float_signals_are_float32_and_units_are_set() -> None:
     floats = {(m.name, s.name) for m in DB.messages for s in m.signals if s.is_float}
     want = {(f"Axis{n}_{msg}", s) for n in (0, 1) for msg, s in (
         ("Get_Encoder_Estimates", "Pos_Estimate"), ("Get_Encoder_Estimates", "Vel_Estimate"),
-        ("Set_Input_Torque", "Input_Torque"))} | {
+        ("Set_Input_Torque", "Input_Torque"), ("Set_Limits", "Velocity_Limit"),
+        ("Set_Limits", "Current_Limit"), ("Get_Iq", "Iq_Setpoint"), ("Get_Iq", "Iq_Measured"),
+        ("Get_Sensorless_Estimates", "Sensorless_Pos_Estimate"),
+        ("Get_Sensorless_Estimates", "Sensorless_Vel_Estimate"),
+        ("Get_Bus_Voltage_Current", "Vbus_Voltage"),
+        ("Get_Bus_Voltage_Current", "Bus_Current"))} | {
         ("Estimator_Health", "Trace_P"), ("Estimator_Health", "Innovation_Norm"),
         ("Sim_Pose_XY", "X"), ("Sim_Pose_XY", "Y"), ("Sim_Pose_Phi", "Phi")}  # fmt: skip
     assert floats == want
@@ -246,10 +286,18 @@ def test_axis_layout_matches_odrive_reference(name: str, reference) -> None:  # 
         assert cmd not in {m.frame_id for m in reference.messages}
         assert ours.length == 0 and not ours.signals
         return
+    if cmd == c.CMD_GET_CONTROLLER_ERROR:  # ODrive 0.5.x firmware answers it; its DBC lacks it
+        assert cmd not in {m.frame_id for m in reference.messages}
+        return
     ref = reference.get_message_by_frame_id(cmd)
-    assert name.split("_", 1)[1] == ref.name
+    extra = set()
+    if cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:  # 0.5.x firmware adds the current at byte 4
+        assert ref.name == "Get_Vbus_Voltage"
+        extra = {"Bus_Current"}
+    else:
+        assert name.split("_", 1)[1] == ref.name
     assert ours.length == ref.length == 8
-    assert {s.name for s in ours.signals} == {s.name for s in ref.signals}
+    assert {s.name for s in ours.signals} == {s.name for s in ref.signals} | extra
     for rs in ref.signals:
         s = ours.get_signal_by_name(rs.name)
         assert (s.start, s.byte_order, s.is_signed) == (rs.start, rs.byte_order, rs.is_signed)
@@ -267,9 +315,15 @@ def test_axis_frames_decode_identically_with_odrive_reference(
     enc_fn, dec_fn, sigs, _, _ = spec(name)
     values = data.draw(frame_values(name))
     payload = enc(enc_fn, *values)
-    ref_msg = reference.get_message_by_frame_id(DB.get_message_by_name(name).frame_id & 0x1F)
+    cmd = DB.get_message_by_name(name).frame_id & 0x1F
+    if cmd == c.CMD_GET_CONTROLLER_ERROR:  # not in ODrive's 0.5 DBC (its firmware sends it)
+        return
+    ref_msg = reference.get_message_by_frame_id(cmd)
     theirs = ref_msg.decode(payload, decode_choices=False)
     ours = DB.decode_message(name, payload, decode_choices=False)
+    if cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:  # ODrive's DBC knows the voltage only
+        assert theirs == {"Vbus_Voltage": ours["Vbus_Voltage"]}
+        return
     assert theirs == ours
     # and what ODrive's DBC encodes, our codec decodes
     back = ref_msg.encode(dict(zip(sigs, values, strict=True)))

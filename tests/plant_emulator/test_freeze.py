@@ -1,0 +1,93 @@
+"""A frozen twin comes back as a drive whose watchdog expired.
+
+A real emulator process (realtime) is frozen with SIGSTOP for longer than its torque
+watchdog while a client keeps commanding torque, then resumed with SIGCONT. A drive's
+watchdog runs on the drive: on resume the emulator trips its watchdogs and takes the
+commands queued behind the freeze before it integrates any step, so not one physics
+step after the freeze carries the pre-freeze torque (the burst of steps it catches up
+on is integrated with the axes IDLE, torque 0)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from protocol import codec
+from tests.support import Nodes
+
+
+def _url(nodes: Nodes, timeout: float = 60.0) -> str:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        m = re.search(r"ws://127\.0\.0\.1:\d+/", nodes.text("bus"))
+        if m:
+            return m.group(0)
+        time.sleep(0.05)
+    raise AssertionError(f"the bus did not start: {nodes.text('bus')}")
+
+
+def _send(bus: can.BusABC, arb: int, data: bytes | bytearray) -> None:
+    bus.send(can.Message(arbitration_id=arb, is_extended_id=False, data=data))
+
+
+def test_sigstop_longer_than_the_watchdog_applies_no_torque_after_resume(
+    nodes: Nodes, tmp_path: Path
+) -> None:
+    nodes.spawn("bus", "bus", "--port", "0")
+    url = _url(nodes)
+    emu = nodes.spawn("emulator", "emulator", "--interface", "remote", "--channel", url,
+                      "--clock", "realtime", "--watchdog", "0.3", "--idle-exit", "30s",
+                      "--summary", str(tmp_path / "emu.json"),
+                      "--truth-out", str(tmp_path / "truth.npz"))  # fmt: skip
+    host = can.Bus(interface="remote", channel=url)
+    stop = threading.Event()
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # the emulator is up: its heartbeats arrive
+            m = host.recv(0.5)
+            if m is not None and m.arbitration_id == codec.ID_HEARTBEAT_RIGHT:
+                break
+        for nid in (0, 1):
+            _send(host, nid << 5 | 0x0B, codec.encode_set_controller_mode(bytearray(8), 1, 1))
+            _send(host, nid << 5 | 0x07, codec.encode_set_axis_state(bytearray(8), 8))
+        tq = codec.encode_input_torque(bytearray(8), 0.5)  # N·m at the motor
+
+        def command() -> None:  # the controller: a torque every 10 ms, freeze or not
+            while not stop.is_set():
+                _send(host, codec.ID_TORQUE_RIGHT, tq)
+                _send(host, codec.ID_TORQUE_LEFT, tq)
+                time.sleep(0.01)
+
+        t = threading.Thread(target=command, daemon=True)
+        t.start()
+        assert nodes.wait_text("emulator", "realtime starts", 30.0), nodes.text("emulator")
+        time.sleep(0.5)  # running, torque applied
+        t_stop = time.monotonic()
+        os.kill(emu.pid, signal.SIGSTOP)
+        time.sleep(1.0)  # > the 0.3-s watchdog
+        os.kill(emu.pid, signal.SIGCONT)
+        time.sleep(0.5)
+    finally:
+        stop.set()
+        time.sleep(0.05)
+        emu.send_signal(signal.SIGTERM)
+        emu.wait(30)
+        host.shutdown()
+    s = json.loads((tmp_path / "emu.json").read_text())
+    assert all(e & codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED for e in s["axis_errors"]), s
+    assert s["axis_states"] == [codec.IDLE, codec.IDLE]
+    truth = np.load(tmp_path / "truth.npz")
+    tt, tau = truth["t"], truth["tau"]
+    before = tt < t_stop - 0.05
+    assert np.all(tau[before & (tt > t_stop - 0.4)] != 0.0)  # it was driving
+    after = tt > t_stop + 0.01  # every step integrated after the process resumed
+    assert after.sum() > 100  # the burst caught up on the freeze, and the run went on
+    assert np.all(tau[after] == 0.0), tau[after][tau[after] != 0.0][:5]
