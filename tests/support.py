@@ -31,6 +31,25 @@ def msg(arb: int, data: bytes | bytearray = b"") -> can.Message:
     return can.Message(arbitration_id=arb, is_extended_id=False, data=data)
 
 
+def answer_preflight(bus: can.BusABC, m: can.Message, volts: float = 24.0) -> bool:
+    """What a healthy ODrive answers to the firmware's pre-flight requests (RTR
+    Get_Motor_Error, Get_Encoder_Error: 0; Get_Bus_Voltage_Current: ``volts``, 0 A):
+    for the fake drives of tests. True if ``m`` was one of them (and answered)."""
+    if not m.is_remote_frame or m.arbitration_id >> 5 not in (0, 1):
+        return False
+    cmd = m.arbitration_id & 0x1F
+    if cmd == codec.CMD_GET_MOTOR_ERROR:
+        data = codec.encode_motor_error(bytearray(8), 0)
+    elif cmd == codec.CMD_GET_ENCODER_ERROR:
+        data = codec.encode_u32_reply(bytearray(8), 0)
+    elif cmd == codec.CMD_GET_BUS_VOLTAGE_CURRENT:
+        data = codec.encode_bus_voltage_current(bytearray(8), volts, 0.0)
+    else:
+        return False
+    bus.send(can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, data=data))
+    return True
+
+
 class Sniffer:
     """A third node that records every frame on the bus."""
 

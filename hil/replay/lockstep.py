@@ -36,6 +36,8 @@ def replay_lockstep(
     for i in range(end):
         e = events[i]
         code = e[0]
+        if i == start:  # the firmware's pre-flight consumed the estimates before it
+            used[0], used[1] = count[0], count[1]
         if code == ENC:
             if not e[5]:
                 continue

@@ -31,6 +31,7 @@ from can.interfaces.virtual import VirtualBus
 from firmware.faults import Fault
 from firmware.node import FirmwareNode
 from protocol import codec
+from tests.support import answer_preflight
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -153,6 +154,8 @@ class FakeDrive:
                 if s >= 0:
                     self._estimate(s)
                     self.replies += 1
+                else:
+                    answer_preflight(self.bus, msg)  # the firmware's pre-flight
                 continue
             kind = self.cls.classify_message(msg)
             if kind in (codec.SET_AXIS_STATE_RIGHT, codec.SET_AXIS_STATE_LEFT):

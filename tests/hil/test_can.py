@@ -11,7 +11,7 @@ from pathlib import Path
 
 import can
 import pytest
-from support import Sniffer, msg, vbus
+from support import Sniffer, answer_preflight, msg, vbus
 
 from firmware.core.controller import Controller
 from firmware.faults import Fault
@@ -159,7 +159,12 @@ class FakeDrives:
                     )
                 next_enc = now + 0.05
             m = self.bus.recv(0.005)
-            if m is None:
+            if m is None or answer_preflight(self.bus, m):  # the firmware's pre-flight
+                continue
+            if m.is_remote_frame and m.arbitration_id & 0x1F == codec.CMD_GET_ENCODER_ESTIMATES:
+                if self.feeding.is_set():
+                    self.bus.send(msg(m.arbitration_id, codec.encode_encoder_estimates(
+                        bytearray(8), 0.0, 0.0)))  # fmt: skip
                 continue
             node, cmd = codec.split_id(m.arbitration_id)
             if node in (0, 1) and cmd == codec.CMD_SET_AXIS_STATE:
@@ -273,7 +278,9 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(
         else:
             assert got == [codec.ID_HEARTBEAT_LEFT, codec.ID_ENCODER_RIGHT]
         assert set(codec.emulator_rx_ids(cls)) == {
-            codec.arbitration_id(n, c) for n in (0, 1) for c in (0x02, 0x07, 0x0B, 0x0E, 0x18, 0x09)
+            codec.arbitration_id(n, c)
+            for n in (0, 1)
+            for c in (0x02, 0x07, 0x0B, 0x0E, 0x18, 0x0F, *codec.GET_COMMANDS)
         }
     finally:
         node_bus.shutdown()

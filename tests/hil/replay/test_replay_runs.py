@@ -163,7 +163,11 @@ def test_a_realtime_run_is_compared_not_matched(tmp_path):
     # limits too wide to bind: a changed gain must show from the first step on (a
     # saturated torque is the same for both gains)
     wide = tmp_path / "wide.toml"
-    wide.write_text("torque_limit = 1000.0\nvel_limit = 100.0\n", encoding="utf-8")
+    wide.write_text(  # 200 N·m and 20 turns/s at the wheel, through 10:1
+        "gear_efficiency = 1.0\ntorque_lim = 20.0\ncurrent_lim = 120.0\n"
+        "torque_constant = 2.0\nvel_limit = 200.0\n",
+        encoding="utf-8",
+    )
     r = dualcan("run", "--seconds", "3", "--clock", "realtime", "--out", str(out),
                 "--no-progress", "--hardware", str(wide))  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
