@@ -114,13 +114,14 @@ def describe_axis(state: int, error: int) -> str:
 class NodeConfig:
     """Scheduling and safety limits of the firmware node (times in seconds).
 
-    Stale feedback: in realtime an estimate older than ``max(stale_periods·T,
-    stale_floor)`` is a fault; in lockstep, waiting longer than ``lockstep_timeout``
-    for the next step's estimates is. The floor exists because shared virtual
-    machines stall for ~140 ms now and then, more under load (docs/timing.md); on a
-    real board set it to 0. ``max_speed`` [turns/s] and ``max_position`` [turns] bound plausible
-    encoder values. ``inject_stall_at``/``inject_stall_s`` put a sleep into the core
-    step of one cycle: a test hook for the timing machinery.
+    Stale feedback: in realtime an estimate older than ``max(stale_periods·T, stale_floor)``
+    is a fault; in lockstep, waiting longer than ``lockstep_timeout`` for the next step's
+    estimates is. The floor exists because shared virtual machines stall for ~140 ms now and
+    then, more under load (docs/timing.md); on a real board set it to 0. ``max_speed``
+    [turns/s] and ``max_position`` [turns] bound plausible encoder values, in the wire's
+    units (the motor shaft's, with a hardware profile).
+    ``inject_stall_at``/``inject_stall_s`` put a sleep into the core step of one cycle: a
+    test hook for the timing machinery.
     """
 
     clock: Clock = "lockstep"

@@ -18,9 +18,17 @@ Two clocks (DESIGN.md):
   instant, as CANSimple allows (the firmware samples this way at each deadline).
   The true pose is recorded on the simulated-time grid k·T.
 
-The torque watchdog runs on wall time in both clocks. Frames for other nodes are
-ignored; malformed frames are counted and dropped. The true pose is published
-(Sim_Pose frames) for logs and kept, at float64, for the run's cost (``truth``).
+The axes speak what an ODrive with the hardware profile's configuration speaks:
+motor-shaft units (turns, turns/s, N·m at the motor) through the profile's gearbox
+(:mod:`plant_emulator.gearbox`; the physics stays at the wheel), every ``Get_`` request
+of ODrive's DBC answered (RTR or DLC 0), ``Set_Limits`` applied.
+
+The torque watchdog runs on wall time in both clocks, as a drive's runs on the drive:
+after a freeze of this process longer than the watchdog the axes come back with it
+expired, before any queued command is taken or any step integrated (:meth:`_wake`).
+Frames for other nodes are ignored; malformed frames are counted and dropped. The true
+pose is published (Sim_Pose frames) for logs and kept, at float64, for the run's cost
+(``truth``).
 """
 
 from __future__ import annotations
