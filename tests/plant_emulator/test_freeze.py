@@ -21,6 +21,7 @@ import can
 import numpy as np
 
 from protocol import codec
+from protocol.bus import open_bus
 from tests.support import Nodes
 
 
@@ -47,7 +48,7 @@ def test_sigstop_longer_than_the_watchdog_applies_no_torque_after_resume(
                       "--clock", "realtime", "--watchdog", "0.3", "--idle-exit", "30s",
                       "--summary", str(tmp_path / "emu.json"),
                       "--truth-out", str(tmp_path / "truth.npz"))  # fmt: skip
-    host = can.Bus(interface="remote", channel=url)
+    host = open_bus("remote", url)  # with the bus token, as every dualcan node
     stop = threading.Event()
     try:
         deadline = time.monotonic() + 60
