@@ -1007,6 +1007,10 @@ class FirmwareNode:
             "max_abs_torque": self.max_abs_torque,
             "cost_estimate": self.ctrl.cost_estimate,  # Σ‖e_k‖ on odometry, not the truth
             "torque_limit": self.ctrl.cfg.torque_limit,
+            # the same limit as the torque frames carry it (N·m at the motor with a profile)
+            "wire_torque_limit": None
+            if self.ctrl.cfg.torque_limit is None
+            else self.units.motor_torque(self.ctrl.cfg.torque_limit),
             "saturated_steps": list(self.ctrl.saturated),
             "max_abs_law_torque": self.ctrl.max_abs_law,
             "startup_s": (self.t_running - self.t_start) if self.t_running else None,

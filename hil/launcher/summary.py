@@ -102,11 +102,16 @@ def write_outputs(
 
 
 def _torque_limit(ctl: dict[str, Any] | None, emu: dict[str, Any] | None) -> float | None:
-    """The limit the bus's torque frames are held to: the firmware's saturation, else
-    the drives' (a run without limits: None)."""
-    lim = (ctl or {}).get("torque_limit")
+    """The limit the bus's torque frames are held to, in the wire's units (N·m at the
+    motor with a hardware profile): the firmware's saturation as it sends it, else the
+    drives' max_available_torque (a run without limits: None)."""
+    c = ctl or {}
+    lim = c.get("wire_torque_limit", c.get("torque_limit"))
     if lim is None:
-        lim = ((emu or {}).get("drive_limits") or {}).get("torque_limit")
+        d = (emu or {}).get("drive_limits") or {}
+        tl, cl, kt = d.get("torque_lim"), d.get("current_lim"), d.get("torque_constant")
+        if all(isinstance(v, int | float) for v in (tl, cl, kt)):
+            lim = min(max(cl * kt, 0.0), tl)  # type: ignore[operator]
     return float(lim) if isinstance(lim, int | float) else None
 
 

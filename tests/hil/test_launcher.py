@@ -165,6 +165,9 @@ def test_dualcan_run_end_to_end_from_the_cli(tmp_path: Path) -> None:
     db = codec.load_dbc()
     decoded = 0
     for frame in can.LogReader(str(out / "can.log")):
+        if frame.is_remote_frame:  # the pre-flight's requests (RTR): an id, no data
+            assert frame.arbitration_id in {m.frame_id for m in db.messages}
+            continue
         db.decode_message(frame.arbitration_id, frame.data)  # raises on an unknown frame
         decoded += 1
     assert decoded > 100

@@ -39,6 +39,7 @@ from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
 from protocol import codec
 from protocol.bus import open_bus
+from protocol.hardware import WireUnits, load_profile
 from protocol.onemaster import (
     SecondSenderWatch,
     emulator_own_ids,
@@ -160,7 +161,10 @@ def test_a_second_sender_of_torques_stops_the_run_naming_it(tmp_path: Path, cloc
     assert s["cycles"] < s["steps"]  # stopped, not completed
     # the bus's own verdict on the torque frames: counted and named, never Infinity
     tf = s["torque_frames"]
-    assert tf["non_finite"] == 8 and tf["over_limit"] == 8 and tf["limit"] == 12.0
+    # the limit as the frames carry it: the firmware's 12 N·m at the wheel, at the motor
+    hw = load_profile()
+    assert tf["non_finite"] == 8 and tf["over_limit"] == 8
+    assert tf["limit"] == WireUnits(hw).motor_torque(hw.torque_limit) == pytest.approx(12 / 9, 1e-3)
     assert s["max_torque"] == 1e6 and s["bus_fault"]["fault"] == "unsafe-torque-frames"
     text = (out / "summary.json").read_text()
     assert loads_strict(text) and "Infinity" not in text and "NaN" not in text
