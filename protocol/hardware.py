@@ -25,6 +25,7 @@ fault detection slower, never switch it off; every physical field is bounded too
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from dataclasses import dataclass
@@ -185,7 +186,7 @@ class HardwareProfile:
         check_timeout("watchdog_timeout", self.watchdog_timeout)
 
     # ------------------------------------------------------------- the drive (motor)
-    @property
+    @functools.cached_property
     def wire_limits(self) -> tuple[float, float]:
         """(vel_limit [turns/s], current_lim [A]) as float32: what the drive holds and
         what Set_Limits carries."""
