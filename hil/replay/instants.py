@@ -28,7 +28,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from firmware.core.controller import Controller
 from firmware.sampling import (
     FIRST,
     INTERVAL_REASONS,
@@ -42,7 +41,7 @@ from firmware.sampling import (
     structural_reason,
 )
 from hil.replay.log import BAD_INSTANT, ENC, INSTANT, TORQUE, f32_bits
-from hil.replay.steps import ReplayResult, Step
+from hil.replay.steps import ReplayResult, Step, WiredCore
 from protocol import codec
 
 WRAP = codec.DEADLINE_WRAP  #: Controller_Instant's Deadline is k mod WRAP
@@ -76,12 +75,12 @@ def replay_instants(
     start: int,
     end: int,
     stop: set[int],
-    ctrl: Controller,
+    ctrl: WiredCore,
     T: float,
     notes: list[str],
 ) -> ReplayResult:
     """Replay the run in ``events[start:end]`` (``stop``: its safe-stop torques) on
-    ``ctrl`` at period ``T``, instant by instant; what is worth saying goes to ``notes``."""
+    ``ctrl`` (the core behind the firmware's edge) at period ``T``, instant by instant; what is worth saying goes to ``notes``."""
     instants, keep_alive, orphans = collect_instants(events, start, end, stop)
     if keep_alive:
         notes.append(
@@ -145,7 +144,7 @@ class _Run:
     """The replayed node's state between instants: the previous instant, the newest
     estimate it used of each axis, the deadlines skipped."""
 
-    def __init__(self, events: list[tuple[Any, ...]], ctrl: Controller, T: float) -> None:
+    def __init__(self, events: list[tuple[Any, ...]], ctrl: WiredCore, T: float) -> None:
         self.events, self.ctrl, self.T = events, ctrl, T
         self.last_k = -1
         self.last_t = 0.0
@@ -163,12 +162,14 @@ class _Run:
             why = why or self._check_reason(k, reason)
         inputs, missing = self._sample(ins.i_right, reason, digests)
         why = why or missing
-        ctrl = self.ctrl
+        ctrl, units = self.ctrl.ctrl, self.ctrl.units
         skip_to(ctrl, k, self.last_k)
         if self.last_k >= 0:
             self.skipped += k - self.last_k - 1
-        tau = control_instant(ctrl, reason, *inputs)
-        got = (f32_bits(tau[0]), f32_bits(tau[1]))
+        w, m = units.wheel, units.motor_torque  # the node's edge: wire in, wire out
+        pr, pl, vr, vl = inputs
+        tau = control_instant(ctrl, reason, w(pr), w(pl), w(vr), w(vl))
+        got = (f32_bits(m(tau[0])), f32_bits(m(tau[1])))
         if flags is not None:
             why = why or describe_flags(flags, instant_flags(ctrl, reason))
         self.last_k, self.last_t, self.last_fresh = k, ins.t, reason != STALE_SAMPLE

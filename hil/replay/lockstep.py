@@ -12,9 +12,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from firmware.core.controller import Controller
 from hil.replay.log import ENC, TORQUE
-from hil.replay.steps import ReplayResult, Step, run_core
+from hil.replay.steps import ReplayResult, Step, WiredCore, run_core
 
 
 def replay_lockstep(
@@ -22,7 +21,7 @@ def replay_lockstep(
     start: int,
     end: int,
     stop: set[int],
-    ctrl: Controller,
+    ctrl: WiredCore,
     notes: list[str],
 ) -> ReplayResult:
     """Replay the run in ``events[start:end]`` (``stop``: its safe-stop torques) on
@@ -37,6 +36,8 @@ def replay_lockstep(
     for i in range(end):
         e = events[i]
         code = e[0]
+        if i == start:  # the firmware's pre-flight consumed the estimates before it
+            used[0], used[1] = count[0], count[1]
         if code == ENC:
             if not e[5]:
                 continue
