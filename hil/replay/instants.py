@@ -80,7 +80,8 @@ def replay_instants(
     notes: list[str],
 ) -> ReplayResult:
     """Replay the run in ``events[start:end]`` (``stop``: its safe-stop torques) on
-    ``ctrl`` (the core behind the firmware's edge) at period ``T``, instant by instant; what is worth saying goes to ``notes``."""
+    ``ctrl`` (the core behind the firmware's edge) at period ``T``, instant by
+    instant; what is worth saying goes to ``notes``."""
     instants, keep_alive, orphans = collect_instants(events, start, end, stop)
     if keep_alive:
         notes.append(
