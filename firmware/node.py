@@ -11,11 +11,19 @@ Start-up, as on real hardware (docs/hardware.md):
 Then one cycle per sampling instant k:
 
 * **lockstep**: a cycle runs when a new encoder estimate of *both* axes has arrived;
+* **lockstep**: estimates that arrive before both axes confirmed closed loop (the
+  drives' cyclic stream while they are IDLE) are not a step's: the first step is the
+  pair the emulator publishes when both axes are in closed loop;
 * **realtime**: :class:`firmware.scheduler.FixedRateLoop` wakes on absolute monotonic
-  deadlines; the cycle requests fresh estimates of both axes (CANSimple remote/RTR
-  frames for Get_Encoder_Estimates, which an ODrive answers at once), waits for them
-  at most ``sample_timeout``. Sampling at the deadline keeps the feedback delay
-  small against T: the dead-beat laws (7) and (14) assume none. Irregular samples
+  deadlines; the cycle takes its sample from the ``feedback`` source: ``rtr``
+  requests fresh estimates of both axes (CANSimple remote/RTR frames for
+  Get_Encoder_Estimates, which an ODrive answers at once) and waits for them at most
+  ``sample_timeout``; ``cyclic`` takes the newest of the estimates the drives
+  broadcast every ``encoder_rate_ms``, listening at most ``sample_timeout`` past the
+  deadline if the newest is older than that before it (no request, no round trip;
+  :class:`firmware.sampling.CyclicFeedback`). Sampling within the window of the
+  deadline keeps the feedback delay small against T: the dead-beat laws (7) and
+  (14) assume none. Irregular samples
   follow :mod:`firmware.sampling`: the estimator learns only from regular
   intervals; a stale sample (late replies) coasts (zero torque); deadlines skipped
   in a stall advance the reference clock (:meth:`Controller.skip`).
@@ -51,7 +59,14 @@ import can
 import numpy as np
 
 from firmware.faults import Fault
-from firmware.sampling import DEFAULT_TOLERANCE, REGULAR, SamplingPolicy, control_instant
+from firmware.sampling import (
+    DEFAULT_TOLERANCE,
+    FEEDBACK_SOURCES,
+    REGULAR,
+    CyclicFeedback,
+    SamplingPolicy,
+    control_instant,
+)
 from firmware.scheduler import FixedRateLoop, GcPolicy
 from firmware.steplog import StepLog
 from protocol import codec
@@ -70,7 +85,13 @@ if TYPE_CHECKING:  # the node is given a built controller; NodeConfig alone need
     from firmware.core.controller import Controller
 
 Clock = Literal["lockstep", "realtime"]
+Feedback = Literal["rtr", "cyclic"]
 SIDE = ("0 (right)", "1 (left)")
+#: Keys of the ``[node]`` table that an older release named otherwise (old: message).
+RENAMED_KEYS = {
+    "request_feedback": 'replaced by feedback = "rtr" (true: RTR at each deadline) '
+    'or "cyclic" (the newest cyclic estimate; docs/architecture.md)',
+}
 #: Reasons a frame is dropped (index into ``FirmwareNode.dropped``).
 DROP_REASONS = ("bad-length", "unknown-id", "non-finite", "out-of-range")
 BAD_LENGTH, UNKNOWN_ID, NON_FINITE, OUT_OF_RANGE = range(4)
@@ -140,8 +161,12 @@ class NodeConfig:
     #: rows of the per-estimate receive records (None: derived from ``record_capacity``,
     #: enough for both RTR replies per cycle plus cyclic estimates every 5 ms per axis)
     rx_record_capacity: int | None = None
-    request_feedback: bool = True  #: realtime: RTR both estimates at each deadline
-    sample_timeout: float | None = None  #: wait for the replies (default min(T/4, 5 ms))
+    #: realtime feedback: "rtr" (request both estimates at each deadline) or "cyclic" (the
+    #: newest of the drives' cyclic estimates, no request; docs/timing.md has the figures)
+    feedback: Feedback = "rtr"
+    #: the sample window (default min(T/4, 5 ms)): rtr replies must arrive within it
+    #: after the deadline's request, a cyclic sample be taken within it of the deadline
+    sample_timeout: float | None = None
     #: realtime: an interval is regular (the estimator learns) only if the previous
     #: torque was sent, and the samples are spaced, within this fraction of T
     #: (firmware/sampling.py, docs/architecture.md "Irregular sampling")
@@ -165,6 +190,8 @@ class NodeConfig:
             raise ConfigError(
                 f"max_rx_per_cycle: expected an integer >= 1, got {self.max_rx_per_cycle!r}"
             )
+        if self.feedback not in FEEDBACK_SOURCES:
+            raise ConfigError(f"feedback: expected rtr or cyclic, got {self.feedback!r}")
         if self.gc_policy not in ("freeze", "disable", "off"):
             raise ConfigError(f"gc_policy: expected freeze, disable or off, got {self.gc_policy!r}")
         if not 0.0 < self.regular_tolerance < 1.0:  # also rejects NaN
@@ -245,6 +272,11 @@ def _msg(arb_id: int, dlc: int = 8) -> can.Message:
     return can.Message(arbitration_id=arb_id, is_extended_id=False, data=bytearray(dlc))
 
 
+def _monotonic_ns_of(wall: float, now_wall: float) -> int:
+    """The monotonic instant [ns] of wall time ``wall`` (bus timestamps are wall time)."""
+    return time.monotonic_ns() - int((now_wall - wall) * 1e9)
+
+
 class FirmwareNode:
     """The controller firmware on one bus. ``run()`` returns the exit :class:`Fault`."""
 
@@ -293,7 +325,8 @@ class FirmwareNode:
         self.sampling = SamplingPolicy(
             round(self.T * 1e9), cfg.regular_tolerance, cfg.record_capacity
         )
-        self.sample_fresh = True  # realtime: both replies to this deadline's RTR arrived
+        self.sample_fresh = True  # realtime: this deadline's sample is fresh (sampling.py)
+        self.cyclic = CyclicFeedback(round(self.sample_timeout * 1e9))
         self.sample_ns = 0  # monotonic: when they had (or the window closed)
         self.m_status = _msg(codec.ID_CONTROLLER_STATUS)
         self.m_track = _msg(codec.ID_TRACKING_ERROR)
@@ -393,6 +426,7 @@ class FirmwareNode:
             now_wall = time.time()
             ts = msg.timestamp
             self.enc_time[side] = ts if 0.0 < now_wall - ts < 10.0 else now_wall
+            self.cyclic.received(side, _monotonic_ns_of(self.enc_time[side], now_wall))
             self.enc_count[side] += 1
             self.consumed += 1
             self.t_last_feedback = time.monotonic()
@@ -562,12 +596,19 @@ class FirmwareNode:
                 f"{cfg.startup_timeout:g} s "
                 f"(state {self.hb_state[s]}, error {self.hb_error[s]:#x})",
             )
+        self._forget_estimates_before_closed_loop()
         self.state = codec.STATE_RUNNING
         self.t_running = time.monotonic()
         self.log(
             f"dualcan controller: axes in closed loop after {self.t_running - self.t_start:.3f} s;"
             f" {self.cfg.clock} loop, T = {self.T * 1e3:g} ms, mode {self.ctrl.cfg.mode}"
         )
+
+    def _forget_estimates_before_closed_loop(self) -> None:
+        """Lockstep: the drives' cyclic estimates while IDLE are not a step's sample;
+        the step's pairs come after the heartbeats that confirmed closed loop (one
+        sender's frames keep their order on the bus)."""
+        self.enc_used[0], self.enc_used[1] = self.enc_count[0], self.enc_count[1]
 
     # ================================================================ the loop
     def _check_one_master(self) -> None:
@@ -630,6 +671,30 @@ class FirmwareNode:
                 self.handle(msg)
         self.sample_fresh = True
         self.sample_ns = time.monotonic_ns()
+        i = self.cycles
+        if i < self.cfg.record_capacity:
+            self.rec_sample_ns[i] = time.perf_counter_ns() - t0
+
+    def _sample_cyclic(self, deadline_ns: int) -> None:
+        """The ``cyclic`` source: the newest cyclic estimates (drained already); if the
+        sample they make is older than the window before the deadline, listen (no
+        request) until one that is not arrives, at most until the window after it.
+
+        Sets ``sample_fresh`` and ``sample_ns`` (the sample's instant, monotonic)."""
+        cf = self.cyclic
+        t0 = time.perf_counter_ns()
+        end_ns = cf.window_end_ns(deadline_ns)
+        while not cf.fresh(deadline_ns):
+            left = (end_ns - time.monotonic_ns()) * 1e-9
+            if left <= 0:
+                break
+            msg = self._recv(left)
+            if msg is not None:
+                self.handle(msg)
+        self.sample_fresh = cf.fresh(deadline_ns)
+        if not self.sample_fresh:
+            self.late_samples += 1
+        self.sample_ns = cf.sample_ns() if min(self.enc_count) > 0 else time.monotonic_ns()
         i = self.cycles
         if i < self.cfg.record_capacity:
             self.rec_sample_ns[i] = time.perf_counter_ns() - t0
@@ -733,10 +798,10 @@ class FirmwareNode:
                 last_k = k
                 try:
                     self._drain()
-                    if cfg.request_feedback:
+                    if cfg.feedback == "rtr":
                         self._sample()
                     else:
-                        self.sample_ns = time.monotonic_ns()
+                        self._sample_cyclic(deadline)
                     self._check_peers()
                     reason = self.sampling.classify(k, deadline, self.sample_fresh, self.sample_ns)
                     self._cycle(lateness, reason)
@@ -867,6 +932,7 @@ class FirmwareNode:
             "cycles": self.cycles,
             "misses": self.misses,
             "late_samples": self.late_samples,
+            "feedback": self.cfg.feedback if self.cfg.clock == "realtime" else "lockstep",
             "intervals": self.sampling.summary() if self.cfg.clock == "realtime" else None,
             "max_abs_torque": self.max_abs_torque,
             "cost_estimate": self.ctrl.cost_estimate,  # Σ‖e_k‖ on odometry, not the truth

@@ -4,9 +4,14 @@ Model (5), ν_k = ν_k−1 + f(ν_k−1) + G τ_k−1 + ε_k, holds for an inter
 T with τ_k−1 in force over it. On a realtime clock that is a property of each
 interval, measured by the node (docs/architecture.md, "Irregular sampling"):
 
-* the **sample** of deadline k is *fresh* if the RTR replies of both axes to this
-  deadline's request arrived within the sample window; otherwise it is *stale*
-  (the newest estimate predates the request);
+* the **sample** of deadline k is *fresh* if it was taken within the sample window
+  of the deadline: with the ``rtr`` feedback source, the RTR replies of both axes
+  to this deadline's request arrived within the window after it (otherwise the
+  newest estimate predates the request); with the ``cyclic`` source, the newest
+  cyclic estimate of each axis was taken at most the window before the deadline,
+  or arrives at most the window after it (:class:`CyclicFeedback`); otherwise it is
+  *stale*. The sample's instant is when both replies were in (``rtr``) or the older
+  of the two estimates' bus times (``cyclic``);
 * the interval k−1 → k is **regular** only if the loop ran at k−1 and at k with no
   deadline skipped between, both samples are fresh, τ_k−1 was handed to the bus
   within ``tolerance``·T of deadline k−1, and the two samples are T apart to
@@ -44,6 +49,55 @@ INTERVAL_REASONS = (
 )
 REGULAR, FIRST, STALE_SAMPLE, SKIPPED, STALE_PREVIOUS, LATE_TORQUE, SPACING = range(7)
 DEFAULT_TOLERANCE = 0.25  #: fraction of T; the sample window is at most T/4 too
+#: Where the realtime loop's feedback comes from (``[node] feedback``).
+FEEDBACK_SOURCES = ("rtr", "cyclic")
+_NEVER = -(1 << 62)  # [ns]: no estimate yet
+
+
+class CyclicFeedback:
+    """The ``cyclic`` feedback source: the newest cyclic estimate of each axis, and
+    whether it makes a fresh sample at a deadline (one clock, ns; no I/O).
+
+    An ODrive broadcasts Get_Encoder_Estimates every ``encoder_rate_ms`` at a phase
+    of its own; the firmware's deadline falls anywhere between two of them. The
+    sample of a deadline is the newest estimate of each axis; its instant is the
+    older of the two (the sample is as old as its older half). It is **fresh** if
+    that instant lies no earlier than ``window_ns`` before the deadline: the same
+    window an RTR reply has after it, so both sources put the sample within the
+    window of the deadline. A stream at most twice the window apart always gives a
+    fresh sample: the newest estimate is within the window before the deadline,
+    or the next one arrives within the window after it (the node listens, it sends
+    nothing). Regularity then follows :func:`classify_interval` on the instants,
+    as for the ``rtr`` source: two samples T apart to within ``tolerance``·T.
+    """
+
+    def __init__(self, window_ns: int) -> None:
+        if not window_ns > 0:
+            raise ValueError(f"the sample window must be positive, got {window_ns!r} ns")
+        self.window_ns = window_ns
+        self.taken_ns = [_NEVER, _NEVER]  # instant of each axis' newest estimate
+
+    def received(self, side: int, taken_ns: int) -> None:
+        """An estimate of axis ``side`` taken (stamped on the bus) at ``taken_ns``."""
+        if taken_ns > self.taken_ns[side]:
+            self.taken_ns[side] = taken_ns
+
+    def sample_ns(self) -> int:
+        """The instant of the sample the newest estimates make (the older axis')."""
+        a, b = self.taken_ns
+        return a if a < b else b
+
+    def fresh(self, deadline_ns: int) -> bool:
+        """Taken no earlier than the window before ``deadline_ns``."""
+        return self.sample_ns() >= deadline_ns - self.window_ns
+
+    def window_end_ns(self, deadline_ns: int) -> int:
+        """Until when a sample of this deadline may still arrive."""
+        return deadline_ns + self.window_ns
+
+    def age_ns(self, deadline_ns: int) -> int:
+        """How old the sample is at the deadline (negative: taken after it)."""
+        return deadline_ns - self.sample_ns()
 
 
 def classify_interval(

@@ -68,6 +68,17 @@ def add_scenario_argument(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_feedback_argument(p: argparse.ArgumentParser) -> None:
+    """``--feedback rtr|cyclic``: the realtime loop's feedback source (``[node] feedback``)."""
+    p.add_argument(
+        "--feedback",
+        choices=("rtr", "cyclic"),
+        help="realtime feedback source: rtr (an RTR for both estimates at each deadline) or "
+        "cyclic (the newest of the drives' cyclic estimates, no request); default: [node] "
+        'feedback, rtr (docs/timing.md, "Feedback source")',
+    )
+
+
 def add_live_argument(p: argparse.ArgumentParser) -> None:
     """``--live [PORT]``: the Foxglove WebSocket view of a run (hil/recording/live.py)."""
     p.add_argument(
@@ -201,7 +212,23 @@ def check_table(cls: type, data: dict[str, Any], where: str) -> Any:
 
     if not isinstance(data, dict):  # pragma: no cover - load_table checked it
         raise ConfigError(f"{where}: expected a table")
+    why = renamed_key(data, where)
+    if why is not None:
+        raise ConfigError(why)
     return from_mapping(cls, data, where)
+
+
+def renamed_key(table: dict[str, Any], where: str) -> str | None:
+    """A key of the ``[node]`` or ``[emulator]`` table that an older release had under
+    another name: the one line that names the new key (None if there is none)."""
+    if where == "emulator":
+        from plant_emulator.cyclic import RENAMED_KEYS
+    elif where == "node":
+        from firmware.node import RENAMED_KEYS
+    else:
+        return None
+    old = next((k for k in RENAMED_KEYS if k in table), None)
+    return None if old is None else f"{where}.{old}: {RENAMED_KEYS[old]}"
 
 
 def add_hardware_argument(p: argparse.ArgumentParser, drive_facing: bool) -> None:

@@ -5,7 +5,6 @@ the emulator node's (scenario, ``EmulatorNodeConfig``, drive profile)."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from typing import Any
 
 from hil.nodeargs import check_table, firmware_torque_limit, hardware_profile
@@ -40,6 +39,8 @@ def _node_changes(args: argparse.Namespace, ncfg: Any, T: float) -> dict[str, ob
     changes: dict[str, object] = {"clock": args.clock}
     if args.seconds is not None:
         changes["seconds"] = check_seconds(args.seconds, T, "--seconds")
+    if args.feedback is not None:
+        changes["feedback"] = args.feedback
     if args.stale_periods is not None:
         changes["stale_periods"] = args.stale_periods
     if args.spin_margin is not None:
@@ -62,7 +63,7 @@ def emulator_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any]:
     """(scenario, EmulatorNodeConfig, hardware profile) of ``dualcan emulator``: the
     file's tables, the command line winning, all checked."""
     from plant_emulator.node import EmulatorNodeConfig
-    from protocol.configtools import check_record_rows, check_seconds
+    from protocol.configtools import check_record_rows, check_seconds, replace_checked
 
     sc, _ = load_run_config(args.config, args.scenario, period=args.period)
     if args.period is not None:
@@ -74,16 +75,16 @@ def emulator_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any]:
     changes = {
         "clock": args.clock,
         **({"watchdog_timeout": args.watchdog} if args.watchdog else {}),
-        **({"encoder_period": args.encoder_period} if args.encoder_period else {}),
+        **({"encoder_rate_ms": args.encoder_period * 1e3} if args.encoder_period else {}),
         **({"idle_exit": args.idle_exit} if args.idle_exit else {}),
         **({"max_sim_seconds": args.seconds} if args.seconds else {}),
     }
     if args.timing_out:
         # cyclic estimates of both axes plus the RTR replies at every T, with room
-        enc = args.encoder_period or ncfg.encoder_period or sc.T
+        enc = args.encoder_period or ncfg.encoder_rate_ms / 1e3 or sc.T
         per_s = 2 / enc + 2 / sc.T
         rows = round(args.timing_seconds * per_s * 1.25) + 256
         changes["estimate_capacity"] = check_record_rows(rows, "--timing-seconds")
     hw = hardware_profile(args, drive_facing=True)
-    ncfg = dataclasses.replace(ncfg, **changes)
+    ncfg = replace_checked(ncfg, "emulator", **changes)
     return sc, ncfg, hw

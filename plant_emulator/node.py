@@ -2,20 +2,29 @@
 
 Two clocks (DESIGN.md):
 
+Cyclic messages, as an ODrive 0.5.x sends them (:mod:`plant_emulator.cyclic`):
+Heartbeat every ``heartbeat_rate_ms`` and Get_Encoder_Estimates every
+``encoder_rate_ms`` (defaults 100 and 10, 0 = off), in every axis state, from the
+moment the node starts.
+
 * **lockstep**: once both axes are in CLOSED_LOOP_CONTROL the node publishes the
   encoder estimates of step 0; from then on it advances the robot by exactly T of
   simulated time when it has received a torque command for *both* axes since its
-  last publication, then publishes both estimates of the next step. Heartbeats
-  follow simulated time (every ``heartbeat_period``) while stepping, wall time
-  otherwise. Same seed ⇒ the same frames, on any transport.
+  last publication, then publishes both estimates of the next step: that pair is
+  the step's sample, and the cyclic encoder stream while the robot steps (the
+  instants inside an interval are never observed). Heartbeats follow simulated
+  time while stepping; whenever the robot does not step (before closed loop, after
+  it, and heartbeats also after no step for a heartbeat period) the cyclic frames
+  follow wall time, reporting the robot as it stands (docs/architecture.md,
+  "Departures"). Same seed ⇒ the same frames while stepping, on any transport.
 * **realtime**: from the moment both axes are in closed loop the robot is integrated
   in wall time, one internal step h per tick on an absolute monotonic grid (ticks
   missed in a stall are caught up: the robot keeps moving while we were not
-  looking); torques are applied by zero-order hold as they arrive; encoder
-  estimates go out every ``encoder_period`` (10 ms, ODrive's default rate) and
-  heartbeats every ``heartbeat_period`` of wall time; a remote (RTR) request for
+  looking); torques are applied by zero-order hold as they arrive; the cyclic
+  frames follow wall time in every state; a remote (RTR) request for
   Get_Encoder_Estimates is answered at once with the robot integrated up to that
-  instant, as CANSimple allows (the firmware samples this way at each deadline).
+  instant, as CANSimple allows (the firmware's ``rtr`` feedback source samples this
+  way at each deadline; its ``cyclic`` source uses the newest cyclic estimate).
   The true pose is recorded on the simulated-time grid k·T.
 
 The torque watchdog runs on wall time in both clocks. Frames for other nodes are
@@ -38,6 +47,7 @@ import numpy as np
 
 from plant_emulator import cansimple
 from plant_emulator.axis import EmulatedAxis
+from plant_emulator.cyclic import ENCODER_RATE_MS, HEARTBEAT_RATE_MS, Periodic, check_rate_ms
 from plant_emulator.physics.plant import Plant
 from protocol import codec
 from protocol.configtools import MAX_SECONDS, ConfigError, check_positive, check_record_rows
@@ -59,8 +69,11 @@ class EmulatorNodeConfig:
     clock: Clock = "lockstep"
     #: the drives' torque watchdog [s]; None: the hardware profile's (never off)
     watchdog_timeout: float | None = None
-    heartbeat_period: float = 0.1
-    encoder_period: float | None = 0.01  #: realtime cyclic estimates (ODrive default 10 ms)
+    #: Heartbeat every this many ms, every state (axis.config.can.heartbeat_rate_ms; 0 = off)
+    heartbeat_rate_ms: float = HEARTBEAT_RATE_MS
+    #: Get_Encoder_Estimates every this many ms, every state (axis.config.can.encoder_rate_ms;
+    #: 0 = off); lockstep sends the step's pair whatever the rate (docs/protocol.md)
+    encoder_rate_ms: float = ENCODER_RATE_MS
     right_node: int = codec.AXIS_RIGHT
     left_node: int = codec.AXIS_LEFT
     publish_truth: bool = True
@@ -85,14 +98,8 @@ class EmulatorNodeConfig:
             raise ConfigError(f"clock: expected 'lockstep' or 'realtime', got {self.clock!r}")
         if self.watchdog_timeout is not None:
             check_timeout("watchdog_timeout", self.watchdog_timeout)
-        if not self.heartbeat_period > 0:
-            raise ConfigError(
-                f"heartbeat_period: expected a positive number, got {self.heartbeat_period!r}"
-            )
-        if self.encoder_period is not None and not self.encoder_period > 0:
-            raise ConfigError(
-                f"encoder_period: expected a positive number, got {self.encoder_period!r}"
-            )
+        check_rate_ms("heartbeat_rate_ms", self.heartbeat_rate_ms)
+        check_rate_ms("encoder_rate_ms", self.encoder_rate_ms)
         m = self.max_sim_seconds
         if m is not None and not 0 < m <= MAX_SECONDS:
             raise ConfigError(f"max_sim_seconds: expected 0 < seconds <= 86400 (24 h), got {m!r}")
@@ -181,7 +188,11 @@ class EmulatorNode:
         # (lockstep: simulated s; realtime: CLOCK_MONOTONIC s, one row per step h)
         self.truth = np.zeros((n, 7))
         self.truth_rows = 0
-        self._hb_steps = max(1, round(cfg.heartbeat_period / plant.cfg.T))
+        #: the cyclic messages: on the wall clock, and (heartbeats) on the simulated clock
+        self.hb_wall = Periodic(cfg.heartbeat_rate_ms)
+        self.enc_wall = Periodic(cfg.encoder_rate_ms)
+        self.hb_sim = Periodic(cfg.heartbeat_rate_ms)
+        self.cyclic_estimates = 0  # estimate pairs sent by the wall-clock schedule
         self.clean_idle = False  # idle exit after a controller left the axes IDLE, no error
         self.rtr_replies = 0
         self.rtr_ignored = 0
@@ -191,7 +202,7 @@ class EmulatorNode:
         self._max_catchup = max(1, round(1.0 / plant.cfg.h))
         self._t0 = 0.0
         self._tick = 0
-        enc_period = cfg.encoder_period or plant.cfg.T
+        enc_period = cfg.encoder_rate_ms / 1000.0 or plant.cfg.T
         self._truth_every = max(1, round(cfg.truth_period / enc_period))
         # Every estimate sent: side, payload (little-endian u64), wall time before the
         # send, and how many torque commands of that axis the state it reports has
@@ -307,6 +318,9 @@ class EmulatorNode:
                 self.stop(f"bus error: {exc}")
 
     def send_heartbeats(self) -> None:
+        """Both axes' heartbeats (none if ``heartbeat_rate_ms`` is 0, as on an ODrive)."""
+        if not self.hb_wall.on:
+            return
         for ax, msg in zip(self.axes, self._hb):
             codec.encode_heartbeat(msg.data, ax.error, ax.state)
             self._send(msg)
@@ -438,20 +452,37 @@ class EmulatorNode:
             f"connection was lost; axes IDLE, torque 0; their IDLE heartbeats {sent}"
         )
 
+    @property
+    def stepping(self) -> bool:
+        """Lockstep: the robot steps (armed, both axes in closed loop)."""
+        return self.armed and self.closed_loop
+
+    def _lockstep_wall_frames(self, now: float) -> float:
+        """Lockstep: the cyclic frames that follow wall time, heartbeats always (the
+        simulated ones defer them while stepping) and estimates while the robot does
+        not step; returns the seconds until the next one falls due."""
+        if self.hb_wall.due(now):
+            self.send_heartbeats()
+        wait = self.hb_wall.wait(now, 1.0)
+        if not self.stepping:
+            if self.enc_wall.due(now):
+                self._send_cyclic_estimates()
+            wait = self.enc_wall.wait(now, wait)
+        return wait
+
+    def _lockstep_heartbeats(self, now: float) -> None:
+        """Lockstep, at each step instant: the heartbeats due on the simulated clock
+        (ODrive's schedule serviced at the instants k·T); wall-time ones wait a period."""
+        if self.hb_sim.due(self.sim_step * self.plant.cfg.T):
+            self.send_heartbeats()
+        self.hb_wall.defer(now)
+
     def _run_lockstep(self) -> None:
         now = self.now()
-        next_hb = now
         T = self.plant.cfg.T
-        hb = self.cfg.heartbeat_period
         while not self._stop:
-            # While stepping, heartbeats follow simulated time (deterministic frames);
-            # whenever no step happened for a heartbeat period (start-up, a slow or
-            # dead peer) they follow wall time.
-            if now >= next_hb:
-                self.send_heartbeats()
-                next_hb = now + hb
-            timeout = min(next_hb - now, self.watchdog_timeout / 4)
-            msg = self._recv(timeout)
+            wait = self._lockstep_wall_frames(now)
+            msg = self._recv(min(wait, self.watchdog_timeout / 4))
             if msg is not None:
                 self.handle(msg)
             now = self.now()
@@ -460,17 +491,14 @@ class EmulatorNode:
             if not self.armed and self.closed_loop:
                 self.armed = True
                 self.log("dualcan emulator: both axes in closed loop: lockstep starts")
-                self.send_heartbeats()
-                next_hb = now + hb
+                self._lockstep_heartbeats(now)
                 self.publish()
-            elif self.armed and self.closed_loop and self.fresh[0] and self.fresh[1]:
+            elif self.stepping and self.fresh[0] and self.fresh[1]:
                 self._advance_T()
                 self._integrated[0] = self.axes[0].torque_commands
                 self._integrated[1] = self.axes[1].torque_commands
                 self.sim_step += 1
-                if self.sim_step % self._hb_steps == 0:
-                    self.send_heartbeats()
-                next_hb = now + hb
+                self._lockstep_heartbeats(now)
                 if self._sim_done():
                     self.stop(f"simulated {self.sim_step * T:.3f} s")
                     break
@@ -564,6 +592,16 @@ class EmulatorNode:
         self._send(msg)
         self.rtr_replies += 1
 
+    def _send_cyclic_estimates(self) -> None:
+        """Lockstep, while the robot does not step: both axes' estimates of the robot as
+        it stands (the same reading as the next step's sample: no noise is drawn)."""
+        pr, pl, vr, vl = self.plant.encoders()
+        codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
+        codec.encode_encoder_estimates(self._enc[1].data, pl, vl)
+        self._send(self._enc[0])
+        self._send(self._enc[1])
+        self.cyclic_estimates += 1
+
     def _publish_estimates(self) -> None:
         pr, pl, vr, vl = self.plant.encoders()
         codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
@@ -590,29 +628,34 @@ class EmulatorNode:
         self._send(self._pose_xy)
         self._send(self._pose_phi)
 
-    def _run_realtime(self) -> None:
-        cfg = self.cfg
-        enc_period = cfg.encoder_period or self.plant.cfg.T
-        next_hb = next_enc = next_truth = self.now()
-        while not self._stop:
-            now = self.now()
-            if now >= next_hb:
-                self.send_heartbeats()
-                next_hb = max(next_hb + cfg.heartbeat_period, now)
+    def _realtime_cyclic(self, now: float) -> float:
+        """Realtime: the cyclic frames due at ``now`` (every state, from the start);
+        returns the seconds until the next one falls due (at most 50 ms)."""
+        if self.hb_wall.due(now):
+            self.send_heartbeats()
+        if self.enc_wall.due(now):
             if self.armed:
                 self._catch_up(now)
-                if now >= next_enc:
-                    self._publish_estimates()
-                    next_enc = max(next_enc + enc_period, now)
+            self._publish_estimates()
+            self.cyclic_estimates += 1
+        return self.enc_wall.wait(now, self.hb_wall.wait(now, 0.05))
+
+    def _run_realtime(self) -> None:
+        cfg = self.cfg
+        next_truth = self.now()
+        while not self._stop:
+            now = self.now()
+            if self.armed:
+                self._catch_up(now)
+            wake = now + self._realtime_cyclic(now)
+            if self.armed:
                 if cfg.publish_truth and now >= next_truth:
                     self._publish_truth_frames()
                     next_truth = max(next_truth + cfg.truth_period, now)
                 if self._sim_done():
                     self.stop(f"simulated {self.sim_step * self.plant.cfg.T:.3f} s")
                     break
-                wake = min(next_hb, next_enc, self._t0 + (self._tick + 1) * self._h)
-            else:
-                wake = min(next_hb, now + 0.05)
+                wake = min(wake, self._t0 + (self._tick + 1) * self._h)
             msg = self._recv(wake - self.now())
             while msg is not None:
                 self.handle(msg)
@@ -623,8 +666,8 @@ class EmulatorNode:
             if not self.armed and self.closed_loop:
                 self.armed = True
                 self._t0, self._tick = now, 0
+                next_truth = now
                 self.log("dualcan emulator: both axes in closed loop: realtime starts")
-                next_enc = now
             self._idle(now)
             self._update_status()
 
@@ -659,6 +702,12 @@ class EmulatorNode:
             "rtr_replies": self.rtr_replies,
             "rtr_ignored": self.rtr_ignored,
             "skipped_ticks": self.skipped_ticks,
+            "cyclic": {
+                "heartbeat_rate_ms": self.cfg.heartbeat_rate_ms,
+                "encoder_rate_ms": self.cfg.encoder_rate_ms,
+                "heartbeats_on_schedule": self.hb_wall.sent + self.hb_sim.sent,
+                "estimate_pairs_on_schedule": self.cyclic_estimates,
+            },
             "watchdog_trips": [ax.watchdog_trip_time for ax in self.axes],
             "config": dataclasses.asdict(self.cfg),
         }

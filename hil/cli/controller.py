@@ -11,6 +11,7 @@ from typing import Any
 from firmware.core.config import MODES
 from hil.nodeargs import (
     add_bus_arguments,
+    add_feedback_argument,
     add_hardware_argument,
     add_live_argument,
     add_scenario_argument,
@@ -51,6 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default: the hardware profile's)",
     )
     add_hardware_argument(p, drive_facing=True)
+    add_feedback_argument(p)
     p.add_argument(
         "--stale-periods",
         type=int,

@@ -44,7 +44,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="axis torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
     )
     add_hardware_argument(p, drive_facing=True)
-    p.add_argument("--encoder-period", type=duration, help="realtime: estimate period (default: T)")
+    p.add_argument(
+        "--encoder-period",
+        type=duration,
+        help="cyclic Get_Encoder_Estimates period, every axis state, as [emulator] "
+        "encoder_rate_ms (default: 10ms, ODrive's encoder_rate_ms; at most 1s; lockstep "
+        "sends the step's pair each step whatever the period)",
+    )
     p.add_argument(
         "--idle-exit", type=duration, help="exit if no frame for this long (default: 30s)"
     )

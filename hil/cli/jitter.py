@@ -127,6 +127,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 def _add_loop_group(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("the controller's loop (passed to the controller process)")
+    from hil.nodeargs import add_feedback_argument
+
+    add_feedback_argument(g)  # type: ignore[arg-type]
     g.add_argument(
         "--spin-margin",
         type=_margin,
@@ -275,6 +278,7 @@ def _options(args: argparse.Namespace) -> JitterOptions:
         affinity=args.affinity,
         fifo=args.fifo,
         inject_stall=args.inject_stall,
+        feedback=args.feedback,
         cyclictest=not args.no_cyclictest,
         cyclictest_binary=args.cyclictest_binary,
         cyclictest_cpu=args.cyclictest_cpu,

@@ -8,7 +8,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from firmware.core.config import MODES
-from hil.nodeargs import add_hardware_argument, add_live_argument, duration, period
+from hil.nodeargs import (
+    add_feedback_argument,
+    add_hardware_argument,
+    add_live_argument,
+    duration,
+    period,
+)
 from hil.scenario import SCENARIOS
 
 if TYPE_CHECKING:
@@ -73,6 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the axes' torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
     )
     add_hardware_argument(p, drive_facing=True)
+    add_feedback_argument(p)
     from hil.stall import stall_arguments
 
     stall_arguments(p)
@@ -170,6 +177,7 @@ def _run_options(args: argparse.Namespace, seconds: float, limit: float | None) 
         emulator_faults=args.emulator_faults,
         extra_controller=(
             *(("--torque-limit", repr(limit)) if limit is not None else ()),
+            *(("--feedback", args.feedback) if args.feedback else ()),
             *(("--hardware", args.hardware) if args.hardware else ()),
         ),
         extra_emulator=(

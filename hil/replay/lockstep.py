@@ -2,10 +2,11 @@
 
 As :meth:`firmware.node.FirmwareNode._run_lockstep`, a cycle runs when a new, valid
 estimate of *both* axes has arrived (estimates that the node would drop, non-finite
-or out of range, do not count), on the newest values. The torque frames that follow
-are that step's. A cycle whose torques are not in the log (the log ends, or the
-firmware stopped first) is not a step. Bit-identical torques are expected: the core
-is pure and both sides round to float32.
+or out of range, do not count) after both axes' heartbeats confirmed closed loop
+(the drives' cyclic estimates while IDLE are no step's), on the newest values. The
+torque frames that follow are that step's. A cycle whose torques are not in the log
+(the log ends, or the firmware stopped first) is not a step. Bit-identical torques are
+expected: the core is pure and both sides round to float32.
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from __future__ import annotations
 from typing import Any
 
 from firmware.core.controller import Controller
-from hil.replay.log import ENC, TORQUE
+from hil.replay.log import ENC, HEARTBEAT, TORQUE
 from hil.replay.steps import ReplayResult, Step, run_core
+from protocol import codec
 
 
 def replay_lockstep(
@@ -34,16 +36,24 @@ def replay_lockstep(
     unanswered = 0
     extra = 0
     k = 0
+    # each axis' heartbeat said CLOSED_LOOP after the request (a log without heartbeats,
+    # e.g. filtered to the exchange, is taken as confirmed from the request on)
+    hb_logged = any(e[0] == HEARTBEAT for e in events[start:end])
+    closed = [not hb_logged, not hb_logged]
     for i in range(end):
         e = events[i]
         code = e[0]
-        if code == ENC:
+        if code == HEARTBEAT and i > start and not (closed[0] and closed[1]):
+            closed[e[1]] = e[2] == codec.CLOSED_LOOP_CONTROL
+            if closed[0] and closed[1]:
+                used[0], used[1] = count[0], count[1]  # as the node: forget the IDLE ones
+        elif code == ENC:
             if not e[5]:
                 continue
             side = e[1]
             pos[side], vel[side] = e[2], e[3]
             count[side] += 1
-            if i > start and count[0] > used[0] and count[1] > used[1]:
+            if i > start and closed[0] and closed[1] and count[0] > used[0] and count[1] > used[1]:
                 if pending is not None:
                     unanswered += 1  # its torques are missing from the log
                 used[0], used[1] = count[0], count[1]

@@ -24,7 +24,7 @@ import can
 from protocol import codec
 
 #: event codes of :class:`ReplayInput` ``events``
-ENC, TORQUE, AXIS_STATE, RTR = 0, 1, 2, 3
+ENC, TORQUE, AXIS_STATE, RTR, HEARTBEAT = 0, 1, 2, 3, 4
 _F32 = struct.Struct("<f")
 _U32 = struct.Struct("<I")
 
@@ -50,7 +50,8 @@ class ReplayInput:
     """The frames of a log that matter, in log order.
 
     ``events``: ``(ENC, side, pos, vel, t, valid)``, ``(TORQUE, side, bits, value, t)``,
-    ``(AXIS_STATE, side, requested_state, 0, t)``, ``(RTR, side, 0, 0, t)`` (a remote
+    ``(AXIS_STATE, side, requested_state, 0, t)``, ``(HEARTBEAT, side, state, error, t)``,
+    ``(RTR, side, 0, 0, t)`` (a remote
     request for the axis' encoder estimates); side 0 right, 1 left.
     """
 
@@ -172,6 +173,10 @@ class _Frames:
             bits = _U32.unpack_from(bytes(msg.data), 0)[0]
             out.torque_frames += 1
             ev.append((TORQUE, kind & 1, bits, bits_f32(bits), t))
+        elif kind == codec.HEARTBEAT_RIGHT or kind == codec.HEARTBEAT_LEFT:
+            hb = codec.decode_heartbeat(msg.data)
+            if hb is not None:
+                ev.append((HEARTBEAT, kind & 1, hb[1], hb[0], t))
         elif kind == codec.SET_AXIS_STATE_RIGHT or kind == codec.SET_AXIS_STATE_LEFT:
             state = codec.decode_set_axis_state(msg.data)
             if state is not None:

@@ -77,6 +77,8 @@ def _controller_flags(opts: JitterOptions) -> list[str]:
         flags += ["--fifo", str(opts.fifo)]
     if opts.inject_stall:
         flags += ["--inject-stall", opts.inject_stall]
+    if opts.feedback is not None:
+        flags += ["--feedback", opts.feedback]
     if opts.torque_limit is not None:
         flags += ["--torque-limit", f"{opts.torque_limit!r}"]
     if opts.hardware is not None:

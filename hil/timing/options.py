@@ -26,6 +26,7 @@ class JitterOptions:
     affinity: tuple[int, ...] | None = None
     fifo: int | None = None  #: SCHED_FIFO priority for our loop (and cyclictest)
     inject_stall: str | None = None  #: "CYCLE:DURATION", the controller's test hook
+    feedback: str | None = None  #: rtr | cyclic (None: [node] feedback, rtr)
     cyclictest: bool = True
     cyclictest_binary: str | None = None  #: None: find it (PATH, /usr/bin)
     cyclictest_cpu: int | None = None

@@ -68,7 +68,7 @@ METRICS: dict[str, str] = {
     "cycle_work": "cycle work (wake -> done)",
     "send": "bus send (torque pair)",
     "feedback_age": "feedback age at use",
-    "sample_rtt": "sample RTT (RTR -> both)",
+    "sample_rtt": "sample wait (RTR or listen)",
     "e2e": "e2e torque -> reflecting est.",
     "e2e_read": "e2e ... read by firmware",
     "e2e_first_after_send": "e2e first est. after send",

@@ -161,7 +161,7 @@ def _per_cycle(report: dict[str, Any]) -> list[str]:
         lines.append(f"{label:<32}" + "".join(f"{c:>10}" for c in cells))
     ls = report["late_samples"]
     lines.append(
-        f"late samples (replies after {ls['sample_timeout_s'] * 1e3:g} ms): "
+        f"late samples (not within {ls['sample_timeout_s'] * 1e3:g} ms of the deadline): "
         f"{ls['count']} of {ls['of']} cycles"
     )
     return lines

@@ -5,7 +5,10 @@ sampling interval adds, through M̄⁻¹, a velocity increment of ε_k ~ N(0, σ
 per interval. Random streams: the robot's parameters come from ``robot_seed``;
 disturbance and encoder noise from ``noise_seed``, drawn in a fixed order (two
 normals per interval for ε, two per encoder reading), so a run is reproducible
-whatever the transport.
+whatever the transport. A reading belongs to its instant: reading the same state
+again (a cyclic frame and a remote request at the same instant, the cyclic frames
+of a robot that is not being stepped) returns the same values and draws nothing,
+so how many frames report an instant never changes the random stream.
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ class Plant:
         self._n_per_T = round(cfg.T / cfg.h)
         self._td = (0.0, 0.0)  # disturbance torque τ_d of the current interval
         self.eps = (0.0, 0.0)  # ε of the current interval
+        self._reading: tuple[float, float, float, float] | None = None  # of this state
 
     def _draw_disturbance(self) -> None:
         s = self.cfg.eps_sigma
@@ -96,14 +100,21 @@ class Plant:
             self.steps += 1
         self.state = s
         self.t = self.steps * self.cfg.h
+        if n:
+            self._reading = None
 
     def encoders(self) -> tuple[float, float, float, float]:
-        """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]), float32-valued."""
+        """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]), float32-valued: the
+        reading of the current state (drawn once per state, see the module text)."""
+        r = self._reading
+        if r is not None:
+            return r
         z0, z1 = self._rng.standard_normal(2)
         s, enc = self.state, self.cfg.encoder
         pr, vr = encoder_reading(s[3], s[5], enc, float(z0))
         pl, vl = encoder_reading(s[4], s[6], enc, float(z1))
-        return pr, pl, vr, vl
+        self._reading = r = (pr, pl, vr, vl)
+        return r
 
     def stop_wheels(self) -> None:
         """Bring the wheels to rest (a tripped drive brakes). A coordinate that is no
@@ -112,6 +123,7 @@ class Plant:
         s = self.state
         pose = tuple(v if math.isfinite(v) else 0.0 for v in s[:5])
         self.state = (*pose, 0.0, 0.0)  # type: ignore[assignment]
+        self._reading = None
 
     @property
     def true_pose(self) -> tuple[float, float, float]:

@@ -26,6 +26,7 @@ from firmware.sampling import (
     SPACING,
     STALE_PREVIOUS,
     STALE_SAMPLE,
+    CyclicFeedback,
     SamplingPolicy,
     classify_interval,
     control_instant,
@@ -209,3 +210,110 @@ def test_lockstep_path_learns_like_step(fake: FakeClock) -> None:
         assert control_instant(a, REGULAR, v * k * 0.05, v * k * 0.05, v, v) == b.step(
             v * k * 0.05, v * k * 0.05, v, v
         )
+
+
+# ------------------------------------------------ the cyclic feedback source
+
+
+def test_a_cyclic_sample_is_as_old_as_its_older_axis_and_fresh_within_the_window() -> None:
+    cf = CyclicFeedback(WINDOW)
+    d = 50 * T
+    assert not cf.fresh(d)  # nothing received yet
+    cf.received(0, d - WINDOW)  # right: exactly the window before the deadline
+    assert not cf.fresh(d)  # left still missing
+    cf.received(1, d - 1000)
+    assert cf.sample_ns() == d - WINDOW and cf.age_ns(d) == WINDOW and cf.fresh(d)
+    assert not cf.fresh(d + 1)  # one ns later the right axis' estimate is too old
+    cf.received(0, d - 2 * T)  # an older frame (reordered) does not replace a newer one
+    assert cf.sample_ns() == d - WINDOW
+    cf.received(0, d + 200_000)  # taken after the deadline: fresh, negative age
+    assert cf.sample_ns() == d - 1000 and cf.window_end_ns(d) == d + WINDOW
+    with pytest.raises(ValueError, match="window"):
+        CyclicFeedback(0)
+
+
+def cyclic_drive(
+    fake: FakeClock,
+    n: int,
+    period_ns: int,
+    phase_ns: int,
+    late: dict[int, int] | None = None,
+    silent_from: int | None = None,
+) -> tuple[list[str], list[int]]:
+    """The ``cyclic`` cycle of the node on the fake clock: two drives broadcast an
+    estimate every ``period_ns`` (axis 0 at ``phase_ns`` after the grid, axis 1 100 µs
+    later; estimate j of both ``late[j]`` ns late, a drive-side hiccup; axis 1 silent
+    from estimate ``silent_from``). At each deadline the node takes every estimate already sent,
+    and, if the sample is not fresh, listens until the next one or the window's end.
+    Returns the reasons and how long each cycle listened [ns]."""
+    late = late or {}
+    loop = FixedRateLoop(T / 1e9, n, spin_margin_s=0, gc_policy="off")
+    policy = SamplingPolicy(T, 0.25, n)
+    cf = CyclicFeedback(WINDOW)
+    reasons: list[str] = []
+    waits: list[int] = []
+    with loop:
+        t0 = fake.now
+        sent: list[tuple[int, int]] = []  # (instant, side) of every estimate, in time order
+        for j in range(n * T // period_ns + 4):
+            base = t0 + phase_ns + j * period_ns
+            sent.append((base + late.get(j, 0), 0))
+            if silent_from is None or j < silent_from:
+                sent.append((base + late.get(j, 0) + 100_000, 1))
+        sent.sort()
+        nxt = 0
+        for _ in range(n):
+            k, deadline, _ = loop.wait_next()
+            while nxt < len(sent) and sent[nxt][0] <= fake.now:  # the drain
+                cf.received(sent[nxt][1], sent[nxt][0])
+                nxt += 1
+            start = fake.now
+            end = cf.window_end_ns(deadline)
+            while not cf.fresh(deadline) and nxt < len(sent) and sent[nxt][0] <= end:
+                fake.now = max(fake.now, sent[nxt][0])  # listening: the next frame arrives
+                cf.received(sent[nxt][1], sent[nxt][0])
+                nxt += 1
+            fresh = cf.fresh(deadline)
+            if not fresh:
+                fake.now = max(fake.now, end)  # listened to the window's end for nothing
+            waits.append(fake.now - start)
+            reasons.append(INTERVAL_REASONS[policy.classify(k, deadline, fresh, cf.sample_ns())])
+            fake.advance(WORK)
+            policy.sent(fake.monotonic_ns())
+            loop.done_cycle()
+    return reasons, waits
+
+
+def test_a_stream_at_most_two_windows_apart_gives_a_regular_sample_every_period(
+    fake: FakeClock,
+) -> None:
+    """Estimates every 2·window at any phase: the newest is within the window before
+    the deadline, or the next arrives within the window after it."""
+    for phase in (0, WINDOW // 3, WINDOW, 2 * WINDOW - 200_000):
+        reasons, waits = cyclic_drive(fake, 12, 2 * WINDOW, phase)
+        assert reasons == ["first"] + ["regular"] * 11, phase
+        assert max(waits) <= WINDOW + 200_000
+
+
+def test_a_stream_slower_than_two_windows_leaves_samples_stale(fake: FakeClock) -> None:
+    """Estimates once a period, 4 ms after each deadline: the newest is 6 ms old at the
+    deadline (> 2.5 ms), the next comes 4 ms after it (> 2.5 ms): every instant coasts."""
+    reasons, waits = cyclic_drive(fake, 6, T, 4_000_000)
+    assert reasons == ["stale-sample"] * 6
+    assert all(w == pytest.approx(WINDOW, abs=2_000) for w in waits)  # listened, no request
+
+
+def test_a_silent_axis_makes_the_sample_stale(fake: FakeClock) -> None:
+    reasons, _ = cyclic_drive(fake, 10, 2 * WINDOW, WINDOW // 2, silent_from=8)
+    assert reasons[:3] == ["first", "regular", "regular"]
+    assert reasons[-3:] == ["stale-sample"] * 3  # the left axis' newest ages past the window
+
+
+def test_a_late_cyclic_estimate_makes_the_spacing_irregular(fake: FakeClock) -> None:
+    """Stream every T, 1 ms before each deadline; the pair of estimate 5 arrives 3.4 ms
+    late (after deadline 5, inside its window): sample 5 is fresh but T+3.4 ms after
+    sample 4 (tolerance 2.5 ms); and listening for it made τ_5 late, so interval 6 is
+    not learnt either. Learning resumes with interval 7."""
+    reasons, _ = cyclic_drive(fake, 9, T, T - 1_000_000, late={5: 3_400_000})
+    assert reasons[5] == "irregular-spacing" and reasons[6] == "late-torque"
+    assert reasons[:5] == ["first"] + ["regular"] * 4 and reasons[7:] == ["regular"] * 2

@@ -281,3 +281,23 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(
         if relay is not None:
             relay.stop()
             relay.path.parent.rmdir()
+
+
+# ------------------------------------------------- the cyclic feedback source
+
+
+def test_rtr_feedback_source_requests_at_every_deadline() -> None:
+    """The other source, same accounting: one RTR pair per executed cycle."""
+    ch = f"t-{uuid.uuid4()}"
+    emu, et = _emulator(ch, clock="realtime")
+    try:
+        sc = get_scenario("paper", seconds=1.0)
+        cfg = NodeConfig(clock="realtime", seconds=1.0, feedback="rtr")
+        node = FirmwareNode(vbus(ch), Controller(controller_config(sc, "dual", 0)), cfg,
+                            log=lambda s: None)  # fmt: skip
+        assert node.run() == Fault.NONE, node.why
+    finally:
+        emu.stop()
+        et.join(5)
+    assert node.summary()["feedback"] == "rtr"
+    assert emu.counts[codec.ENCODER_RIGHT] == emu.counts[codec.ENCODER_LEFT] == node.cycles

@@ -122,6 +122,30 @@ def test_realtime_run_keeps_its_period_and_accounts_for_every_cycle(tmp_path: Pa
     assert_no_second_sender(s)
 
 
+def test_cyclic_feedback_source_runs_the_robot_without_a_request(tmp_path: Path) -> None:
+    """``--feedback cyclic``: the firmware sends no RTR (the emulator answered none),
+    applies torque, and learns on the majority of its intervals from the drives' 5-ms
+    stream (two estimates per 5-ms sample window at T = 50 ms). Accounting, not
+    timing: every instant is counted once by reason, every coasted one is a late
+    sample."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[emulator]\nencoder_rate_ms = 5\n")
+    code, s = run_hil(RunOptions(mode="dual", seconds=5, clock="realtime", out=str(tmp_path / "r"),
+                                 progress=False, config=str(cfg),
+                                 extra_controller=("--feedback", "cyclic")))  # fmt: skip
+    assert code == 0, s["processes"]
+    ctl, emu = s["controller"], s["emulator"]
+    assert ctl["feedback"] == "cyclic" and ctl["config"]["feedback"] == "cyclic"
+    by = ctl["intervals"]["by_reason"]
+    assert sum(by.values()) == ctl["cycles"] > 50  # 100 deadlines; a stall may skip some
+    assert ctl["intervals"]["learnt"] == by["regular"] > ctl["cycles"] // 2, by
+    assert ctl["intervals"]["coasted"] == by["stale-sample"] == ctl["late_samples"]
+    assert emu["rtr_replies"] == 0 and "ENCODER_RIGHT" not in emu["rx_by_kind"]  # no request
+    assert ctl["max_abs_torque"] > 0.5 and min(emu["torque_commands"]) >= ctl["cycles"]
+    assert emu["cyclic"]["encoder_rate_ms"] == 5
+    assert emu["cyclic"]["estimate_pairs_on_schedule"] >= 5.0 / 0.005 * 0.5
+
+
 # ------------------------------------------------------------------ the CLI
 
 

@@ -29,6 +29,17 @@ FLOAT_COLUMNS = {"cost": 0.0, "final_error": PIN_ATOL_M, "max_torque": 0.0}
 #: 100 ms of wall time, so their count follows the run's duration) and Controller_Timing
 #: (the loop's measured lateness and compute time).
 WALL_CLOCK_IDS = ("001", "021", "204")
+#: The axes' encoder estimates: the lockstep exchange's pair per step, and the cyclic
+#: stream while the robot does not step (IDLE before closed loop and after the run,
+#: every 10 ms of wall time). Those repeat the reading of the instant the robot stands
+#: at (step 0, the last step: no noise is drawn again), so collapsing consecutive
+#: repeats leaves exactly the exchange (two steps never read alike: velocity noise).
+ENCODER_IDS = ("009", "029")
+
+
+def exchange(payloads: list[str]) -> list[str]:
+    """An encoder id's payloads without the wall-clock repeats of one instant."""
+    return [p for i, p in enumerate(payloads) if i == 0 or p != payloads[i - 1]]
 
 
 def _dualcan(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
@@ -118,7 +129,8 @@ def test_lockstep_frames_and_replay_verdict_are_pinned(tmp_path: Path) -> None:
     got, want = frames_by_id(out / "can.log"), _golden_frames()
     assert sorted(got) == sorted(want)
     for arb in sorted(set(want) - set(WALL_CLOCK_IDS)):
-        why = frames_differ(got[arb], want[arb], arb)
+        g = exchange(got[arb]) if arb in ENCODER_IDS else got[arb]
+        why = frames_differ(g, want[arb], arb)
         assert why is None, f"frames of id {arb} differ: {why}"
     verdict = json.loads(_dualcan("replay", "--json", str(out / "can.log")).stdout)
     assert verdict.pop("log") == str(out / "can.log")
@@ -158,3 +170,6 @@ def test_the_frame_pin_has_teeth(tmp_path: Path) -> None:
     assert frames_by_id(log) == {"001": ["00", "01"], "009": ["0102"]}
     log.write_text("(1.0) c 001#00 R\n(1.1) c 009#0102 R\n(1.2) c 001#02 R\n")
     assert frames_by_id(log) != {"001": ["00", "01"], "009": ["0102"]}
+    # the encoder stream's wall-clock repeats go, a changed or extra step does not
+    assert exchange(["01", "01", "01", "02", "03", "03"]) == ["01", "02", "03"]
+    assert exchange(["01", "02", "01"]) == ["01", "02", "01"]

@@ -1,0 +1,323 @@
+"""The emulator's cyclic messages, as an ODrive 0.5.x sends them: Heartbeat every
+``heartbeat_rate_ms`` and Get_Encoder_Estimates every ``encoder_rate_ms``, in every
+axis state, from the moment the node starts; 0 = off; bounded rates.
+
+Lockstep runs on a scripted bus and a fake clock (deterministic, so exact counts);
+realtime on python-can's virtual bus and the real clock (counts bounded by the
+absolute grid, which never sends two frames for one grid point).
+"""
+
+from __future__ import annotations
+
+import itertools
+import struct
+import threading
+import time
+import uuid
+from collections import deque
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.cli import main
+from hil.scenario import get_scenario, plant_config
+from plant_emulator.cyclic import RATE_MS_MAX, Periodic
+from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.physics.plant import Plant
+from protocol import codec
+from protocol.configtools import ConfigError
+
+HB, ENC = 0x01, 0x09
+IDLE, CLOSED_LOOP = 1, 8
+
+
+def _frame(node: int, cmd: int, data: bytes = b"") -> can.Message:
+    return can.Message(arbitration_id=node << 5 | cmd, data=data, is_extended_id=False)
+
+
+# ------------------------------------------------------------------- the schedule
+
+
+def test_periodic_is_an_absolute_grid_that_skips_rather_than_bursts() -> None:
+    p = Periodic(10.0)
+    sent = [t for t in (0.0, 0.004, 0.010, 0.0199, 0.020, 0.031) if p.due(t)]
+    assert sent == [0.0, 0.010, 0.020, 0.031]
+    assert p.next == pytest.approx(0.040)  # 0.031 was late: the grid stays on 10 ms
+    assert p.due(0.095) and p.next == pytest.approx(0.100)  # a stall: one frame, not six
+    assert not p.due(0.099) and p.sent == 5
+    off = Periodic(0.0)
+    assert not any(off.due(t) for t in (0.0, 1.0, 10.0)) and off.wait(0.0, 0.05) == 0.05
+
+
+def test_periodic_on_the_step_instants_of_lockstep() -> None:
+    """ODrive's schedule serviced at k·T only: 100 ms at T = 30 ms falls at 0, 120, 210,
+    300 ms: on average every 100 ms, never faster."""
+    p = Periodic(100.0)
+    due = [k for k in range(11) if p.due(k * 0.03)]
+    assert due == [0, 4, 7, 10]
+
+
+# -------------------------------------------------------------- lockstep, scripted
+
+
+class ScriptedBus:
+    """The bus of a lockstep emulator under a fake clock, with a scripted firmware:
+    it asks for closed loop at ``arm_at`` and answers each step's estimate pair with a
+    torque pair 1 ms later; at ``idle_at`` steps it sets both axes IDLE."""
+
+    def __init__(self, clock: list[float], arm_at: float, idle_at: int) -> None:
+        self.clock, self.arm_at, self.idle_at = clock, arm_at, idle_at
+        self.node: EmulatorNode | None = None
+        self.queue: deque[can.Message] = deque()
+        self.sent: list[tuple[float, int, int, bytes, tuple[int, int]]] = []
+        self.armed_asked = False
+        self.idled_at: float | None = None
+
+    def send(self, msg: can.Message) -> None:
+        node = self.node
+        assert node is not None
+        states = (node.axes[0].state, node.axes[1].state)
+        row = (self.clock[0], node.sim_step, msg.arbitration_id, bytes(msg.data), states)
+        self.sent.append(row)
+        if msg.arbitration_id == (1 << 5 | ENC) and node.stepping:
+            if node.sim_step >= self.idle_at and self.idled_at is None:
+                self.idled_at = self.clock[0]
+                for n in (0, 1):
+                    self.queue.append(_frame(n, 0x07, struct.pack("<I", IDLE)))
+                return
+            for n in (0, 1):
+                self.queue.append(_frame(n, 0x0E, struct.pack("<f", 0.5)))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if not self.armed_asked and self.clock[0] >= self.arm_at:
+            self.armed_asked = True
+            for n in (0, 1):
+                self.queue.append(_frame(n, 0x0B, struct.pack("<II", 1, 1)))
+                self.queue.append(_frame(n, 0x07, struct.pack("<I", CLOSED_LOOP)))
+        if self.queue:
+            self.clock[0] += 0.001
+            return self.queue.popleft()
+        self.clock[0] += max(timeout or 0.0, 1e-6)
+        return None
+
+
+def _lockstep(seconds_idle_after: float = 0.3, **cfg: object) -> ScriptedBus:
+    clock = [0.0]
+    bus = ScriptedBus(clock, arm_at=0.35, idle_at=20)
+    node = EmulatorNode(
+        bus,  # type: ignore[arg-type]
+        Plant(plant_config(get_scenario("paper"), 3)),
+        EmulatorNodeConfig(idle_exit=30.0, **cfg),  # type: ignore[arg-type]
+        log=lambda s: None,
+        clock=lambda: clock[0],
+    )
+    bus.node = node
+
+    orig = bus.recv
+
+    def recv(timeout: float | None = None) -> can.Message | None:
+        # IDLE again for a while after the run, then stop
+        if bus.idled_at is not None and clock[0] >= bus.idled_at + seconds_idle_after:
+            node.stop("test done")
+        return orig(timeout)
+
+    bus.recv = recv  # type: ignore[method-assign]
+    node.run()
+    return bus
+
+
+def _ids(bus: ScriptedBus, cmd: int, node: int, phase: str) -> list[tuple[float, int]]:
+    """(fake time, sim step) of the frames ``cmd`` of axis ``node`` in one phase."""
+    arm = next(t for t, *_, st in bus.sent if st == (CLOSED_LOOP, CLOSED_LOOP))
+    idled = bus.idled_at
+    assert idled is not None
+    out = []
+    for t, step, arb, _data, _st in bus.sent:
+        if arb != (node << 5 | cmd):
+            continue
+        where = "idle-before" if t < arm else ("closed-loop" if t <= idled else "idle-after")
+        if where == phase:
+            out.append((t, step))
+    return out
+
+
+def test_lockstep_cyclic_frames_per_axis_state() -> None:
+    bus = _lockstep()
+    for node in (0, 1):
+        # IDLE before closed loop (0 .. 0.35 s, wall clock): estimates every 10 ms,
+        # heartbeats every 100 ms, both from the first instant
+        enc = _ids(bus, ENC, node, "idle-before")
+        hb = _ids(bus, HB, node, "idle-before")
+        assert enc[0][0] == 0.0 and hb[0][0] == 0.0
+        assert len(enc) == 36 and len(hb) == 4
+        assert all(abs(b[0] - a[0] - 0.010) < 2e-3 for a, b in itertools.pairwise(enc))
+        # closed loop: one estimate per step (the step's sample: steps 0..20), heartbeats
+        # on the simulated clock, every 100 ms = every second step of T = 50 ms
+        enc = _ids(bus, ENC, node, "closed-loop")
+        assert [s for _, s in enc] == list(range(21))
+        hb_steps = [s for _, s in _ids(bus, HB, node, "closed-loop")]
+        assert hb_steps == list(range(0, 21, 2))
+        # IDLE after the run (0.3 s of wall clock): the stream goes on
+        enc = _ids(bus, ENC, node, "idle-after")
+        assert 29 <= len(enc) <= 31 and all(s == 20 for _, s in enc)
+        assert 2 <= len(_ids(bus, HB, node, "idle-after")) <= 4
+
+
+def test_lockstep_cyclic_frames_are_deterministic() -> None:
+    a, b = _lockstep(), _lockstep()
+    assert [s[1:] for s in a.sent] == [s[1:] for s in b.sent]
+
+
+def test_idle_estimates_report_the_step_sample_and_draw_no_noise() -> None:
+    """The estimates sent while IDLE report the robot as it stands with the reading of
+    step 0 itself: how many there were changes nothing of the run."""
+    a = _lockstep()
+    b = _lockstep(encoder_rate_ms=0)  # no IDLE estimates at all
+    enc = 1 << 5 | ENC
+
+    def steps(bus: ScriptedBus) -> list[bytes]:
+        return [d for _t, _s, arb, d, st in bus.sent if arb == enc and st == (8, 8)]
+
+    assert steps(a) == steps(b) and len(steps(a)) == 21
+    idle0 = {d for t, _s, arb, d, st in a.sent if arb == enc and st == (IDLE, IDLE) and t < 0.3}
+    assert idle0 == {steps(a)[0]}
+
+
+def test_rate_zero_is_off() -> None:
+    bus = _lockstep(heartbeat_rate_ms=0, encoder_rate_ms=0)
+    hb = [s for s in bus.sent if s[2] in (HB, 1 << 5 | HB)]
+    enc_idle = [s for s in bus.sent if s[2] in (ENC, 1 << 5 | ENC) and s[4] != (8, 8)]
+    enc_steps = [s for s in bus.sent if s[2] in (ENC, 1 << 5 | ENC) and s[4] == (8, 8)]
+    assert hb == [] and enc_idle == []
+    assert len(enc_steps) == 2 * 21  # the lockstep exchange itself stays
+
+
+# ------------------------------------------------------------------- realtime
+
+
+def test_realtime_cyclic_frames_from_the_start_in_every_state() -> None:
+    """On the wall clock: IDLE for 0.6 s, closed loop for 0.6 s. The schedule is an
+    absolute grid that sends at most one frame per grid point, so a window of D
+    seconds holds at most D/rate + 1 frames; a late wake-up (this machine is shared,
+    and the emulator shares this process) can only lose frames, so the lower bound
+    allows half lost. (Spacing itself is a figure, not a test: at load 14 on 2 cores
+    the median gap was seen at 16 ms.) Every frame sent is counted by the node."""
+    ch = f"cyc-{uuid.uuid4()}"
+    rx = can.Bus(interface="virtual", channel=ch)
+    tx = can.Bus(interface="virtual", channel=ch)
+    node = EmulatorNode(
+        can.Bus(interface="virtual", channel=ch),
+        Plant(plant_config(get_scenario("paper"), 0)),
+        EmulatorNodeConfig(clock="realtime", idle_exit=5.0, encoder_rate_ms=10),
+        log=lambda s: None,
+    )
+    t = threading.Thread(target=node.run, daemon=True)
+    got: list[tuple[float, int, int]] = []  # send stamp (wall), id, state
+    try:
+        t.start()
+        t_start = time.monotonic()
+
+        def collect(until: float, state: int) -> None:
+            feed = 0.0
+            while time.monotonic() < until:
+                if state == CLOSED_LOOP and time.monotonic() >= feed:  # the watchdog's
+                    feed = time.monotonic() + 0.02
+                    for n in (0, 1):
+                        tx.send(_frame(n, 0x0E, struct.pack("<f", 0.0)))
+                m = rx.recv(0.01)
+                while m is not None:
+                    got.append((m.timestamp, m.arbitration_id, state))
+                    m = rx.recv(0)
+
+        w_start = time.time()
+        collect(t_start + 0.6, IDLE)
+        for n in (0, 1):
+            tx.send(_frame(n, 0x0B, struct.pack("<II", 1, 1)))
+            tx.send(_frame(n, 0x07, struct.pack("<I", CLOSED_LOOP)))
+        t_cl = time.monotonic()
+        w_cl = time.time()
+        collect(t_cl + 0.6, CLOSED_LOOP)
+    finally:
+        node.stop()
+        t.join(5)
+        for b in (rx, tx):
+            b.shutdown()
+    assert node.axes[0].state == CLOSED_LOOP  # the second phase was in closed loop
+    for n in (0, 1):
+        for state, t0 in ((IDLE, w_start), (CLOSED_LOOP, w_cl + 0.05)):
+            enc = [r for r, arb, s in got if arb == (n << 5 | ENC) and s == state and r >= t0]
+            span = enc[-1] - enc[0]
+            assert 0.5 * span / 0.010 <= len(enc) - 1 <= span / 0.010 + 1, (state, len(enc))
+            assert enc[0] - t0 < 0.05  # from the start of the phase
+        hb = [r for r, arb, s in got if arb == (n << 5 | HB)]
+        assert hb[0] - w_start < 0.05  # from the start
+        assert 6 <= len(hb) <= 14  # 1.2 s at 100 ms, plus the one at arming
+    n_enc = sum(1 for _, arb, _ in got if arb == ENC)
+    assert node.cyclic_estimates == node.enc_wall.sent >= n_enc  # the last may be in flight
+    assert node.cyclic_estimates - n_enc <= 8  # sent while the test stopped it (<= 50 ms)
+
+
+# ------------------------------------------------------------------- the bounds
+
+
+@pytest.mark.parametrize("key", ["heartbeat_rate_ms", "encoder_rate_ms"])
+@pytest.mark.parametrize("value", [1e300, -1, float("nan"), float("inf"), RATE_MS_MAX + 1])
+def test_rates_are_bounded(key: str, value: float) -> None:
+    with pytest.raises(ConfigError, match=key):
+        EmulatorNodeConfig(**{key: value})  # type: ignore[arg-type]
+
+
+def _one_line(err: str, *needles: str) -> None:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in lines[0], err
+
+
+@pytest.mark.parametrize(
+    ("text", "needles"),
+    [
+        ("heartbeat_rate_ms = 1e300", ("emulator.heartbeat_rate_ms", "up to 1000")),
+        ("encoder_rate_ms = 1e300", ("emulator.encoder_rate_ms", "up to 1000")),
+        ("encoder_rate_ms = -10", ("emulator.encoder_rate_ms", "0 (off)")),
+        ("encoder_rate_ms = nan", ("emulator.encoder_rate_ms",)),
+        ('heartbeat_rate_ms = "100ms"', ("emulator.heartbeat_rate_ms",)),
+        ("heartbeat_period = 1e300", ("emulator.heartbeat_period", "renamed heartbeat_rate_ms")),
+        ("encoder_period = 0.01", ("emulator.encoder_period", "renamed encoder_rate_ms")),
+    ],
+)
+@pytest.mark.parametrize("command", [["emulator"], ["run", "--no-progress"]])
+def test_rate_keys_in_the_file_exit_2_with_one_line(
+    text: str, needles: tuple[str, ...], command: list[str], tmp_path: Path, capsys, monkeypatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[emulator]\n{text}\n")
+    assert main([*command, "--config", str(cfg)]) == 2
+    _one_line(capsys.readouterr().err, *needles)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_encoder_period_flag_is_the_rate_and_bounded(capsys) -> None:
+    assert main(["emulator", "--encoder-period", "1e300"]) == 2
+    _one_line(capsys.readouterr().err, "encoder_rate_ms", "up to 1000")
+
+
+def test_emulator_help_states_the_encoder_default(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["emulator", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "default: 10ms" in out and "(default: T)" not in out
+
+
+def test_the_summary_counts_the_cyclic_frames() -> None:
+    bus = _lockstep()
+    node = bus.node
+    assert node is not None
+    cyc = node.summary()["cyclic"]
+    assert isinstance(cyc, dict)
+    assert cyc["encoder_rate_ms"] == 10 and cyc["heartbeat_rate_ms"] == 100
+    n_hb = sum(1 for s in bus.sent if s[2] == HB)  # axis 0's heartbeats
+    assert cyc["heartbeats_on_schedule"] == n_hb
+    assert codec.AXIS_RIGHT == 0
