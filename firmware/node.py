@@ -161,8 +161,10 @@ class NodeConfig:
     #: rows of the per-estimate receive records (None: derived from ``record_capacity``,
     #: enough for both RTR replies per cycle plus cyclic estimates every 5 ms per axis)
     rx_record_capacity: int | None = None
-    #: realtime feedback: "rtr" (request both estimates at each deadline) or "cyclic" (the
-    #: newest of the drives' cyclic estimates, no request; docs/timing.md has the figures)
+    #: realtime feedback: "rtr" (request both estimates at each deadline; the default: right
+    #: with any encoder_rate_ms) or "cyclic" (the newest of the drives' cyclic estimates, no
+    #: request, no round trip; needs encoder_rate_ms <= 2 sample windows, e.g. 5 ms at
+    #: T = 50 ms; docs/timing.md "Feedback source" has both measured)
     feedback: Feedback = "rtr"
     #: the sample window (default min(T/4, 5 ms)): rtr replies must arrive within it
     #: after the deadline's request, a cyclic sample be taken within it of the deadline

@@ -74,8 +74,10 @@ def add_feedback_argument(p: argparse.ArgumentParser) -> None:
         "--feedback",
         choices=("rtr", "cyclic"),
         help="realtime feedback source: rtr (an RTR for both estimates at each deadline) or "
-        "cyclic (the newest of the drives' cyclic estimates, no request); default: [node] "
-        'feedback, rtr (docs/timing.md, "Feedback source")',
+        "cyclic (the newest of the drives' cyclic estimates, no request: no round trip, but "
+        "it needs the drives' encoder_rate_ms at most twice the sample window, e.g. 5 at "
+        "50ms); default: [node] feedback, rtr, right with any encoder_rate_ms "
+        '(docs/timing.md, "Feedback source", has both measured)',
     )
 
 

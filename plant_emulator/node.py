@@ -14,8 +14,8 @@ moment the node starts.
   the step's sample, and the cyclic encoder stream while the robot steps (the
   instants inside an interval are never observed). Heartbeats follow simulated
   time while stepping; whenever the robot does not step (before closed loop, after
-  it, and heartbeats also after no step for a heartbeat period) the cyclic frames
-  follow wall time, reporting the robot as it stands (docs/architecture.md,
+  it; heartbeats also whenever none went out for a heartbeat period of wall time)
+  the cyclic frames follow wall time, reporting the robot as it stands (docs/architecture.md,
   "Departures"). Same seed ⇒ the same frames while stepping, on any transport.
 * **realtime**: from the moment both axes are in closed loop the robot is integrated
   in wall time, one internal step h per tick on an absolute monotonic grid (ticks
@@ -472,10 +472,14 @@ class EmulatorNode:
 
     def _lockstep_heartbeats(self, now: float) -> None:
         """Lockstep, at each step instant: the heartbeats due on the simulated clock
-        (ODrive's schedule serviced at the instants k·T); wall-time ones wait a period."""
+        (ODrive's schedule serviced at the instants k·T). Each one sent puts the wall
+        clock's off by a period: wall-time heartbeats fill in only while simulated ones
+        are more than a period of wall time apart (a slow peer, or a lockstep slower
+        than real time: at T = 1 ms, 100 steps between heartbeats), because the
+        firmware watches heartbeats on its wall clock."""
         if self.hb_sim.due(self.sim_step * self.plant.cfg.T):
             self.send_heartbeats()
-        self.hb_wall.defer(now)
+            self.hb_wall.defer(now)
 
     def _run_lockstep(self) -> None:
         now = self.now()

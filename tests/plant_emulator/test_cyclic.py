@@ -73,6 +73,7 @@ class ScriptedBus:
         self.sent: list[tuple[float, int, int, bytes, tuple[int, int]]] = []
         self.armed_asked = False
         self.idled_at: float | None = None
+        self.step_s = 0.001  # the firmware's time per step (fake seconds)
 
     def send(self, msg: can.Message) -> None:
         node = self.node
@@ -96,15 +97,19 @@ class ScriptedBus:
                 self.queue.append(_frame(n, 0x0B, struct.pack("<II", 1, 1)))
                 self.queue.append(_frame(n, 0x07, struct.pack("<I", CLOSED_LOOP)))
         if self.queue:
-            self.clock[0] += 0.001
-            return self.queue.popleft()
+            msg = self.queue.popleft()
+            self.clock[0] += self.step_s if msg.arbitration_id & 0x1F == 0x0E else 0.001
+            return msg
         self.clock[0] += max(timeout or 0.0, 1e-6)
         return None
 
 
-def _lockstep(seconds_idle_after: float = 0.3, **cfg: object) -> ScriptedBus:
+def _lockstep(
+    seconds_idle_after: float = 0.3, step_s: float = 0.0005, **cfg: object
+) -> ScriptedBus:
     clock = [0.0]
     bus = ScriptedBus(clock, arm_at=0.35, idle_at=20)
+    bus.step_s = step_s
     node = EmulatorNode(
         bus,  # type: ignore[arg-type]
         Plant(plant_config(get_scenario("paper"), 3)),
@@ -162,6 +167,16 @@ def test_lockstep_cyclic_frames_per_axis_state() -> None:
         enc = _ids(bus, ENC, node, "idle-after")
         assert 29 <= len(enc) <= 31 and all(s == 20 for _, s in enc)
         assert 2 <= len(_ids(bus, HB, node, "idle-after")) <= 4
+
+
+def test_a_lockstep_slower_than_real_time_keeps_heartbeats_a_period_apart() -> None:
+    """Steps of 60 ms of wall time at T = 50 ms: the simulated heartbeats (every second
+    step) are 120 ms of wall time apart, more than the firmware's heartbeat clock
+    expects; wall-clock ones fill in, so no gap exceeds a period plus one step."""
+    bus = _lockstep(step_s=0.060)
+    hb = [t for t, _s, arb, _d, st in bus.sent if arb == HB and st == (8, 8)]
+    assert len(hb) > 11  # more than the 11 simulated ones of steps 0, 2, ..., 20
+    assert max(b - a for a, b in itertools.pairwise(hb)) <= 0.100 + 0.061
 
 
 def test_lockstep_cyclic_frames_are_deterministic() -> None:
