@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from firmware.core.config import ControllerConfig
 from firmware.core.controller import Controller
 from hil.replay.lockstep import replay_lockstep
-from hil.replay.log import ENC, TORQUE, ReplayInput, load_log, segment
+from hil.replay.log import ENC, TORQUE, ReplayInput, confirmed_at, load_log, segment
 from hil.replay.realtime import replay_realtime
 from hil.replay.settings import Settings, build_controller_config, node_limits, resolve_settings
 from hil.replay.steps import ReplayResult
@@ -71,12 +71,15 @@ def detect_clock(inp: ReplayInput, T: float) -> tuple[str, str]:
     """
     notes: list[str] = []
     start, end, stop = segment(inp.events, notes)
+    confirmed = confirmed_at(inp.events, start, end)  # the IDLE stream before: no step's
     new = [0, 0]
     strict = True
     times: list[float] = []
     for i in range(start, end):
         e = inp.events[i]
-        if e[0] == ENC and e[5]:
+        if i == confirmed:
+            new = [0, 0]
+        if e[0] == ENC and e[5] and i > confirmed:
             new[e[1]] += 1
         elif e[0] == TORQUE and e[1] == 0 and i > start and i not in stop:
             if new != [1, 1]:

@@ -14,9 +14,8 @@ from __future__ import annotations
 from typing import Any
 
 from firmware.core.controller import Controller
-from hil.replay.log import ENC, HEARTBEAT, TORQUE
+from hil.replay.log import ENC, TORQUE, confirmed_at
 from hil.replay.steps import ReplayResult, Step, run_core
-from protocol import codec
 
 
 def replay_lockstep(
@@ -36,24 +35,19 @@ def replay_lockstep(
     unanswered = 0
     extra = 0
     k = 0
-    # each axis' heartbeat said CLOSED_LOOP after the request (a log without heartbeats,
-    # e.g. filtered to the exchange, is taken as confirmed from the request on)
-    hb_logged = any(e[0] == HEARTBEAT for e in events[start:end])
-    closed = [not hb_logged, not hb_logged]
+    confirmed = confirmed_at(events, start, end)
     for i in range(end):
         e = events[i]
         code = e[0]
-        if code == HEARTBEAT and i > start and not (closed[0] and closed[1]):
-            closed[e[1]] = e[2] == codec.CLOSED_LOOP_CONTROL
-            if closed[0] and closed[1]:
-                used[0], used[1] = count[0], count[1]  # as the node: forget the IDLE ones
-        elif code == ENC:
+        if i == confirmed:
+            used[0], used[1] = count[0], count[1]  # as the node: forget the IDLE ones
+        if code == ENC:
             if not e[5]:
                 continue
             side = e[1]
             pos[side], vel[side] = e[2], e[3]
             count[side] += 1
-            if i > start and closed[0] and closed[1] and count[0] > used[0] and count[1] > used[1]:
+            if i > confirmed and count[0] > used[0] and count[1] > used[1]:
                 if pending is not None:
                     unanswered += 1  # its torques are missing from the log
                 used[0], used[1] = count[0], count[1]

@@ -187,6 +187,23 @@ class _Frames:
                 out.status_modes[codec.MODE_NAMES[st[1]]] += 1
 
 
+def confirmed_at(events: list[tuple[Any, ...]], start: int, end: int) -> int:
+    """The index of the heartbeat with which both axes had reported CLOSED_LOOP after
+    the request at ``start`` (``start`` if the log holds no heartbeats, e.g. filtered
+    to the exchange): as the firmware, estimates before it are the drives' cyclic
+    stream while IDLE, no step's sample."""
+    closed = [False, False]
+    seen = False
+    for i in range(start + 1, end):
+        e = events[i]
+        if e[0] == HEARTBEAT:
+            seen = True
+            closed[e[1]] = e[2] == codec.CLOSED_LOOP_CONTROL
+            if closed[0] and closed[1]:
+                return i
+    return end if seen else start
+
+
 def segment(events: list[tuple[Any, ...]], notes: list[str]) -> tuple[int, int, set[int]]:
     """(start, end, stop-torque indices) of the first run in the log."""
     start = next(

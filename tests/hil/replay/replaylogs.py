@@ -28,6 +28,7 @@ def synthetic_frames(
     pre_stop_pair: bool = True,
     bad_estimate_at: int | None = None,
     lose_torque_at: int | None = None,
+    idle_stream: int = 0,
 ) -> list[can.Message]:
     """A lockstep session as the firmware node produces it, torques from the real core.
 
@@ -35,6 +36,9 @@ def synthetic_frames(
     a slowly accelerating robot, then the next estimate pair and the safe stop (zero
     torques, IDLE). ``bad_estimate_at``: a NaN estimate the node drops, before the
     real one of that cycle. ``lose_torque_at``: that cycle's torque frames are lost.
+    ``idle_stream``: that many cyclic estimate pairs of the drives still IDLE logged
+    after the CLOSED_LOOP request, then both axes' heartbeats confirming closed loop
+    (the drives' stream from power-on: the emulator had not yet handled the request).
     """
     st, _ = resolve_settings("/nonexistent/x.log", mode="dual", seed=seed)
     ctrl = Controller(build_controller_config(st))
@@ -52,6 +56,15 @@ def synthetic_frames(
         out.append(msg(arb, codec.encode_input_torque(buf, 0.0), at()))
     for arb in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT):
         out.append(msg(arb, codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL), at()))
+    for j in range(idle_stream):
+        for arb in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT):
+            out.append(msg(arb, codec.encode_encoder_estimates(buf, 0.0, 0.0), at()))
+        if j == 0:
+            for arb in (codec.ID_HEARTBEAT_RIGHT, codec.ID_HEARTBEAT_LEFT):
+                out.append(msg(arb, codec.encode_heartbeat(buf, 0, codec.IDLE), at()))
+    if idle_stream:
+        for arb in (codec.ID_HEARTBEAT_RIGHT, codec.ID_HEARTBEAT_LEFT):
+            out.append(msg(arb, codec.encode_heartbeat(buf, 0, codec.CLOSED_LOOP_CONTROL), at()))
     pos = [0.0, 0.0]
     for k in range(n + 1):
         vel = (0.02 * k + 0.001 * math.sin(k), 0.019 * k)

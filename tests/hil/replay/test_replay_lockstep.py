@@ -12,7 +12,7 @@ import can
 import pytest
 from replaylogs import synthetic_frames, write_log
 
-from hil.replay.engine import replay
+from hil.replay.engine import detect_clock, replay
 from hil.replay.log import ReplayInput, load_log
 from hil.replay.settings import build_controller_config, resolve_settings
 
@@ -29,6 +29,18 @@ def test_start_up_and_safe_stop_torques_are_not_steps(tmp_path, pre_stop_pair):
     assert len(res.steps) == 30 and not res.mismatches
     assert [s.k for s in res.steps] == list(range(30))
     assert not res.notes, res.notes  # a normal end needs no comment
+
+
+@pytest.mark.parametrize("idle_stream", [1, 3])
+def test_the_drives_idle_stream_before_closed_loop_is_no_step(tmp_path, idle_stream):
+    """The drives broadcast estimates while IDLE; those logged after the request, before
+    both heartbeats confirmed closed loop, are not a step's (as the firmware), and the
+    log is still recognised as lockstep."""
+    frames = synthetic_frames(30, idle_stream=idle_stream)
+    res = replay_frames(tmp_path, frames)
+    assert len(res.steps) == 30 and not res.mismatches
+    inp = load_log(write_log(tmp_path / "s.log", frames), max_speed=200.0)
+    assert detect_clock(inp, 0.05)[0] == "lockstep"
 
 
 def test_a_dropped_estimate_does_not_make_a_cycle(tmp_path):
