@@ -39,7 +39,7 @@ from firmware.core.config import ControllerConfig
 from firmware.core.controller import Controller
 from hil.replay.instants import has_instants, replay_instants
 from hil.replay.lockstep import replay_lockstep
-from hil.replay.log import ENC, TORQUE, ReplayInput, load_log, segment
+from hil.replay.log import ENC, TORQUE, ReplayInput, confirmed_at, load_log, segment
 from hil.replay.realtime import replay_realtime
 from hil.replay.settings import Settings, build_controller_config, node_limits, resolve_settings
 from hil.replay.steps import ReplayResult, WiredCore
@@ -90,12 +90,15 @@ def detect_clock(inp: ReplayInput, T: float) -> tuple[str, str]:
     start, end, stop = segment(inp.events, notes)
     if has_instants(inp.events, start, end):
         return "realtime", "the firmware's Controller_Instant frames (its realtime loop)"
+    confirmed = confirmed_at(inp.events, start, end)  # the IDLE stream before: no step's
     new = [0, 0]
     strict = True
     times: list[float] = []
     for i in range(start, end):
         e = inp.events[i]
-        if e[0] == ENC and e[5]:
+        if i == confirmed:
+            new = [0, 0]
+        if e[0] == ENC and e[5] and i > confirmed:
             new[e[1]] += 1
         elif e[0] == TORQUE and e[1] == 0 and i > start and i not in stop:
             if new != [1, 1]:

@@ -2,17 +2,18 @@
 
 As :meth:`firmware.node.FirmwareNode._run_lockstep`, a cycle runs when a new, valid
 estimate of *both* axes has arrived (estimates that the node would drop, non-finite
-or out of range, do not count), on the newest values. The torque frames that follow
-are that step's. A cycle whose torques are not in the log (the log ends, or the
-firmware stopped first) is not a step. Bit-identical torques are expected: the core
-is pure and both sides round to float32.
+or out of range, do not count) after both axes' heartbeats confirmed closed loop
+(the drives' cyclic estimates while IDLE are no step's), on the newest values. The
+torque frames that follow are that step's. A cycle whose torques are not in the log
+(the log ends, or the firmware stopped first) is not a step. Bit-identical torques are
+expected: the core is pure and both sides round to float32.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from hil.replay.log import ENC, TORQUE
+from hil.replay.log import ENC, TORQUE, confirmed_at
 from hil.replay.steps import ReplayResult, Step, WiredCore, run_core
 
 
@@ -33,18 +34,19 @@ def replay_lockstep(
     unanswered = 0
     extra = 0
     k = 0
+    confirmed = confirmed_at(events, start, end)
     for i in range(end):
         e = events[i]
         code = e[0]
-        if i == start:  # the firmware's pre-flight consumed the estimates before it
-            used[0], used[1] = count[0], count[1]
+        if i == confirmed:  # as the node: the pre-flight's and the IDLE stream's
+            used[0], used[1] = count[0], count[1]  # estimates are no step's sample
         if code == ENC:
             if not e[5]:
                 continue
             side = e[1]
             pos[side], vel[side] = e[2], e[3]
             count[side] += 1
-            if i > start and count[0] > used[0] and count[1] > used[1]:
+            if i > confirmed and count[0] > used[0] and count[1] > used[1]:
                 if pending is not None:
                     unanswered += 1  # its torques are missing from the log
                 used[0], used[1] = count[0], count[1]

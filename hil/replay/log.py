@@ -24,7 +24,7 @@ import can
 from protocol import codec
 
 #: event codes of :class:`ReplayInput` ``events``
-ENC, TORQUE, AXIS_STATE, RTR, INSTANT, BAD_INSTANT = 0, 1, 2, 3, 4, 5
+ENC, TORQUE, AXIS_STATE, RTR, INSTANT, BAD_INSTANT, HEARTBEAT = 0, 1, 2, 3, 4, 5, 6
 _F32 = struct.Struct("<f")
 _U32 = struct.Struct("<I")
 
@@ -51,10 +51,11 @@ class ReplayInput:
 
     ``events``: ``(ENC, side, pos, vel, t, valid, digest)`` (``digest``:
     :func:`protocol.codec.sample_digest` of the payload), ``(TORQUE, side, bits, value,
-    t)``, ``(AXIS_STATE, side, requested_state, 0, t)``, ``(RTR, side, 0, 0, t)`` (a
-    remote request for the axis' encoder estimates), ``(INSTANT, deadline mod 2**16,
-    reason, flags, t, sample_right, sample_left)`` (the firmware's Controller_Instant),
-    ``(BAD_INSTANT, dlc, 0, 0, t)`` (one with the wrong length); side 0 right, 1 left.
+    t)``, ``(AXIS_STATE, side, requested_state, 0, t)``, ``(HEARTBEAT, side, state,
+    error, t)``, ``(RTR, side, 0, 0, t)`` (a remote request for the axis' encoder
+    estimates), ``(INSTANT, deadline mod 2**16, reason, flags, t, sample_right,
+    sample_left)`` (the firmware's Controller_Instant), ``(BAD_INSTANT, dlc, 0, 0, t)``
+    (one with the wrong length); side 0 right, 1 left.
     """
 
     events: list[tuple[Any, ...]] = field(default_factory=list)
@@ -177,6 +178,10 @@ class _Frames:
             bits = _U32.unpack_from(bytes(msg.data), 0)[0]
             out.torque_frames += 1
             ev.append((TORQUE, kind & 1, bits, bits_f32(bits), t))
+        elif kind == codec.HEARTBEAT_RIGHT or kind == codec.HEARTBEAT_LEFT:
+            hb = codec.decode_heartbeat(msg.data)
+            if hb is not None:
+                ev.append((HEARTBEAT, kind & 1, hb[1], hb[0], t))
         elif kind == codec.SET_AXIS_STATE_RIGHT or kind == codec.SET_AXIS_STATE_LEFT:
             state = codec.decode_set_axis_state(msg.data)
             if state is not None:
@@ -193,6 +198,23 @@ class _Frames:
             st = codec.decode_controller_status(msg.data)
             if st is not None and 0 <= st[1] < len(codec.MODE_NAMES):
                 out.status_modes[codec.MODE_NAMES[st[1]]] += 1
+
+
+def confirmed_at(events: list[tuple[Any, ...]], start: int, end: int) -> int:
+    """The index of the heartbeat with which both axes had reported CLOSED_LOOP after
+    the request at ``start`` (``start`` if the log holds no heartbeats, e.g. filtered
+    to the exchange): as the firmware, estimates before it are the drives' cyclic
+    stream while IDLE, no step's sample."""
+    closed = [False, False]
+    seen = False
+    for i in range(start + 1, end):
+        e = events[i]
+        if e[0] == HEARTBEAT:
+            seen = True
+            closed[e[1]] = e[2] == codec.CLOSED_LOOP_CONTROL
+            if closed[0] and closed[1]:
+                return i
+    return end if seen else start
 
 
 def segment(events: list[tuple[Any, ...]], notes: list[str]) -> tuple[int, int, set[int]]:

@@ -5,7 +5,10 @@ sampling interval adds, through M̄⁻¹, a velocity increment of ε_k ~ N(0, σ
 per interval. Random streams: the robot's parameters come from ``robot_seed``;
 disturbance and encoder noise from ``noise_seed``, drawn in a fixed order (two
 normals per interval for ε, two per encoder reading), so a run is reproducible
-whatever the transport.
+whatever the transport. A reading belongs to its instant: reading the same state
+again (a cyclic frame and a remote request at the same instant, the cyclic frames
+of a robot that is not being stepped) returns the same values and draws nothing,
+so how many frames report an instant never changes the random stream.
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ class Plant:
         self._n_per_T = round(cfg.T / cfg.h)
         self._td = (0.0, 0.0)  # disturbance torque τ_d of the current interval
         self.eps = (0.0, 0.0)  # ε of the current interval
+        self._z: tuple[float, float] | None = None  # the noise draws of this state
 
     def _draw_disturbance(self) -> None:
         s = self.cfg.eps_sigma
@@ -97,21 +101,28 @@ class Plant:
             self.steps += 1
         self.state = s
         self.t = self.steps * self.cfg.h
+        if n:
+            self._z = None
 
     def encoders(
         self, ratio: float = 1.0, cpr: int = 0, noise: bool = True
     ) -> tuple[float, float, float, float]:
         """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]), float32-valued: the wheels'
         encoders, or through a gearbox (``ratio``, ``cpr`` per motor turn) the motors'
-        (:func:`encoder_reading`). ``noise=False``: a reading off the run's grid that
-        draws no noise (the seeded noise stream stays the run's)."""
+        (:func:`encoder_reading`). The noise of the current state is drawn once (see
+        the module text), so asking again repeats the reading. ``noise=False``: a
+        reading off the run's grid that draws no noise (the seeded stream stays the
+        run's)."""
         if noise:
-            z0, z1 = self._rng.standard_normal(2)
+            z = self._z
+            if z is None:
+                z0, z1 = self._rng.standard_normal(2)
+                self._z = z = (float(z0), float(z1))
         else:
-            z0 = z1 = 0.0
+            z = (0.0, 0.0)
         s, enc = self.state, self.cfg.encoder
-        pr, vr = encoder_reading(s[3], s[5], enc, float(z0), ratio, cpr)
-        pl, vl = encoder_reading(s[4], s[6], enc, float(z1), ratio, cpr)
+        pr, vr = encoder_reading(s[3], s[5], enc, z[0], ratio, cpr)
+        pl, vl = encoder_reading(s[4], s[6], enc, z[1], ratio, cpr)
         return pr, pl, vr, vl
 
     def stop_wheels(self) -> None:
@@ -121,6 +132,7 @@ class Plant:
         s = self.state
         pose = tuple(v if math.isfinite(v) else 0.0 for v in s[:5])
         self.state = (*pose, 0.0, 0.0)  # type: ignore[assignment]
+        self._z = None
 
     @property
     def true_pose(self) -> tuple[float, float, float]:
