@@ -637,8 +637,11 @@ class FirmwareNode:
         (RTR Get_Motor_Error, Get_Encoder_Error), the bus voltage within the profile's
         vbus_min..vbus_max (RTR Get_Bus_Voltage_Current), an encoder estimate that
         answers this request and is finite (RTR Get_Encoder_Estimates); every wait at
-        most ``preflight_timeout``. Then the profile's limits (Set_Limits: vel_limit,
-        current_lim) go to both axes. ``preflight`` records what it found."""
+        most ``preflight_timeout``; with the realtime ``cyclic`` feedback source the
+        estimate is the drives' cyclic stream's, not requested (the loop will rely on
+        that stream, so that is what pre-flight checks). Then the profile's limits
+        (Set_Limits: vel_limit, current_lim) go to both axes. ``preflight`` records what
+        it found."""
         c = codec
         for s in (0, 1):
             self.preflight[s]["axis_error"] = self.hb_error[s]
@@ -650,7 +653,10 @@ class FirmwareNode:
         self.encoder_error = [None, None]
         self.bus_vi = [None, None]
         seen, bad = list(self.enc_count), list(self.enc_nonfinite)
+        streamed = self.cfg.clock == "realtime" and self.cfg.feedback == "cyclic"
         for cmd in _PREFLIGHT_GETS:
+            if streamed and cmd == c.CMD_GET_ENCODER_ESTIMATES:
+                continue
             for s in (0, 1):
                 self._send(self.m_get[cmd][s])
 

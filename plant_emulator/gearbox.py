@@ -49,9 +49,9 @@ class Gearbox:
         """The wheel's torque [N·m] for the motor's [N·m]: η·N·τ."""
         return self._k * motor_torque
 
-    def encoders(self, plant: Plant, noise: bool = True) -> tuple[float, float, float, float]:
+    def encoders(self, plant: Plant) -> tuple[float, float, float, float]:
         """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]) as the drives report them."""
-        return plant.encoders(self.ratio, self.cpr, noise)
+        return plant.encoders(self.ratio, self.cpr)
 
 
 def battery(hw: HardwareProfile, power: float) -> tuple[float, float]:

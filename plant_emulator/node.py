@@ -708,14 +708,15 @@ class EmulatorNode:
         """Answer a remote (RTR) request for Get_Encoder_Estimates of one axis, in motor
         units. Lockstep, once stepping: ignored (the node publishes by step; an extra
         pair would desync). Before the robot runs (the firmware's pre-flight) the wheels
-        rest and the reading draws no noise, so the run's seeded noise stream is the
-        same whoever asked."""
+        rest: the reading of the state the robot stands in, the same as the cyclic
+        stream's and the first step's (its noise is drawn once), so the run's seeded
+        noise stream is the same whoever asked."""
         if self.cfg.clock == "realtime" and self.armed:
             self._catch_up(self.now())
         elif self.cfg.clock == "lockstep" and self.armed:
             self.rtr_ignored += 1
             return
-        pr, pl, vr, vl = self.gearbox.encoders(self.plant, noise=self.armed)
+        pr, pl, vr, vl = self.gearbox.encoders(self.plant)
         msg = self._enc[side]
         codec.encode_encoder_estimates(msg.data, pl if side else pr, vl if side else vr)
         self._record_estimate(side, msg)
@@ -724,7 +725,7 @@ class EmulatorNode:
 
     def _send_cyclic_estimates(self) -> None:
         """Lockstep, while the robot does not step: both axes' estimates of the robot as
-        it stands (the same reading as the next step's sample: no noise is drawn)."""
+        it stands (the same reading as the next step's sample: no noise is drawn again)."""
         pr, pl, vr, vl = self.gearbox.encoders(self.plant)
         codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
         codec.encode_encoder_estimates(self._enc[1].data, pl, vl)

@@ -42,17 +42,41 @@ QUIET = 1.0  #: after SIGTERM: the log has not grown for this long: the bus is d
 
 class FramePlacer:
     """The instant k of each frame in lockstep: a step starts with the right axis'
-    encoder estimate (the emulator sends one pair per step), so a frame belongs to the
-    step of the last such estimate (0 before the first)."""
+    encoder estimate of the exchange (the emulator sends one pair per step), so a frame
+    belongs to the step of the last such estimate (0 before the first). The drives'
+    cyclic estimates while the axes are not in closed loop are no step's: as the
+    firmware (and replay), an estimate counts only once both heartbeats have reported
+    CLOSED_LOOP_CONTROL, and none after a request for IDLE."""
 
     def __init__(self) -> None:
         from protocol import codec
 
+        self._codec = codec
         self._enc_right = codec.ID_ENCODER_RIGHT
+        self._heartbeat = {codec.ID_HEARTBEAT_RIGHT: 0, codec.ID_HEARTBEAT_LEFT: 1}
+        self._set_state = {codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT}
+        self._closed = [False, False]
+        self._idle_requested = False
         self._count = 0
 
-    def place(self, arbitration_id: int, is_remote: bool) -> int:
-        if arbitration_id == self._enc_right and not is_remote:
+    def place(self, arbitration_id: int, is_remote: bool, data: bytes | bytearray = b"") -> int:
+        c = self._codec
+        side = self._heartbeat.get(arbitration_id)
+        if side is not None and not is_remote:
+            hb = c.decode_heartbeat(data)
+            if hb is not None:
+                self._closed[side] = hb[1] == c.CLOSED_LOOP_CONTROL
+        elif arbitration_id in self._set_state and not is_remote:
+            requested = c.decode_set_axis_state(data)
+            if requested == c.IDLE and self._count:
+                self._idle_requested = True
+        elif (
+            arbitration_id == self._enc_right
+            and not is_remote
+            and self._closed[0]
+            and self._closed[1]
+            and not self._idle_requested
+        ):
             self._count += 1
         return max(self._count - 1, 0)
 
@@ -115,7 +139,7 @@ class StreamRecording:
             if self.realtime:
                 k, t_ns = -1, round(msg.timestamp * 1e9)
             else:
-                k = self.placer.place(msg.arbitration_id, msg.is_remote_frame)
+                k = self.placer.place(msg.arbitration_id, msg.is_remote_frame, msg.data)
                 t_ns = round(k * self.period_ns)
             self.frames.log(self._vc.frame_message(msg, k), log_time=t_ns)
             self.n += 1

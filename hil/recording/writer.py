@@ -56,7 +56,7 @@ def frame_steps(
             mono = round(msg.timestamp * 1e9) - int(grid["clock_offset_ns"])
             k = max(k, math.floor((mono - int(grid["t0_ns"])) / (float(grid["T"]) * 1e9)))
         else:
-            k = lockstep.place(msg.arbitration_id, msg.is_remote_frame)
+            k = lockstep.place(msg.arbitration_id, msg.is_remote_frame, msg.data)
         yield msg, k
 
 

@@ -104,22 +104,16 @@ class Plant:
         if n:
             self._z = None
 
-    def encoders(
-        self, ratio: float = 1.0, cpr: int = 0, noise: bool = True
-    ) -> tuple[float, float, float, float]:
+    def encoders(self, ratio: float = 1.0, cpr: int = 0) -> tuple[float, float, float, float]:
         """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]), float32-valued: the wheels'
         encoders, or through a gearbox (``ratio``, ``cpr`` per motor turn) the motors'
         (:func:`encoder_reading`). The noise of the current state is drawn once (see
-        the module text), so asking again repeats the reading. ``noise=False``: a
-        reading off the run's grid that draws no noise (the seeded stream stays the
-        run's)."""
-        if noise:
-            z = self._z
-            if z is None:
-                z0, z1 = self._rng.standard_normal(2)
-                self._z = z = (float(z0), float(z1))
-        else:
-            z = (0.0, 0.0)
+        the module text), so asking again repeats the reading and the seeded noise
+        stream is the same whoever asks, and how often."""
+        z = self._z
+        if z is None:
+            z0, z1 = self._rng.standard_normal(2)
+            self._z = z = (float(z0), float(z1))
         s, enc = self.state, self.cfg.encoder
         pr, vr = encoder_reading(s[3], s[5], enc, z[0], ratio, cpr)
         pl, vl = encoder_reading(s[4], s[6], enc, z[1], ratio, cpr)

@@ -24,7 +24,8 @@ from protocol.hardware import HardwareProfile, load_profile
 
 
 class SilentEncoder(EmulatorNode):
-    """A drive whose encoder estimates never answer (an unplugged encoder)."""
+    """A drive whose encoder estimates never answer (an unplugged encoder; run with its
+    cyclic stream off, so that it is silent in every frame)."""
 
     def reply_rtr(self, side: int) -> None:
         if side == 1:
@@ -33,7 +34,8 @@ class SilentEncoder(EmulatorNode):
 
 
 class NanEncoder(EmulatorNode):
-    """A drive whose encoder estimate is NaN (a broken encoder)."""
+    """A drive whose encoder estimate is NaN (a broken encoder; run with its cyclic
+    stream off, so that the only estimate it gives is the NaN one)."""
 
     def reply_rtr(self, side: int) -> None:
         m = self._enc[side]
@@ -46,12 +48,14 @@ def _run(
     drive: HardwareProfile | None = None,
     left_node: int = codec.AXIS_LEFT,
     spoil: str | None = None,
+    encoder_rate_ms: float = 10.0,
 ) -> tuple[FirmwareNode, Sniffer]:
     """A lockstep firmware against an emulator on a virtual bus, 0.4 s of run."""
     ch = f"pf-{uuid.uuid4()}"
     hw = load_profile()
     plant = Plant(plant_config(get_scenario("paper"), 0))
-    emu = emulator(vbus(ch), plant, EmulatorNodeConfig(left_node=left_node, idle_exit=None),
+    emu = emulator(vbus(ch), plant, EmulatorNodeConfig(left_node=left_node, idle_exit=None,
+                                                encoder_rate_ms=encoder_rate_ms),
                    log=lambda s: None, hardware=drive or hw)  # fmt: skip
     if spoil == "motor":
         emu.axes[1].motor_error = 0x10000
@@ -106,9 +110,9 @@ def test_each_refusal_is_a_named_startup_fault_with_nothing_commanded(
     elif case == "voltage":
         kw["drive"] = dataclasses.replace(load_profile(), vbus_ocv=18.0)  # a flat battery
     elif case == "silent":
-        kw["emulator"] = SilentEncoder
+        kw["emulator"], kw["encoder_rate_ms"] = SilentEncoder, 0.0
     elif case == "nan":
-        kw["emulator"] = NanEncoder
+        kw["emulator"], kw["encoder_rate_ms"] = NanEncoder, 0.0
     fw, sniff = _run(**kw)  # type: ignore[arg-type]
     assert fw.fault == Fault.STARTUP and int(fw.fault) == 6
     assert fw.why.startswith(reason), fw.why

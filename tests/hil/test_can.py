@@ -294,7 +294,8 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(
 
 
 def test_rtr_feedback_source_requests_at_every_deadline() -> None:
-    """The other source, same accounting: one RTR pair per executed cycle."""
+    """The other source, same accounting: one RTR pair per executed cycle, and the
+    pre-flight's one before them."""
     ch = f"t-{uuid.uuid4()}"
     emu, et = _emulator(ch, clock="realtime")
     try:
@@ -307,4 +308,4 @@ def test_rtr_feedback_source_requests_at_every_deadline() -> None:
         emu.stop()
         et.join(5)
     assert node.summary()["feedback"] == "rtr"
-    assert emu.counts[codec.ENCODER_RIGHT] == emu.counts[codec.ENCODER_LEFT] == node.cycles
+    assert emu.counts[codec.ENCODER_RIGHT] == emu.counts[codec.ENCODER_LEFT] == node.cycles + 1

@@ -69,6 +69,11 @@ def _frames(path: Path) -> dict[int, list[tuple[float, ...]]]:
     return out
 
 
+def exchange(values: list[tuple[float, ...]]) -> list[tuple[float, ...]]:
+    """One axis' estimates without the consecutive repeats of one reading."""
+    return [v for i, v in enumerate(values) if i == 0 or v != values[i - 1]]
+
+
 def test_the_geared_frames_carry_the_motor_shaft(tmp_path: Path) -> None:
     """Lockstep runs over the bus: the geared run's estimates are N × the wheel's
     (turns, turns/s at the motor) and its torques 1/(N·η) of the wheel's."""
@@ -89,7 +94,9 @@ def test_the_geared_frames_carry_the_motor_shaft(tmp_path: Path) -> None:
         runs[name] = _frames(out / "can.log")
     n, eta = g.gear_ratio, g.gear_efficiency
     for arb in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT):
-        geared, direct = np.array(runs["geared"][arb]), np.array(runs["direct"][arb])
+        # the exchange: the cyclic stream's wall-clock repeats of one standing instant
+        # (before closed loop and after the run) collapse into it
+        geared, direct = (np.array(exchange(runs[r][arb])) for r in ("geared", "direct"))
         assert geared.shape == direct.shape and len(geared) >= 60
         assert np.abs(direct[:, 1]).max() > 0.1  # the wheels turn
         np.testing.assert_allclose(geared, n * direct, rtol=1e-4, atol=1e-4)

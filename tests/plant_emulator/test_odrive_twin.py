@@ -14,10 +14,11 @@ import cantools
 import pytest
 from support import msg, vbus
 
-from hil.scenario import get_scenario, plant_config
+from hil.scenario import get_scenario, plant_config, with_fields
 from plant_emulator.gearbox import Gearbox, battery
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
+from plant_emulator.physics.sensors import EncoderConfig
 from protocol import codec
 from protocol.hardware import HardwareProfile, load_profile
 
@@ -166,9 +167,10 @@ def test_set_limits_changes_the_axis_limits_as_odrive_does() -> None:
 def test_the_wire_is_the_motor_shaft_through_the_gearbox() -> None:
     hw = load_profile()
     gear = Gearbox(hw)
-    plant = Plant(plant_config(get_scenario("paper"), 0))
+    exact = with_fields(get_scenario("paper"), encoder=EncoderConfig(vel_noise=0.0))
+    plant = Plant(plant_config(exact, 0))
     plant.state = (0.0, 0.0, 0.0, 1.0, -2.0, 3.0, -1.5)  # type: ignore[assignment]
-    pr, _pl, vr, vl = gear.encoders(plant, noise=False)
+    pr, _pl, vr, vl = gear.encoders(plant)
     # positions in motor turns quantised by encoder_cpr at the motor, speeds in turns/s
     assert pr == pytest.approx(10 * 1.0 / (2 * math.pi), abs=1 / 8192)
     assert pr * 8192 == round(pr * 8192)
@@ -179,7 +181,7 @@ def test_the_wire_is_the_motor_shaft_through_the_gearbox() -> None:
     # the identity without a profile: the wheel encoder, exactly as the paper's sim
     plant2 = Plant(plant_config(get_scenario("paper"), 0))
     plant2.state = plant.state
-    assert Gearbox(None).encoders(plant2, noise=False) == plant2.encoders(noise=False)
+    assert Gearbox(None).encoders(plant2) == plant2.encoders()
 
 
 def test_the_battery_sags_with_the_power_drawn() -> None:
