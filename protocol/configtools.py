@@ -221,7 +221,9 @@ def check_seconds(seconds: float, T: float, where: str = "seconds") -> float:
     Shorter runs have no control step to report (cost and final error undefined);
     longer ones overflow the step counts and the preallocated records.
     """
-    if not math.isfinite(seconds) or seconds > MAX_SECONDS:
+    if not math.isfinite(seconds):
+        raise ConfigError(f"{where}: expected a finite number of seconds, got {seconds!r}")
+    if seconds > MAX_SECONDS:
         raise ConfigError(f"{where}: expected at most {MAX_SECONDS:g} s (24 h), got {seconds!r}")
     if not seconds >= T * (1.0 - 1e-9):
         raise ConfigError(f"{where}: expected at least one period (T = {T:g} s), got {seconds!r}")

@@ -24,7 +24,7 @@ ARGS = {
     "controller": ["controller"],
     "emulator": ["emulator"],
 }
-BAD = {"1e308": "at most 86400 s", "inf": "at most", "86401": "at most",
+BAD = {"1e308": "at most 86400 s", "inf": "a finite number", "86401": "at most",
        "1e-9": "at least one period", "0.049": "at least one period"}  # fmt: skip
 
 
