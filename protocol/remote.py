@@ -265,8 +265,9 @@ class _RelayProtocol(RemoteServerProtocol):  # type: ignore[misc]
             token, given if isinstance(given, str) else None
         ):
             exc = RemoteServerError(
-                "this bus needs its token: $DUALCAN_BUS_TOKEN(_FILE) or bus config token "
-                "(docs/protocol.md)"
+                "this bus needs its token, as python-can's config key token "
+                "(can.Bus(interface='remote', channel=URL, token=...), or token = ... in "
+                "can.ini), read from the server's 0600 token file (docs/protocol.md)"
             )
             self.terminate(exc)
             raise exc

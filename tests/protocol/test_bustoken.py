@@ -51,8 +51,10 @@ def test_remote_refuses_a_client_without_the_token_and_serves_one_with_it(server
 
     url = server.url
     # python-can-remote's own client sends no token: refused before any frame
-    with pytest.raises(WebsocketClosed, match="needs its token"):
+    with pytest.raises(WebsocketClosed, match="needs its token") as refused:
         can_remote.RemoteBus(url)
+    # ... and is told what this client can do: the config key (it reads no env variable)
+    assert "token=" in str(refused.value) and "$DUALCAN" not in str(refused.value)
     with pytest.raises(WebsocketClosed, match="needs its token"):
         can_remote.RemoteBus(url, token="not-the-token")
     with pytest.raises(RemoteError, match="HTTP 401"):  # a wrong token in the upgrade
