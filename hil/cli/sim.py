@@ -90,7 +90,7 @@ def _result_line(res: TrialResult, scenario: str, seconds: float) -> str:
     """``dual seed 0 on paper, 20 s: cost ...``, with saturation, divergence, fault."""
     sat = res.saturated_steps
     return (
-        f"{res.mode} seed {res.seed} on {scenario}, {seconds:.0f} s: "
+        f"{res.mode} seed {res.seed} on {scenario}, {seconds:g} s: "
         f"cost {res.cost:.2f}  final error {res.final_error:.4f}  "
         f"max |tau| {res.max_torque:.2f} N·m  wall {res.wall_time:.2f} s"
         + (

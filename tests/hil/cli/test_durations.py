@@ -73,6 +73,8 @@ def test_the_bounds_themselves_are_accepted(capsys) -> None:
     """One period (one step, a defined cost) and the ceiling's check itself."""
     assert main(["sim", "--seconds", "0.05", "--json"]) == 0
     assert '"seconds": 0.05' in capsys.readouterr().out
+    assert main(["sim", "--seconds", "0.05"]) == 0  # the text line names the length given
+    assert "on paper, 0.05 s: cost" in capsys.readouterr().out
     from protocol.configtools import check_seconds
 
     assert check_seconds(MAX_SECONDS, 0.05) == MAX_SECONDS
