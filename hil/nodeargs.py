@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import re
 import signal
-import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -102,9 +101,8 @@ def live_port(port: int | None) -> int | None:
 
     why = None if 0 <= port <= 65535 else f"expected a port 0..65535, got {port}"
     why = why or viz_available()
-    if why is not None:
-        print(f"dualcan: error: --live: {why}", file=sys.stderr)
-        raise SystemExit(2)
+    if why is not None:  # named by the command (exit 2, one line)
+        raise ConfigError(f"--live: {why}")
     return port
 
 

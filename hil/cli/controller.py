@@ -173,15 +173,13 @@ def _live_checked(args: argparse.Namespace) -> int | None:
     if args.live is None:
         return None
     from hil.nodeargs import live_port
+    from protocol.configtools import ConfigError
 
     port = live_port(args.live)
     if not args.interface or not args.channel or args.interface == "virtual":
-        print(
-            "dualcan: error: --live needs a bus another process can open "
-            "(--interface and --channel, not virtual)",
-            file=sys.stderr,
+        raise ConfigError(
+            "--live needs a bus another process can open (--interface and --channel, not virtual)"
         )
-        raise SystemExit(2)
     return port
 
 

@@ -281,4 +281,5 @@ def test_live_usage_errors_are_one_line_and_exit_2(argv: list[str], says: str) -
     p = subprocess.run([sys.executable, "-m", "hil", *argv], capture_output=True, text=True,
                        env=child_env(), timeout=120)  # fmt: skip
     assert p.returncode == 2
-    assert p.stderr.strip().splitlines() == [f"dualcan: error: {says}"]
+    # named by its command, as every other usage error
+    assert p.stderr.strip().splitlines() == [f"dualcan {argv[0]}: error: {says}"]
