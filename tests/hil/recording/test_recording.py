@@ -63,7 +63,8 @@ def test_channels_schemas_and_encodings_are_the_documented_ones(lockstep_run: Pa
         vc.T_TRUTH: ("dualcan.TruthStep", "jsonschema", "json"),
     }  # fmt: skip
     for m in DBC.messages:
-        if m.signals:
+        # Controller_Instant is sent in realtime only (its DBC comment): none in lockstep
+        if m.signals and m.name != "Controller_Instant":
             want[f"/can/{m.name}"] = (f"dualcan.{m.name}", "jsonschema", "json")
     assert got == want
     counts = summ.statistics.channel_message_counts
@@ -183,10 +184,10 @@ def test_without_the_extra_the_run_says_why(
     assert rec == {"written": False, "reason": MISSING_EXTRA}
     assert not (tmp_path / "run.mcap").exists()
     from hil.nodeargs import live_port
+    from protocol.configtools import ConfigError
 
-    with pytest.raises(SystemExit) as exc:
+    with pytest.raises(ConfigError, match=r"--live: .*viz"):  # exit 2, named by its command
         live_port(0)
-    assert exc.value.code == 2
 
 
 def test_sim_out_writes_a_recording_too(tmp_path: Path) -> None:
