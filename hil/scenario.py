@@ -61,6 +61,9 @@ class Scenario:
     p0_g: float = 0.0125  #: prior variance of ĝ1, ĝ2 (P_0): [controller.estimator]
     w0_sigma_f: float = 0.02  #: std of the random initial RBF weights ŵ0 (§IV)
     w0_sigma_g: float = 0.05  #: std of the random initial ĝ1, ĝ2 in ŵ0 (§IV)
+    #: prior mean w̄0 of ĝ1, ĝ2 (ŵ0's ĝ is drawn about it); (0, 0): no prior
+    #: knowledge (§IV). Another value is a prior *belief* about Ĝ, right or wrong
+    g_mean: tuple[float, float] = (0.0, 0.0)
     torque_limit: float | None = None  #: clip each wheel torque to ± this [N·m]; unset: none
     #: law (7) of TNA knows the friction model's form and nominal coefficients;
     #: false: its friction terms are zero (§IV lists no nominal friction)
@@ -167,6 +170,8 @@ def controller_config(sc: Scenario, mode: Mode, seed: int, **overrides: Any) -> 
         estimator=EstimatorConfig(
             p0_f=sc.p0_f,
             p0_g=sc.p0_g,
+            g1_mean=sc.g_mean[0],
+            g2_mean=sc.g_mean[1],
             w0_sigma_f=sc.w0_sigma_f,
             w0_sigma_g=sc.w0_sigma_g,
             R_eps=sc.R_eps,

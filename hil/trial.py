@@ -97,8 +97,8 @@ def run_trial(
     else:
         sc = scenario if seconds is None else with_fields(scenario, seconds=seconds)
     over = dict(controller_overrides or {})
-    if hardware is not None:
-        over["torque_limit"] = _limit_under(hardware, over.get("torque_limit"))
+    if hardware is not None:  # the scenario's own limit, if any, checked against the drives'
+        over["torque_limit"] = _limit_under(hardware, over.get("torque_limit", sc.torque_limit))
     ccfg = controller_config(sc, mode, seed, **over)
     from firmware.core.controller import Controller  # filterpy/scipy: only when a trial runs
 

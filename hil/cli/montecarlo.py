@@ -94,10 +94,12 @@ def _run_design(args: argparse.Namespace) -> int:
     from hil.montecarlo.design_run import run_design
     from hil.montecarlo.executors import make_executor, shutdown_executor
     from hil.montecarlo.options import build_design_run
+    from hil.nodeargs import drive_limits_line
 
     drun, out = build_design_run(args)
     for c in drun.cells:
         drun.campaign(c).check()
+    print(drive_limits_line(drun.hardware))
     ex, close, how = make_executor(args.workers, args.scheduler)
     n = len(drun.cells) * drun.trials * len(drun.modes)
     print(

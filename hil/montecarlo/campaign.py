@@ -199,10 +199,9 @@ class Campaign:
 
         for mode, value in self.variants():
             over = self.overrides_for(mode, value)
-            if self.hardware is not None:
-                over["torque_limit"] = firmware_torque_limit(
-                    self.hardware, over.get("torque_limit")
-                )
+            if self.hardware is not None:  # as hil.trial.run_trial: the scenario's own too
+                asked = over.get("torque_limit", self.scenario_for(value).torque_limit)
+                over["torque_limit"] = firmware_torque_limit(self.hardware, asked)
             controller_config(
                 self.scenario_for(value),
                 mode,  # type: ignore[arg-type]  # one of MODES, checked by the CLI

@@ -18,6 +18,7 @@ campaign alone (tested), so ``--resume`` and every executor work per cell.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
@@ -32,7 +33,8 @@ from hil.montecarlo.campaign import (
     scenario_mapping,
 )
 from hil.scenario import SCENARIOS, Scenario, get_scenario
-from protocol.configtools import ConfigError
+from protocol.configtools import ConfigError, from_mapping
+from protocol.hardware import HardwareProfile
 
 DESIGN = "design.json"
 
@@ -166,13 +168,15 @@ def cell_scenario(design: Design, base: Scenario, levels: Sequence[int]) -> Scen
 
 @dataclass(frozen=True)
 class DesignRun:
-    """What one design campaign runs: the design on a base scenario."""
+    """What one design campaign runs: the design on a base scenario, every cell
+    through the same drive limits (``hardware``; None: none, as in the paper)."""
 
     design: Design
     base: Scenario
     trials: int = 10
     modes: tuple[str, ...] = DEFAULT_MODES
     seed: int = 0
+    hardware: HardwareProfile | None = None
     cells: tuple[tuple[int, ...], ...] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -181,7 +185,13 @@ class DesignRun:
     def campaign(self, levels: Sequence[int]) -> Campaign:
         """The cell's campaign: what ``dualcan montecarlo`` would run for it alone."""
         sc = cell_scenario(self.design, self.base, levels)
-        return Campaign(scenario=sc, trials=self.trials, modes=self.modes, seed=self.seed)
+        return Campaign(
+            scenario=sc,
+            trials=self.trials,
+            modes=self.modes,
+            seed=self.seed,
+            hardware=self.hardware,
+        )
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -190,6 +200,7 @@ class DesignRun:
             "trials": self.trials,
             "modes": list(self.modes),
             "seed": self.seed,
+            "hardware": None if self.hardware is None else dataclasses.asdict(self.hardware),
             "cells": [cell_id(c) for c in self.cells],
         }
 
@@ -201,6 +212,9 @@ class DesignRun:
             trials=int(data["trials"]),
             modes=tuple(data["modes"]),
             seed=int(data["seed"]),
+            hardware=None
+            if data.get("hardware") is None
+            else from_mapping(HardwareProfile, data["hardware"], "hardware"),
         )
 
 
@@ -257,7 +271,65 @@ def claims_design() -> Design:
     )
 
 
-DESIGNS: dict[str, Callable[[], Design]] = {"claims": claims_design}
+def nominal_g(T: float = 0.05) -> tuple[float, float]:
+    """g1, g2 of the nominal robot's G = T·M̄⁻¹ (10): what a right prior believes."""
+    from firmware.core import tna
+    from firmware.core.config import Geometry, NominalDynamics
+    from plant_emulator.physics.params import RobotParams
+
+    p = RobotParams()
+    nd = NominalDynamics(d=p.d, m_c=p.m_c, m_w=p.m_w, I_c=p.I_c, I_w=p.I_w, I_m=p.I_m)
+    _, G = tna.f_and_G(Geometry(b=p.b, r=p.r), nd, T, 0.0, 0.0)
+    return float(G[0]), float(G[1])
+
+
+#: The initial pose of the mechanism design's large initial error: 4.24 m behind the
+#: reference's start (origin, 45°) on its line, heading 90° off it (error norm 4.52).
+FAR_POSE = (-3.0, -3.0, -0.7853981633974483)
+#: P0 of ĝ that claims to know Ĝ: 1e-6 (σ = 0.001, 1 % of g1) is 70 × below what one
+#: saturated step at 12 N·m teaches, R_ε/τ² = 0.0104/144 = 7e-5.
+CONFIDENT_P0_G = 1e-6
+
+
+def mechanism_design() -> Design:
+    """Certainty equivalence on confidently wrong estimates (docs/reproduction.md,
+    "The mechanism"): the sign of the prior Ĝ, how sure the prior is, and an initial
+    error that takes the wheels out of χ_f; full 2³ on ``paper-literal``."""
+    g1, g2 = nominal_g(SCENARIOS["paper-literal"].T)
+    return Design(
+        name="mechanism",
+        half=False,
+        base="paper-literal",
+        factors=(
+            Factor(
+                "g_prior",
+                {"g_mean": (g1, g2)},
+                {"g_mean": (-g1, -g2)},
+                "nominal",
+                "wrong sign",
+            ),
+            Factor(
+                "p0_g",
+                {"p0_g": 0.1, "w0_sigma_g": 0.0},
+                {"p0_g": CONFIDENT_P0_G, "w0_sigma_g": 0.0},
+                "honest 0.1",
+                f"confident {CONFIDENT_P0_G:g}",
+            ),
+            Factor(
+                "initial_error",
+                {"initial_pose": SCENARIOS["paper-literal"].initial_pose},
+                {"initial_pose": FAR_POSE},
+                "1.06",
+                "4.52 (leaves chi_f)",
+            ),
+        ),
+    )
+
+
+DESIGNS: dict[str, Callable[[], Design]] = {
+    "claims": claims_design,
+    "mechanism": mechanism_design,
+}
 
 
 def load_design(text: str) -> Design:

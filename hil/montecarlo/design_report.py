@@ -41,7 +41,8 @@ def _short_of_trials(trials: int) -> list[str]:
 
 
 def _cell_line(c: Mapping[str, Any]) -> str:
-    """One cell: each ordering's verdict and z (n/a below its trials), power, divergences."""
+    """One cell: each ordering's verdict and z (n/a below its trials), power, divergences,
+    every mode's peak torque."""
     o = c["orderings"]
     cols = []
     for name in ORDERINGS:
@@ -53,8 +54,10 @@ def _cell_line(c: Mapping[str, Any]) -> str:
             cols.append(f"{'':>13}")
     det = "/".join(_detect(c["diff"][m]["detectable"]) for m in OTHERS if m in c["diff"])
     dv = "/".join(str(c["diverged"].get(m, 0)) for m in ("hce", "cautious", "dual", "tna"))
-    peak = c["max_torque"].get("hce", math.nan)
-    return f"{c['cell']:<8} " + " ".join(cols) + f"   {det:<24} {dv:<17} {peak:8.0f}"
+    peak = "/".join(
+        f"{c['max_torque'].get(m, math.nan):.0f}" for m in ("hce", "cautious", "dual", "tna")
+    )
+    return f"{c['cell']:<8} " + " ".join(cols) + f"   {det:<24} {dv:<17} {peak}"
 
 
 def format_design_table(summary: Mapping[str, Any]) -> str:
@@ -85,7 +88,7 @@ def format_design_table(summary: Mapping[str, Any]) -> str:
         "",
         f"{'cell':<8} "
         + " ".join(f"{SHORT[o]:>13}" for o in ORDERINGS)
-        + "   detect c/t/h            diverged h/c/d/t  peak tau hce",
+        + "   detect c/t/h            diverged h/c/d/t  peak tau h/c/d/t",
     ]
     lines += [_cell_line(c) for c in summary["cells"]]
     lines += [
@@ -174,7 +177,7 @@ def format_divergences(div: Mapping[str, Any]) -> str:
             )
     lines.append(
         f"  {'cell':<8}{'trial':>6} {'mode':<9}{'cost':>9}{'div at s':>9}  true g1,g2    "
-        "g1 sign  to g1>0  tau peak (at s)  left chi_f at s (steps)  max|nu|"
+        "g1 sign  to g1>0  tau peak (at s)  left chi_f at s (steps)  max|nu|  max err  fault"
     )
     for t in div["trials"]:
         at = "-" if t["diverged_at_s"] is None else f"{t['diverged_at_s']:.2f}"
@@ -185,6 +188,7 @@ def format_divergences(div: Mapping[str, Any]) -> str:
             f"{t['steps_to_positive_g1']!s:>7}  {t['torque_peak']:8.0f} "
             f"({t['torque_peak_at_s']:.2f})"
             f"  {left:>8} ({t['steps_outside_chi_f']})  {t['max_abs_nu']:8.1f}"
+            f"  {t.get('max_error', math.nan):7.2f}  {t.get('fault') or '-'}"
         )
     return "\n".join(lines)
 

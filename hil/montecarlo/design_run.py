@@ -38,7 +38,9 @@ def _prepare(run: DesignRun, out: Path, resume: bool) -> None:
     if resume:
         if not path.exists():
             raise ConfigError(f"--resume: {out} has no {DESIGN}; nothing to resume")
-        saved = json.loads(path.read_text(encoding="utf-8"))
+        # read back through DesignRun: a field added since the design was saved
+        # takes its default, as the code that ran it had it
+        saved = DesignRun.from_json(json.loads(path.read_text(encoding="utf-8"))).to_json()
         mine = run.to_json()
         diff = sorted(k for k in mine if k != "trials" and saved.get(k) != mine[k])
         if diff:

@@ -242,7 +242,8 @@ def divergences(
                 picked.append(best)
     trials = []
     for cid, r in picked:
-        d = diagnose(camps[cid][1].scenario, r["mode"], int(r["seed"]))  # type: ignore[arg-type]
+        camp = camps[cid][1]
+        d = diagnose(camp.scenario, r["mode"], int(r["seed"]), hardware=camp.hardware)  # type: ignore[arg-type]
         d["cell"] = cid
         d["trial"] = int(r["trial"])
         trials.append(d)

@@ -3,7 +3,9 @@
 Reruns the trial with its series recorded (:func:`hil.trial.run_trial`) and reports
 the sign of Ĝ's diagonal ĝ1 in the first steps (a wrong sign turns the torque
 around), how many steps ĝ1 took to become positive, the torque peak and when,
-and whether (and when) the wheel rates left the RBF network's compact set χ_f.
+whether (and when) the wheel rates left the RBF network's compact set χ_f, the
+largest pose-error norm (how far the robot strayed) and the fault, if any (a
+drive's overspeed trip under a hardware profile).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from firmware.core.config import Geometry, Mode, NominalDynamics
 from hil.scenario import Scenario, plant_config
 from hil.trial import run_trial
 from plant_emulator.physics.plant import Plant
+from protocol.hardware import HardwareProfile
 
 
 def true_g(sc: Scenario, seed: int) -> tuple[float, float]:
@@ -28,9 +31,12 @@ def true_g(sc: Scenario, seed: int) -> tuple[float, float]:
     return float(G[0]), float(G[1])
 
 
-def diagnose(sc: Scenario, mode: Mode, seed: int, first: int = 5) -> dict[str, Any]:
-    """What happened in trial ``seed`` of ``mode`` on ``sc`` (see the module doc)."""
-    res = run_trial(mode, seed, scenario=sc, record=True)
+def diagnose(
+    sc: Scenario, mode: Mode, seed: int, first: int = 5, hardware: HardwareProfile | None = None
+) -> dict[str, Any]:
+    """What happened in trial ``seed`` of ``mode`` on ``sc`` (see the module doc), run
+    through the drive limits of ``hardware`` as the campaign ran it."""
+    res = run_trial(mode, seed, scenario=sc, record=True, hardware=hardware)
     S = res.series
     assert S is not None
     g = S["g_hat"]
@@ -57,4 +63,6 @@ def diagnose(sc: Scenario, mode: Mode, seed: int, first: int = 5) -> dict[str, A
         "left_chi_f_at_s": float(outside[0] * sc.T) if outside.size else None,
         "steps_outside_chi_f": int(outside.size),
         "max_abs_nu": float(np.abs(nu).max()) if nu.size else math.nan,
+        "max_error": float(S["err"].max()) if S["err"].size else math.nan,
+        "fault": res.fault,
     }

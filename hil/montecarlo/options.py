@@ -77,6 +77,8 @@ def build_campaign(args: argparse.Namespace) -> tuple[Campaign, Path]:
 
 def build_design_run(args: argparse.Namespace) -> tuple[DesignRun, Path]:
     """The design run of ``--design`` (the saved one on ``--resume``) and its folder."""
+    from hil.nodeargs import hardware_profile
+
     if args.sweep or args.config:
         raise ConfigError("--design: --sweep and --config do not combine with a design")
     modes = tuple(m.strip().lower() for m in args.modes.split(",")) if args.modes else None
@@ -93,6 +95,9 @@ def build_design_run(args: argparse.Namespace) -> tuple[DesignRun, Path]:
             trials=args.trials if args.trials is not None else saved.trials,
             modes=modes or saved.modes,
             seed=args.seed if args.seed is not None else saved.seed,
+            hardware=hardware_profile(args, drive_facing=False)
+            if args.hardware
+            else saved.hardware,
         )
         return run, Path(args.out)
     design = load_design(args.design)
@@ -102,6 +107,7 @@ def build_design_run(args: argparse.Namespace) -> tuple[DesignRun, Path]:
         trials=args.trials if args.trials is not None else DEFAULT_DESIGN_TRIALS,
         modes=modes or DEFAULT_MODES,
         seed=args.seed if args.seed is not None else 0,
+        hardware=hardware_profile(args, drive_facing=False),
     )
     if "dual" not in run.modes:
         raise ConfigError("--modes: a design compares every mode with dual; include dual")
