@@ -16,6 +16,10 @@ from hil.montecarlo.design_stats import ORDERINGS, OTHERS, analyse, divergences
 from hil.montecarlo.outputs import dump_json
 from hil.montecarlo.stats import MIN_TRIALS_SPREAD, MIN_TRIALS_VARIANCE, MIN_TRIALS_Z, not_enough
 
+#: Diverged trials rerun and diagnosed, at most: every one a design of a few hundred
+#: runs can lose (a diverged trial stops early, so its rerun is short).
+DIAGNOSED_AT_MOST = 512
+
 SHORT = dict(
     zip(ORDERINGS, ("d<caut", "d<tna", "d<hce", "var d lowest", "var h>=10d"), strict=True)
 )
@@ -199,7 +203,7 @@ def write_design_outputs(
     """design.txt, design.png (with ``plots``) and design_summary.json of a finished
     design; ``timing`` gains the median CPU time and the rate. The text of design.txt."""
     summary = analyse(drun, res.rows)
-    summary["divergences"] = div = divergences(drun, res.rows)
+    summary["divergences"] = div = divergences(drun, res.rows, limit=DIAGNOSED_AT_MOST)
     cpu = [float(r["cpu_time"]) for rs in res.rows.values() for r in rs]
     summary["timing"] = {
         **timing,

@@ -5,11 +5,13 @@ would leave it for that cell's campaign alone."""
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from hil.montecarlo.campaign import TrialSpec
 from hil.montecarlo.campaign_run import prepare_out, write_campaign_json
@@ -40,27 +42,47 @@ def _prepare(run: DesignRun, out: Path, resume: bool) -> None:
             raise ConfigError(f"--resume: {out} has no {DESIGN}; nothing to resume")
         # read back through DesignRun: a field added since the design was saved
         # takes its default, as the code that ran it had it
-        saved = DesignRun.from_json(json.loads(path.read_text(encoding="utf-8"))).to_json()
+        raw = json.loads(path.read_text(encoding="utf-8"))
+        saved = DesignRun.from_json(raw).to_json()
         mine = run.to_json()
         diff = sorted(k for k in mine if k != "trials" and saved.get(k) != mine[k])
         if diff:
             raise ConfigError(f"--resume: {out} holds a different design (differs in: {diff})")
+        version = _kept_version(out, raw.get("code"))
     elif path.exists():
         raise ConfigError(f"--out: {out} already holds a design; use --resume or a new folder")
+    else:
+        version = code_version()
     out.mkdir(parents=True, exist_ok=True)
-    data = {**run.to_json(), "code": code_version()}
+    data = {**run.to_json(), "code": version}
     path.write_text(strictjson.dumps(data) + "\n", encoding="utf-8")
 
 
+def _kept_version(where: Path, saved: Any) -> Any:
+    """The code version a resumed folder started with (kept, as a resumed campaign keeps
+    it), with a warning if the code has changed since."""
+    now = code_version()
+    if saved and saved != now:
+        print(
+            f"dualcan montecarlo: warning: {where} was started with code {saved}, now {now}; "
+            "resumed trials may not be comparable",
+            file=sys.stderr,
+        )
+    return saved or now
+
+
 def _open_cells(run: DesignRun, out: Path, resume: bool) -> dict[str, ResultsFile]:
-    """Every cell's folder prepared (its campaign.json, its rows so far), by cell id."""
-    version = code_version()
-    files = {}
+    """Every cell's folder prepared (its campaign.json, its rows so far), by cell id;
+    a resumed cell keeps the code version it started with."""
+    files, fresh = {}, code_version()
     for c in run.cells:
         cid, camp = cell_id(c), run.campaign(c)
         cdir = out / "cells" / cid
-        existing, _ = prepare_out(cdir, camp, resume and (cdir / "campaign.json").exists())
-        write_campaign_json(cdir, camp, {"code": version})
+        cpath = cdir / "campaign.json"
+        again = resume and cpath.exists()
+        saved = json.loads(cpath.read_text(encoding="utf-8")).get("code") if again else None
+        existing, _ = prepare_out(cdir, camp, again)
+        write_campaign_json(cdir, camp, {"code": saved or fresh})
         files[cid] = ResultsFile(cdir / RESULTS, camp, existing)
     return files
 

@@ -166,3 +166,18 @@ def test_a_scenarios_own_torque_limit_is_kept_under_the_drives() -> None:
     assert r.torque_limit == 5.0 and r.max_torque <= 5.0 < r.max_abs_law_torque
     with pytest.raises(ConfigError, match="above the drives' limit"):
         run_trial("hce", 2, scenario=with_fields(sc, torque_limit=20.0), hardware=hw)
+
+
+def test_a_resumed_design_keeps_the_code_version_it_started_with(tmp_path: Path) -> None:
+    run = _tiny()
+    out = tmp_path / "d"
+    run_design(run, out, InlineExecutor(), progress=False)
+    old = {"commit": "0" * 40, "dirty": False}
+    for p in [out / DESIGN, *out.glob("cells/*/campaign.json")]:
+        data = json.loads(p.read_text())
+        p.write_text(json.dumps({**data, "code": old}))
+    bigger = DesignRun(design=run.design, base=run.base, trials=3, modes=run.modes)
+    assert run_design(bigger, out, InlineExecutor(), resume=True, progress=False).new == 8
+    assert json.loads((out / DESIGN).read_text())["code"] == old
+    for p in out.glob("cells/*/campaign.json"):
+        assert json.loads(p.read_text())["code"] == old
