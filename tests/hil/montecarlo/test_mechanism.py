@@ -4,6 +4,7 @@ through a hardware profile, and the diagnosis under the drives' limits."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -106,7 +107,7 @@ def test_a_design_runs_every_cell_through_the_hardware_profile(tmp_path: Path) -
     free = run_design(_tiny(), tmp_path / "free", InlineExecutor(), progress=False)
     assert max(float(r["max_torque"]) for rs in free.rows.values() for r in rs) > hw.torque_limit
     cell = json.loads((tmp_path / "d" / "cells" / "-" / "campaign.json").read_text())
-    assert cell["hardware"]["torque_limit"] == hw.torque_limit
+    assert cell["hardware"] == dataclasses.asdict(hw)
     # the table gives every mode's peak torque, h/c/d/t
     s = analyse(run, res.rows)
     line = next(x for x in format_design_table(s).splitlines() if x.startswith("+ "))
@@ -136,7 +137,7 @@ def test_hardware_option_reaches_the_design_and_is_checked(tmp_path: Path) -> No
             "--no-plots", "--hardware", "default"]  # fmt: skip
     assert main(argv) == 0
     saved = json.loads((out / DESIGN).read_text())
-    assert saved["hardware"]["torque_limit"] == load_profile().torque_limit
+    assert saved["hardware"] == dataclasses.asdict(load_profile())
     cell = cell_id((1, 1, 1))
     assert json.loads((out / "cells" / cell / "campaign.json").read_text())["hardware"]
     # the claims map's 20-N·m level is above the drives' 12: a clear usage error
