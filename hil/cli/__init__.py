@@ -196,6 +196,9 @@ def _main(argv: list[str], chosen: str | None) -> int:
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
     _raise_if_interrupted()
     try:
+        from hil.cli.tables import check_every_table
+
+        check_every_table(getattr(args, "config", None))
         return int(args._run(args))
     except (ConfigError, BusOpenError) as exc:
         print(f"dualcan {args.command}: error: {exc}", file=sys.stderr)

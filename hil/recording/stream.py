@@ -46,7 +46,8 @@ class FramePlacer:
     belongs to the step of the last such estimate (0 before the first). The drives'
     cyclic estimates while the axes are not in closed loop are no step's: as the
     firmware (and replay), an estimate counts only once both heartbeats have reported
-    CLOSED_LOOP_CONTROL, and none after a request for IDLE."""
+    CLOSED_LOOP_CONTROL (or always, in a log that holds no heartbeats: filtered to the
+    exchange), and none after a request for IDLE."""
 
     def __init__(self) -> None:
         from protocol import codec
@@ -56,6 +57,7 @@ class FramePlacer:
         self._heartbeat = {codec.ID_HEARTBEAT_RIGHT: 0, codec.ID_HEARTBEAT_LEFT: 1}
         self._set_state = {codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT}
         self._closed = [False, False]
+        self._heartbeats = False
         self._idle_requested = False
         self._count = 0
 
@@ -65,6 +67,7 @@ class FramePlacer:
         if side is not None and not is_remote:
             hb = c.decode_heartbeat(data)
             if hb is not None:
+                self._heartbeats = True
                 self._closed[side] = hb[1] == c.CLOSED_LOOP_CONTROL
         elif arbitration_id in self._set_state and not is_remote:
             requested = c.decode_set_axis_state(data)
@@ -73,8 +76,7 @@ class FramePlacer:
         elif (
             arbitration_id == self._enc_right
             and not is_remote
-            and self._closed[0]
-            and self._closed[1]
+            and (not self._heartbeats or (self._closed[0] and self._closed[1]))
             and not self._idle_requested
         ):
             self._count += 1

@@ -115,6 +115,10 @@ def frames_differ(got: list[str], want: list[str], arb: str) -> str | None:
     for i, (g, w) in enumerate(zip(got, want, strict=True)):
         if len(g) != len(w):
             return f"frame {i}: length {len(g) // 2}, pinned {len(w) // 2}"
+        if g == w:
+            continue
+        if "R" in (g, w):  # a remote request (candump's R): no payload to decode
+            return f"frame {i}: {g} against pinned {w}"
         dg = frame.decode(bytes.fromhex(g), decode_choices=False, scaling=True)
         dw = frame.decode(bytes.fromhex(w), decode_choices=False, scaling=True)
         bad = signals_close(dg, dw, tol)  # type: ignore[arg-type]

@@ -18,7 +18,6 @@ from hil.scenario import get_scenario, plant_config, with_fields
 from plant_emulator.gearbox import Gearbox, battery
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from plant_emulator.physics.sensors import EncoderConfig
 from protocol import codec
 from protocol.hardware import HardwareProfile, load_profile
 
@@ -167,7 +166,7 @@ def test_set_limits_changes_the_axis_limits_as_odrive_does() -> None:
 def test_the_wire_is_the_motor_shaft_through_the_gearbox() -> None:
     hw = load_profile()
     gear = Gearbox(hw)
-    exact = with_fields(get_scenario("paper"), encoder=EncoderConfig(vel_noise=0.0))
+    exact = with_fields(get_scenario("paper"), encoder={"vel_noise": 0.0})
     plant = Plant(plant_config(exact, 0))
     plant.state = (0.0, 0.0, 0.0, 1.0, -2.0, 3.0, -1.5)  # type: ignore[assignment]
     pr, _pl, vr, vl = gear.encoders(plant)

@@ -20,6 +20,8 @@ mcap_reader = pytest.importorskip("mcap.reader", reason="mcap (the viz extra) is
 
 from hil.launcher import RunOptions, run_hil  # noqa: E402
 from hil.recording import channels as vc  # noqa: E402
+from protocol import codec  # noqa: E402
+from protocol.hardware import WireUnits, load_profile  # noqa: E402
 from tests.support import ROOT, child_env  # noqa: E402
 
 DBC = cantools.database.load_file(str(ROOT / "protocol" / "wmr.dbc"))
@@ -62,10 +64,15 @@ def test_channels_schemas_and_encodings_are_the_documented_ones(lockstep_run: Pa
         vc.T_STEP: ("dualcan.ControllerStep", "jsonschema", "json"),
         vc.T_TRUTH: ("dualcan.TruthStep", "jsonschema", "json"),
     }  # fmt: skip
+    # a decoded channel appears with its first message: one per DBC message with
+    # signals that the run sent as a data frame (Controller_Instant is realtime only;
+    # the Get_ replies the pre-flight does not ask for are never sent)
+    sent = {f.arbitration_id for f in _log_frames(lockstep_run) if not f.is_remote_frame}
+    assert codec.ID_CONTROLLER_INSTANT not in sent
     for m in DBC.messages:
-        # Controller_Instant is sent in realtime only (its DBC comment): none in lockstep
-        if m.signals and m.name != "Controller_Instant":
+        if m.signals and m.frame_id in sent:
             want[f"/can/{m.name}"] = (f"dualcan.{m.name}", "jsonschema", "json")
+    assert len(want) > 8 + 15  # the exchange, telemetry, truth and the pre-flight's
     assert got == want
     counts = summ.statistics.channel_message_counts
     by_topic = {c.topic: counts.get(cid, 0) for cid, c in summ.channels.items()}
@@ -95,7 +102,8 @@ def _assert_on_grid(out: Path, t0: int) -> None:
     assert times == sorted(times)
     assert all((t - t0) % T_NS == 0 and t >= t0 for t in times)
     steps = np.load(out / "steps.npz")
-    tau_r = {int(k): float(t) for k, t in zip(steps["k"], steps["tau"][:, 0])}
+    wire = WireUnits(load_profile())  # the run's default profile: torques at the motor
+    tau_r = {int(k): wire.motor_torque(float(t)) for k, t in zip(steps["k"], steps["tau"][:, 0])}
     placed = 0
     for _s, c, m in msgs:
         if c.topic == vc.T_FRAMES:
