@@ -43,6 +43,7 @@ COPY protocol/ protocol/
 COPY firmware/ firmware/
 COPY plant_emulator/ plant_emulator/
 COPY hil/ hil/
+COPY docs/ docs/
 RUN pip install --no-cache-dir . \
  && python -c "import firmware, plant_emulator, protocol, hil.health" \
  && dualcan --help > /dev/null

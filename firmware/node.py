@@ -283,6 +283,9 @@ def check_period_timeouts(cfg: NodeConfig, T: float) -> float:
 
 
 #: what pre-flight requests of each axis (RTR), in this order
+#: the pre-flight asks again for what is unanswered after this long [s] (a lost frame
+#: is not a refusal), until ``preflight_timeout``
+PREFLIGHT_RETRY = 0.1
 _PREFLIGHT_GETS = (codec.CMD_GET_MOTOR_ERROR, codec.CMD_GET_ENCODER_ERROR,
                    codec.CMD_GET_BUS_VOLTAGE_CURRENT, codec.CMD_GET_ENCODER_ESTIMATES)  # fmt: skip
 
@@ -637,9 +640,11 @@ class FirmwareNode:
         (RTR Get_Motor_Error, Get_Encoder_Error), the bus voltage within the profile's
         vbus_min..vbus_max (RTR Get_Bus_Voltage_Current), an encoder estimate that
         answers this request and is finite (RTR Get_Encoder_Estimates); every wait at
-        most ``preflight_timeout``; with the realtime ``cyclic`` feedback source the
-        estimate is the drives' cyclic stream's, not requested (the loop will rely on
-        that stream, so that is what pre-flight checks). Then the profile's limits
+        most ``preflight_timeout``, asking again every ``PREFLIGHT_RETRY`` for what is
+        unanswered (a bus that loses a frame is not a refused axis); with the realtime
+        ``cyclic`` feedback source the estimate is the drives' cyclic stream's, not
+        requested (the loop will rely on that stream, so that is what pre-flight
+        checks). Then the profile's limits
         (Set_Limits: vel_limit, current_lim) go to both axes. ``preflight`` records what
         it found."""
         c = codec
@@ -654,21 +659,33 @@ class FirmwareNode:
         self.bus_vi = [None, None]
         seen, bad = list(self.enc_count), list(self.enc_nonfinite)
         streamed = self.cfg.clock == "realtime" and self.cfg.feedback == "cyclic"
-        for cmd in _PREFLIGHT_GETS:
-            if streamed and cmd == c.CMD_GET_ENCODER_ESTIMATES:
-                continue
-            for s in (0, 1):
-                self._send(self.m_get[cmd][s])
 
-        def answered(s: int) -> bool:
-            return (
-                self.motor_error[s] is not None
-                and self.encoder_error[s] is not None
-                and self.bus_vi[s] is not None
-                and (self.enc_count[s] > seen[s] or self.enc_nonfinite[s] > bad[s])
-            )
+        def has(cmd: int, s: int) -> bool:
+            if cmd == c.CMD_GET_MOTOR_ERROR:
+                return self.motor_error[s] is not None
+            if cmd == c.CMD_GET_ENCODER_ERROR:
+                return self.encoder_error[s] is not None
+            if cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:
+                return self.bus_vi[s] is not None
+            return self.enc_count[s] > seen[s] or self.enc_nonfinite[s] > bad[s]
 
-        self._wait(lambda: answered(0) and answered(1), self.cfg.preflight_timeout)
+        def ask() -> None:  # what is still unanswered (a request or reply may be lost)
+            for cmd in _PREFLIGHT_GETS:
+                if streamed and cmd == c.CMD_GET_ENCODER_ESTIMATES:
+                    continue
+                for s in (0, 1):
+                    if not has(cmd, s):
+                        self._send(self.m_get[cmd][s])
+
+        def answered() -> bool:
+            return all(has(cmd, s) for cmd in _PREFLIGHT_GETS for s in (0, 1))
+
+        t_end = time.monotonic() + self.cfg.preflight_timeout
+        ask()
+        while not self._wait(answered, min(PREFLIGHT_RETRY, t_end - time.monotonic())):
+            if time.monotonic() >= t_end:
+                break
+            ask()
         for s in (0, 1):
             self._check_axis(s, self.enc_count[s] > seen[s], self.enc_nonfinite[s] > bad[s])
         self.enc_used[0], self.enc_used[1] = self.enc_count[0], self.enc_count[1]

@@ -6,10 +6,16 @@ import can
 
 from protocol import codec
 
-#: names of the firmware's remote (RTR) requests for an axis' estimates
+#: names of the firmware's remote (RTR) requests for an axis' Get_ values: its
+#: estimates at each deadline, and the pre-flight's errors and bus voltage (every Get_
+#: whose reply is a kind of codec's, named after the reply)
 RTR_NAMES = {
     codec.ENCODER_RIGHT: "RTR_GET_ENCODER_ESTIMATES_RIGHT",
     codec.ENCODER_LEFT: "RTR_GET_ENCODER_ESTIMATES_LEFT",
+    **{
+        kind: f"RTR_GET_{codec.kind_name(kind)}"
+        for kind in range(codec.MOTOR_ERROR_RIGHT, codec.CONTROLLER_ERROR_LEFT + 1)
+    },
 }
 
 

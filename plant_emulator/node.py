@@ -578,17 +578,13 @@ class EmulatorNode:
         return self.armed and self.closed_loop
 
     def _lockstep_wall_frames(self, now: float) -> float:
-        """Lockstep: the cyclic frames that follow wall time, heartbeats always (the
-        simulated ones defer them while stepping) and estimates while the robot does
-        not step; returns the seconds until the next one falls due."""
+        """Lockstep: the heartbeats that follow wall time (the simulated ones defer them
+        while stepping); returns the seconds until the next one falls due. The encoder
+        stream is on the simulated clock alone: one pair per step, and none while the
+        robot does not step (simulated time stands still; docs/protocol.md says why)."""
         if self.hb_wall.due(now):
             self.send_heartbeats()
-        wait = self.hb_wall.wait(now, 1.0)
-        if not self.stepping:
-            if self.enc_wall.due(now):
-                self._send_cyclic_estimates()
-            wait = self.enc_wall.wait(now, wait)
-        return wait
+        return self.hb_wall.wait(now, 1.0)
 
     def _lockstep_heartbeats(self, now: float) -> None:
         """Lockstep, at each step instant: the heartbeats due on the simulated clock
@@ -722,16 +718,6 @@ class EmulatorNode:
         self._record_estimate(side, msg)
         self._send(msg)
         self.rtr_replies += 1
-
-    def _send_cyclic_estimates(self) -> None:
-        """Lockstep, while the robot does not step: both axes' estimates of the robot as
-        it stands (the same reading as the next step's sample: no noise is drawn again)."""
-        pr, pl, vr, vl = self.gearbox.encoders(self.plant)
-        codec.encode_encoder_estimates(self._enc[0].data, pr, vr)
-        codec.encode_encoder_estimates(self._enc[1].data, pl, vl)
-        self._send(self._enc[0])
-        self._send(self._enc[1])
-        self.cyclic_estimates += 1
 
     def _publish_estimates(self) -> None:
         pr, pl, vr, vl = self.gearbox.encoders(self.plant)

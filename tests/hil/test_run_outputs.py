@@ -29,6 +29,10 @@ def test_rtr_requests_are_named_not_unknown() -> None:
     assert frame_name(rtr) == "RTR_GET_ENCODER_ESTIMATES_LEFT"
     data = can.Message(arbitration_id=codec.ID_ENCODER_LEFT, is_extended_id=False, data=bytes(8))
     assert frame_name(data) == "ENCODER_LEFT"
+    vbus = can.Message(arbitration_id=codec.arbitration_id(codec.AXIS_RIGHT,
+                       codec.CMD_GET_BUS_VOLTAGE_CURRENT), is_extended_id=False,
+                       is_remote_frame=True)  # fmt: skip
+    assert frame_name(vbus) == "RTR_GET_BUS_VOLTAGE_CURRENT_RIGHT"  # the pre-flight's
     other = can.Message(arbitration_id=0x123, is_extended_id=False, is_remote_frame=True)
     assert frame_name(other) == "UNKNOWN"
 

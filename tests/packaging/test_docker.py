@@ -168,6 +168,11 @@ def test_every_installed_package_is_copied(dockerfile):
     assert any("pip install --no-cache-dir ." in args for args in only(dockerfile, "RUN"))
     # package data (protocol/wmr.dbc) lives inside the copied package directories
     assert set(pyproject["tool"]["setuptools"].get("package-data", {})) <= set(packages)
+    # ... and the data files (the docs --help points at) come from copied folders too
+    for patterns in pyproject["tool"]["setuptools"].get("data-files", {}).values():
+        for pattern in patterns:
+            top = pattern.split("/")[0]
+            assert top in copied, f"Dockerfile does not COPY {top} (data-files {pattern})"
 
 
 # --------------------------------------------------------------------------- .dockerignore
@@ -214,6 +219,8 @@ def test_dockerignore_lets_through_exactly_what_the_image_needs():
     lines = (REPO / ".dockerignore").read_text(encoding="utf-8").splitlines()
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
     needed = ["pyproject.toml", "README.md"]
+    for patterns in pyproject["tool"]["setuptools"].get("data-files", {}).values():
+        needed += [f.relative_to(REPO).as_posix() for p in patterns for f in REPO.glob(p)]
     for pkg in installed_packages(pyproject):
         for f in (REPO / pkg).rglob("*"):
             if f.is_file() and "__pycache__" not in f.parts and f.suffix != ".pyc":
@@ -229,6 +236,7 @@ def test_dockerignore_lets_through_exactly_what_the_image_needs():
         "dualcan.egg-info/PKG-INFO",
         ".venv/bin/python",
         "docker/compose.yaml",
+        "docs/img/flame-lockstep-controller.svg",
     ]:
         assert dockerignored(junk, lines), f".dockerignore lets {junk} into the build context"
 

@@ -150,22 +150,20 @@ def _ids(bus: ScriptedBus, cmd: int, node: int, phase: str) -> list[tuple[float,
 def test_lockstep_cyclic_frames_per_axis_state() -> None:
     bus = _lockstep()
     for node in (0, 1):
-        # IDLE before closed loop (0 .. 0.35 s, wall clock): estimates every 10 ms,
-        # heartbeats every 100 ms, both from the first instant
-        enc = _ids(bus, ENC, node, "idle-before")
-        hb = _ids(bus, HB, node, "idle-before")
-        assert enc[0][0] == 0.0 and hb[0][0] == 0.0
-        assert len(enc) == 36 and len(hb) == 4
-        assert all(abs(b[0] - a[0] - 0.010) < 2e-3 for a, b in itertools.pairwise(enc))
+        # IDLE before closed loop (0 .. 0.35 s): heartbeats every 100 ms of wall clock
+        # from the first instant; no estimate (simulated time stands still)
+        hb = [t for t, _s in _ids(bus, HB, node, "idle-before")]
+        assert hb[0] == 0.0 and len(hb) >= 4  # until the fake clock takes the arming
+        assert all(abs(b - a - 0.100) < 2e-3 for a, b in itertools.pairwise(hb))
+        assert _ids(bus, ENC, node, "idle-before") == []
         # closed loop: one estimate per step (the step's sample: steps 0..20), heartbeats
         # on the simulated clock, every 100 ms = every second step of T = 50 ms
         enc = _ids(bus, ENC, node, "closed-loop")
         assert [s for _, s in enc] == list(range(21))
         hb_steps = [s for _, s in _ids(bus, HB, node, "closed-loop")]
         assert hb_steps == list(range(0, 21, 2))
-        # IDLE after the run (0.3 s of wall clock): the stream goes on
-        enc = _ids(bus, ENC, node, "idle-after")
-        assert 29 <= len(enc) <= 31 and all(s == 20 for _, s in enc)
+        # IDLE after the run (0.3 s of wall clock): heartbeats go on, estimates do not
+        assert _ids(bus, ENC, node, "idle-after") == []
         assert 2 <= len(_ids(bus, HB, node, "idle-after")) <= 4
 
 
@@ -184,19 +182,19 @@ def test_lockstep_cyclic_frames_are_deterministic() -> None:
     assert [s[1:] for s in a.sent] == [s[1:] for s in b.sent]
 
 
-def test_idle_estimates_report_the_step_sample_and_draw_no_noise() -> None:
-    """The estimates sent while IDLE report the robot as it stands with the reading of
-    step 0 itself: how many there were changes nothing of the run."""
+def test_lockstep_streams_estimates_on_the_simulated_clock_alone() -> None:
+    """In lockstep the encoder stream is the exchange, whatever encoder_rate_ms: a
+    wall-clock stream while IDLE could reach the firmware after the heartbeats that
+    confirm closed loop (a bus that delays some frames) and shift the exchange."""
     a = _lockstep()
-    b = _lockstep(encoder_rate_ms=0)  # no IDLE estimates at all
-    enc = 1 << 5 | ENC
+    b = _lockstep(encoder_rate_ms=0)
+    enc = {codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT}
 
-    def steps(bus: ScriptedBus) -> list[bytes]:
-        return [d for _t, _s, arb, d, st in bus.sent if arb == enc and st == (8, 8)]
+    def estimates(bus: ScriptedBus) -> list[tuple[int, bytes]]:
+        return [(arb, d) for _t, _s, arb, d, _st in bus.sent if arb in enc]
 
-    assert steps(a) == steps(b) and len(steps(a)) == 21
-    idle0 = {d for t, _s, arb, d, st in a.sent if arb == enc and st == (IDLE, IDLE) and t < 0.3}
-    assert idle0 == {steps(a)[0]}
+    assert estimates(a) == estimates(b) and len(estimates(a)) == 2 * 21
+    assert all(st == (8, 8) for _t, _s, arb, _d, st in a.sent if arb in enc)
 
 
 def test_rate_zero_is_off() -> None:
