@@ -147,3 +147,27 @@ def test_the_request_frames_are_remote_frames_odrive_answers() -> None:
     for side in (0, 1):
         for cmd in (0x03, 0x04, 0x09, 0x17):
             assert codec.arbitration_id(side, cmd) in rtr
+
+
+class LossyReplies(EmulatorNode):
+    """A drive on a bus that lost its first answer to each Get_ request of the left axis."""
+
+    lost: set[int]
+
+    def _answer(self, side: int, cmd: int) -> None:
+        if side == 1 and cmd not in self.__dict__.setdefault("lost", set()):
+            self.lost.add(cmd)  # this reply never reaches the firmware
+            return
+        super()._answer(side, cmd)
+
+
+def test_a_lost_reply_is_asked_again_not_a_refused_axis() -> None:
+    fw, sniff = _run(emulator=LossyReplies)
+    assert fw.fault == Fault.NONE, fw.why
+    for cmd in (codec.CMD_GET_MOTOR_ERROR, codec.CMD_GET_BUS_VOLTAGE_CURRENT):
+        asked = [
+            m
+            for m in sniff.frames
+            if m.arbitration_id == codec.arbitration_id(1, cmd) and m.is_remote_frame
+        ]
+        assert len(asked) >= 2  # asked again after PREFLIGHT_RETRY
