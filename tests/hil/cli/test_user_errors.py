@@ -123,7 +123,7 @@ TABLE_CASES = {
     ),
     "fuzz-range": ("fuzzr.toml", "[fuzz]\nrate = -5\n", ["fuzz.rate", "positive"], ("fuzz",)),
 }
-#: gaps in commands this issue does not own (reported), as expected failures
+#: bad bus options, each refused in one clear line by every command that opens a bus
 BUS_CASES = {
     "unknown-interface": (["--interface", "nosuchbus"], ["unknown CAN interface 'nosuchbus'"]),
     "missing-channel": (
