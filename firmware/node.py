@@ -79,7 +79,7 @@ from firmware.sampling import (
 )
 from firmware.scheduler import FixedRateLoop, GcPolicy
 from firmware.steplog import StepLog
-from protocol import codec
+from protocol import codec, framekinds, frametable, telemetry
 from protocol.configtools import (
     MAX_RECORD_ROWS,
     MAX_SECONDS,
@@ -111,7 +111,7 @@ RENAMED_KEYS = {
 #: Reasons a frame is dropped (index into ``FirmwareNode.dropped``).
 DROP_REASONS = ("bad-length", "unknown-id", "non-finite", "out-of-range")
 BAD_LENGTH, UNKNOWN_ID, NON_FINITE, OUT_OF_RANGE = range(4)
-MODE_CODE = {name: i for i, name in enumerate(codec.MODE_NAMES)}
+MODE_CODE = {name: i for i, name in enumerate(frametable.MODE_NAMES)}
 #: ODrive axis error bits and states, for messages
 AXIS_ERROR_NAMES = {
     0x1: "INVALID_STATE",
@@ -149,8 +149,8 @@ class NodeConfig:
 
     clock: Clock = "lockstep"
     seconds: float | None = None
-    right_node: int = codec.AXIS_RIGHT
-    left_node: int = codec.AXIS_LEFT
+    right_node: int = frametable.AXIS_RIGHT
+    left_node: int = frametable.AXIS_LEFT
     startup_timeout: float = 5.0
     stale_periods: int = 5
     #: [s] the stale limit's floor: 0 (none: a real board, docs/hardware.md) up to 2 s
@@ -286,8 +286,9 @@ def check_period_timeouts(cfg: NodeConfig, T: float) -> float:
 #: the pre-flight asks again for what is unanswered after this long [s] (a lost frame
 #: is not a refusal), until ``preflight_timeout``
 PREFLIGHT_RETRY = 0.1
-_PREFLIGHT_GETS = (codec.CMD_GET_MOTOR_ERROR, codec.CMD_GET_ENCODER_ERROR,
-                   codec.CMD_GET_BUS_VOLTAGE_CURRENT, codec.CMD_GET_ENCODER_ESTIMATES)  # fmt: skip
+_PREFLIGHT_GETS = (frametable.CMD_GET_MOTOR_ERROR, frametable.CMD_GET_ENCODER_ERROR,
+                   frametable.CMD_GET_BUS_VOLTAGE_CURRENT,
+                   frametable.CMD_GET_ENCODER_ESTIMATES)  # fmt: skip
 
 
 class _StopError(Exception):
@@ -327,12 +328,11 @@ class FirmwareNode:
         self.T = controller.T
         self.status = status or StatusWriter(None, "controller")
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
-        self.cls = codec.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
+        self.cls = framekinds.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
         #: one master per identifier: frames with our transmit ids that we did not send
         own = firmware_own_ids(self.cls)
         self.one_master = SecondSenderWatch(own, names=own)
         ids = self.cls.ids
-        c = codec
         self.n_cycles = None if cfg.seconds is None else round(cfg.seconds / self.T)
         self.telemetry_every = cfg.telemetry_every or max(1, round(0.1 / self.T))
         self._status_every = max(1, round(0.5 / self.T))  # status file at ~2 Hz, any T
@@ -342,15 +342,18 @@ class FirmwareNode:
         else:
             self.stale_limit = cfg.lockstep_timeout
         # -- preallocated frames ---------------------------------------------------
-        self.m_torque = (_msg(ids[c.TORQUE_RIGHT]), _msg(ids[c.TORQUE_LEFT]))
-        self.m_state = (_msg(ids[c.SET_AXIS_STATE_RIGHT]), _msg(ids[c.SET_AXIS_STATE_LEFT]))
-        self.m_mode = (
-            _msg(ids[c.SET_CONTROLLER_MODE_RIGHT]),
-            _msg(ids[c.SET_CONTROLLER_MODE_LEFT]),
+        self.m_torque = (_msg(ids[framekinds.TORQUE_RIGHT]), _msg(ids[framekinds.TORQUE_LEFT]))
+        self.m_state = (
+            _msg(ids[framekinds.SET_AXIS_STATE_RIGHT]),
+            _msg(ids[framekinds.SET_AXIS_STATE_LEFT]),
         )
-        self.m_estop = (_msg(ids[c.ESTOP_RIGHT], 0), _msg(ids[c.ESTOP_LEFT], 0))
-        self.m_limits = (_msg(self.cls.axis_id(0, c.CMD_SET_LIMITS)),
-                         _msg(self.cls.axis_id(1, c.CMD_SET_LIMITS)))  # fmt: skip
+        self.m_mode = (
+            _msg(ids[framekinds.SET_CONTROLLER_MODE_RIGHT]),
+            _msg(ids[framekinds.SET_CONTROLLER_MODE_LEFT]),
+        )
+        self.m_estop = (_msg(ids[framekinds.ESTOP_RIGHT], 0), _msg(ids[framekinds.ESTOP_LEFT], 0))
+        self.m_limits = (_msg(self.cls.axis_id(0, frametable.CMD_SET_LIMITS)),
+                         _msg(self.cls.axis_id(1, frametable.CMD_SET_LIMITS)))  # fmt: skip
         self.m_get = {
             cmd: tuple(
                 can.Message(
@@ -365,7 +368,7 @@ class FirmwareNode:
         }
         self.m_rtr = tuple(
             can.Message(arbitration_id=ids[k], is_extended_id=False, is_remote_frame=True, dlc=8)
-            for k in (c.ENCODER_RIGHT, c.ENCODER_LEFT)
+            for k in (framekinds.ENCODER_RIGHT, framekinds.ENCODER_LEFT)
         )
         self.sample_timeout = (
             cfg.sample_timeout if cfg.sample_timeout is not None else min(self.T / 4, 5e-3)
@@ -377,20 +380,20 @@ class FirmwareNode:
         self.sample_fresh = True  # realtime: this deadline's sample is fresh (sampling.py)
         self.cyclic = CyclicFeedback(round(self.sample_timeout * 1e9))
         self.sample_ns = 0  # monotonic: when they had (or the window closed)
-        self.m_status = _msg(codec.ID_CONTROLLER_STATUS)
-        self.m_track = _msg(codec.ID_TRACKING_ERROR)
-        self.m_health = _msg(codec.ID_ESTIMATOR_HEALTH)
-        self.m_timing = _msg(codec.ID_CONTROLLER_TIMING)
-        self.m_instant = _msg(codec.ID_CONTROLLER_INSTANT)
+        self.m_status = _msg(frametable.ID_CONTROLLER_STATUS)
+        self.m_track = _msg(frametable.ID_TRACKING_ERROR)
+        self.m_health = _msg(frametable.ID_ESTIMATOR_HEALTH)
+        self.m_timing = _msg(frametable.ID_CONTROLLER_TIMING)
+        self.m_instant = _msg(frametable.ID_CONTROLLER_INSTANT)
         # -- preallocated receive state -------------------------------------------
         self.enc_pos = [0.0, 0.0]
         self.enc_vel = [0.0, 0.0]
         self.enc_time = [0.0, 0.0]  # wall time (msg timestamp) of the newest estimate
         self.enc_count = [0, 0]
         self.enc_used = [0, 0]
-        self.enc_digest = [0, 0]  # codec.sample_digest of the newest estimate's payload
+        self.enc_digest = [0, 0]  # telemetry.sample_digest of the newest estimate's payload
         self.used_digest = [0, 0]  # ... of the estimates the core last ran on
-        self.hb_state = [codec.AXIS_STATE_UNDEFINED, codec.AXIS_STATE_UNDEFINED]
+        self.hb_state = [frametable.AXIS_STATE_UNDEFINED, frametable.AXIS_STATE_UNDEFINED]
         self.hb_error = [0, 0]
         self.hb_time = [0.0, 0.0]  # monotonic receipt time
         self.hb_count = [0, 0]
@@ -400,7 +403,7 @@ class FirmwareNode:
         self.encoder_error: list[int | None] = [None, None]
         self.bus_vi: list[tuple[float, float] | None] = [None, None]
         self.preflight: list[dict[str, object]] = [{}, {}]  #: what pre-flight found
-        self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)
+        self.counts = np.zeros(framekinds.N_KINDS, dtype=np.int64)
         self.dropped = np.zeros(len(DROP_REASONS), dtype=np.int64)
         self.foreign = 0
         self.rx_budget_hits = 0  # cycles whose drain stopped on the time budget (floods)
@@ -429,7 +432,7 @@ class FirmwareNode:
         self._last_tx_wall = 0.0  # wall time of the last torque send
         self._e2e_open = -1  # record index waiting for its first reflected estimate
         # -- state -----------------------------------------------------------------
-        self.state = codec.STATE_INIT
+        self.state = frametable.STATE_INIT
         self.fault = Fault.NONE
         self.fault_bits = 0
         self.why = ""
@@ -466,7 +469,7 @@ class FirmwareNode:
         self.one_master.check(msg)  # counted; the loop stops on it (_check_one_master)
         kind = self.cls.classify_message(msg)
         self.counts[kind] += 1
-        if kind == codec.ENCODER_RIGHT or kind == codec.ENCODER_LEFT:
+        if kind == framekinds.ENCODER_RIGHT or kind == framekinds.ENCODER_LEFT:
             v = codec.decode_encoder_estimates(msg.data)
             if v is None:  # pragma: no cover - classify checked the length
                 self.dropped[BAD_LENGTH] += 1
@@ -487,7 +490,7 @@ class FirmwareNode:
             self.enc_time[side] = ts if 0.0 < now_wall - ts < 10.0 else now_wall
             self.cyclic.received(side, _monotonic_ns_of(self.enc_time[side], now_wall))
             self.enc_count[side] += 1
-            self.enc_digest[side] = codec.sample_digest(msg.data)
+            self.enc_digest[side] = telemetry.sample_digest(msg.data)
             self.consumed += 1
             self.t_last_feedback = time.monotonic()
             j = self.rx_rows
@@ -501,7 +504,7 @@ class FirmwareNode:
             if i >= 0 and self.enc_time[side] >= self._last_tx_wall:
                 self.rec_e2e_ns[i] = int((self.enc_time[side] - self._last_tx_wall) * 1e9)
                 self._e2e_open = -1
-        elif kind == codec.HEARTBEAT_RIGHT or kind == codec.HEARTBEAT_LEFT:
+        elif kind == framekinds.HEARTBEAT_RIGHT or kind == framekinds.HEARTBEAT_LEFT:
             hb = codec.decode_heartbeat(msg.data)
             if hb is None:  # pragma: no cover
                 self.dropped[BAD_LENGTH] += 1
@@ -511,19 +514,22 @@ class FirmwareNode:
             self.hb_time[side] = time.monotonic()
             self.hb_count[side] += 1
             self.consumed += 1
-        elif codec.MOTOR_ERROR_RIGHT <= kind <= codec.ENCODER_ERROR_LEFT:
+        elif framekinds.MOTOR_ERROR_RIGHT <= kind <= framekinds.ENCODER_ERROR_LEFT:
             side = kind & 1
-            if kind & ~1 == codec.MOTOR_ERROR_RIGHT:
+            if kind & ~1 == framekinds.MOTOR_ERROR_RIGHT:
                 self.motor_error[side] = codec.decode_motor_error(msg.data)
             else:
                 self.encoder_error[side] = codec.decode_u32_reply(msg.data)
             self.consumed += 1
-        elif kind == codec.BUS_VOLTAGE_CURRENT_RIGHT or kind == codec.BUS_VOLTAGE_CURRENT_LEFT:
+        elif (
+            kind == framekinds.BUS_VOLTAGE_CURRENT_RIGHT
+            or kind == framekinds.BUS_VOLTAGE_CURRENT_LEFT
+        ):
             self.bus_vi[kind & 1] = codec.decode_two_f32(msg.data)
             self.consumed += 1
-        elif kind == codec.BAD_LENGTH:
+        elif kind == framekinds.BAD_LENGTH:
             self.dropped[BAD_LENGTH] += 1
-        elif kind == codec.UNKNOWN:
+        elif kind == framekinds.UNKNOWN:
             self.dropped[UNKNOWN_ID] += 1
         else:  # well-formed frames we do not consume (our own kinds from others, truth)
             self.foreign += 1
@@ -572,7 +578,7 @@ class FirmwareNode:
         self.torques_sent += 1
 
     def _send_status(self, quiet: bool = False) -> None:
-        codec.encode_controller_status(
+        telemetry.encode_controller_status(
             self.m_status.data,
             self.state,
             MODE_CODE[self.ctrl.cfg.mode],
@@ -584,12 +590,14 @@ class FirmwareNode:
     def _send_telemetry(self, lateness_ns: int, core_ns: int) -> None:
         ctrl = self.ctrl
         e = ctrl.e
-        codec.encode_tracking_error(
+        telemetry.encode_tracking_error(
             self.m_track.data, e[0], e[1], e[2], math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
         )
         i = ctrl.innovation
-        codec.encode_estimator_health(self.m_health.data, ctrl.trace_P(), math.hypot(i[0], i[1]))
-        codec.encode_controller_timing(
+        telemetry.encode_estimator_health(
+            self.m_health.data, ctrl.trace_P(), math.hypot(i[0], i[1])
+        )
+        telemetry.encode_controller_timing(
             self.m_timing.data, core_ns / 1000.0, lateness_ns / 1000.0, self.misses
         )
         self._send_status()
@@ -601,7 +609,7 @@ class FirmwareNode:
         """Controller_Instant of the instant just sent (realtime; DESIGN.md "Replayable
         realtime"): the deadline k, the sampling decision, what the core did, and
         which estimates it ran on, so that a log of the bus alone replays it."""
-        codec.encode_controller_instant(
+        telemetry.encode_controller_instant(
             self.m_instant.data,
             k,
             reason,
@@ -625,7 +633,7 @@ class FirmwareNode:
                 return False
             if now >= next_status:
                 self._send_status()
-                self.status.update(state=codec.STATE_NAMES[self.state].lower())
+                self.status.update(state=frametable.STATE_NAMES[self.state].lower())
                 next_status = now + period
             msg = self._recv(min(t_end, next_status) - now)
             if msg is not None:
@@ -647,7 +655,6 @@ class FirmwareNode:
         checks). Then the profile's limits
         (Set_Limits: vel_limit, current_lim) go to both axes. ``preflight`` records what
         it found."""
-        c = codec
         for s in (0, 1):
             self.preflight[s]["axis_error"] = self.hb_error[s]
             if self.hb_error[s]:
@@ -661,17 +668,17 @@ class FirmwareNode:
         streamed = self.cfg.clock == "realtime" and self.cfg.feedback == "cyclic"
 
         def has(cmd: int, s: int) -> bool:
-            if cmd == c.CMD_GET_MOTOR_ERROR:
+            if cmd == frametable.CMD_GET_MOTOR_ERROR:
                 return self.motor_error[s] is not None
-            if cmd == c.CMD_GET_ENCODER_ERROR:
+            if cmd == frametable.CMD_GET_ENCODER_ERROR:
                 return self.encoder_error[s] is not None
-            if cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:
+            if cmd == frametable.CMD_GET_BUS_VOLTAGE_CURRENT:
                 return self.bus_vi[s] is not None
             return self.enc_count[s] > seen[s] or self.enc_nonfinite[s] > bad[s]
 
         def ask() -> None:  # what is still unanswered (a request or reply may be lost)
             for cmd in _PREFLIGHT_GETS:
-                if streamed and cmd == c.CMD_GET_ENCODER_ESTIMATES:
+                if streamed and cmd == frametable.CMD_GET_ENCODER_ESTIMATES:
                     continue
                 for s in (0, 1):
                     if not has(cmd, s):
@@ -693,7 +700,7 @@ class FirmwareNode:
         if hw is not None:
             vel_limit, current_lim = hw.wire_limits
             for s in (0, 1):
-                c.encode_set_limits(self.m_limits[s].data, vel_limit, current_lim)
+                codec.encode_set_limits(self.m_limits[s].data, vel_limit, current_lim)
                 self._send(self.m_limits[s])
                 self.preflight[s]["limits_sent"] = {
                     "vel_limit": vel_limit, "current_lim": current_lim
@@ -741,7 +748,7 @@ class FirmwareNode:
             if cfg.gc_policy == "freeze" and gc.get_freeze_count() == 0:
                 gc.freeze()
                 self._gc_froze = True
-        self.state = codec.STATE_STARTUP
+        self.state = frametable.STATE_STARTUP
         self.t_start = time.monotonic()
         if not self._wait(lambda: min(self.hb_count) > 0, cfg.startup_timeout):
             missing = [SIDE[s] for s in (0, 1) if self.hb_count[s] == 0]
@@ -752,23 +759,23 @@ class FirmwareNode:
         self._preflight()
         for s in (0, 1):
             codec.encode_set_controller_mode(
-                self.m_mode[s].data, codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH
+                self.m_mode[s].data, frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH
             )
             self._send(self.m_mode[s])
         self._send_torques(0.0, 0.0)
         for s in (0, 1):
-            codec.encode_set_axis_state(self.m_state[s].data, codec.CLOSED_LOOP_CONTROL)
+            codec.encode_set_axis_state(self.m_state[s].data, frametable.CLOSED_LOOP_CONTROL)
             self._send(self.m_state[s])
         seen = list(self.hb_count)
 
         def confirmed() -> bool:
             return all(
-                self.hb_count[s] > seen[s] and self.hb_state[s] == codec.CLOSED_LOOP_CONTROL
+                self.hb_count[s] > seen[s] and self.hb_state[s] == frametable.CLOSED_LOOP_CONTROL
                 for s in (0, 1)
             )
 
         if not self._wait(confirmed, cfg.startup_timeout):
-            bad = [s for s in (0, 1) if self.hb_state[s] != codec.CLOSED_LOOP_CONTROL]
+            bad = [s for s in (0, 1) if self.hb_state[s] != frametable.CLOSED_LOOP_CONTROL]
             s = bad[0] if bad else 0
             raise _StopError(
                 Fault.STARTUP,
@@ -777,7 +784,7 @@ class FirmwareNode:
                 f"(state {self.hb_state[s]}, error {self.hb_error[s]:#x})",
             )
         self._forget_estimates_before_closed_loop()
-        self.state = codec.STATE_RUNNING
+        self.state = frametable.STATE_RUNNING
         self.t_running = time.monotonic()
         self.log(
             f"dualcan controller: axes in closed loop after {self.t_running - self.t_start:.3f} s;"
@@ -807,7 +814,7 @@ class FirmwareNode:
                     f"no heartbeat from axis {SIDE[s]} for {now - self.hb_time[s]:.3f} s "
                     f"(limit {self.cfg.heartbeat_timeout:g} s)",
                 )
-            if self.hb_error[s] or self.hb_state[s] != codec.CLOSED_LOOP_CONTROL:
+            if self.hb_error[s] or self.hb_state[s] != frametable.CLOSED_LOOP_CONTROL:
                 waited = ""
                 if waiting_since is not None and now - waiting_since > 0.1:
                     missing = [SIDE[a] for a in (0, 1) if self.enc_count[a] <= self.enc_used[a]]
@@ -1004,13 +1011,13 @@ class FirmwareNode:
         self.fault_bits |= fault.bit
         if min(self.enc_count) > 0:
             self.feedback_at_stop = min(self.enc_time)
-        self.state = codec.STATE_STOPPED if fault == Fault.NONE else codec.STATE_FAULT
+        self.state = frametable.STATE_STOPPED if fault == Fault.NONE else frametable.STATE_FAULT
         tx_before = self.tx_errors
         for s in (0, 1):
             codec.encode_input_torque(self.m_torque[s].data, 0.0)
             self._send_quiet(self.m_torque[s])
         for s in (0, 1):
-            codec.encode_set_axis_state(self.m_state[s].data, codec.IDLE)
+            codec.encode_set_axis_state(self.m_state[s].data, frametable.IDLE)
             self._send_quiet(self.m_state[s])
         self.safe_frames_failed = self.tx_errors - tx_before  # of the 4 zero-torque + IDLE
         self.t_safe = time.monotonic()
@@ -1026,7 +1033,8 @@ class FirmwareNode:
                 if msg is not None:
                     self.handle(msg)
                 if all(
-                    self.hb_count[s] > seen[s] and self.hb_state[s] == codec.IDLE for s in (0, 1)
+                    self.hb_count[s] > seen[s] and self.hb_state[s] == frametable.IDLE
+                    for s in (0, 1)
                 ):
                     self.acknowledged = True
                     break
@@ -1139,7 +1147,7 @@ class FirmwareNode:
             "estop_failed": self.estop_failed,
             "safe_frames_failed": self.safe_frames_failed,
             "rx_total": self.rx_total,
-            "rx_by_kind": {codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
+            "rx_by_kind": {framekinds.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
             "dropped": {r: int(n) for r, n in zip(DROP_REASONS, self.dropped)},
             "consumed": self.consumed,
             "foreign": self.foreign,

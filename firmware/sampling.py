@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from protocol import codec
+from protocol import frametable
 
 if TYPE_CHECKING:  # the launcher imports the node's config: not filterpy with it
     from firmware.core.controller import Controller
@@ -169,10 +169,10 @@ def instant_flags(ctrl: Controller, reason: int) -> int:
     law ran or coasted, the estimator learnt, each wheel's torque was clipped."""
     r, l_ = ctrl.clipped
     return (
-        (codec.INSTANT_LAW_RAN if reason != STALE_SAMPLE else 0)
-        | (codec.INSTANT_LEARNT if ctrl.learnt else 0)
-        | (codec.INSTANT_SATURATED_RIGHT if r else 0)
-        | (codec.INSTANT_SATURATED_LEFT if l_ else 0)
+        (frametable.INSTANT_LAW_RAN if reason != STALE_SAMPLE else 0)
+        | (frametable.INSTANT_LEARNT if ctrl.learnt else 0)
+        | (frametable.INSTANT_SATURATED_RIGHT if r else 0)
+        | (frametable.INSTANT_SATURATED_LEFT if l_ else 0)
     )
 
 

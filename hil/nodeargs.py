@@ -178,7 +178,7 @@ def open_node_bus(
 
     kw: dict[str, Any] = node_bus_options()  # never its own frames back: any is another's
     if (accept is not None or filters is not None) and not getattr(args, "no_filters", False):
-        from protocol.codec import acceptance_filters
+        from protocol.framekinds import acceptance_filters
 
         kw["can_filters"] = filters if filters is not None else acceptance_filters(accept or [])
     return open_bus(args.interface, args.channel, args.bus_config, **kw)

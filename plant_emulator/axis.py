@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import math
 
-from protocol import codec
+from protocol import frametable
 from protocol.hardware import HardwareProfile
 
 TWO_PI = 2.0 * math.pi
@@ -94,8 +94,8 @@ class EmulatedAxis:
         self.name = name
         self.watchdog_timeout = watchdog_timeout
         self.limits = limits
-        self.state = codec.IDLE
-        self.error = codec.AXIS_ERROR_NONE
+        self.state = frametable.IDLE
+        self.error = frametable.AXIS_ERROR_NONE
         self.controller_error = 0
         self.motor_error = 0  # motor.error (u64 on ODrive 0.5.x)
         self.encoder_error = 0
@@ -117,21 +117,25 @@ class EmulatedAxis:
 
     # ------------------------------------------------------------------ commands
     def set_axis_state(self, requested: int, now: float) -> None:
-        if requested == codec.CLOSED_LOOP_CONTROL:
+        if requested == frametable.CLOSED_LOOP_CONTROL:
             if self.error:
-                self._latch(codec.AXIS_ERROR_INVALID_STATE, "closed loop refused: error latched")
+                self._latch(
+                    frametable.AXIS_ERROR_INVALID_STATE, "closed loop refused: error latched"
+                )
                 return
-            if self.state != codec.CLOSED_LOOP_CONTROL:
-                self.state = codec.CLOSED_LOOP_CONTROL
+            if self.state != frametable.CLOSED_LOOP_CONTROL:
+                self.state = frametable.CLOSED_LOOP_CONTROL
                 self.last_torque_time = now  # the watchdog starts from entry
                 self._event("CLOSED_LOOP_CONTROL")
-        elif requested == codec.IDLE:
-            if self.state != codec.IDLE:
+        elif requested == frametable.IDLE:
+            if self.state != frametable.IDLE:
                 self._event("IDLE (requested)")
-            self.state = codec.IDLE
+            self.state = frametable.IDLE
             self.input_torque = 0.0
         else:
-            self._latch(codec.AXIS_ERROR_INVALID_STATE, f"unsupported requested state {requested}")
+            self._latch(
+                frametable.AXIS_ERROR_INVALID_STATE, f"unsupported requested state {requested}"
+            )
 
     def set_controller_mode(self, control_mode: int, input_mode: int) -> None:
         self.control_mode = control_mode
@@ -177,25 +181,25 @@ class EmulatedAxis:
         """Trip on the overspeed limit at motor rate ``vel`` [turns/s]."""
         lim = self.limits
         trip = lim.overspeed_at(self.vel_limit) if lim is not None else None
-        if trip is not None and self.state == codec.CLOSED_LOOP_CONTROL and abs(vel) > trip:
+        if trip is not None and self.state == frametable.CLOSED_LOOP_CONTROL and abs(vel) > trip:
             self.overspeed(vel)
             return True
         return False
 
     def estop(self) -> None:
-        self._latch(codec.AXIS_ERROR_ESTOP_REQUESTED, "Estop")
+        self._latch(frametable.AXIS_ERROR_ESTOP_REQUESTED, "Estop")
 
     def second_sender(self, what: str) -> None:
         """Another node sends with this drive's ids: it stops as on an Estop (latched
         until Clear_Errors). A real ODrive 0.5 ignores such frames (docs/protocol.md)."""
         why = f"second sender ({what}), stopped as on Estop"
-        self._latch(codec.AXIS_ERROR_ESTOP_REQUESTED, why)
+        self._latch(frametable.AXIS_ERROR_ESTOP_REQUESTED, why)
 
     def clear_errors(self) -> None:
         """Clear_Errors: the axis' errors and its motor's, encoder's and controller's."""
         if self.error:
             self._event("errors cleared")
-        self.error = codec.AXIS_ERROR_NONE
+        self.error = frametable.AXIS_ERROR_NONE
         self.motor_error = self.encoder_error = self.sensorless_error = 0
         self.controller_error = 0
 
@@ -203,11 +207,11 @@ class EmulatedAxis:
     def check_watchdog(self, now: float) -> bool:
         """Trip the watchdog if due; True if it tripped now."""
         wd = self.watchdog_timeout
-        if self.state == codec.CLOSED_LOOP_CONTROL and now - self.last_torque_time > wd:
+        if self.state == frametable.CLOSED_LOOP_CONTROL and now - self.last_torque_time > wd:
             if self.watchdog_trip_time is None:
                 self.watchdog_trip_time = now
             self._latch(
-                codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
+                frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
                 f"watchdog: no command to the axis for {now - self.last_torque_time:.3f} s",
             )
             return True
@@ -216,14 +220,14 @@ class EmulatedAxis:
     @property
     def torque_mode(self) -> bool:
         return (
-            self.control_mode == codec.TORQUE_CONTROL
-            and self.input_mode == codec.INPUT_MODE_PASSTHROUGH
+            self.control_mode == frametable.TORQUE_CONTROL
+            and self.input_mode == frametable.INPUT_MODE_PASSTHROUGH
         )
 
     def applied_torque(self, vel: float = 0.0) -> float:
         """Torque on the motor now [N·m] at motor rate ``vel`` [turns/s]: in closed-loop
         torque mode the setpoint through the drive's limits, else 0."""
-        if self.state == codec.CLOSED_LOOP_CONTROL and self.torque_mode:
+        if self.state == frametable.CLOSED_LOOP_CONTROL and self.torque_mode:
             lim = self.limits
             if lim is None:
                 return self.input_torque
@@ -243,7 +247,7 @@ class EmulatedAxis:
     def iq(self) -> float:
         """Iq [A] = applied torque / torque_constant (motor.cpp; 0 when disarmed)."""
         lim = self.limits
-        if lim is None or self.state != codec.CLOSED_LOOP_CONTROL:
+        if lim is None or self.state != frametable.CLOSED_LOOP_CONTROL:
             return 0.0
         return self.applied / lim.torque_constant
 
@@ -259,7 +263,7 @@ class EmulatedAxis:
 
     def _latch(self, bit: int, why: str) -> None:
         self.error |= bit
-        self.state = codec.IDLE
+        self.state = frametable.IDLE
         self.input_torque = 0.0
         self.applied = 0.0
         self._event(f"error {bit:#x}: {why}; IDLE, torque 0")

@@ -10,7 +10,7 @@ examples send ``Set_Axis_State`` as ``struct.pack('<I', 8)`` (DLC 4) and
 The emulator accepts a command whose DLC covers the signals it uses
 (:data:`SIGNAL_BYTES`, from ODrive's DBC) and refuses a shorter one as bad-length:
 there an ODrive would act on whatever bytes the receive buffer held, which no
-client can mean. Every ``Get_`` request ODrive 0.5.x answers (:data:`codec.GET_COMMANDS`)
+client can mean. Every ``Get_`` request ODrive 0.5.x answers (:data:`frametable.GET_COMMANDS`)
 is answered for a remote frame or a DLC-0 data frame, as ``do_command`` does. The
 CANSimple commands the emulator does not emulate (velocity and position setpoints,
 gains, trajectory limits, Get_ADC_Voltage, ...) are counted by name and otherwise
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from typing import Final
 
-from protocol import codec
+from protocol import framekinds, frametable
 
 #: CANSimple command id -> ODrive's name for it (can_simple.hpp, firmware 0.5).
 ODRIVE_COMMANDS: Final[dict[int, str]] = {
@@ -62,25 +62,25 @@ ODRIVE_COMMANDS: Final[dict[int, str]] = {
 #: emulated command -> bytes its signals cover (ODrive's DBC): a DLC from this to 8
 #: is accepted; the bytes beyond are ignored, as on an ODrive.
 SIGNAL_BYTES: Final[dict[int, int]] = {
-    codec.CMD_SET_AXIS_STATE: 4,  # Axis_Requested_State u32 @0
-    codec.CMD_SET_INPUT_TORQUE: 4,  # Input_Torque f32 @0
-    codec.CMD_SET_CONTROLLER_MODE: 8,  # Control_Mode u32 @0, Input_Mode u32 @32
-    codec.CMD_SET_LIMITS: 8,  # Velocity_Limit f32 @0, Current_Limit f32 @32
+    frametable.CMD_SET_AXIS_STATE: 4,  # Axis_Requested_State u32 @0
+    frametable.CMD_SET_INPUT_TORQUE: 4,  # Input_Torque f32 @0
+    frametable.CMD_SET_CONTROLLER_MODE: 8,  # Control_Mode u32 @0, Input_Mode u32 @32
+    frametable.CMD_SET_LIMITS: 8,  # Velocity_Limit f32 @0, Current_Limit f32 @32
 }
 
 #: the emulated commands whose kind the classifier knows (right wheel; left is +1)
 _KIND_OF_CMD: Final[dict[int, int]] = {
-    codec.CMD_SET_AXIS_STATE: codec.SET_AXIS_STATE_RIGHT,
-    codec.CMD_SET_INPUT_TORQUE: codec.TORQUE_RIGHT,
-    codec.CMD_SET_CONTROLLER_MODE: codec.SET_CONTROLLER_MODE_RIGHT,
-    codec.CMD_SET_LIMITS: codec.SET_LIMITS_RIGHT,
+    frametable.CMD_SET_AXIS_STATE: framekinds.SET_AXIS_STATE_RIGHT,
+    frametable.CMD_SET_INPUT_TORQUE: framekinds.TORQUE_RIGHT,
+    frametable.CMD_SET_CONTROLLER_MODE: framekinds.SET_CONTROLLER_MODE_RIGHT,
+    frametable.CMD_SET_LIMITS: framekinds.SET_LIMITS_RIGHT,
 }
 
 #: commands the emulator acts on (or, for the heartbeat, that are not commands)
 EMULATED: Final = (
-    frozenset((codec.CMD_HEARTBEAT, codec.CMD_ESTOP, codec.CMD_CLEAR_ERRORS))
+    frozenset((frametable.CMD_HEARTBEAT, frametable.CMD_ESTOP, frametable.CMD_CLEAR_ERRORS))
     | frozenset(SIGNAL_BYTES)
-    | frozenset(codec.GET_COMMANDS)
+    | frozenset(frametable.GET_COMMANDS)
 )
 
 #: what :func:`odrive_frame` found
@@ -113,7 +113,7 @@ def odrive_filters(right: int, left: int) -> list[dict[str, int | bool]]:
     return [
         {"can_id": node << 5 | first, "can_mask": 0x7FF & ~(size - 1), "extended": False}
         for node in (right, left)
-        for first, size in _blocks(codec.CMD_ESTOP, last)
+        for first, size in _blocks(frametable.CMD_ESTOP, last)
     ]
 
 
@@ -126,7 +126,7 @@ def odrive_frame(cmd: int, dlc: int) -> int:
     need = SIGNAL_BYTES.get(cmd)
     if need is not None:
         return ACCEPT if need <= dlc <= 8 else REFUSE
-    if cmd in codec.GET_COMMANDS:
+    if cmd in frametable.GET_COMMANDS:
         return REQUEST if dlc == 0 else REFUSE
     if cmd in ODRIVE_COMMANDS and cmd not in EMULATED:
         return NOT_EMULATED
@@ -146,7 +146,7 @@ def refused_lengths(cmd: int) -> range:
     return range(0, SIGNAL_BYTES.get(cmd, 8))
 
 
-def padded(data: bytes | bytearray, length: int = codec.FRAME_LEN) -> bytes:
+def padded(data: bytes | bytearray, length: int = frametable.FRAME_LEN) -> bytes:
     """``data`` zero-padded to ``length`` bytes (the bytes the client did not send)."""
     return bytes(data).ljust(length, b"\0")
 

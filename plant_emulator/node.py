@@ -58,7 +58,7 @@ from plant_emulator.axis import EmulatedAxis
 from plant_emulator.cyclic import ENCODER_RATE_MS, HEARTBEAT_RATE_MS, Periodic, check_rate_ms
 from plant_emulator.gearbox import Gearbox, battery
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, framekinds, frametable, telemetry
 from protocol.configtools import MAX_SECONDS, ConfigError, check_positive, check_record_rows
 from protocol.hardware import HardwareProfile, check_timeout, load_profile
 from protocol.onemaster import SecondSenderWatch, emulator_own_ids, emulator_request_ids
@@ -83,8 +83,8 @@ class EmulatorNodeConfig:
     #: Get_Encoder_Estimates every this many ms, every state (axis.config.can.encoder_rate_ms;
     #: 0 = off); lockstep sends the step's pair whatever the rate (docs/protocol.md)
     encoder_rate_ms: float = ENCODER_RATE_MS
-    right_node: int = codec.AXIS_RIGHT
-    left_node: int = codec.AXIS_LEFT
+    right_node: int = frametable.AXIS_RIGHT
+    left_node: int = frametable.AXIS_LEFT
     publish_truth: bool = True
     #: Sim_Pose frames every this much simulated time [s], at most 1 s (the truth a
     #: run's verdict reads; ``publish_truth = false`` is the one way to stop it)
@@ -133,20 +133,20 @@ def check_emulator_bounds(cfg: EmulatorNodeConfig) -> None:
 
 #: kinds of the commands an emulated axis acts on (right wheel; left is +1)
 _COMMAND_KINDS = frozenset(
-    (codec.ESTOP_RIGHT, codec.SET_AXIS_STATE_RIGHT, codec.SET_CONTROLLER_MODE_RIGHT,
-     codec.TORQUE_RIGHT, codec.CLEAR_ERRORS_RIGHT, codec.SET_LIMITS_RIGHT)
+    (framekinds.ESTOP_RIGHT, framekinds.SET_AXIS_STATE_RIGHT, framekinds.SET_CONTROLLER_MODE_RIGHT,
+     framekinds.TORQUE_RIGHT, framekinds.CLEAR_ERRORS_RIGHT, framekinds.SET_LIMITS_RIGHT)
 )  # fmt: skip
 #: the kind each Get_ request is counted under (its reply's kind, right wheel)
 _GET_KIND = {
-    codec.CMD_GET_MOTOR_ERROR: codec.MOTOR_ERROR_RIGHT,
-    codec.CMD_GET_ENCODER_ERROR: codec.ENCODER_ERROR_RIGHT,
-    codec.CMD_GET_SENSORLESS_ERROR: codec.SENSORLESS_ERROR_RIGHT,
-    codec.CMD_GET_ENCODER_ESTIMATES: codec.ENCODER_RIGHT,
-    codec.CMD_GET_ENCODER_COUNT: codec.ENCODER_COUNT_RIGHT,
-    codec.CMD_GET_IQ: codec.IQ_RIGHT,
-    codec.CMD_GET_SENSORLESS_ESTIMATES: codec.SENSORLESS_ESTIMATES_RIGHT,
-    codec.CMD_GET_BUS_VOLTAGE_CURRENT: codec.BUS_VOLTAGE_CURRENT_RIGHT,
-    codec.CMD_GET_CONTROLLER_ERROR: codec.CONTROLLER_ERROR_RIGHT,
+    frametable.CMD_GET_MOTOR_ERROR: framekinds.MOTOR_ERROR_RIGHT,
+    frametable.CMD_GET_ENCODER_ERROR: framekinds.ENCODER_ERROR_RIGHT,
+    frametable.CMD_GET_SENSORLESS_ERROR: framekinds.SENSORLESS_ERROR_RIGHT,
+    frametable.CMD_GET_ENCODER_ESTIMATES: framekinds.ENCODER_RIGHT,
+    frametable.CMD_GET_ENCODER_COUNT: framekinds.ENCODER_COUNT_RIGHT,
+    frametable.CMD_GET_IQ: framekinds.IQ_RIGHT,
+    frametable.CMD_GET_SENSORLESS_ESTIMATES: framekinds.SENSORLESS_ESTIMATES_RIGHT,
+    frametable.CMD_GET_BUS_VOLTAGE_CURRENT: framekinds.BUS_VOLTAGE_CURRENT_RIGHT,
+    frametable.CMD_GET_CONTROLLER_ERROR: framekinds.CONTROLLER_ERROR_RIGHT,
 }
 
 
@@ -172,7 +172,7 @@ class EmulatorNode:
         self.status = status or StatusWriter(None, "emulator")
         self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
         self.now = clock
-        self.classifier = codec.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
+        self.classifier = framekinds.FrameClassifier(right=cfg.right_node, left=cfg.left_node)
         wd = cfg.watchdog_timeout
         if wd is None:
             wd = (hardware or load_profile()).watchdog_timeout
@@ -190,25 +190,24 @@ class EmulatorNode:
         #: the battery behind both axes (the packaged profile's without a profile)
         self.supply = hardware or load_profile()
         ids = self.classifier.ids
-        c = codec
-        self._hb = (_msg(ids[c.HEARTBEAT_RIGHT]), _msg(ids[c.HEARTBEAT_LEFT]))
-        self._enc = (_msg(ids[c.ENCODER_RIGHT]), _msg(ids[c.ENCODER_LEFT]))
+        self._hb = (_msg(ids[framekinds.HEARTBEAT_RIGHT]), _msg(ids[framekinds.HEARTBEAT_LEFT]))
+        self._enc = (_msg(ids[framekinds.ENCODER_RIGHT]), _msg(ids[framekinds.ENCODER_LEFT]))
         #: arbitration id of a Get_ request -> (side, command): answered as an ODrive does
         self._get_of = {
             self.classifier.axis_id(side, cmd): (side, cmd)
             for side in (0, 1)
-            for cmd in codec.GET_COMMANDS
+            for cmd in frametable.GET_COMMANDS
         }
-        self._reply = {cmd: _msg(0) for cmd in codec.GET_COMMANDS}  # data set at reply
+        self._reply = {cmd: _msg(0) for cmd in frametable.GET_COMMANDS}  # data set at reply
         #: Get_ requests answered, by ODrive name
         self.answered: dict[str, int] = {}
         self._alive = self.now()  # the last instant this process ran (freeze detection)
         self._node_side = {cfg.right_node: 0, cfg.left_node: 1}
         #: CANSimple commands received that the emulator does not emulate, by ODrive name
         self.not_emulated: dict[str, int] = {}
-        self._pose_xy = _msg(codec.ID_SIM_POSE_XY)
-        self._pose_phi = _msg(codec.ID_SIM_POSE_PHI)
-        self.counts = np.zeros(codec.N_KINDS, dtype=np.int64)  # frames received per kind
+        self._pose_xy = _msg(frametable.ID_SIM_POSE_XY)
+        self._pose_phi = _msg(frametable.ID_SIM_POSE_PHI)
+        self.counts = np.zeros(framekinds.N_KINDS, dtype=np.int64)  # frames received per kind
         #: malformed frames dropped: [bad length, unknown id]; every frame is exactly one of
         #: dropped, consumed (a command to our axes, or an RTR for their estimates, counted
         #: under the encoder kind it requests) or foreign
@@ -277,13 +276,13 @@ class EmulatorNode:
                 return
         kind = self.classifier.classify_message(msg)
         data: bytes | bytearray = msg.data
-        if kind < codec.AXIS_KIND_FIRST and not (msg.is_extended_id or msg.is_error_frame):
+        if kind < framekinds.AXIS_KIND_FIRST and not (msg.is_extended_id or msg.is_error_frame):
             kind, data = self._as_odrive(msg, kind)
             if kind < 0:  # answered or counted by name
                 return
         self.counts[kind] += 1
-        if kind < codec.AXIS_KIND_FIRST:  # UNKNOWN or BAD_LENGTH
-            self.dropped[0 if kind == codec.BAD_LENGTH else 1] += 1
+        if kind < framekinds.AXIS_KIND_FIRST:  # UNKNOWN or BAD_LENGTH
+            self.dropped[0 if kind == framekinds.BAD_LENGTH else 1] += 1
             return
         side = kind & 1
         base = kind & ~1
@@ -291,25 +290,25 @@ class EmulatorNode:
         if axis is not None:
             self.consumed += 1  # a command to one of our axes (the classifier checked the DLC)
             axis.feed(self._last_rx)
-        if base == codec.TORQUE_RIGHT and axis is not None:
+        if base == framekinds.TORQUE_RIGHT and axis is not None:
             t = codec.decode_input_torque(data)
             if t is not None:
                 axis.set_input_torque(t, self.now())
                 if math.isfinite(t):
                     self.fresh[side] = True
-        elif base == codec.SET_AXIS_STATE_RIGHT and axis is not None:
+        elif base == framekinds.SET_AXIS_STATE_RIGHT and axis is not None:
             s = codec.decode_set_axis_state(data)
             if s is not None:
                 axis.set_axis_state(s, self.now())
-        elif base == codec.SET_CONTROLLER_MODE_RIGHT and axis is not None:
+        elif base == framekinds.SET_CONTROLLER_MODE_RIGHT and axis is not None:
             m = codec.decode_set_controller_mode(data)
             if m is not None:
                 axis.set_controller_mode(*m)
-        elif base == codec.ESTOP_RIGHT and axis is not None:
+        elif base == framekinds.ESTOP_RIGHT and axis is not None:
             axis.estop()
-        elif base == codec.CLEAR_ERRORS_RIGHT and axis is not None:
+        elif base == framekinds.CLEAR_ERRORS_RIGHT and axis is not None:
             axis.clear_errors()
-        elif base == codec.SET_LIMITS_RIGHT and axis is not None:
+        elif base == framekinds.SET_LIMITS_RIGHT and axis is not None:
             lims = codec.decode_set_limits(data)
             if lims is not None:
                 axis.set_limits(*lims)
@@ -350,7 +349,7 @@ class EmulatorNode:
         ax.feed(self._last_rx)
         name = cansimple.ODRIVE_COMMANDS[cmd]
         self.answered[name] = self.answered.get(name, 0) + 1
-        if cmd == codec.CMD_GET_ENCODER_ESTIMATES:
+        if cmd == frametable.CMD_GET_ENCODER_ESTIMATES:
             self.reply_rtr(side)
             return
         msg = self._reply[cmd]
@@ -359,33 +358,33 @@ class EmulatorNode:
         self._send(msg)
 
     def _encode_reply(self, side: int, cmd: int, buf: bytearray) -> None:
-        ax, c = self.axes[side], codec
-        if cmd == c.CMD_GET_MOTOR_ERROR:
-            c.encode_motor_error(buf, ax.motor_error)
-        elif cmd == c.CMD_GET_ENCODER_ERROR:
-            c.encode_u32_reply(buf, ax.encoder_error)
-        elif cmd == c.CMD_GET_SENSORLESS_ERROR:
-            c.encode_u32_reply(buf, ax.sensorless_error)
-        elif cmd == c.CMD_GET_CONTROLLER_ERROR:
-            c.encode_u32_reply(buf, ax.controller_error)
-        elif cmd == c.CMD_GET_IQ:
+        ax = self.axes[side]
+        if cmd == frametable.CMD_GET_MOTOR_ERROR:
+            codec.encode_motor_error(buf, ax.motor_error)
+        elif cmd == frametable.CMD_GET_ENCODER_ERROR:
+            codec.encode_u32_reply(buf, ax.encoder_error)
+        elif cmd == frametable.CMD_GET_SENSORLESS_ERROR:
+            codec.encode_u32_reply(buf, ax.sensorless_error)
+        elif cmd == frametable.CMD_GET_CONTROLLER_ERROR:
+            codec.encode_u32_reply(buf, ax.controller_error)
+        elif cmd == frametable.CMD_GET_IQ:
             iq = ax.iq()  # ideal current control: measured = setpoint
-            c.encode_iq(buf, iq, iq)
-        elif cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:
-            c.encode_bus_voltage_current(
+            codec.encode_iq(buf, iq, iq)
+        elif cmd == frametable.CMD_GET_BUS_VOLTAGE_CURRENT:
+            codec.encode_bus_voltage_current(
                 buf, *battery(self.supply, sum(a.electrical_power() for a in self.axes))
             )
         else:  # the encoder's count and the sensorless PLL: from the state now
             self._sync()
             theta, nu = self.plant.state[3 + side], self.plant.state[5 + side]
             turns = theta / TWO_PI * self.gearbox.ratio
-            if cmd == c.CMD_GET_ENCODER_COUNT:
+            if cmd == frametable.CMD_GET_ENCODER_COUNT:
                 cpr = self.gearbox.cpr or self.plant.cfg.encoder.cpr
                 shadow = math.floor(turns * cpr + 0.5)
-                c.encode_encoder_count(buf, shadow, shadow % cpr)
+                codec.encode_encoder_count(buf, shadow, shadow % cpr)
             else:  # Get_Sensorless_Estimates: electrical phase [rad], rate [turns/s]
                 phase = math.remainder(TWO_PI * self.supply.pole_pairs * turns, TWO_PI)
-                c.encode_sensorless_estimates(buf, phase, self.gearbox.motor_rate(nu))
+                codec.encode_sensorless_estimates(buf, phase, self.gearbox.motor_rate(nu))
 
     def _sync(self) -> None:
         """Realtime: the robot integrated up to now before a reading."""
@@ -458,7 +457,7 @@ class EmulatorNode:
     # --------------------------------------------------------------------- runs
     @property
     def closed_loop(self) -> bool:
-        return all(ax.state == codec.CLOSED_LOOP_CONTROL for ax in self.axes)
+        return all(ax.state == frametable.CLOSED_LOOP_CONTROL for ax in self.axes)
 
     def _check_watchdogs(self, now: float) -> None:
         if self._wake(now):
@@ -466,7 +465,7 @@ class EmulatorNode:
             now = self.now()
         wd = self.watchdog_timeout
         if any(
-            ax.state == codec.CLOSED_LOOP_CONTROL and now - ax.last_torque_time > wd
+            ax.state == frametable.CLOSED_LOOP_CONTROL and now - ax.last_torque_time > wd
             for ax in self.axes
         ):
             # About to trip: torque commands that arrived in time may still be queued
@@ -506,7 +505,7 @@ class EmulatorNode:
         if ie is not None and now - self._last_rx > ie:
             # A clean end: the controller ran the axes and left them IDLE without error.
             self.clean_idle = self.armed and all(
-                ax.state == codec.IDLE and not ax.error for ax in self.axes
+                ax.state == frametable.IDLE and not ax.error for ax in self.axes
             )
             self.stop(f"no frame received for {ie:.1f} s")
             return True
@@ -557,7 +556,7 @@ class EmulatorNode:
         it could be sent."""
         now = self.now()
         for ax in self.axes:
-            ax.set_axis_state(codec.IDLE, now)
+            ax.set_axis_state(frametable.IDLE, now)
         self._drain_events()
         before = self.tx_errors
         for ax, msg in zip(self.axes, self._hb):
@@ -740,8 +739,8 @@ class EmulatorNode:
 
     def _publish_truth_frames(self) -> None:
         x, y, phi = self.plant.true_pose
-        codec.encode_sim_pose_xy(self._pose_xy.data, x, y)
-        codec.encode_sim_pose_phi(self._pose_phi.data, phi, self.sim_step)
+        telemetry.encode_sim_pose_xy(self._pose_xy.data, x, y)
+        telemetry.encode_sim_pose_phi(self._pose_phi.data, phi, self.sim_step)
         self._send(self._pose_xy)
         self._send(self._pose_phi)
 
@@ -802,7 +801,7 @@ class EmulatorNode:
             "published": self.published,
             "rx_total": self.rx_total,
             "rx_by_kind": {
-                **{codec.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
+                **{framekinds.kind_name(k): int(n) for k, n in enumerate(self.counts) if n},
                 **{f"{name} (not emulated)": n for name, n in self.not_emulated.items()},
             },
             "dropped": {"bad-length": int(self.dropped[0]), "unknown-id": int(self.dropped[1])},

@@ -35,7 +35,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
-from protocol import codec
+from protocol import framekinds, frametable
 
 if TYPE_CHECKING:  # pragma: no cover
     import can
@@ -134,53 +134,53 @@ class SecondSenderWatch:
 
 
 # ---------------------------------------------------------------- whose ids are whose
-def _named(cls: codec.FrameClassifier, kinds: Iterable[int]) -> dict[int, str]:
-    return {cls.ids[k]: codec.kind_name(k) for k in kinds}
+def _named(cls: framekinds.FrameClassifier, kinds: Iterable[int]) -> dict[int, str]:
+    return {cls.ids[k]: framekinds.kind_name(k) for k in kinds}
 
 
 #: axis commands the firmware sends (the DBC's sender ``Firmware``). Estop is not among
 #: them: any node may stop the drives (an emergency-stop button is a second sender by
 #: design), and the firmware sees its effect as the axis error ESTOP_REQUESTED.
 FIRMWARE_AXIS_COMMANDS = (
-    codec.SET_AXIS_STATE_RIGHT,
-    codec.SET_CONTROLLER_MODE_RIGHT,
-    codec.TORQUE_RIGHT,
-    codec.CLEAR_ERRORS_RIGHT,
-    codec.SET_LIMITS_RIGHT,
+    framekinds.SET_AXIS_STATE_RIGHT,
+    framekinds.SET_CONTROLLER_MODE_RIGHT,
+    framekinds.TORQUE_RIGHT,
+    framekinds.CLEAR_ERRORS_RIGHT,
+    framekinds.SET_LIMITS_RIGHT,
 )
 #: what the drives send: heartbeats, encoder estimates and every Get_ reply
 DRIVE_FRAMES = (
-    codec.HEARTBEAT_RIGHT,
-    codec.ENCODER_RIGHT,
-    codec.MOTOR_ERROR_RIGHT,
-    codec.ENCODER_ERROR_RIGHT,
-    codec.SENSORLESS_ERROR_RIGHT,
-    codec.ENCODER_COUNT_RIGHT,
-    codec.IQ_RIGHT,
-    codec.SENSORLESS_ESTIMATES_RIGHT,
-    codec.BUS_VOLTAGE_CURRENT_RIGHT,
-    codec.CONTROLLER_ERROR_RIGHT,
+    framekinds.HEARTBEAT_RIGHT,
+    framekinds.ENCODER_RIGHT,
+    framekinds.MOTOR_ERROR_RIGHT,
+    framekinds.ENCODER_ERROR_RIGHT,
+    framekinds.SENSORLESS_ERROR_RIGHT,
+    framekinds.ENCODER_COUNT_RIGHT,
+    framekinds.IQ_RIGHT,
+    framekinds.SENSORLESS_ESTIMATES_RIGHT,
+    framekinds.BUS_VOLTAGE_CURRENT_RIGHT,
+    framekinds.CONTROLLER_ERROR_RIGHT,
 )
 
 
-def firmware_own_ids(cls: codec.FrameClassifier) -> dict[int, str]:
+def firmware_own_ids(cls: framekinds.FrameClassifier) -> dict[int, str]:
     """The firmware's transmit ids, named: its axis commands (both axes) and every frame
     of its own node (controller status and telemetry)."""
     kinds = [k + side for k in FIRMWARE_AXIS_COMMANDS for side in (0, 1)]
-    kinds += [k for k in range(codec.N_KINDS) if k > codec.BAD_LENGTH
-              and cls.ids[k] >> 5 == codec.FIRMWARE_NODE]  # fmt: skip
+    kinds += [k for k in range(framekinds.N_KINDS) if k > framekinds.BAD_LENGTH
+              and cls.ids[k] >> 5 == frametable.FIRMWARE_NODE]  # fmt: skip
     return _named(cls, kinds)
 
 
-def emulator_own_ids(cls: codec.FrameClassifier) -> dict[int, str]:
+def emulator_own_ids(cls: framekinds.FrameClassifier) -> dict[int, str]:
     """The emulator's transmit ids, named: what its drives send (heartbeat, encoder
     estimates and the Get_ replies, both axes) and its own node's truth frames."""
     kinds = [k + side for k in DRIVE_FRAMES for side in (0, 1)]
-    kinds += [k for k in range(codec.N_KINDS) if k > codec.BAD_LENGTH
-              and cls.ids[k] >> 5 == codec.SIM_NODE]  # fmt: skip
+    kinds += [k for k in range(framekinds.N_KINDS) if k > framekinds.BAD_LENGTH
+              and cls.ids[k] >> 5 == frametable.SIM_NODE]  # fmt: skip
     return _named(cls, kinds)
 
 
-def emulator_request_ids(cls: codec.FrameClassifier) -> list[int]:
+def emulator_request_ids(cls: framekinds.FrameClassifier) -> list[int]:
     """Drive ids whose DLC-0 data frame is a CANSimple request (every Get_)."""
-    return [cls.axis_id(side, cmd) for cmd in codec.GET_COMMANDS for side in (0, 1)]
+    return [cls.axis_id(side, cmd) for cmd in frametable.GET_COMMANDS for side in (0, 1)]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import can
 
-from protocol import codec
+from protocol import codec, frametable, telemetry
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,11 +38,11 @@ def answer_preflight(bus: can.BusABC, m: can.Message, volts: float = 24.0) -> bo
     if not m.is_remote_frame or m.arbitration_id >> 5 not in (0, 1):
         return False
     cmd = m.arbitration_id & 0x1F
-    if cmd == codec.CMD_GET_MOTOR_ERROR:
+    if cmd == frametable.CMD_GET_MOTOR_ERROR:
         data = codec.encode_motor_error(bytearray(8), 0)
-    elif cmd == codec.CMD_GET_ENCODER_ERROR:
+    elif cmd == frametable.CMD_GET_ENCODER_ERROR:
         data = codec.encode_u32_reply(bytearray(8), 0)
-    elif cmd == codec.CMD_GET_BUS_VOLTAGE_CURRENT:
+    elif cmd == frametable.CMD_GET_BUS_VOLTAGE_CURRENT:
         data = codec.encode_bus_voltage_current(bytearray(8), volts, 0.0)
     else:
         return False
@@ -67,13 +67,13 @@ class Sniffer:
 
     def torques(self) -> list[float | None]:
         """Every Set_Input_Torque value seen (both axes, in order)."""
-        ids = (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT)
+        ids = (frametable.ID_TORQUE_RIGHT, frametable.ID_TORQUE_LEFT)
         return [codec.decode_input_torque(m.data) for m in list(self.frames)
                 if m.arbitration_id in ids]  # fmt: skip
 
     def last_status(self) -> tuple[int, int, int, int]:
         """The last Controller_Status frame: (state, mode, fault bits, cycle)."""
-        st = codec.decode_controller_status(self.of(codec.ID_CONTROLLER_STATUS)[-1].data)
+        st = telemetry.decode_controller_status(self.of(frametable.ID_CONTROLLER_STATUS)[-1].data)
         assert st is not None
         return st
 

@@ -114,14 +114,14 @@ def run(args: argparse.Namespace) -> int:
     from hil.outdir import check_status_file
 
     check_status_file(args.status_file, "controller")
-    from protocol import codec
+    from protocol import framekinds
 
     spec = node_faults(args, faults)
     from protocol.onemaster import firmware_own_ids
 
-    cls = codec.FrameClassifier(ncfg.right_node, ncfg.left_node)
+    cls = framekinds.FrameClassifier(ncfg.right_node, ncfg.left_node)
     # what it consumes, and its own transmit ids: another sender of those is a fault
-    bus = open_node_bus(args, accept=codec.firmware_rx_ids(cls) + list(firmware_own_ids(cls)))
+    bus = open_node_bus(args, accept=framekinds.firmware_rx_ids(cls) + list(firmware_own_ids(cls)))
     bus = with_faults(bus, spec)
     node = FirmwareNode(
         bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"), hardware=hw

@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     from plant_emulator.cansimple import odrive_filters
 
     spec = node_faults(args, faults)
-    from protocol.codec import FrameClassifier, acceptance_filters
+    from protocol.framekinds import FrameClassifier, acceptance_filters
     from protocol.onemaster import emulator_own_ids
 
     # ODrive's own subscription: every command id of both nodes (mask 0x7E0); and the

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from hil.faults.fuzzframes import parse_kinds
-from protocol import codec
+from protocol import frametable
 from protocol.configtools import ConfigError
 
 __all__ = ["FuzzConfig", "fuzz_config", "load_fuzz_config", "parse_rate"]
@@ -42,8 +42,8 @@ class FuzzConfig:
     seconds: float | None = None  #: stop after this long [s]; unset: on a signal
     count: int | None = None  #: stop after this many frames; unset: no count
     seed: int = 0  #: seed of the frame sequence
-    right_node: int = codec.AXIS_RIGHT  #: node ID of the right axis to attack
-    left_node: int = codec.AXIS_LEFT  #: node ID of the left axis to attack
+    right_node: int = frametable.AXIS_RIGHT  #: node ID of the right axis to attack
+    left_node: int = frametable.AXIS_LEFT  #: node ID of the left axis to attack
 
     def __post_init__(self) -> None:
         parse_kinds(self.kinds)
@@ -54,8 +54,8 @@ class FuzzConfig:
             raise ConfigError(f"count: expected an integer >= 1, got {self.count!r}")
         for name in ("right_node", "left_node"):
             v = getattr(self, name)
-            if not 0 <= v <= codec.MAX_NODE:
-                raise ConfigError(f"{name}: expected a node id 0..{codec.MAX_NODE}, got {v!r}")
+            if not 0 <= v <= frametable.MAX_NODE:
+                raise ConfigError(f"{name}: expected a node id 0..{frametable.MAX_NODE}, got {v!r}")
         if self.right_node == self.left_node:
             raise ConfigError(f"left_node: must differ from right_node ({self.right_node})")
 

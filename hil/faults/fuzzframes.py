@@ -54,7 +54,7 @@ from collections.abc import Callable, Iterable
 import can
 
 from plant_emulator.cansimple import acted_on, refused_lengths
-from protocol import codec
+from protocol import framekinds, frametable
 from protocol.configtools import ConfigError
 from protocol.onemaster import emulator_own_ids, firmware_own_ids
 
@@ -125,8 +125,8 @@ class FrameFuzzer:
         self,
         kinds: str | Iterable[str] = "all",
         seed: int = 0,
-        right: int = codec.AXIS_RIGHT,
-        left: int = codec.AXIS_LEFT,
+        right: int = frametable.AXIS_RIGHT,
+        left: int = frametable.AXIS_LEFT,
         *,
         error_frames: bool = False,
         fd: bool = False,
@@ -135,7 +135,7 @@ class FrameFuzzer:
         self.seed = seed
         self.right, self.left = right, left
         self.error_frames, self.fd = error_frames, fd
-        self.classifier = codec.FrameClassifier(right=right, left=left)
+        self.classifier = framekinds.FrameClassifier(right=right, left=left)
         self._pick = random.Random(f"dualcan-fuzz:{seed}:pick")
         self._rng = {k: random.Random(f"dualcan-fuzz:{seed}:{k}") for k in self.kinds}
         self._make: dict[str, Callable[[random.Random], can.Message]] = {
@@ -147,34 +147,34 @@ class FrameFuzzer:
         self._dlc8_ids = sorted(
             {
                 ids[k]
-                for k in range(codec.AXIS_KIND_FIRST, codec.N_KINDS)
+                for k in range(framekinds.AXIS_KIND_FIRST, framekinds.N_KINDS)
                 if self.classifier.classify(ids[k], 8) == k
-                and k not in (codec.ESTOP_RIGHT, codec.ESTOP_LEFT)
-                and k not in (codec.CLEAR_ERRORS_RIGHT, codec.CLEAR_ERRORS_LEFT)
+                and k not in (framekinds.ESTOP_RIGHT, framekinds.ESTOP_LEFT)
+                and k not in (framekinds.CLEAR_ERRORS_RIGHT, framekinds.CLEAR_ERRORS_LEFT)
             }
         )
         #: every id a dualcan node transmits: a frame on one is a forgery, never noise
         self._owned = frozenset(firmware_own_ids(self.classifier)) | frozenset(
             emulator_own_ids(self.classifier)
         )
-        taken = {right, left, codec.FIRMWARE_NODE, codec.SIM_NODE}
-        self._other_nodes = [n for n in range(codec.MAX_NODE + 1) if n not in taken]
+        taken = {right, left, frametable.FIRMWARE_NODE, frametable.SIM_NODE}
+        self._other_nodes = [n for n in range(frametable.MAX_NODE + 1) if n not in taken]
         self._axis_cmds = (
-            (codec.CMD_HEARTBEAT, 8),
-            (codec.CMD_ESTOP, 0),
-            (codec.CMD_SET_AXIS_STATE, 8),
-            (codec.CMD_GET_ENCODER_ESTIMATES, 8),
-            (codec.CMD_SET_CONTROLLER_MODE, 8),
-            (codec.CMD_SET_INPUT_TORQUE, 8),
-            (codec.CMD_CLEAR_ERRORS, 0),
+            (frametable.CMD_HEARTBEAT, 8),
+            (frametable.CMD_ESTOP, 0),
+            (frametable.CMD_SET_AXIS_STATE, 8),
+            (frametable.CMD_GET_ENCODER_ESTIMATES, 8),
+            (frametable.CMD_SET_CONTROLLER_MODE, 8),
+            (frametable.CMD_SET_INPUT_TORQUE, 8),
+            (frametable.CMD_CLEAR_ERRORS, 0),
         )
         self._project_ids = (
-            codec.ID_CONTROLLER_STATUS,
-            codec.ID_TRACKING_ERROR,
-            codec.ID_ESTIMATOR_HEALTH,
-            codec.ID_CONTROLLER_TIMING,
-            codec.ID_SIM_POSE_XY,
-            codec.ID_SIM_POSE_PHI,
+            frametable.ID_CONTROLLER_STATUS,
+            frametable.ID_TRACKING_ERROR,
+            frametable.ID_ESTIMATOR_HEALTH,
+            frametable.ID_CONTROLLER_TIMING,
+            frametable.ID_SIM_POSE_XY,
+            frametable.ID_SIM_POSE_PHI,
         )
         self._flood_n = 0
 
@@ -203,7 +203,7 @@ class FrameFuzzer:
         return _F32.pack(x if rng.random() < 0.5 else -x)
 
     def _axis_id(self, rng: random.Random, cmd: int) -> int:
-        return codec.arbitration_id(self._axis_nodes[rng.getrandbits(1)], cmd)
+        return frametable.arbitration_id(self._axis_nodes[rng.getrandbits(1)], cmd)
 
     # ------------------------------------------------------------------- kinds
     def _random(self, rng: random.Random) -> can.Message:
@@ -223,7 +223,7 @@ class FrameFuzzer:
             arb, dlc = rng.getrandbits(11), rng.randint(0, 8)
             kind = cls.classify(arb, dlc)
             if (
-                not codec.AXIS_KIND_FIRST <= kind <= codec.AXIS_KIND_LAST
+                not framekinds.AXIS_KIND_FIRST <= kind <= framekinds.AXIS_KIND_LAST
                 and not acted_on(arb, dlc, *self._axis_nodes)
                 and arb not in self._owned
             ):
@@ -255,47 +255,53 @@ class FrameFuzzer:
             pos, vel = self._nonfinite(rng), self._huge(rng, 1e3)
             if rng.random() < 0.5:
                 pos, vel = self._huge(rng, 1e8), self._nonfinite(rng)
-        return _std(self._axis_id(rng, codec.CMD_GET_ENCODER_ESTIMATES), pos + vel)
+        return _std(self._axis_id(rng, frametable.CMD_GET_ENCODER_ESTIMATES), pos + vel)
 
     def _torque(self, rng: random.Random) -> can.Message:
         value = self._nonfinite(rng) if rng.random() < 0.75 else self._huge(rng, 1e6)
-        return _std(self._axis_id(rng, codec.CMD_SET_INPUT_TORQUE), value + rng.randbytes(4))
+        return _std(self._axis_id(rng, frametable.CMD_SET_INPUT_TORQUE), value + rng.randbytes(4))
 
     def _heartbeat(self, rng: random.Random) -> can.Message:
         error = rng.choice((0, 0, 0x1, 0x200, 0x800, 0x4000, rng.getrandbits(32)))
-        state = rng.choice((codec.CLOSED_LOOP_CONTROL, codec.IDLE, 0, 3, 7, rng.getrandbits(8)))
+        state = rng.choice(
+            (frametable.CLOSED_LOOP_CONTROL, frametable.IDLE, 0, 3, 7, rng.getrandbits(8))
+        )
         tail = bytes(3) if rng.random() < 0.7 else rng.randbytes(3)
         data = struct.pack("<IB", error, state) + tail
-        return _std(self._axis_id(rng, codec.CMD_HEARTBEAT), data)
+        return _std(self._axis_id(rng, frametable.CMD_HEARTBEAT), data)
 
     def _state(self, rng: random.Random) -> can.Message:
         r = rng.random()
         if r < 0.5:
-            req = rng.choice((codec.IDLE, codec.CLOSED_LOOP_CONTROL, 0, 2, 3, 7, 0xFFFFFFFF,
-                              rng.getrandbits(32)))  # fmt: skip
-            return _std(self._axis_id(rng, codec.CMD_SET_AXIS_STATE), _U32.pack(req) + bytes(4))
+            req = rng.choice((frametable.IDLE, frametable.CLOSED_LOOP_CONTROL, 0, 2, 3, 7,
+                              0xFFFFFFFF, rng.getrandbits(32)))  # fmt: skip
+            return _std(
+                self._axis_id(rng, frametable.CMD_SET_AXIS_STATE), _U32.pack(req) + bytes(4)
+            )
         if r < 0.85:
             cm = rng.choice((0, 1, 2, 3, rng.getrandbits(32)))
             im = rng.choice((0, 1, 2, 5, rng.getrandbits(32)))
             return _std(
-                self._axis_id(rng, codec.CMD_SET_CONTROLLER_MODE), struct.pack("<II", cm, im)
+                self._axis_id(rng, frametable.CMD_SET_CONTROLLER_MODE), struct.pack("<II", cm, im)
             )
-        return _std(self._axis_id(rng, codec.CMD_CLEAR_ERRORS), rng.randbytes(rng.choice((0, 1))))
+        return _std(
+            self._axis_id(rng, frametable.CMD_CLEAR_ERRORS), rng.randbytes(rng.choice((0, 1)))
+        )
 
     def _estop(self, rng: random.Random) -> can.Message:
-        return _std(self._axis_id(rng, codec.CMD_ESTOP), rng.randbytes(rng.choice((0, 0, 8))))
+        return _std(self._axis_id(rng, frametable.CMD_ESTOP), rng.randbytes(rng.choice((0, 0, 8))))
 
     def _foreign(self, rng: random.Random) -> can.Message:
         cmd, dlc = rng.choice(self._axis_cmds)
         node = rng.choice(self._other_nodes)
-        return _std(codec.arbitration_id(node, cmd), rng.randbytes(dlc))
+        return _std(frametable.arbitration_id(node, cmd), rng.randbytes(dlc))
 
     def _project(self, rng: random.Random) -> can.Message:
         return _std(rng.choice(self._project_ids), rng.randbytes(8))
 
     def _rtr(self, rng: random.Random) -> can.Message:
         if rng.random() < 0.7:
-            arb = self._axis_id(rng, codec.CMD_GET_ENCODER_ESTIMATES)
+            arb = self._axis_id(rng, frametable.CMD_GET_ENCODER_ESTIMATES)
         else:
             arb = rng.getrandbits(11)
         return can.Message(arbitration_id=arb, is_extended_id=False, is_remote_frame=True,

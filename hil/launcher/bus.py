@@ -22,7 +22,7 @@ from hil import lifeline
 from hil.framenames import log_channel
 from hil.launcher.options import RunOptions
 from hil.launcher.processes import child_env, terminate
-from protocol import codec
+from protocol import framekinds, frametable
 from protocol.bus import RELAY, open_bus, resolve_bus
 
 
@@ -75,7 +75,11 @@ def start_bus_process(
 
 
 #: the frames the launcher itself follows (progress, the axes' safe stop)
-PROGRESS_IDS = (codec.ID_CONTROLLER_STATUS, codec.ID_HEARTBEAT_RIGHT, codec.ID_HEARTBEAT_LEFT)
+PROGRESS_IDS = (
+    frametable.ID_CONTROLLER_STATUS,
+    frametable.ID_HEARTBEAT_RIGHT,
+    frametable.ID_HEARTBEAT_LEFT,
+)
 
 
 @dataclass
@@ -131,7 +135,7 @@ def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
     """Start the embedded bus if the options ask for it, and join it."""
     kind = embedded_kind(opts)
     log_path = out / "can.log"
-    progress_only = codec.acceptance_filters(list(PROGRESS_IDS))
+    progress_only = framekinds.acceptance_filters(list(PROGRESS_IDS))
 
     def writer(iface: str, chan: str) -> can.CanutilsLogWriter:
         return can.CanutilsLogWriter(str(log_path), channel=log_channel(iface, chan))

@@ -12,7 +12,7 @@ from typing import Any
 import can
 
 from hil.framenames import RTR_NAMES, frame_name
-from protocol import codec
+from protocol import codec, framekinds, frametable
 
 
 def log_frames(path: Path) -> dict[str, Any]:
@@ -26,7 +26,7 @@ def log_frames(path: Path) -> dict[str, Any]:
         return _tally(_kind_of_line(line) for line in _lines(path))
     except (ValueError, IndexError):
         return _tally(
-            (codec.classify_message(m), frame_name(m), bytes(m.data), _data_id(m))
+            (framekinds.classify_message(m), frame_name(m), bytes(m.data), _data_id(m))
             for m in can.LogReader(str(path))
         )
 
@@ -44,27 +44,27 @@ def _lines(path: Path) -> Iterator[str]:
 
 
 def _kind_of_line(line: str) -> tuple[int, str, bytes, int]:
-    """``(kind, name, payload, id)`` of one candump line, as ``codec.classify_message``
+    """``(kind, name, payload, id)`` of one candump line, as ``framekinds.classify_message``
     and ``frame_name`` say of the message ``can.LogReader`` makes of it (id: that of a
     standard data frame, else -1)."""
     ident, _, data = line.split()[2].partition("#")
     if data[:1] == "#":  # CAN FD: flags digit, then the payload
         data = data[2:]
-    classify = codec.DEFAULT_CLASSIFIER.classify
+    classify = framekinds.DEFAULT_CLASSIFIER.classify
     if len(ident) > 3:  # extended or error frame
-        return codec.UNKNOWN, codec.kind_name(codec.UNKNOWN), b"", -1
+        return framekinds.UNKNOWN, framekinds.kind_name(framekinds.UNKNOWN), b"", -1
     if data[:1] in ("R", "r"):
-        rtr = RTR_NAMES.get(classify(int(ident, 16), codec.FRAME_LEN))
-        return codec.UNKNOWN, rtr or codec.kind_name(codec.UNKNOWN), b"", -1
+        rtr = RTR_NAMES.get(classify(int(ident, 16), frametable.FRAME_LEN))
+        return framekinds.UNKNOWN, rtr or framekinds.kind_name(framekinds.UNKNOWN), b"", -1
     payload = bytes.fromhex(data)
     arb = int(ident, 16)
     kind = classify(arb, len(payload))
-    return kind, codec.kind_name(kind), payload, arb
+    return kind, framekinds.kind_name(kind), payload, arb
 
 
 #: Set_Input_Torque of the default axes; a drive takes any DLC from 4 (ODrive reads the
 #: float at bytes 0..3 whatever the DLC: plant_emulator/cansimple.py)
-_TORQUE_IDS = (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT)
+_TORQUE_IDS = (frametable.ID_TORQUE_RIGHT, frametable.ID_TORQUE_LEFT)
 _TORQUE_MIN_DLC = 4
 _F32 = struct.Struct("<f")
 
@@ -79,7 +79,7 @@ def _tally(frames: Iterable[tuple[int, str, bytes, int]]) -> dict[str, Any]:
     for kind, name, data, arb in frames:
         n += 1
         counts[name] = counts.get(name, 0) + 1
-        if kind in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT):
+        if kind in (framekinds.TORQUE_RIGHT, framekinds.TORQUE_LEFT):
             t = codec.decode_input_torque(data)
             if t is not None:
                 torques[kind & 1].append(t)

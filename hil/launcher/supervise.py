@@ -20,7 +20,7 @@ import can
 from hil.launcher.options import RunOptions
 from hil.launcher.processes import terminate
 from hil.stall import StallInjector, stop_quietly
-from protocol import codec
+from protocol import codec, frametable, telemetry
 from protocol.status import StatusWriter
 
 
@@ -31,21 +31,21 @@ class Progress(can.Listener):
         self.cycle = 0
         self.state = -1
         self.frames = 0
-        self.axis_state = [codec.AXIS_STATE_UNDEFINED, codec.AXIS_STATE_UNDEFINED]
+        self.axis_state = [frametable.AXIS_STATE_UNDEFINED, frametable.AXIS_STATE_UNDEFINED]
         self.axis_error = [0, 0]
         self.error: str | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
         self.frames += 1
         arb = msg.arbitration_id
-        if arb == codec.ID_CONTROLLER_STATUS:
-            st = codec.decode_controller_status(msg.data)
+        if arb == frametable.ID_CONTROLLER_STATUS:
+            st = telemetry.decode_controller_status(msg.data)
             if st is not None:
                 self.state, self.cycle = st[0], st[3]
-        elif arb == codec.ID_HEARTBEAT_RIGHT or arb == codec.ID_HEARTBEAT_LEFT:
+        elif arb == frametable.ID_HEARTBEAT_RIGHT or arb == frametable.ID_HEARTBEAT_LEFT:
             hb = codec.decode_heartbeat(msg.data)
             if hb is not None:
-                side = 0 if arb == codec.ID_HEARTBEAT_RIGHT else 1
+                side = 0 if arb == frametable.ID_HEARTBEAT_RIGHT else 1
                 self.axis_error[side], self.axis_state[side] = hb
 
     def on_error(self, exc: Exception) -> None:
@@ -57,7 +57,7 @@ class Progress(can.Listener):
 
     def axes_out_of_closed_loop(self) -> bool:
         """Both axes' latest heartbeats say they left closed loop (torque 0)."""
-        return all(s != codec.CLOSED_LOOP_CONTROL for s in self.axis_state)
+        return all(s != frametable.CLOSED_LOOP_CONTROL for s in self.axis_state)
 
 
 def _import_plots() -> None:

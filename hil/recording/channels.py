@@ -168,7 +168,7 @@ class VizChannels:
         import foxglove
         from foxglove.channels import FrameTransformChannel, PoseInFrameChannel, SceneUpdateChannel
 
-        from protocol.codec import load_dbc
+        from protocol.frametable import load_dbc
 
         self._fg = foxglove
         self.ctx = context

@@ -52,9 +52,10 @@ class LivePublisher:
     def __init__(self, ch: Any, sc: Any, clock: str) -> None:
         from firmware.core.reference import Reference
         from hil.grid import reference_path
-        from protocol import codec
+        from protocol import frametable, telemetry
 
-        self.ch, self.sc, self.clock, self.codec = ch, sc, clock, codec
+        self.ch, self.sc, self.clock = ch, sc, clock
+        self.frametable, self.telemetry = frametable, telemetry
         self.ref = Reference(sc.reference)
         self.rk = np.zeros(5)
         self.ref_xy = reference_path(sc, sc.steps)
@@ -76,19 +77,19 @@ class LivePublisher:
     def on_message(self, msg: Any) -> None:
         from hil.recording.channels import T_REF, T_TRUE
 
-        c = self.codec
-        if msg.arbitration_id == c.ID_ENCODER_RIGHT and not msg.is_remote_frame:
+        ft, tm = self.frametable, self.telemetry
+        if msg.arbitration_id == ft.ID_ENCODER_RIGHT and not msg.is_remote_frame:
             self.count += 1
             self.k = self.count - 1
         t = self.t_ns(msg)
         self.ch.log_frame(msg, self.k, t)
         self.published += 1
-        if msg.arbitration_id == c.ID_SIM_POSE_XY:
-            xy = c.decode_sim_pose_xy(msg.data)
+        if msg.arbitration_id == ft.ID_SIM_POSE_XY:
+            xy = tm.decode_sim_pose_xy(msg.data)
             if xy is not None:
                 self.xy = xy
-        elif msg.arbitration_id == c.ID_SIM_POSE_PHI:
-            v = c.decode_sim_pose_phi(msg.data)
+        elif msg.arbitration_id == ft.ID_SIM_POSE_PHI:
+            v = tm.decode_sim_pose_phi(msg.data)
             if v is not None:
                 phi, step = v
                 self.ch.log_pose(T_TRUE, (self.xy[0], self.xy[1], phi), t)

@@ -50,28 +50,28 @@ class FramePlacer:
     exchange), and none after a request for IDLE."""
 
     def __init__(self) -> None:
-        from protocol import codec
+        from protocol import codec, frametable
 
-        self._codec = codec
-        self._enc_right = codec.ID_ENCODER_RIGHT
-        self._heartbeat = {codec.ID_HEARTBEAT_RIGHT: 0, codec.ID_HEARTBEAT_LEFT: 1}
-        self._set_state = {codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT}
+        self._codec, self._frametable = codec, frametable
+        self._enc_right = frametable.ID_ENCODER_RIGHT
+        self._heartbeat = {frametable.ID_HEARTBEAT_RIGHT: 0, frametable.ID_HEARTBEAT_LEFT: 1}
+        self._set_state = {frametable.ID_SET_AXIS_STATE_RIGHT, frametable.ID_SET_AXIS_STATE_LEFT}
         self._closed = [False, False]
         self._heartbeats = False
         self._idle_requested = False
         self._count = 0
 
     def place(self, arbitration_id: int, is_remote: bool, data: bytes | bytearray = b"") -> int:
-        c = self._codec
+        c, f = self._codec, self._frametable
         side = self._heartbeat.get(arbitration_id)
         if side is not None and not is_remote:
             hb = c.decode_heartbeat(data)
             if hb is not None:
                 self._heartbeats = True
-                self._closed[side] = hb[1] == c.CLOSED_LOOP_CONTROL
+                self._closed[side] = hb[1] == f.CLOSED_LOOP_CONTROL
         elif arbitration_id in self._set_state and not is_remote:
             requested = c.decode_set_axis_state(data)
-            if requested == c.IDLE and self._count:
+            if requested == f.IDLE and self._count:
                 self._idle_requested = True
         elif (
             arbitration_id == self._enc_right

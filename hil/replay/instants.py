@@ -18,7 +18,7 @@ Per ``Controller_Instant`` (a step):
 3. the recorded decision is checked against what the sequence of instants decides
    (:func:`firmware.sampling.structural_reason`);
 4. each axis' sample is the newest valid estimate before the torques whose payload
-   has the recorded digest (:func:`protocol.codec.sample_digest`);
+   has the recorded digest (:func:`protocol.telemetry.sample_digest`);
 5. the core runs the instant; its torques and what it did (the frame's ``Flags``:
    the law ran or coasted, the estimator learnt, a torque was clipped) are compared.
 """
@@ -42,16 +42,20 @@ from firmware.sampling import (
 )
 from hil.replay.log import BAD_INSTANT, ENC, INSTANT, TORQUE, f32_bits
 from hil.replay.steps import ReplayResult, Step, WiredCore
-from protocol import codec
+from protocol import frametable
 
-WRAP = codec.DEADLINE_WRAP  #: Controller_Instant's Deadline is k mod WRAP
+WRAP = frametable.DEADLINE_WRAP  #: Controller_Instant's Deadline is k mod WRAP
 #: decisions the clock makes (the sequence of instants allows any of them)
 TIMED_REASONS = (REGULAR, LATE_TORQUE, SPACING)
 FLAG_NAMES = (
-    (codec.INSTANT_LAW_RAN, "ran the law", "coasted"),
-    (codec.INSTANT_LEARNT, "learnt", "did not learn"),
-    (codec.INSTANT_SATURATED_RIGHT, "clipped the right torque", "did not clip the right torque"),
-    (codec.INSTANT_SATURATED_LEFT, "clipped the left torque", "did not clip the left torque"),
+    (frametable.INSTANT_LAW_RAN, "ran the law", "coasted"),
+    (frametable.INSTANT_LEARNT, "learnt", "did not learn"),
+    (
+        frametable.INSTANT_SATURATED_RIGHT,
+        "clipped the right torque",
+        "did not clip the right torque",
+    ),
+    (frametable.INSTANT_SATURATED_LEFT, "clipped the left torque", "did not clip the left torque"),
 )
 
 
@@ -192,7 +196,7 @@ class _Run:
                 f"its Controller_Instant frame is corrupt (reason code {reason} is not one "
                 f"of 0..{len(INTERVAL_REASONS) - 1})"
             )
-        if flags & ~codec.INSTANT_FLAGS:
+        if flags & ~frametable.INSTANT_FLAGS:
             return None, f"its Controller_Instant frame is corrupt (undefined flag bits {flags:#x})"
         k = self._unwrap(raw, e[4])
         ahead = k - self.last_k - (e[4] - self.last_t) / self.T if self.last_k >= 0 else 0.0
@@ -277,7 +281,7 @@ class _Run:
 
 def describe_flags(recorded: int, replayed: int) -> str | None:
     """'decision: the firmware learnt, this firmware did not learn', or None if equal."""
-    diff = (recorded ^ replayed) & codec.INSTANT_FLAGS
+    diff = (recorded ^ replayed) & frametable.INSTANT_FLAGS
     if not diff:
         return None
     parts = []

@@ -21,7 +21,7 @@ from typing import Any
 
 import can
 
-from protocol import codec
+from protocol import codec, framekinds, frametable, telemetry
 
 #: event codes of :class:`ReplayInput` ``events``
 ENC, TORQUE, AXIS_STATE, RTR, INSTANT, BAD_INSTANT, HEARTBEAT = 0, 1, 2, 3, 4, 5, 6
@@ -50,7 +50,7 @@ class ReplayInput:
     """The frames of a log that matter, in log order.
 
     ``events``: ``(ENC, side, pos, vel, t, valid, digest)`` (``digest``:
-    :func:`protocol.codec.sample_digest` of the payload), ``(TORQUE, side, bits, value,
+    :func:`protocol.telemetry.sample_digest` of the payload), ``(TORQUE, side, bits, value,
     t)``, ``(AXIS_STATE, side, requested_state, 0, t)``, ``(HEARTBEAT, side, state,
     error, t)``, ``(RTR, side, 0, 0, t)`` (a remote request for the axis' encoder
     estimates), ``(INSTANT, deadline mod 2**16, reason, flags, t, sample_right,
@@ -70,8 +70,8 @@ class ReplayInput:
 
 def load_log(
     path: str | Path,
-    right_node: int = codec.AXIS_RIGHT,
-    left_node: int = codec.AXIS_LEFT,
+    right_node: int = frametable.AXIS_RIGHT,
+    left_node: int = frametable.AXIS_LEFT,
     max_speed: float = math.inf,
     max_position: float = math.inf,
 ) -> ReplayInput:
@@ -87,7 +87,7 @@ def load_log(
         raise ReplayError(f"{p}: no such file")
     if not p.is_file():
         raise ReplayError(f"{p}: not a file")
-    cls = codec.FrameClassifier(right=right_node, left=left_node)
+    cls = framekinds.FrameClassifier(right=right_node, left=left_node)
     frames = _Frames(cls, max_speed, max_position)
     out = frames.out
     reader = _open(p)
@@ -142,12 +142,12 @@ def _reader(p: Path) -> Any:
 class _Frames:
     """A :class:`ReplayInput` filled one logged frame at a time."""
 
-    def __init__(self, cls: codec.FrameClassifier, max_speed: float, max_position: float):
+    def __init__(self, cls: framekinds.FrameClassifier, max_speed: float, max_position: float):
         self.cls = cls
         self.max_speed = max_speed
         self.max_position = max_position
-        self.rtr_ids = {cls.ids[codec.ENCODER_RIGHT]: 0, cls.ids[codec.ENCODER_LEFT]: 1}
-        self.instant_id = cls.ids[codec.CONTROLLER_INSTANT]
+        self.rtr_ids = {cls.ids[framekinds.ENCODER_RIGHT]: 0, cls.ids[framekinds.ENCODER_LEFT]: 1}
+        self.instant_id = cls.ids[framekinds.CONTROLLER_INSTANT]
         self.out = ReplayInput()
 
     def add(self, msg: can.Message) -> None:
@@ -160,7 +160,7 @@ class _Frames:
                 ev.append((RTR, side, 0, 0, t))
             return
         kind = self.cls.classify_message(msg)
-        if kind == codec.ENCODER_RIGHT or kind == codec.ENCODER_LEFT:
+        if kind == framekinds.ENCODER_RIGHT or kind == framekinds.ENCODER_LEFT:
             v = codec.decode_encoder_estimates(msg.data)
             if v is None:  # pragma: no cover - classify checked the length
                 return
@@ -173,31 +173,31 @@ class _Frames:
             )
             out.encoder_frames += 1
             out.invalid_estimates += not valid
-            ev.append((ENC, kind & 1, pos, vel, t, valid, codec.sample_digest(msg.data)))
-        elif kind == codec.TORQUE_RIGHT or kind == codec.TORQUE_LEFT:
+            ev.append((ENC, kind & 1, pos, vel, t, valid, telemetry.sample_digest(msg.data)))
+        elif kind == framekinds.TORQUE_RIGHT or kind == framekinds.TORQUE_LEFT:
             bits = _U32.unpack_from(bytes(msg.data), 0)[0]
             out.torque_frames += 1
             ev.append((TORQUE, kind & 1, bits, bits_f32(bits), t))
-        elif kind == codec.HEARTBEAT_RIGHT or kind == codec.HEARTBEAT_LEFT:
+        elif kind == framekinds.HEARTBEAT_RIGHT or kind == framekinds.HEARTBEAT_LEFT:
             hb = codec.decode_heartbeat(msg.data)
             if hb is not None:
                 ev.append((HEARTBEAT, kind & 1, hb[1], hb[0], t))
-        elif kind == codec.SET_AXIS_STATE_RIGHT or kind == codec.SET_AXIS_STATE_LEFT:
+        elif kind == framekinds.SET_AXIS_STATE_RIGHT or kind == framekinds.SET_AXIS_STATE_LEFT:
             state = codec.decode_set_axis_state(msg.data)
             if state is not None:
                 ev.append((AXIS_STATE, kind & 1, state, 0, t))
-        elif kind == codec.CONTROLLER_INSTANT:
-            ins = codec.decode_controller_instant(msg.data)
+        elif kind == framekinds.CONTROLLER_INSTANT:
+            ins = telemetry.decode_controller_instant(msg.data)
             if ins is not None:  # pragma: no branch - classify checked the length
                 out.instant_frames += 1
                 ev.append((INSTANT, ins[0], ins[1], ins[2], t, ins[3], ins[4]))
-        elif kind == codec.BAD_LENGTH and msg.arbitration_id == self.instant_id:
+        elif kind == framekinds.BAD_LENGTH and msg.arbitration_id == self.instant_id:
             out.instant_frames += 1
             ev.append((BAD_INSTANT, len(msg.data), 0, 0, t))
-        elif kind == codec.CONTROLLER_STATUS:
-            st = codec.decode_controller_status(msg.data)
-            if st is not None and 0 <= st[1] < len(codec.MODE_NAMES):
-                out.status_modes[codec.MODE_NAMES[st[1]]] += 1
+        elif kind == framekinds.CONTROLLER_STATUS:
+            st = telemetry.decode_controller_status(msg.data)
+            if st is not None and 0 <= st[1] < len(frametable.MODE_NAMES):
+                out.status_modes[frametable.MODE_NAMES[st[1]]] += 1
 
 
 def confirmed_at(events: list[tuple[Any, ...]], start: int, end: int) -> int:
@@ -211,7 +211,7 @@ def confirmed_at(events: list[tuple[Any, ...]], start: int, end: int) -> int:
         e = events[i]
         if e[0] == HEARTBEAT:
             seen = True
-            closed[e[1]] = e[2] == codec.CLOSED_LOOP_CONTROL
+            closed[e[1]] = e[2] == frametable.CLOSED_LOOP_CONTROL
             if closed[0] and closed[1]:
                 return i
     return end if seen else start
@@ -223,7 +223,7 @@ def segment(events: list[tuple[Any, ...]], notes: list[str]) -> tuple[int, int, 
         (
             i
             for i, e in enumerate(events)
-            if e[0] == AXIS_STATE and e[2] == codec.CLOSED_LOOP_CONTROL
+            if e[0] == AXIS_STATE and e[2] == frametable.CLOSED_LOOP_CONTROL
         ),
         None,
     )
@@ -237,7 +237,7 @@ def segment(events: list[tuple[Any, ...]], notes: list[str]) -> tuple[int, int, 
         (
             i
             for i in range(start, len(events))
-            if events[i][0] == AXIS_STATE and events[i][2] == codec.IDLE
+            if events[i][0] == AXIS_STATE and events[i][2] == frametable.IDLE
         ),
         len(events),
     )
@@ -252,7 +252,7 @@ def segment(events: list[tuple[Any, ...]], notes: list[str]) -> tuple[int, int, 
                         stop.add(i)
                     break
         later = sum(
-            1 for e in events[end:] if e[0] == AXIS_STATE and e[2] == codec.CLOSED_LOOP_CONTROL
+            1 for e in events[end:] if e[0] == AXIS_STATE and e[2] == frametable.CLOSED_LOOP_CONTROL
         )
         if later:
             notes.append("the log holds more than one run: replayed the first one only")

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 import can
 import numpy as np
 
-from protocol import codec
+from protocol import codec, framekinds
 
 
 @dataclass(frozen=True)
@@ -74,14 +74,14 @@ def codec_cycle_us(n: int = 2000) -> float:
     """Median [µs] of one cycle's CANSimple work at both ends: the firmware classifies and
     decodes two encoder estimates and encodes two torques; the emulator classifies and
     decodes the two torques and encodes two estimates."""
-    cls = codec.FrameClassifier()
+    cls = framekinds.FrameClassifier()
     ids = cls.ids
 
     def msg(kind: int) -> can.Message:
         return can.Message(arbitration_id=ids[kind], is_extended_id=False, data=bytearray(8))
 
-    enc = (msg(codec.ENCODER_RIGHT), msg(codec.ENCODER_LEFT))
-    tq = (msg(codec.TORQUE_RIGHT), msg(codec.TORQUE_LEFT))
+    enc = (msg(framekinds.ENCODER_RIGHT), msg(framekinds.ENCODER_LEFT))
+    tq = (msg(framekinds.TORQUE_RIGHT), msg(framekinds.TORQUE_LEFT))
     for m in enc:
         codec.encode_encoder_estimates(m.data, 1.25, -0.5)
     ns = np.empty(n, dtype=np.int64)

@@ -30,7 +30,7 @@ from can.interfaces.virtual import VirtualBus
 
 from firmware.faults import Fault
 from firmware.node import FirmwareNode
-from protocol import codec
+from protocol import codec, framekinds, frametable, telemetry
 from tests.support import answer_preflight
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -55,8 +55,8 @@ def test_bench_encode_encoder_estimates(benchmark) -> None:  # type: ignore[no-u
 @pytest.mark.benchmark(group="codec encode")
 def test_bench_encode_controller_timing(benchmark) -> None:  # type: ignore[no-untyped-def]
     buf = bytearray(8)
-    benchmark(codec.encode_controller_timing, buf, 420.0, 3.5, 7)
-    assert codec.decode_controller_timing(buf) is not None
+    benchmark(telemetry.encode_controller_timing, buf, 420.0, 3.5, 7)
+    assert telemetry.decode_controller_timing(buf) is not None
 
 
 @pytest.mark.benchmark(group="codec decode")
@@ -73,34 +73,34 @@ def test_bench_decode_input_torque(benchmark) -> None:  # type: ignore[no-untype
 
 @pytest.mark.benchmark(group="codec decode")
 def test_bench_decode_heartbeat(benchmark) -> None:  # type: ignore[no-untyped-def]
-    data = codec.encode_heartbeat(bytearray(8), 0, codec.CLOSED_LOOP_CONTROL)
-    assert benchmark(codec.decode_heartbeat, data) == (0, codec.CLOSED_LOOP_CONTROL)
+    data = codec.encode_heartbeat(bytearray(8), 0, frametable.CLOSED_LOOP_CONTROL)
+    assert benchmark(codec.decode_heartbeat, data) == (0, frametable.CLOSED_LOOP_CONTROL)
 
 
 @pytest.mark.benchmark(group="codec classify")
 def test_bench_classify_id_and_dlc(benchmark) -> None:  # type: ignore[no-untyped-def]
-    cls = codec.FrameClassifier()
-    arb = cls.ids[codec.ENCODER_LEFT]
-    assert benchmark(cls.classify, arb, 8) == codec.ENCODER_LEFT
+    cls = framekinds.FrameClassifier()
+    arb = cls.ids[framekinds.ENCODER_LEFT]
+    assert benchmark(cls.classify, arb, 8) == framekinds.ENCODER_LEFT
 
 
 @pytest.mark.benchmark(group="codec classify")
 def test_bench_classify_message(benchmark) -> None:  # type: ignore[no-untyped-def]
-    cls = codec.FrameClassifier()
-    msg = can.Message(arbitration_id=cls.ids[codec.HEARTBEAT_RIGHT], is_extended_id=False,
+    cls = framekinds.FrameClassifier()
+    msg = can.Message(arbitration_id=cls.ids[framekinds.HEARTBEAT_RIGHT], is_extended_id=False,
                       data=bytearray(8))  # fmt: skip
-    assert benchmark(cls.classify_message, msg) == codec.HEARTBEAT_RIGHT
+    assert benchmark(cls.classify_message, msg) == framekinds.HEARTBEAT_RIGHT
 
 
 @pytest.mark.benchmark(group="codec classify")
 def test_bench_receive_path_encoder(benchmark) -> None:  # type: ignore[no-untyped-def]
     """The node's receive path for one estimate: classify, then decode."""
-    cls = codec.FrameClassifier()
-    msg = can.Message(arbitration_id=cls.ids[codec.ENCODER_RIGHT], is_extended_id=False,
+    cls = framekinds.FrameClassifier()
+    msg = can.Message(arbitration_id=cls.ids[framekinds.ENCODER_RIGHT], is_extended_id=False,
                       data=codec.encode_encoder_estimates(bytearray(8), 1.0, 2.0))  # fmt: skip
 
     def rx() -> tuple[float, float] | None:
-        if cls.classify_message(msg) == codec.ENCODER_RIGHT:
+        if cls.classify_message(msg) == framekinds.ENCODER_RIGHT:
             return codec.decode_encoder_estimates(msg.data)
         return None
 
@@ -122,13 +122,13 @@ class FakeDrive:
 
     def __init__(self, channel: str) -> None:
         self.bus = can.Bus(interface="virtual", channel=channel)
-        self.state = [codec.IDLE, codec.IDLE]
+        self.state = [frametable.IDLE, frametable.IDLE]
         self.pos = [0.0, 0.0]
-        cls = codec.FrameClassifier()
+        cls = framekinds.FrameClassifier()
         self.cls = cls
-        self.rtr = {cls.ids[codec.ENCODER_RIGHT]: 0, cls.ids[codec.ENCODER_LEFT]: 1}
-        self.enc = [cls.ids[codec.ENCODER_RIGHT], cls.ids[codec.ENCODER_LEFT]]
-        self.hb = [cls.ids[codec.HEARTBEAT_RIGHT], cls.ids[codec.HEARTBEAT_LEFT]]
+        self.rtr = {cls.ids[framekinds.ENCODER_RIGHT]: 0, cls.ids[framekinds.ENCODER_LEFT]: 1}
+        self.enc = [cls.ids[framekinds.ENCODER_RIGHT], cls.ids[framekinds.ENCODER_LEFT]]
+        self.hb = [cls.ids[framekinds.HEARTBEAT_RIGHT], cls.ids[framekinds.HEARTBEAT_LEFT]]
         self.m_enc = [can.Message(arbitration_id=a, is_extended_id=False, data=bytearray(8))
                       for a in self.enc]  # fmt: skip
         self.m_hb = [can.Message(arbitration_id=a, is_extended_id=False, data=bytearray(8))
@@ -158,12 +158,12 @@ class FakeDrive:
                     answer_preflight(self.bus, msg)  # the firmware's pre-flight
                 continue
             kind = self.cls.classify_message(msg)
-            if kind in (codec.SET_AXIS_STATE_RIGHT, codec.SET_AXIS_STATE_LEFT):
+            if kind in (framekinds.SET_AXIS_STATE_RIGHT, framekinds.SET_AXIS_STATE_LEFT):
                 st = codec.decode_set_axis_state(msg.data)
                 if st is not None:
                     self.state[kind & 1] = st
                     self.next_enc = now
-        if now >= self.next_enc and self.state == [codec.CLOSED_LOOP_CONTROL] * 2:
+        if now >= self.next_enc and self.state == [frametable.CLOSED_LOOP_CONTROL] * 2:
             self._estimate(0)
             self._estimate(1)
             self.next_enc = now + 0.01

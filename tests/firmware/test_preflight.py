@@ -19,7 +19,7 @@ from firmware.node import FirmwareNode, NodeConfig
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, frametable
 from protocol.hardware import HardwareProfile, load_profile
 
 
@@ -46,7 +46,7 @@ class NanEncoder(EmulatorNode):
 def _run(
     emulator: type[EmulatorNode] = EmulatorNode,
     drive: HardwareProfile | None = None,
-    left_node: int = codec.AXIS_LEFT,
+    left_node: int = frametable.AXIS_LEFT,
     spoil: str | None = None,
     encoder_rate_ms: float = 10.0,
 ) -> tuple[FirmwareNode, Sniffer]:
@@ -62,7 +62,7 @@ def _run(
     elif spoil == "encoder":
         emu.axes[0].encoder_error = 0x2
     elif spoil == "axis":
-        emu.axes[0].error = codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
+        emu.axes[0].error = frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
     sniff = Sniffer(ch)
     et = threading.Thread(target=emu.run, daemon=True)
     et.start()
@@ -82,9 +82,9 @@ def _run(
 def _commanded_nothing(sniff: Sniffer) -> None:
     """Only zero torques and IDLE went to the axes; no limits, no closed loop."""
     assert all(t == 0.0 for t in sniff.torques())
-    for arb in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT):
-        assert all(codec.decode_set_axis_state(m.data) == codec.IDLE for m in sniff.of(arb))
-    assert not sniff.of(codec.arbitration_id(0, codec.CMD_SET_LIMITS))
+    for arb in (frametable.ID_SET_AXIS_STATE_RIGHT, frametable.ID_SET_AXIS_STATE_LEFT):
+        assert all(codec.decode_set_axis_state(m.data) == frametable.IDLE for m in sniff.of(arb))
+    assert not sniff.of(frametable.arbitration_id(0, frametable.CMD_SET_LIMITS))
 
 
 @pytest.mark.parametrize(
@@ -131,14 +131,14 @@ def test_a_passing_preflight_records_what_it_found_and_sends_the_limits() -> Non
         assert rec["bus_voltage"] == pytest.approx(hw.vbus_ocv)
         assert all(math.isfinite(v) for v in rec["estimate"])
         assert rec["limits_sent"] == {"vel_limit": 40.0, "current_lim": 50.0}
-        (lim,) = sniff.of(codec.arbitration_id(side, codec.CMD_SET_LIMITS))
+        (lim,) = sniff.of(frametable.arbitration_id(side, frametable.CMD_SET_LIMITS))
         assert codec.decode_set_limits(lim.data) == (40.0, 50.0)
     # the limits and torque mode go out before closed loop is requested
     cmds = (0x07, 0x0B, 0x0F)
     order = [m.arbitration_id & 0x1F for m in sniff.frames if m.arbitration_id >> 5 == 0
              and not m.is_remote_frame and m.arbitration_id & 0x1F in cmds]  # fmt: skip
-    assert order[:3] == [codec.CMD_SET_LIMITS, codec.CMD_SET_CONTROLLER_MODE,
-                         codec.CMD_SET_AXIS_STATE]  # fmt: skip
+    assert order[:3] == [frametable.CMD_SET_LIMITS, frametable.CMD_SET_CONTROLLER_MODE,
+                         frametable.CMD_SET_AXIS_STATE]  # fmt: skip
 
 
 def test_the_request_frames_are_remote_frames_odrive_answers() -> None:
@@ -146,7 +146,7 @@ def test_the_request_frames_are_remote_frames_odrive_answers() -> None:
     rtr = {m.arbitration_id for m in sniff.frames if m.is_remote_frame}
     for side in (0, 1):
         for cmd in (0x03, 0x04, 0x09, 0x17):
-            assert codec.arbitration_id(side, cmd) in rtr
+            assert frametable.arbitration_id(side, cmd) in rtr
 
 
 class LossyReplies(EmulatorNode):
@@ -164,10 +164,10 @@ class LossyReplies(EmulatorNode):
 def test_a_lost_reply_is_asked_again_not_a_refused_axis() -> None:
     fw, sniff = _run(emulator=LossyReplies)
     assert fw.fault == Fault.NONE, fw.why
-    for cmd in (codec.CMD_GET_MOTOR_ERROR, codec.CMD_GET_BUS_VOLTAGE_CURRENT):
+    for cmd in (frametable.CMD_GET_MOTOR_ERROR, frametable.CMD_GET_BUS_VOLTAGE_CURRENT):
         asked = [
             m
             for m in sniff.frames
-            if m.arbitration_id == codec.arbitration_id(1, cmd) and m.is_remote_frame
+            if m.arbitration_id == frametable.arbitration_id(1, cmd) and m.is_remote_frame
         ]
         assert len(asked) >= 2  # asked again after PREFLIGHT_RETRY

@@ -20,7 +20,7 @@ from hil.scenario import controller_config, get_scenario, plant_config
 from hil.trial import run_trial
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, framekinds, frametable, telemetry
 
 
 def _emulator(channel: str, seed: int = 0, **cfg: object) -> tuple[EmulatorNode, threading.Thread]:
@@ -57,9 +57,9 @@ def test_startup_handshake_through_real_frames() -> None:
         # The firmware's requests, in order, for each axis: torque mode, zero torque,
         # closed loop ... then at the end zero torque and IDLE.
         for side, node_id in ((0, 0), (1, 1)):
-            mode = sniff.of(codec.arbitration_id(node_id, codec.CMD_SET_CONTROLLER_MODE))
-            states = sniff.of(codec.arbitration_id(node_id, codec.CMD_SET_AXIS_STATE))
-            torques = sniff.of(codec.arbitration_id(node_id, codec.CMD_SET_INPUT_TORQUE))
+            mode = sniff.of(frametable.arbitration_id(node_id, frametable.CMD_SET_CONTROLLER_MODE))
+            states = sniff.of(frametable.arbitration_id(node_id, frametable.CMD_SET_AXIS_STATE))
+            torques = sniff.of(frametable.arbitration_id(node_id, frametable.CMD_SET_INPUT_TORQUE))
             assert [codec.decode_set_controller_mode(m.data) for m in mode] == [(1, 1)]
             assert [codec.decode_set_axis_state(m.data) for m in states] == [8, 1]
             assert mode[0].timestamp <= torques[0].timestamp <= states[0].timestamp
@@ -67,7 +67,7 @@ def test_startup_handshake_through_real_frames() -> None:
             assert codec.decode_input_torque(torques[-1].data) == 0.0
             assert len(torques) == 1 + 20 + 1
             del side
-        assert emu.axes[0].state == codec.IDLE and emu.axes[0].error == 0
+        assert emu.axes[0].state == frametable.IDLE and emu.axes[0].error == 0
     finally:
         emu.stop()
         et.join(5)
@@ -78,7 +78,7 @@ def test_watchdog_estop_and_clear_errors_through_real_frames() -> None:
     ch = f"t-{uuid.uuid4()}"
     emu, et = _emulator(ch, watchdog_timeout=0.2)
     host = vbus(ch)
-    hb = codec.arbitration_id(0, codec.CMD_HEARTBEAT)
+    hb = frametable.arbitration_id(0, frametable.CMD_HEARTBEAT)
     try:
         buf = bytearray(8)
 
@@ -91,36 +91,38 @@ def test_watchdog_estop_and_clear_errors_through_real_frames() -> None:
 
         host.send(msg(0x00B, codec.encode_set_controller_mode(bytearray(8), 1, 1)))
         host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
-        assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
+        assert _wait_for(lambda: emu.axes[0].state == frametable.CLOSED_LOOP_CONTROL)
         t_last = time.monotonic()
         host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), 1.5)))
         assert _wait_for(lambda: emu.axes[0].applied_torque() == 1.5, 1.0)
         # no more torque commands: the watchdog trips, torque 0, error, IDLE
-        assert _wait_for(lambda: emu.axes[0].error & codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, 3.0)
+        assert _wait_for(
+            lambda: emu.axes[0].error & frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, 3.0
+        )
         assert time.monotonic() - t_last >= 0.2
         assert emu.axes[0].applied_torque() == 0.0
-        assert _wait_for(lambda: last_heartbeat() == (0x800, codec.IDLE), 2.0)
+        assert _wait_for(lambda: last_heartbeat() == (0x800, frametable.IDLE), 2.0)
         # closed loop is refused while the error is latched ...
         host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
         time.sleep(0.1)
-        assert emu.axes[0].state == codec.IDLE
+        assert emu.axes[0].state == frametable.IDLE
         # ... until Clear_Errors
         host.send(msg(0x018))
         assert _wait_for(lambda: emu.axes[0].error == 0)
         host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
-        assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
+        assert _wait_for(lambda: emu.axes[0].state == frametable.CLOSED_LOOP_CONTROL)
         host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), 2.0)))
         host.send(msg(0x002))  # Estop
-        assert _wait_for(lambda: emu.axes[0].error & codec.AXIS_ERROR_ESTOP_REQUESTED)
-        assert emu.axes[0].state == codec.IDLE and emu.axes[0].applied_torque() == 0.0
+        assert _wait_for(lambda: emu.axes[0].error & frametable.AXIS_ERROR_ESTOP_REQUESTED)
+        assert emu.axes[0].state == frametable.IDLE and emu.axes[0].applied_torque() == 0.0
         # a NaN torque disarms the axis as ODrive does (MODULATION_IS_NAN: MOTOR_FAILED)
         host.send(msg(0x018))
         host.send(msg(0x007, codec.encode_set_axis_state(buf, 8)))
-        assert _wait_for(lambda: emu.axes[0].state == codec.CLOSED_LOOP_CONTROL)
+        assert _wait_for(lambda: emu.axes[0].state == frametable.CLOSED_LOOP_CONTROL)
         host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), math.nan)))
         assert _wait_for(lambda: emu.axes[0].error & 0x40)
-        assert emu.axes[0].state == codec.IDLE
-        assert emu.axes[1].state == codec.IDLE  # the other axis was never addressed
+        assert emu.axes[0].state == frametable.IDLE
+        assert emu.axes[1].state == frametable.IDLE  # the other axis was never addressed
     finally:
         emu.stop()
         et.join(5)
@@ -161,15 +163,18 @@ class FakeDrives:
             m = self.bus.recv(0.005)
             if m is None or answer_preflight(self.bus, m):  # the firmware's pre-flight
                 continue
-            if m.is_remote_frame and m.arbitration_id & 0x1F == codec.CMD_GET_ENCODER_ESTIMATES:
+            if (
+                m.is_remote_frame
+                and m.arbitration_id & 0x1F == frametable.CMD_GET_ENCODER_ESTIMATES
+            ):
                 if self.feeding.is_set():
                     self.bus.send(msg(m.arbitration_id, codec.encode_encoder_estimates(
                         bytearray(8), 0.0, 0.0)))  # fmt: skip
                 continue
-            node, cmd = codec.split_id(m.arbitration_id)
-            if node in (0, 1) and cmd == codec.CMD_SET_AXIS_STATE:
+            node, cmd = frametable.split_id(m.arbitration_id)
+            if node in (0, 1) and cmd == frametable.CMD_SET_AXIS_STATE:
                 self.state[node] = codec.decode_set_axis_state(m.data) or 1
-            elif node in (0, 1) and cmd == codec.CMD_SET_INPUT_TORQUE:
+            elif node in (0, 1) and cmd == frametable.CMD_SET_INPUT_TORQUE:
                 self.torques.append((node, codec.decode_input_torque(m.data) or 0.0))
 
     def close(self) -> None:
@@ -193,10 +198,13 @@ def test_stale_feedback_goes_safe_through_real_frames() -> None:
         assert time.monotonic() - t0 < 5.0
         assert "encoder estimate" in node.why and "old" in node.why
         assert node.acknowledged  # the fake drives went IDLE when asked
-        assert drives.state == [codec.IDLE, codec.IDLE]
+        assert drives.state == [frametable.IDLE, frametable.IDLE]
         assert [t for _, t in drives.torques[-2:]] == [0.0, 0.0]
-        st = [codec.decode_controller_status(m.data) for m in sniff.of(codec.ID_CONTROLLER_STATUS)]
-        assert st[-1][0] == codec.STATE_FAULT and st[-1][2] & Fault.STALE_FEEDBACK.bit
+        st = [
+            telemetry.decode_controller_status(m.data)
+            for m in sniff.of(frametable.ID_CONTROLLER_STATUS)
+        ]
+        assert st[-1][0] == frametable.STATE_FAULT and st[-1][2] & Fault.STALE_FEEDBACK.bit
         # reaction: safe within the stale limit (+ one period, + a stall allowance)
         assert node.summary()["reaction_s"] < 0.15 + 0.05 + 0.3
     finally:
@@ -225,7 +233,7 @@ def test_lockstep_with_python_can_virtual_bus_in_one_process() -> None:
         node = FirmwareNode(vbus(ch), Controller(controller_config(sc, "hce", 1)),
                             NodeConfig(seconds=5.0), log=lambda s: None)  # fmt: skip
         assert node.run() == Fault.NONE
-        tr = [codec.decode_input_torque(m.data) for m in sniff.of(codec.ID_TORQUE_RIGHT)]
+        tr = [codec.decode_input_torque(m.data) for m in sniff.of(frametable.ID_TORQUE_RIGHT)]
     finally:
         emu.stop()
         et.join(5)
@@ -254,15 +262,15 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(
         ch = str(relay.path)
     args = argparse.Namespace(interface=interface, channel=ch, bus_config=None, faults=None,
                               config=None, no_filters=no_filters)  # fmt: skip
-    cls = codec.FrameClassifier()
-    node_bus = open_node_bus(args, accept=codec.firmware_rx_ids(cls))
+    cls = framekinds.FrameClassifier()
+    node_bus = open_node_bus(args, accept=framekinds.firmware_rx_ids(cls))
     other = can.Bus(interface=interface, channel=ch)
     try:
         for arb in (
-            codec.ID_HEARTBEAT_LEFT,
-            codec.ID_TRACKING_ERROR,
+            frametable.ID_HEARTBEAT_LEFT,
+            frametable.ID_TRACKING_ERROR,
             0x123,
-            codec.ID_ENCODER_RIGHT,
+            frametable.ID_ENCODER_RIGHT,
         ):
             other.send(msg(arb, bytes(8)))
         got = []
@@ -270,17 +278,17 @@ def test_acceptance_filters_pass_only_what_the_node_consumes(
             got.append(m.arbitration_id)
         if no_filters:
             assert got == [
-                codec.ID_HEARTBEAT_LEFT,
-                codec.ID_TRACKING_ERROR,
+                frametable.ID_HEARTBEAT_LEFT,
+                frametable.ID_TRACKING_ERROR,
                 0x123,
-                codec.ID_ENCODER_RIGHT,
+                frametable.ID_ENCODER_RIGHT,
             ]
         else:
-            assert got == [codec.ID_HEARTBEAT_LEFT, codec.ID_ENCODER_RIGHT]
-        assert set(codec.emulator_rx_ids(cls)) == {
-            codec.arbitration_id(n, c)
+            assert got == [frametable.ID_HEARTBEAT_LEFT, frametable.ID_ENCODER_RIGHT]
+        assert set(framekinds.emulator_rx_ids(cls)) == {
+            frametable.arbitration_id(n, c)
             for n in (0, 1)
-            for c in (0x02, 0x07, 0x0B, 0x0E, 0x18, 0x0F, *codec.GET_COMMANDS)
+            for c in (0x02, 0x07, 0x0B, 0x0E, 0x18, 0x0F, *frametable.GET_COMMANDS)
         }
     finally:
         node_bus.shutdown()
@@ -308,4 +316,8 @@ def test_rtr_feedback_source_requests_at_every_deadline() -> None:
         emu.stop()
         et.join(5)
     assert node.summary()["feedback"] == "rtr"
-    assert emu.counts[codec.ENCODER_RIGHT] == emu.counts[codec.ENCODER_LEFT] == node.cycles + 1
+    assert (
+        emu.counts[framekinds.ENCODER_RIGHT]
+        == emu.counts[framekinds.ENCODER_LEFT]
+        == node.cycles + 1
+    )

@@ -18,7 +18,7 @@ import pytest
 
 from hil.launcher import RunOptions, run_hil
 from hil.trial import run_trial
-from protocol import codec
+from protocol import codec, frametable
 from protocol.hardware import HardwareProfile, load_profile
 
 #: relative cost difference allowed between the two: float32 rounding of the wire
@@ -57,9 +57,9 @@ def _frames(path: Path) -> dict[int, list[tuple[float, ...]]]:
     for m in can.LogReader(str(path)):
         if m.is_remote_frame:
             continue
-        if m.arbitration_id in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT):
+        if m.arbitration_id in (frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT):
             v = codec.decode_encoder_estimates(m.data)
-        elif m.arbitration_id in (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT):
+        elif m.arbitration_id in (frametable.ID_TORQUE_RIGHT, frametable.ID_TORQUE_LEFT):
             t = codec.decode_input_torque(m.data)
             v = None if t is None else (t,)
         else:
@@ -93,14 +93,14 @@ def test_the_geared_frames_carry_the_motor_shaft(tmp_path: Path) -> None:
         assert code == 0, s["processes"]
         runs[name] = _frames(out / "can.log")
     n, eta = g.gear_ratio, g.gear_efficiency
-    for arb in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT):
+    for arb in (frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT):
         # the exchange: the cyclic stream's wall-clock repeats of one standing instant
         # (before closed loop and after the run) collapse into it
         geared, direct = (np.array(exchange(runs[r][arb])) for r in ("geared", "direct"))
         assert geared.shape == direct.shape and len(geared) >= 60
         assert np.abs(direct[:, 1]).max() > 0.1  # the wheels turn
         np.testing.assert_allclose(geared, n * direct, rtol=1e-4, atol=1e-4)
-    for arb in (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT):
+    for arb in (frametable.ID_TORQUE_RIGHT, frametable.ID_TORQUE_LEFT):
         geared, direct = np.array(runs["geared"][arb]), np.array(runs["direct"][arb])
         assert geared.shape == direct.shape
         assert np.abs(direct).max() > 1.0  # N·m at the wheel: torque really flows

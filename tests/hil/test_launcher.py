@@ -17,7 +17,7 @@ from hil.launcher import RunOptions, run_hil
 from hil.launcher.canlog import log_frames
 from hil.scenario import get_scenario
 from hil.trial import run_trial
-from protocol import codec
+from protocol import frametable
 from protocol.hardware import WireUnits, load_profile
 
 # ------------------------------------------------------------- lockstep equality
@@ -186,7 +186,7 @@ def test_dualcan_run_end_to_end_from_the_cli(tmp_path: Path) -> None:
     assert "ok:" in r.stdout
     for name in ("can.log", "summary.json", "path.png"):
         assert (out / name).stat().st_size > 0, name
-    db = codec.load_dbc()
+    db = frametable.load_dbc()
     decoded = 0
     for frame in can.LogReader(str(out / "can.log")):
         if frame.is_remote_frame:  # the pre-flight's requests (RTR): an id, no data

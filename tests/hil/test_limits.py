@@ -30,7 +30,7 @@ from plant_emulator.axis import (
 )
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, frametable
 from protocol.configtools import ConfigError
 from protocol.hardware import CEILINGS, HardwareProfile, load_profile
 
@@ -171,9 +171,9 @@ def _closed_loop(host, node: EmulatorNode, node_id: int) -> None:  # type: ignor
     buf = bytearray(8)
     base = node_id << 5
     host.send(msg(base | 0x0B, codec.encode_set_controller_mode(bytearray(8), 1, 1)))
-    host.send(msg(base | 0x07, codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL)))
+    host.send(msg(base | 0x07, codec.encode_set_axis_state(buf, frametable.CLOSED_LOOP_CONTROL)))
     ax = node.axes[node_id]
-    assert _wait(lambda: ax.state == codec.CLOSED_LOOP_CONTROL and ax.torque_mode)
+    assert _wait(lambda: ax.state == frametable.CLOSED_LOOP_CONTROL and ax.torque_mode)
 
 
 def test_emulator_clamps_a_forged_1e6_torque_frame_and_disarms_on_nan() -> None:
@@ -194,7 +194,7 @@ def test_emulator_clamps_a_forged_1e6_torque_frame_and_disarms_on_nan() -> None:
         assert ax1.applied_torque() == -lim and ax1.state == 8  # clamped
         host.send(msg(0x00E, codec.encode_input_torque(bytearray(8), math.nan)))
         assert _wait(lambda: ax0.error & AXIS_ERROR_MOTOR_FAILED)
-        assert ax0.state == codec.IDLE and ax0.applied_torque() == 0.0
+        assert ax0.state == frametable.IDLE and ax0.applied_torque() == 0.0
         s = emu.summary()
         assert s["clamped_commands"] == [1, 1]
         assert s["drive_limits"]["torque_lim"] == hw.torque_lim
@@ -211,8 +211,8 @@ def _armed_node(hw: HardwareProfile, log: list[str] | None = None) -> EmulatorNo
     node = EmulatorNode(vbus(f"t-{uuid.uuid4()}"), plant, EmulatorNodeConfig(),
                         log=lines.append, hardware=hw)  # fmt: skip
     for ax in node.axes:
-        ax.set_controller_mode(codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH)
-        ax.set_axis_state(codec.CLOSED_LOOP_CONTROL, 0.0)
+        ax.set_controller_mode(frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH)
+        ax.set_axis_state(frametable.CLOSED_LOOP_CONTROL, 0.0)
     return node
 
 
@@ -227,14 +227,14 @@ def test_overspeed_trips_the_axis_as_odrive_does_and_the_wheel_coasts() -> None:
             break
     ax0, ax1 = node.axes
     assert ax0.error == AXIS_ERROR_CONTROLLER_FAILED
-    assert ax0.controller_error == CONTROLLER_ERROR_OVERSPEED and ax0.state == codec.IDLE
+    assert ax0.controller_error == CONTROLLER_ERROR_OVERSPEED and ax0.state == frametable.IDLE
     trip = [line for line in log if "overspeed" in line]
     assert len(trip) == 1 and "axis 0 (right)" in trip[0], log
     at = float(trip[0].split("overspeed (")[1].split(" turns/s")[0])
     # tripped at the first internal step above vel_limit_tolerance·vel_limit = 0.6, not
     # later: within one internal step's speed gain (about 0.03 turns/s here)
     assert 0.6 <= at < 0.65
-    assert ax1.error == 0 and ax1.state == codec.CLOSED_LOOP_CONTROL  # per axis, as ODrive
+    assert ax1.error == 0 and ax1.state == frametable.CLOSED_LOOP_CONTROL  # per axis, as ODrive
     node._advance_T()
     assert node.plant.nu[0] != 0.0  # disarmed: the wheel coasts, no brake
     assert node.summary()["controller_errors"] == [CONTROLLER_ERROR_OVERSPEED, 0]
@@ -364,15 +364,15 @@ def test_every_command_to_the_axis_feeds_the_watchdog_as_on_odrive() -> None:
     node = EmulatorNode(vbus(f"t-{uuid.uuid4()}"), plant, cfg, log=lambda s: None,
                         clock=lambda: now[0], hardware=load_profile())  # fmt: skip
     for ax in node.axes:
-        ax.set_controller_mode(codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH)
-        ax.set_axis_state(codec.CLOSED_LOOP_CONTROL, 0.0)
+        ax.set_controller_mode(frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH)
+        ax.set_axis_state(frametable.CLOSED_LOOP_CONTROL, 0.0)
     rtr = can.Message(arbitration_id=0x009, is_extended_id=False, is_remote_frame=True, dlc=8)
-    other = msg(codec.arbitration_id(5, codec.CMD_SET_INPUT_TORQUE), bytes(8))
+    other = msg(frametable.arbitration_id(5, frametable.CMD_SET_INPUT_TORQUE), bytes(8))
     for _ in range(10):  # 1 s: RTRs to axis 0 every 0.1 s, only foreign frames for axis 1
         now[0] += 0.1
         node.handle(rtr)
         node.handle(other)
         node._check_watchdogs(now[0])
-    assert node.axes[0].state == codec.CLOSED_LOOP_CONTROL and node.axes[0].error == 0
-    assert node.axes[1].error == codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
+    assert node.axes[0].state == frametable.CLOSED_LOOP_CONTROL and node.axes[0].error == 0
+    assert node.axes[1].error == frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
     node.bus.shutdown()

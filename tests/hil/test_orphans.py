@@ -149,7 +149,7 @@ def test_a_killed_run_stops_in_order_and_leaves_its_records(tmp_path: Path) -> N
     the private socket directory is gone, and no child outlives the command."""
     mcap_reader = pytest.importorskip("mcap.reader", reason="mcap (the viz extra) is absent")
     from hil import lifeline
-    from protocol import codec
+    from protocol import frametable
 
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "hil", "run", "--clock", "realtime",
@@ -180,11 +180,13 @@ def test_a_killed_run_stops_in_order_and_leaves_its_records(tmp_path: Path) -> N
     zero = bytes(4)
     ctl = json.loads((out / "controller.json").read_text())
     for torque, state, estop in (
-        (codec.ID_TORQUE_RIGHT, codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_ESTOP_RIGHT),
-        (codec.ID_TORQUE_LEFT, codec.ID_SET_AXIS_STATE_LEFT, codec.ID_ESTOP_LEFT),
+        (frametable.ID_TORQUE_RIGHT, frametable.ID_SET_AXIS_STATE_RIGHT, frametable.ID_ESTOP_RIGHT),
+        (frametable.ID_TORQUE_LEFT, frametable.ID_SET_AXIS_STATE_LEFT, frametable.ID_ESTOP_LEFT),
     ):
         assert (torque, zero) in [(i, d[:4]) for i, d in after], "no zero torque after the kill"
-        assert (state, codec.IDLE.to_bytes(4, "little") + bytes(4)) in after, "no IDLE after it"
+        assert (state, frametable.IDLE.to_bytes(4, "little") + bytes(4)) in after, (
+            "no IDLE after it"
+        )
         assert ctl["acknowledged"] or (estop, b"") in after, "neither IDLE acknowledged nor Estop"
     for node in ("controller", "emulator"):
         summary = out / f"{node}.json"

@@ -19,7 +19,7 @@ from pathlib import Path
 from pins import PIN_ATOL_M, close_to_pin, signals_close, wire_tolerance
 from support import ROOT, child_env
 
-from protocol import codec
+from protocol import codec, frametable
 
 GOLDEN = ROOT / "tests" / "golden"
 TIMING_COLUMNS = ("wall_time", "cpu_time")  # how long a trial took, not what it computed
@@ -106,7 +106,7 @@ def frames_differ(got: list[str], want: list[str], arb: str) -> str | None:
     (tests/pins.py); payloads of an id the DBC does not define compare as text."""
     if len(got) != len(want):
         return f"{len(got)} frames, pinned {len(want)}"
-    db = codec.load_dbc()
+    db = frametable.load_dbc()
     try:
         frame = db.get_message_by_frame_id(int(arb, 16))
     except KeyError:

@@ -16,7 +16,7 @@ import hil.plots
 from hil.cli import main
 from hil.framenames import frame_name, log_channel
 from hil.plots import path_title, plot_path, worst_error
-from protocol import codec
+from protocol import frametable
 
 TITLE = re.compile(
     r"^(FAILED \(.+\): )?(run (lockstep|realtime)|sim) · \w+ · \w+ · seed \d+: cost "
@@ -24,13 +24,15 @@ TITLE = re.compile(
 
 
 def test_rtr_requests_are_named_not_unknown() -> None:
-    rtr = can.Message(arbitration_id=codec.ID_ENCODER_LEFT, is_extended_id=False,
+    rtr = can.Message(arbitration_id=frametable.ID_ENCODER_LEFT, is_extended_id=False,
                       is_remote_frame=True, dlc=8)  # fmt: skip
     assert frame_name(rtr) == "RTR_GET_ENCODER_ESTIMATES_LEFT"
-    data = can.Message(arbitration_id=codec.ID_ENCODER_LEFT, is_extended_id=False, data=bytes(8))
+    data = can.Message(
+        arbitration_id=frametable.ID_ENCODER_LEFT, is_extended_id=False, data=bytes(8)
+    )
     assert frame_name(data) == "ENCODER_LEFT"
-    vbus = can.Message(arbitration_id=codec.arbitration_id(codec.AXIS_RIGHT,
-                       codec.CMD_GET_BUS_VOLTAGE_CURRENT), is_extended_id=False,
+    vbus = can.Message(arbitration_id=frametable.arbitration_id(frametable.AXIS_RIGHT,
+                       frametable.CMD_GET_BUS_VOLTAGE_CURRENT), is_extended_id=False,
                        is_remote_frame=True)  # fmt: skip
     assert frame_name(vbus) == "RTR_GET_BUS_VOLTAGE_CURRENT_RIGHT"  # the pre-flight's
     other = can.Message(arbitration_id=0x123, is_extended_id=False, is_remote_frame=True)

@@ -37,7 +37,7 @@ from hil.launcher.canlog import log_frames
 from hil.scenario import get_scenario, plant_config
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, framekinds, frametable, telemetry
 from protocol.bus import open_bus
 from protocol.hardware import WireUnits, load_profile
 from protocol.onemaster import (
@@ -49,7 +49,7 @@ from protocol.onemaster import (
 from protocol.relay import Relay
 from protocol.strictjson import dumps, loads_strict
 
-CLS = codec.DEFAULT_CLASSIFIER
+CLS = framekinds.DEFAULT_CLASSIFIER
 
 
 # ------------------------------------------------------------------------ the watch
@@ -58,29 +58,36 @@ CLS = codec.DEFAULT_CLASSIFIER
 def test_the_watch_counts_data_frames_of_our_ids_and_nothing_else() -> None:
     fw = SecondSenderWatch(firmware_own_ids(CLS), names=firmware_own_ids(CLS))
     emu = SecondSenderWatch(emulator_own_ids(CLS), request_ids=emulator_request_ids(CLS))
-    rtr = can.Message(arbitration_id=codec.ID_ENCODER_RIGHT, is_extended_id=False,
+    rtr = can.Message(arbitration_id=frametable.ID_ENCODER_RIGHT, is_extended_id=False,
                       is_remote_frame=True, dlc=8)  # fmt: skip
     not_ours = [
         rtr,  # the firmware's request for an estimate: the drive's id, but a request
-        msg(codec.ID_ENCODER_LEFT),  # CANSimple's DLC-0 request, answered like an RTR
-        can.Message(arbitration_id=codec.ID_TORQUE_RIGHT, is_extended_id=True, data=bytes(8)),
-        msg(codec.ID_ESTOP_RIGHT),  # anyone may Estop the drives
+        msg(frametable.ID_ENCODER_LEFT),  # CANSimple's DLC-0 request, answered like an RTR
+        can.Message(arbitration_id=frametable.ID_TORQUE_RIGHT, is_extended_id=True, data=bytes(8)),
+        msg(frametable.ID_ESTOP_RIGHT),  # anyone may Estop the drives
         msg(0x00D, bytes(8)),  # Set_Input_Vel to axis 0: the firmware never sends it
     ]
     for m in not_ours:
         assert not fw.check(m) and not emu.check(m), m
     assert fw.count == emu.count == 0 and fw.first is None
     # a torque frame of any DLC, a telemetry frame: the firmware's own ids
-    assert fw.check(msg(codec.ID_TORQUE_LEFT, struct.pack("<f", math.inf)))
-    assert fw.check(msg(codec.ID_TORQUE_LEFT, bytes(8)))
-    assert fw.check(msg(codec.ID_CONTROLLER_STATUS, bytes(8)))
-    assert fw.count == 3 and fw.by_id == {codec.ID_TORQUE_LEFT: 2, codec.ID_CONTROLLER_STATUS: 1}
+    assert fw.check(msg(frametable.ID_TORQUE_LEFT, struct.pack("<f", math.inf)))
+    assert fw.check(msg(frametable.ID_TORQUE_LEFT, bytes(8)))
+    assert fw.check(msg(frametable.ID_CONTROLLER_STATUS, bytes(8)))
+    assert fw.count == 3 and fw.by_id == {
+        frametable.ID_TORQUE_LEFT: 2,
+        frametable.ID_CONTROLLER_STATUS: 1,
+    }
     assert fw.first is not None and fw.first["dlc"] == 4
     assert "0x02e (TORQUE_LEFT, DLC 4)" in fw.describe() and "3 such frames" in fw.describe()
     # a heartbeat, an estimate (with data), a truth frame: the emulator's own ids
-    for arb in (codec.ID_HEARTBEAT_RIGHT, codec.ID_ENCODER_LEFT, codec.ID_SIM_POSE_XY):
+    for arb in (
+        frametable.ID_HEARTBEAT_RIGHT,
+        frametable.ID_ENCODER_LEFT,
+        frametable.ID_SIM_POSE_XY,
+    ):
         assert emu.check(msg(arb, bytes(8)))
-    assert not fw.check(msg(codec.ID_HEARTBEAT_RIGHT, bytes(8)))  # the drives', not ours
+    assert not fw.check(msg(frametable.ID_HEARTBEAT_RIGHT, bytes(8)))  # the drives', not ours
     loads_strict(dumps(fw.summary()))
 
 
@@ -91,7 +98,7 @@ def _forged_torques() -> list[can.Message]:
     """Set_Input_Torque to both axes: ±1e6 and ±inf, as 4-byte (ODrive's examples) and
     8-byte (the DBC's) frames."""
     out = []
-    for arb in (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT):
+    for arb in (frametable.ID_TORQUE_RIGHT, frametable.ID_TORQUE_LEFT):
         for v in (1e6, -1e6, math.inf, -math.inf):
             out.append(msg(arb, struct.pack("<f", v)))
             out.append(msg(arb, struct.pack("<f", v) + bytes(4)))
@@ -100,7 +107,7 @@ def _forged_torques() -> list[can.Message]:
 
 def _forged_heartbeat() -> list[can.Message]:
     """A heartbeat of axis 0 saying all is well (closed loop, no error)."""
-    return [msg(codec.ID_HEARTBEAT_RIGHT, codec.encode_heartbeat(bytearray(8), 0, 8))]
+    return [msg(frametable.ID_HEARTBEAT_RIGHT, codec.encode_heartbeat(bytearray(8), 0, 8))]
 
 
 class Rogue(threading.Thread):
@@ -109,7 +116,7 @@ class Rogue(threading.Thread):
 
     def __init__(self, channel: str, frames: list[can.Message]) -> None:
         super().__init__(daemon=True)
-        filters = codec.acceptance_filters([codec.ID_CONTROLLER_STATUS])
+        filters = framekinds.acceptance_filters([frametable.ID_CONTROLLER_STATUS])
         self.bus = open_bus("dualcan", channel, can_filters=filters)
         self.frames = frames
         self.sent_at: float | None = None
@@ -118,8 +125,8 @@ class Rogue(threading.Thread):
     def run(self) -> None:
         while not self.done.is_set():
             m = self.bus.recv(0.1)
-            st = None if m is None else codec.decode_controller_status(m.data)
-            if st is not None and st[0] == codec.STATE_RUNNING and st[3] >= 10:
+            st = None if m is None else telemetry.decode_controller_status(m.data)
+            if st is not None and st[0] == frametable.STATE_RUNNING and st[3] >= 10:
                 for f in self.frames:
                     self.bus.send(f)
                 self.sent_at = time.time()
@@ -179,8 +186,8 @@ def test_a_second_sender_of_torques_stops_the_run_naming_it(tmp_path: Path, cloc
     assert ours[0][-1] == 0.0 and ours[1][-1] == 0.0
     assert s["controller"]["estop_sent"] is True
     e = s["emulator"]
-    assert e["axis_states"] == [codec.IDLE, codec.IDLE]
-    assert all(err & codec.AXIS_ERROR_ESTOP_REQUESTED for err in e["axis_errors"])
+    assert e["axis_states"] == [frametable.IDLE, frametable.IDLE]
+    assert all(err & frametable.AXIS_ERROR_ESTOP_REQUESTED for err in e["axis_errors"])
     assert e["fault"] is None  # the drives' own ids were not forged
 
 
@@ -222,9 +229,9 @@ def _arm(host: can.BusABC, node: EmulatorNode) -> None:
 @pytest.mark.parametrize(
     "forged",
     [
-        msg(codec.ID_HEARTBEAT_LEFT, codec.encode_heartbeat(bytearray(8), 0, 8)),
-        msg(codec.ID_ENCODER_RIGHT, codec.encode_encoder_estimates(bytearray(8), 1.0, 0.0)),
-        msg(codec.ID_ENCODER_RIGHT, bytes(3)),  # any DLC but 0: still our id
+        msg(frametable.ID_HEARTBEAT_LEFT, codec.encode_heartbeat(bytearray(8), 0, 8)),
+        msg(frametable.ID_ENCODER_RIGHT, codec.encode_encoder_estimates(bytearray(8), 1.0, 0.0)),
+        msg(frametable.ID_ENCODER_RIGHT, bytes(3)),  # any DLC but 0: still our id
     ],
     ids=["heartbeat", "estimate", "short-estimate"],
 )
@@ -237,7 +244,7 @@ def test_the_emulated_drives_stop_on_a_forged_frame_of_their_ids(forged: can.Mes
         _arm(host, node)
         # the firmware's ways of asking for an estimate are not a second sender
         for side in (0, 1):
-            arb = CLS.ids[codec.ENCODER_RIGHT + side]
+            arb = CLS.ids[framekinds.ENCODER_RIGHT + side]
             host.send(can.Message(arbitration_id=arb, is_extended_id=False,
                                   is_remote_frame=True, dlc=8))  # fmt: skip
             host.send(msg(arb))  # DLC 0
@@ -247,8 +254,8 @@ def test_the_emulated_drives_stop_on_a_forged_frame_of_their_ids(forged: can.Mes
         end = time.monotonic() + 3
         while node.closed_loop and time.monotonic() < end:
             time.sleep(0.01)
-        assert all(ax.state == codec.IDLE for ax in node.axes)
-        assert all(ax.error & codec.AXIS_ERROR_ESTOP_REQUESTED for ax in node.axes)
+        assert all(ax.state == frametable.IDLE for ax in node.axes)
+        assert all(ax.error & frametable.AXIS_ERROR_ESTOP_REQUESTED for ax in node.axes)
         assert all(ax.applied_torque() == 0.0 for ax in node.axes)
         s = node.summary()
         assert s["fault"] == "second-sender" and s["second_sender"]["frames"] == 1

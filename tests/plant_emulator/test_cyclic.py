@@ -25,7 +25,7 @@ from hil.scenario import get_scenario, plant_config
 from plant_emulator.cyclic import RATE_MS_MAX, Periodic
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import frametable
 from protocol.configtools import ConfigError
 
 HB, ENC = 0x01, 0x09
@@ -188,7 +188,7 @@ def test_lockstep_streams_estimates_on_the_simulated_clock_alone() -> None:
     confirm closed loop (a bus that delays some frames) and shift the exchange."""
     a = _lockstep()
     b = _lockstep(encoder_rate_ms=0)
-    enc = {codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT}
+    enc = {frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT}
 
     def estimates(bus: ScriptedBus) -> list[tuple[int, bytes]]:
         return [(arb, d) for _t, _s, arb, d, _st in bus.sent if arb in enc]
@@ -333,4 +333,4 @@ def test_the_summary_counts_the_cyclic_frames() -> None:
     assert cyc["encoder_rate_ms"] == 10 and cyc["heartbeat_rate_ms"] == 100
     n_hb = sum(1 for s in bus.sent if s[2] == HB)  # axis 0's heartbeats
     assert cyc["heartbeats_on_schedule"] == n_hb
-    assert codec.AXIS_RIGHT == 0
+    assert frametable.AXIS_RIGHT == 0

@@ -20,7 +20,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from protocol import codec
+from protocol import codec, frametable
 from protocol.bus import open_bus
 from tests.support import Nodes
 
@@ -54,7 +54,7 @@ def test_sigstop_longer_than_the_watchdog_applies_no_torque_after_resume(
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:  # the emulator is up: its heartbeats arrive
             m = host.recv(0.5)
-            if m is not None and m.arbitration_id == codec.ID_HEARTBEAT_RIGHT:
+            if m is not None and m.arbitration_id == frametable.ID_HEARTBEAT_RIGHT:
                 break
         for nid in (0, 1):
             _send(host, nid << 5 | 0x0B, codec.encode_set_controller_mode(bytearray(8), 1, 1))
@@ -63,8 +63,8 @@ def test_sigstop_longer_than_the_watchdog_applies_no_torque_after_resume(
 
         def command() -> None:  # the controller: a torque every 10 ms, freeze or not
             while not stop.is_set():
-                _send(host, codec.ID_TORQUE_RIGHT, tq)
-                _send(host, codec.ID_TORQUE_LEFT, tq)
+                _send(host, frametable.ID_TORQUE_RIGHT, tq)
+                _send(host, frametable.ID_TORQUE_LEFT, tq)
                 time.sleep(0.01)
 
         t = threading.Thread(target=command, daemon=True)
@@ -83,8 +83,8 @@ def test_sigstop_longer_than_the_watchdog_applies_no_torque_after_resume(
         emu.wait(30)
         host.shutdown()
     s = json.loads((tmp_path / "emu.json").read_text())
-    assert all(e & codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED for e in s["axis_errors"]), s
-    assert s["axis_states"] == [codec.IDLE, codec.IDLE]
+    assert all(e & frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED for e in s["axis_errors"]), s
+    assert s["axis_states"] == [frametable.IDLE, frametable.IDLE]
     truth = np.load(tmp_path / "truth.npz")
     tt, tau = truth["t"], truth["tau"]
     before = tt < t_stop - 0.05

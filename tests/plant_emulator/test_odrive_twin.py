@@ -18,7 +18,7 @@ from hil.scenario import get_scenario, plant_config, with_fields
 from plant_emulator.gearbox import Gearbox, battery
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, frametable
 from protocol.hardware import HardwareProfile, load_profile
 
 #: ODrive's own CANSimple DBC (firmware 0.5.x), copied from odriverobotics/ODrive
@@ -152,7 +152,7 @@ def test_set_limits_changes_the_axis_limits_as_odrive_does() -> None:
         assert ax.clamped_commands == 1
         # the velocity limiter and the overspeed trip follow the new vel_limit
         assert ax.applied_torque(10.0) == 0.0
-        assert ax.check_overspeed(12.5) and ax.state == codec.IDLE
+        assert ax.check_overspeed(12.5) and ax.state == frametable.IDLE
         # a non-finite Set_Limits is refused, counted
         host.send(msg(0x02F, codec.encode_set_limits(bytearray(8), math.nan, 5.0)))
         assert _wait(lambda: node.axes[1].refused_limits == 1)

@@ -14,13 +14,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol import codec as c
+from protocol import codec, framekinds, frametable, telemetry
 
 REPO = Path(__file__).resolve().parents[2]
 #: ODrive's own CANSimple DBC (firmware 0.5.x), a copy kept with the tests
 REFERENCE_DBC = Path(__file__).resolve().parents[1] / "reference" / "odrive-cansimple-v0.5.dbc"
 
-DB = c.load_dbc()
+DB = frametable.load_dbc()
 
 F32_MAX = float(np.finfo(np.float32).max)
 f32s = st.floats(width=32, allow_nan=False)  # exactly representable in float32
@@ -32,64 +32,65 @@ u32 = st.integers(0, 0xFFFFFFFF)
 # name (without Axis<n>_) -> (encoder, decoder, signal names in codec order, strategies,
 # right-wheel kind). Empty frames have no codec functions.
 AXIS = {
-    "Heartbeat": (c.encode_heartbeat, c.decode_heartbeat, ("Axis_Error", "Axis_State"),
-                  (u32, u8), c.HEARTBEAT_RIGHT),
-    "Estop": (None, None, (), (), c.ESTOP_RIGHT),
-    "Set_Axis_State": (c.encode_set_axis_state, c.decode_set_axis_state,
-                       ("Axis_Requested_State",), (u32,), c.SET_AXIS_STATE_RIGHT),
-    "Get_Encoder_Estimates": (c.encode_encoder_estimates, c.decode_encoder_estimates,
-                              ("Pos_Estimate", "Vel_Estimate"), (f32s, f32s), c.ENCODER_RIGHT),
-    "Set_Controller_Mode": (c.encode_set_controller_mode, c.decode_set_controller_mode,
+    "Heartbeat": (codec.encode_heartbeat, codec.decode_heartbeat, ("Axis_Error", "Axis_State"),
+                  (u32, u8), framekinds.HEARTBEAT_RIGHT),
+    "Estop": (None, None, (), (), framekinds.ESTOP_RIGHT),
+    "Set_Axis_State": (codec.encode_set_axis_state, codec.decode_set_axis_state,
+                       ("Axis_Requested_State",), (u32,), framekinds.SET_AXIS_STATE_RIGHT),
+    "Get_Encoder_Estimates": (codec.encode_encoder_estimates, codec.decode_encoder_estimates,
+                              ("Pos_Estimate", "Vel_Estimate"), (f32s, f32s),
+                                  framekinds.ENCODER_RIGHT),
+    "Set_Controller_Mode": (codec.encode_set_controller_mode, codec.decode_set_controller_mode,
                             ("Control_Mode", "Input_Mode"), (u32, u32),
-                            c.SET_CONTROLLER_MODE_RIGHT),
-    "Set_Input_Torque": (c.encode_input_torque, c.decode_input_torque, ("Input_Torque",),
-                         (f32s,), c.TORQUE_RIGHT),
-    "Clear_Errors": (None, None, (), (), c.CLEAR_ERRORS_RIGHT),
-    "Set_Limits": (c.encode_set_limits, c.decode_set_limits,
-                   ("Velocity_Limit", "Current_Limit"), (f32s, f32s), c.SET_LIMITS_RIGHT),
-    "Get_Motor_Error": (c.encode_motor_error, c.decode_motor_error, ("Motor_Error",), (u32,),
-                        c.MOTOR_ERROR_RIGHT),
-    "Get_Encoder_Error": (c.encode_u32_reply, c.decode_u32_reply, ("Encoder_Error",), (u32,),
-                          c.ENCODER_ERROR_RIGHT),
-    "Get_Sensorless_Error": (c.encode_u32_reply, c.decode_u32_reply, ("Sensorless_Error",),
-                             (u32,), c.SENSORLESS_ERROR_RIGHT),
-    "Get_Controller_Error": (c.encode_u32_reply, c.decode_u32_reply, ("Controller_Error",),
-                             (u32,), c.CONTROLLER_ERROR_RIGHT),
-    "Get_Encoder_Count": (c.encode_encoder_count, c.decode_encoder_count,
+                            framekinds.SET_CONTROLLER_MODE_RIGHT),
+    "Set_Input_Torque": (codec.encode_input_torque, codec.decode_input_torque, ("Input_Torque",),
+                         (f32s,), framekinds.TORQUE_RIGHT),
+    "Clear_Errors": (None, None, (), (), framekinds.CLEAR_ERRORS_RIGHT),
+    "Set_Limits": (codec.encode_set_limits, codec.decode_set_limits,
+                   ("Velocity_Limit", "Current_Limit"), (f32s, f32s), framekinds.SET_LIMITS_RIGHT),
+    "Get_Motor_Error": (codec.encode_motor_error, codec.decode_motor_error, ("Motor_Error",),
+                        (u32,), framekinds.MOTOR_ERROR_RIGHT),
+    "Get_Encoder_Error": (codec.encode_u32_reply, codec.decode_u32_reply, ("Encoder_Error",),
+                          (u32,), framekinds.ENCODER_ERROR_RIGHT),
+    "Get_Sensorless_Error": (codec.encode_u32_reply, codec.decode_u32_reply, ("Sensorless_Error",),
+                             (u32,), framekinds.SENSORLESS_ERROR_RIGHT),
+    "Get_Controller_Error": (codec.encode_u32_reply, codec.decode_u32_reply, ("Controller_Error",),
+                             (u32,), framekinds.CONTROLLER_ERROR_RIGHT),
+    "Get_Encoder_Count": (codec.encode_encoder_count, codec.decode_encoder_count,
                           ("Shadow_Count", "Count_in_CPR"),
                           (st.integers(0, 2**31 - 1), st.integers(0, 2**31 - 1)),
-                          c.ENCODER_COUNT_RIGHT),
-    "Get_Iq": (c.encode_iq, c.decode_two_f32, ("Iq_Setpoint", "Iq_Measured"), (f32s, f32s),
-               c.IQ_RIGHT),
-    "Get_Sensorless_Estimates": (c.encode_sensorless_estimates, c.decode_two_f32,
+                          framekinds.ENCODER_COUNT_RIGHT),
+    "Get_Iq": (codec.encode_iq, codec.decode_two_f32, ("Iq_Setpoint", "Iq_Measured"), (f32s, f32s),
+               framekinds.IQ_RIGHT),
+    "Get_Sensorless_Estimates": (codec.encode_sensorless_estimates, codec.decode_two_f32,
                                  ("Sensorless_Pos_Estimate", "Sensorless_Vel_Estimate"),
-                                 (f32s, f32s), c.SENSORLESS_ESTIMATES_RIGHT),
-    "Get_Bus_Voltage_Current": (c.encode_bus_voltage_current, c.decode_two_f32,
+                                 (f32s, f32s), framekinds.SENSORLESS_ESTIMATES_RIGHT),
+    "Get_Bus_Voltage_Current": (codec.encode_bus_voltage_current, codec.decode_two_f32,
                                 ("Vbus_Voltage", "Bus_Current"), (f32s, f32s),
-                                c.BUS_VOLTAGE_CURRENT_RIGHT),
+                                framekinds.BUS_VOLTAGE_CURRENT_RIGHT),
 }  # fmt: skip
 PROJECT = {
-    "Controller_Status": (c.encode_controller_status, c.decode_controller_status,
+    "Controller_Status": (telemetry.encode_controller_status, telemetry.decode_controller_status,
                           ("State", "Mode", "Fault_Bits", "Cycle"), (u8, u8, u16, u32),
-                          c.CONTROLLER_STATUS),
-    "Tracking_Error": (c.encode_tracking_error, c.decode_tracking_error,
+                          framekinds.CONTROLLER_STATUS),
+    "Tracking_Error": (telemetry.encode_tracking_error, telemetry.decode_tracking_error,
                        ("E1", "E2", "E3", "Error_Norm"),
                        (st.integers(-32768, 32767).map(lambda r: r * 0.001),
                         st.integers(-32768, 32767).map(lambda r: r * 0.001),
                         st.integers(-32768, 32767).map(lambda r: r * 0.0001),
-                        st.integers(0, 65535).map(lambda r: r * 0.001)), c.TRACKING_ERROR),
-    "Estimator_Health": (c.encode_estimator_health, c.decode_estimator_health,
-                         ("Trace_P", "Innovation_Norm"), (f32s, f32s), c.ESTIMATOR_HEALTH),
-    "Controller_Timing": (c.encode_controller_timing, c.decode_controller_timing,
+                        st.integers(0, 65535).map(lambda r: r * 0.001)), framekinds.TRACKING_ERROR),
+    "Estimator_Health": (telemetry.encode_estimator_health, telemetry.decode_estimator_health,
+                         ("Trace_P", "Innovation_Norm"), (f32s, f32s), framekinds.ESTIMATOR_HEALTH),
+    "Controller_Timing": (telemetry.encode_controller_timing, telemetry.decode_controller_timing,
                           ("Compute_Time", "Wake_Lateness", "Deadline_Misses"), (u16, u16, u32),
-                          c.CONTROLLER_TIMING),
-    "Controller_Instant": (c.encode_controller_instant, c.decode_controller_instant,
+                          framekinds.CONTROLLER_TIMING),
+    "Controller_Instant": (telemetry.encode_controller_instant, telemetry.decode_controller_instant,
                            ("Deadline", "Reason", "Flags", "Sample_Right", "Sample_Left"),
-                           (u16, u8, u8, u16, u16), c.CONTROLLER_INSTANT),
-    "Sim_Pose_XY": (c.encode_sim_pose_xy, c.decode_sim_pose_xy, ("X", "Y"), (f32s, f32s),
-                    c.SIM_POSE_XY),
-    "Sim_Pose_Phi": (c.encode_sim_pose_phi, c.decode_sim_pose_phi, ("Phi", "Step"), (f32s, u32),
-                     c.SIM_POSE_PHI),
+                           (u16, u8, u8, u16, u16), framekinds.CONTROLLER_INSTANT),
+    "Sim_Pose_XY": (telemetry.encode_sim_pose_xy, telemetry.decode_sim_pose_xy, ("X", "Y"),
+                    (f32s, f32s), framekinds.SIM_POSE_XY),
+    "Sim_Pose_Phi": (telemetry.encode_sim_pose_phi, telemetry.decode_sim_pose_phi,
+                     ("Phi", "Step"), (f32s, u32), framekinds.SIM_POSE_PHI),
 }  # fmt: skip
 EXPECTED_IDS = {
     **{f"Axis{n}_{name}": (n << 5) | cmd for n in (0, 1) for name, cmd in (
@@ -133,8 +134,8 @@ def test_dbc_has_exactly_the_designed_frames_and_ids() -> None:
     for m in DB.messages:
         assert not m.is_extended_frame
         assert all(s.byte_order == "little_endian" for s in m.signals)
-        node, cmd = c.split_id(m.frame_id)
-        assert c.arbitration_id(node, cmd) == m.frame_id
+        node, cmd = frametable.split_id(m.frame_id)
+        assert frametable.arbitration_id(node, cmd) == m.frame_id
         assert m.length == (0 if m.name.endswith(("_Estop", "_Clear_Errors")) else 8)
         assert m.comment, f"{m.name} has no CM_ comment"
         for s in m.signals:
@@ -143,46 +144,74 @@ def test_dbc_has_exactly_the_designed_frames_and_ids() -> None:
 
 def test_codec_constants_match_the_dbc() -> None:
     ids = {
-        "Axis0_Heartbeat": c.ID_HEARTBEAT_RIGHT, "Axis1_Heartbeat": c.ID_HEARTBEAT_LEFT,
-        "Axis0_Estop": c.ID_ESTOP_RIGHT, "Axis1_Estop": c.ID_ESTOP_LEFT,
-        "Axis0_Set_Axis_State": c.ID_SET_AXIS_STATE_RIGHT,
-        "Axis1_Set_Axis_State": c.ID_SET_AXIS_STATE_LEFT,
-        "Axis0_Get_Encoder_Estimates": c.ID_ENCODER_RIGHT,
-        "Axis1_Get_Encoder_Estimates": c.ID_ENCODER_LEFT,
-        "Axis0_Set_Controller_Mode": c.ID_SET_CONTROLLER_MODE_RIGHT,
-        "Axis1_Set_Controller_Mode": c.ID_SET_CONTROLLER_MODE_LEFT,
-        "Axis0_Set_Input_Torque": c.ID_TORQUE_RIGHT, "Axis1_Set_Input_Torque": c.ID_TORQUE_LEFT,
-        "Axis0_Clear_Errors": c.ID_CLEAR_ERRORS_RIGHT,
-        "Axis1_Clear_Errors": c.ID_CLEAR_ERRORS_LEFT,
-        "Controller_Status": c.ID_CONTROLLER_STATUS, "Tracking_Error": c.ID_TRACKING_ERROR,
-        "Estimator_Health": c.ID_ESTIMATOR_HEALTH, "Controller_Timing": c.ID_CONTROLLER_TIMING,
-        "Controller_Instant": c.ID_CONTROLLER_INSTANT, "Sim_Pose_XY": c.ID_SIM_POSE_XY,
-        "Sim_Pose_Phi": c.ID_SIM_POSE_PHI,
+        "Axis0_Heartbeat": frametable.ID_HEARTBEAT_RIGHT,
+        "Axis1_Heartbeat": frametable.ID_HEARTBEAT_LEFT,
+        "Axis0_Estop": frametable.ID_ESTOP_RIGHT, "Axis1_Estop": frametable.ID_ESTOP_LEFT,
+        "Axis0_Set_Axis_State": frametable.ID_SET_AXIS_STATE_RIGHT,
+        "Axis1_Set_Axis_State": frametable.ID_SET_AXIS_STATE_LEFT,
+        "Axis0_Get_Encoder_Estimates": frametable.ID_ENCODER_RIGHT,
+        "Axis1_Get_Encoder_Estimates": frametable.ID_ENCODER_LEFT,
+        "Axis0_Set_Controller_Mode": frametable.ID_SET_CONTROLLER_MODE_RIGHT,
+        "Axis1_Set_Controller_Mode": frametable.ID_SET_CONTROLLER_MODE_LEFT,
+        "Axis0_Set_Input_Torque": frametable.ID_TORQUE_RIGHT,
+        "Axis1_Set_Input_Torque": frametable.ID_TORQUE_LEFT,
+        "Axis0_Clear_Errors": frametable.ID_CLEAR_ERRORS_RIGHT,
+        "Axis1_Clear_Errors": frametable.ID_CLEAR_ERRORS_LEFT,
+        "Controller_Status": frametable.ID_CONTROLLER_STATUS,
+        "Tracking_Error": frametable.ID_TRACKING_ERROR,
+        "Estimator_Health": frametable.ID_ESTIMATOR_HEALTH,
+        "Controller_Timing": frametable.ID_CONTROLLER_TIMING,
+        "Controller_Instant": frametable.ID_CONTROLLER_INSTANT,
+        "Sim_Pose_XY": frametable.ID_SIM_POSE_XY,
+        "Sim_Pose_Phi": frametable.ID_SIM_POSE_PHI,
     }  # fmt: skip
     for n in (0, 1):
-        for name, cmd in (("Set_Limits", c.CMD_SET_LIMITS),
-                          ("Get_Motor_Error", c.CMD_GET_MOTOR_ERROR),
-                          ("Get_Encoder_Error", c.CMD_GET_ENCODER_ERROR),
-                          ("Get_Sensorless_Error", c.CMD_GET_SENSORLESS_ERROR),
-                          ("Get_Encoder_Count", c.CMD_GET_ENCODER_COUNT), ("Get_Iq", c.CMD_GET_IQ),
-                          ("Get_Sensorless_Estimates", c.CMD_GET_SENSORLESS_ESTIMATES),
-                          ("Get_Bus_Voltage_Current", c.CMD_GET_BUS_VOLTAGE_CURRENT),
-                          ("Get_Controller_Error", c.CMD_GET_CONTROLLER_ERROR)):  # fmt: skip
-            ids[f"Axis{n}_{name}"] = c.arbitration_id(n, cmd)
+        for name, cmd in (("Set_Limits", frametable.CMD_SET_LIMITS),
+                          ("Get_Motor_Error", frametable.CMD_GET_MOTOR_ERROR),
+                          ("Get_Encoder_Error", frametable.CMD_GET_ENCODER_ERROR),
+                          ("Get_Sensorless_Error", frametable.CMD_GET_SENSORLESS_ERROR),
+                          ("Get_Encoder_Count", frametable.CMD_GET_ENCODER_COUNT), ("Get_Iq",
+                                                                                    frametable.CMD_GET_IQ),
+                          ("Get_Sensorless_Estimates", frametable.CMD_GET_SENSORLESS_ESTIMATES),
+                          ("Get_Bus_Voltage_Current", frametable.CMD_GET_BUS_VOLTAGE_CURRENT),
+                          ("Get_Controller_Error",
+                           frametable.CMD_GET_CONTROLLER_ERROR)):  # fmt: skip
+            ids[f"Axis{n}_{name}"] = frametable.arbitration_id(n, cmd)
     assert ids == EXPECTED_IDS
-    assert (c.AXIS_RIGHT, c.AXIS_LEFT, c.FIRMWARE_NODE, c.SIM_NODE) == (0, 1, 0x10, 0x11)
+    assert (
+        frametable.AXIS_RIGHT,
+        frametable.AXIS_LEFT,
+        frametable.FIRMWARE_NODE,
+        frametable.SIM_NODE,
+    ) == (0, 1, 0x10, 0x11)
     hb = DB.get_message_by_name("Axis0_Heartbeat").get_signal_by_name("Axis_State").choices
-    assert hb[c.IDLE] == "IDLE" and hb[c.CLOSED_LOOP_CONTROL] == "CLOSED_LOOP_CONTROL"
+    assert (
+        hb[frametable.IDLE] == "IDLE"
+        and hb[frametable.CLOSED_LOOP_CONTROL] == "CLOSED_LOOP_CONTROL"
+    )
     mode = DB.get_message_by_name("Axis1_Set_Controller_Mode")
-    assert mode.get_signal_by_name("Control_Mode").choices[c.TORQUE_CONTROL] == "TORQUE_CONTROL"
-    assert mode.get_signal_by_name("Input_Mode").choices[c.INPUT_MODE_PASSTHROUGH] == "PASSTHROUGH"
+    assert (
+        mode.get_signal_by_name("Control_Mode").choices[frametable.TORQUE_CONTROL]
+        == "TORQUE_CONTROL"
+    )
+    assert (
+        mode.get_signal_by_name("Input_Mode").choices[frametable.INPUT_MODE_PASSTHROUGH]
+        == "PASSTHROUGH"
+    )
     status = DB.get_message_by_name("Controller_Status")
     states = status.get_signal_by_name("State").choices
-    assert [states[i] for i in range(len(c.STATE_NAMES))] == list(c.STATE_NAMES)
+    assert [states[i] for i in range(len(frametable.STATE_NAMES))] == list(frametable.STATE_NAMES)
     modes = status.get_signal_by_name("Mode").choices
-    assert [modes[i] for i in range(len(c.MODE_NAMES))] == list(c.MODE_NAMES)
-    assert (c.MODE_HCE, c.MODE_CAUTIOUS, c.MODE_DUAL, c.MODE_TNA) == (0, 1, 2, 3)
-    assert states[c.STATE_RUNNING] == "RUNNING" and states[c.STATE_FAULT] == "FAULT"
+    assert [modes[i] for i in range(len(frametable.MODE_NAMES))] == list(frametable.MODE_NAMES)
+    assert (
+        frametable.MODE_HCE,
+        frametable.MODE_CAUTIOUS,
+        frametable.MODE_DUAL,
+        frametable.MODE_TNA,
+    ) == (0, 1, 2, 3)
+    assert (
+        states[frametable.STATE_RUNNING] == "RUNNING" and states[frametable.STATE_FAULT] == "FAULT"
+    )
 
 
 def test_float_signals_are_float32_and_units_are_set() -> None:
@@ -215,20 +244,24 @@ def enc(fn, *args) -> bytes:  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize(
     ("fn", "args", "hexbytes"),
     [
-        (c.encode_heartbeat, (0x800, 8), "0008000008000000"),
-        (c.encode_heartbeat, (0x04030201, 1), "0102030401000000"),
-        (c.encode_set_axis_state, (8,), "0800000000000000"),
-        (c.encode_encoder_estimates, (1.0, -2.0), "0000803f000000c0"),
-        (c.encode_set_controller_mode, (1, 1), "0100000001000000"),
-        (c.encode_input_torque, (0.5,), "0000003f00000000"),
-        (c.encode_input_torque, (-1.5,), "0000c0bf00000000"),
-        (c.encode_controller_status, (2, 2, 0x0104, 0x01020304), "0202040104030201"),
-        (c.encode_tracking_error, (0.001, -0.002, 0.0003, 1.0), "0100feff0300e803"),
-        (c.encode_estimator_health, (1.0, 0.5), "0000803f0000003f"),
-        (c.encode_controller_timing, (100, 65536, 7), "6400ffff07000000"),
-        (c.encode_controller_instant, (0x10203, 5, 0x0B, 0xBEEF, 0x1234), "0302050befbe3412"),
-        (c.encode_sim_pose_xy, (1.5, -1.0), "0000c03f000080bf"),
-        (c.encode_sim_pose_phi, (3.0, 20), "0000404014000000"),
+        (codec.encode_heartbeat, (0x800, 8), "0008000008000000"),
+        (codec.encode_heartbeat, (0x04030201, 1), "0102030401000000"),
+        (codec.encode_set_axis_state, (8,), "0800000000000000"),
+        (codec.encode_encoder_estimates, (1.0, -2.0), "0000803f000000c0"),
+        (codec.encode_set_controller_mode, (1, 1), "0100000001000000"),
+        (codec.encode_input_torque, (0.5,), "0000003f00000000"),
+        (codec.encode_input_torque, (-1.5,), "0000c0bf00000000"),
+        (telemetry.encode_controller_status, (2, 2, 0x0104, 0x01020304), "0202040104030201"),
+        (telemetry.encode_tracking_error, (0.001, -0.002, 0.0003, 1.0), "0100feff0300e803"),
+        (telemetry.encode_estimator_health, (1.0, 0.5), "0000803f0000003f"),
+        (telemetry.encode_controller_timing, (100, 65536, 7), "6400ffff07000000"),
+        (
+            telemetry.encode_controller_instant,
+            (0x10203, 5, 0x0B, 0xBEEF, 0x1234),
+            "0302050befbe3412",
+        ),
+        (telemetry.encode_sim_pose_xy, (1.5, -1.0), "0000c03f000080bf"),
+        (telemetry.encode_sim_pose_phi, (3.0, 20), "0000404014000000"),
     ],
 )
 def test_field_positions_and_endianness(fn, args, hexbytes) -> None:  # type: ignore[no-untyped-def]
@@ -236,7 +269,7 @@ def test_field_positions_and_endianness(fn, args, hexbytes) -> None:  # type: ig
 
 
 def test_empty_frames() -> None:
-    assert c.EMPTY == b""
+    assert frametable.EMPTY == b""
     for name in ("Axis0_Estop", "Axis1_Clear_Errors"):
         assert DB.encode_message(name, {}) == b""
 
@@ -288,16 +321,21 @@ AXIS_MESSAGES = sorted(m.name for m in DB.messages if m.name.startswith("Axis"))
 def test_axis_layout_matches_odrive_reference(name: str, reference) -> None:  # type: ignore[no-untyped-def]
     ours = DB.get_message_by_name(name)
     cmd = ours.frame_id & 0x1F
-    if cmd in (c.CMD_ESTOP, c.CMD_CLEAR_ERRORS):  # not in ODrive's 0.5 DBC: empty payloads
+    if cmd in (
+        frametable.CMD_ESTOP,
+        frametable.CMD_CLEAR_ERRORS,
+    ):  # not in ODrive's 0.5 DBC: empty payloads
         assert cmd not in {m.frame_id for m in reference.messages}
         assert ours.length == 0 and not ours.signals
         return
-    if cmd == c.CMD_GET_CONTROLLER_ERROR:  # ODrive 0.5.x firmware answers it; its DBC lacks it
+    if (
+        cmd == frametable.CMD_GET_CONTROLLER_ERROR
+    ):  # ODrive 0.5.x firmware answers it; its DBC lacks it
         assert cmd not in {m.frame_id for m in reference.messages}
         return
     ref = reference.get_message_by_frame_id(cmd)
     extra = set()
-    if cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:  # 0.5.x firmware adds the current at byte 4
+    if cmd == frametable.CMD_GET_BUS_VOLTAGE_CURRENT:  # 0.5.x firmware adds the current at byte 4
         assert ref.name == "Get_Vbus_Voltage"
         extra = {"Bus_Current"}
     else:
@@ -322,12 +360,14 @@ def test_axis_frames_decode_identically_with_odrive_reference(
     values = data.draw(frame_values(name))
     payload = enc(enc_fn, *values)
     cmd = DB.get_message_by_name(name).frame_id & 0x1F
-    if cmd == c.CMD_GET_CONTROLLER_ERROR:  # not in ODrive's 0.5 DBC (its firmware sends it)
+    if (
+        cmd == frametable.CMD_GET_CONTROLLER_ERROR
+    ):  # not in ODrive's 0.5 DBC (its firmware sends it)
         return
     ref_msg = reference.get_message_by_frame_id(cmd)
     theirs = ref_msg.decode(payload, decode_choices=False)
     ours = DB.decode_message(name, payload, decode_choices=False)
-    if cmd == c.CMD_GET_BUS_VOLTAGE_CURRENT:  # ODrive's DBC knows the voltage only
+    if cmd == frametable.CMD_GET_BUS_VOLTAGE_CURRENT:  # ODrive's DBC knows the voltage only
         assert theirs == {"Vbus_Voltage": ours["Vbus_Voltage"]}
         return
     assert theirs == ours
@@ -343,51 +383,51 @@ def test_axis_frames_decode_identically_with_odrive_reference(
 def test_f32_is_numpy_float32_rounding(x: float) -> None:
     with np.errstate(over="ignore"):
         want = float(np.float32(x))
-    got = c.f32(x)
+    got = codec.f32(x)
     assert same(got, want)
-    assert same(c.f32(got), got)  # idempotent
+    assert same(codec.f32(got), got)  # idempotent
 
 
 @settings(max_examples=300, deadline=None)
 @given(t=any_floats)
 def test_torque_round_trip_is_f32_rounding(t: float) -> None:
     buf = bytearray(8)
-    assert same(c.decode_input_torque(c.encode_input_torque(buf, t)), c.f32(t))
+    assert same(codec.decode_input_torque(codec.encode_input_torque(buf, t)), codec.f32(t))
     assert buf[4:] == b"\0\0\0\0"
-    checked = c.decode_input_torque_checked(buf)
-    assert checked is None if not math.isfinite(c.f32(t)) else same(checked, c.f32(t))
+    checked = codec.decode_input_torque_checked(buf)
+    assert checked is None if not math.isfinite(codec.f32(t)) else same(checked, codec.f32(t))
 
 
 @settings(max_examples=300, deadline=None)
 @given(p=any_floats, v=any_floats)
 def test_encoder_round_trip_and_finiteness(p: float, v: float) -> None:
-    payload = enc(c.encode_encoder_estimates, p, v)
-    got = c.decode_encoder_estimates(payload)
-    assert got is not None and same(got[0], c.f32(p)) and same(got[1], c.f32(v))
-    finite = math.isfinite(c.f32(p)) and math.isfinite(c.f32(v))
-    assert c.all_finite(got) is finite
-    assert (c.decode_encoder_estimates_checked(payload) is not None) is finite
+    payload = enc(codec.encode_encoder_estimates, p, v)
+    got = codec.decode_encoder_estimates(payload)
+    assert got is not None and same(got[0], codec.f32(p)) and same(got[1], codec.f32(v))
+    finite = math.isfinite(codec.f32(p)) and math.isfinite(codec.f32(v))
+    assert codec.all_finite(got) is finite
+    assert (codec.decode_encoder_estimates_checked(payload) is not None) is finite
 
 
 @settings(max_examples=200, deadline=None)
 @given(a=any_floats, b=any_floats, step=st.integers(0, 2**40))
 def test_other_float_frames_round_trip(a: float, b: float, step: int) -> None:
     for fn, dec in (
-        (c.encode_estimator_health, c.decode_estimator_health),
-        (c.encode_sim_pose_xy, c.decode_sim_pose_xy),
+        (telemetry.encode_estimator_health, telemetry.decode_estimator_health),
+        (telemetry.encode_sim_pose_xy, telemetry.decode_sim_pose_xy),
     ):
         x, y = dec(enc(fn, a, b))
-        assert same(x, c.f32(a)) and same(y, c.f32(b))
-    phi, s = c.decode_sim_pose_phi(enc(c.encode_sim_pose_phi, a, step))
-    assert same(phi, c.f32(a)) and s == step % 2**32  # Step wraps
+        assert same(x, codec.f32(a)) and same(y, codec.f32(b))
+    phi, s = telemetry.decode_sim_pose_phi(enc(telemetry.encode_sim_pose_phi, a, step))
+    assert same(phi, codec.f32(a)) and s == step % 2**32  # Step wraps
 
 
 def test_f32_known_values() -> None:
-    assert c.f32(0.1) == 0.10000000149011612
-    assert c.f32(1e39) == math.inf and c.f32(-1e39) == -math.inf
-    assert c.f32(F32_MAX) == F32_MAX
-    assert math.isnan(c.f32(math.nan))
-    assert c.is_finite(1.0) and not c.is_finite(math.inf) and not c.is_finite(math.nan)
+    assert codec.f32(0.1) == 0.10000000149011612
+    assert codec.f32(1e39) == math.inf and codec.f32(-1e39) == -math.inf
+    assert codec.f32(F32_MAX) == F32_MAX
+    assert math.isnan(codec.f32(math.nan))
+    assert codec.is_finite(1.0) and not codec.is_finite(math.inf) and not codec.is_finite(math.nan)
 
 
 # ------------------------------------------------------------ Controller_Instant
@@ -396,8 +436,14 @@ def test_f32_known_values() -> None:
 def test_controller_instant_round_trip_deadline_wraps(
     k: int, reason: int, flags: int, sr: int, sl: int
 ) -> None:
-    payload = enc(c.encode_controller_instant, k, reason, flags, sr, sl)
-    assert c.decode_controller_instant(payload) == (k % c.DEADLINE_WRAP, reason, flags, sr, sl)
+    payload = enc(telemetry.encode_controller_instant, k, reason, flags, sr, sl)
+    assert telemetry.decode_controller_instant(payload) == (
+        k % frametable.DEADLINE_WRAP,
+        reason,
+        flags,
+        sr,
+        sl,
+    )
 
 
 def test_controller_instant_reasons_and_flags_match_the_firmware() -> None:
@@ -406,38 +452,43 @@ def test_controller_instant_reasons_and_flags_match_the_firmware() -> None:
     sig = DB.get_message_by_name("Controller_Instant").get_signal_by_name("Reason")
     assert sig.choices is not None
     assert {int(v): str(n) for v, n in sig.choices.items()} == dict(enumerate(INTERVAL_REASONS))
-    bits = (c.INSTANT_LAW_RAN, c.INSTANT_LEARNT, c.INSTANT_SATURATED_RIGHT,
-            c.INSTANT_SATURATED_LEFT)  # fmt: skip
-    assert sum(bits) == c.INSTANT_FLAGS and len(set(bits)) == 4
+    bits = (frametable.INSTANT_LAW_RAN, frametable.INSTANT_LEARNT,
+            frametable.INSTANT_SATURATED_RIGHT,
+            frametable.INSTANT_SATURATED_LEFT)  # fmt: skip
+    assert sum(bits) == frametable.INSTANT_FLAGS and len(set(bits)) == 4
 
 
 def test_sample_digest_is_crc16_ccitt_false() -> None:
     # the standard check value of CRC-16/CCITT-FALSE, and one bit changes it
-    assert c.sample_digest(b"123456789") == 0x29B1
-    a = enc(c.encode_encoder_estimates, 1.0, 2.0)
+    assert telemetry.sample_digest(b"123456789") == 0x29B1
+    a = enc(codec.encode_encoder_estimates, 1.0, 2.0)
     b = bytearray(a)
     b[7] ^= 1
-    assert c.sample_digest(a) != c.sample_digest(b)
-    assert c.sample_digest(memoryview(a)) == c.sample_digest(bytes(a))
+    assert telemetry.sample_digest(a) != telemetry.sample_digest(b)
+    assert telemetry.sample_digest(memoryview(a)) == telemetry.sample_digest(bytes(a))
 
 
 # -------------------------------------------------------------- integer frames
 @settings(max_examples=200, deadline=None)
 @given(err=u32, state=u8, tail=st.binary(min_size=3, max_size=3))
 def test_heartbeat_round_trip_ignores_odrive06_tail(err: int, state: int, tail: bytes) -> None:
-    payload = enc(c.encode_heartbeat, err, state)
+    payload = enc(codec.encode_heartbeat, err, state)
     assert payload[5:] == b"\0\0\0"
-    assert c.decode_heartbeat(payload) == (err, state)
-    assert c.decode_heartbeat(payload[:5] + tail) == (err, state)  # ODrive 0.6 bytes 5..7
+    assert codec.decode_heartbeat(payload) == (err, state)
+    assert codec.decode_heartbeat(payload[:5] + tail) == (err, state)  # ODrive 0.6 bytes 5..7
 
 
 @settings(max_examples=200, deadline=None)
 @given(s=u8, m=u8, f=u16, cycle=st.integers(0, 2**40), cm=u32, im=u32, rq=u32)
 def test_int_frames_round_trip(s: int, m: int, f: int, cycle: int, cm: int, im: int, rq: int):  # type: ignore[no-untyped-def]
-    assert c.decode_controller_status(enc(c.encode_controller_status, s, m, f, cycle)) == (
+    assert telemetry.decode_controller_status(enc(telemetry.encode_controller_status, s, m, f,
+                                                  cycle)) == (
         s, m, f, cycle & 0xFFFFFFFF)  # fmt: skip
-    assert c.decode_set_controller_mode(enc(c.encode_set_controller_mode, cm, im)) == (cm, im)
-    assert c.decode_set_axis_state(enc(c.encode_set_axis_state, rq)) == rq
+    assert codec.decode_set_controller_mode(enc(codec.encode_set_controller_mode, cm, im)) == (
+        cm,
+        im,
+    )
+    assert codec.decode_set_axis_state(enc(codec.encode_set_axis_state, rq)) == rq
 
 
 def _sat_ref(x: float, scale: float, lo: int, hi: int) -> int:
@@ -453,7 +504,7 @@ def _sat_ref(x: float, scale: float, lo: int, hi: int) -> int:
 @settings(max_examples=300, deadline=None)
 @given(e1=any_floats, e2=any_floats, e3=any_floats, n=any_floats)
 def test_tracking_error_saturates(e1: float, e2: float, e3: float, n: float) -> None:
-    payload = enc(c.encode_tracking_error, e1, e2, e3, n)
+    payload = enc(telemetry.encode_tracking_error, e1, e2, e3, n)
     raw = struct.unpack("<hhhH", payload)
     want = (
         _sat_ref(e1, 0.001, -32768, 32767),
@@ -463,14 +514,16 @@ def test_tracking_error_saturates(e1: float, e2: float, e3: float, n: float) -> 
     )
     for r, w in zip(raw, want, strict=True):
         assert abs(r - w) <= 1  # x/scale vs x*(1/scale) may round differently by one step
-    got = c.decode_tracking_error(payload)
+    got = telemetry.decode_tracking_error(payload)
     assert got == (raw[0] * 0.001, raw[1] * 0.001, raw[2] * 0.0001, raw[3] * 0.001)
 
 
 def test_tracking_error_limits() -> None:
-    assert c.decode_tracking_error(enc(c.encode_tracking_error, 100, -100, 4, 1e9)) == (
+    assert telemetry.decode_tracking_error(enc(telemetry.encode_tracking_error, 100, -100, 4,
+                                               1e9)) == (
         32.767, -32.768, 3.2767, 65.535)  # fmt: skip
-    assert c.decode_tracking_error(enc(c.encode_tracking_error, math.nan, -math.inf, -4, -1)) == (
+    assert telemetry.decode_tracking_error(enc(telemetry.encode_tracking_error, math.nan,
+                                               -math.inf, -4, -1)) == (
         32.767, -32.768, -3.2768, 0.0)  # fmt: skip
 
 
@@ -478,7 +531,9 @@ def test_tracking_error_limits() -> None:
 @given(ct=st.floats(-1e9, 1e9) | st.sampled_from([math.nan, math.inf, -math.inf]),
        wl=st.floats(-1e9, 1e9), misses=st.integers(0, 2**40))  # fmt: skip
 def test_timing_saturates(ct: float, wl: float, misses: int) -> None:
-    got = c.decode_controller_timing(enc(c.encode_controller_timing, ct, wl, misses))
+    got = telemetry.decode_controller_timing(
+        enc(telemetry.encode_controller_timing, ct, wl, misses)
+    )
 
     def sat(x: float) -> int:
         return 65535 if (math.isnan(x) or x >= 65535) else 0 if x <= 0 else int(x)
@@ -488,12 +543,15 @@ def test_timing_saturates(ct: float, wl: float, misses: int) -> None:
 
 # ------------------------------------------------------------- wrong lengths
 DECODERS = [
-    c.decode_heartbeat, c.decode_set_axis_state, c.decode_encoder_estimates,
-    c.decode_encoder_estimates_checked, c.decode_set_controller_mode, c.decode_input_torque,
-    c.decode_input_torque_checked, c.decode_controller_status, c.decode_tracking_error,
-    c.decode_estimator_health, c.decode_controller_timing, c.decode_controller_instant,
-    c.decode_sim_pose_xy,
-    c.decode_sim_pose_phi,
+    codec.decode_heartbeat, codec.decode_set_axis_state, codec.decode_encoder_estimates,
+    codec.decode_encoder_estimates_checked, codec.decode_set_controller_mode,
+        codec.decode_input_torque,
+    codec.decode_input_torque_checked, telemetry.decode_controller_status,
+        telemetry.decode_tracking_error,
+    telemetry.decode_estimator_health, telemetry.decode_controller_timing,
+        telemetry.decode_controller_instant,
+    telemetry.decode_sim_pose_xy,
+    telemetry.decode_sim_pose_phi,
 ]  # fmt: skip
 
 
@@ -509,15 +567,15 @@ def test_wrong_length_is_none_not_exception(dec) -> None:  # type: ignore[no-unt
 
 def test_non_finite_detected() -> None:
     nan_pos = struct.pack("<ff", math.nan, 1.0)
-    assert c.decode_encoder_estimates_checked(nan_pos) is None
-    assert c.decode_encoder_estimates_checked(struct.pack("<ff", 1.0, -math.inf)) is None
-    assert c.decode_encoder_estimates_checked(struct.pack("<ff", 1.0, 2.0)) == (1.0, 2.0)
-    assert not c.all_finite(c.decode_encoder_estimates(nan_pos))
-    assert c.decode_input_torque_checked(struct.pack("<f4x", math.inf)) is None
-    assert c.decode_input_torque_checked(struct.pack("<f4x", 2.5)) == 2.5
-    assert math.isnan(c.decode_input_torque(struct.pack("<f4x", math.nan)))
+    assert codec.decode_encoder_estimates_checked(nan_pos) is None
+    assert codec.decode_encoder_estimates_checked(struct.pack("<ff", 1.0, -math.inf)) is None
+    assert codec.decode_encoder_estimates_checked(struct.pack("<ff", 1.0, 2.0)) == (1.0, 2.0)
+    assert not codec.all_finite(codec.decode_encoder_estimates(nan_pos))
+    assert codec.decode_input_torque_checked(struct.pack("<f4x", math.inf)) is None
+    assert codec.decode_input_torque_checked(struct.pack("<f4x", 2.5)) == 2.5
+    assert math.isnan(codec.decode_input_torque(struct.pack("<f4x", math.nan)))
     bad_nan = b"\x01\x00\xc0\x7f" + bytes(4)  # a signalling-NaN pattern: still rejected
-    assert c.decode_input_torque_checked(bad_nan) is None
+    assert codec.decode_input_torque_checked(bad_nan) is None
 
 
 # ------------------------------------------------------------------ classifier
@@ -525,29 +583,32 @@ def _expected_kind(arb_id: int, dlc: int) -> int:
     by_id = {m.frame_id: m for m in DB.messages}
     m = by_id.get(arb_id)
     if m is None:
-        return c.UNKNOWN
+        return framekinds.UNKNOWN
     kind = spec(m.name)[4]
     if m.length == 0:  # Estop / Clear_Errors: honoured whatever the payload
         return kind
-    return kind if dlc == m.length else c.BAD_LENGTH
+    return kind if dlc == m.length else framekinds.BAD_LENGTH
 
 
 def test_classify_every_id_and_dlc() -> None:
     for arb_id in range(2048):
         for dlc in range(9):
-            assert c.classify(arb_id, dlc) == _expected_kind(arb_id, dlc), (hex(arb_id), dlc)
+            assert framekinds.classify(arb_id, dlc) == _expected_kind(arb_id, dlc), (
+                hex(arb_id),
+                dlc,
+            )
     for arb_id in (2048, 0x1FFFFFFF, -1):
-        assert c.classify(arb_id, 8) == c.UNKNOWN
+        assert framekinds.classify(arb_id, 8) == framekinds.UNKNOWN
 
 
 def test_kind_names_and_pairs() -> None:
-    assert len(c.KIND_NAMES) == c.N_KINDS
-    for k, name in enumerate(c.KIND_NAMES):
-        assert getattr(c, name) == k and c.kind_name(k) == name
-    for k in range(c.AXIS_KIND_FIRST, c.AXIS_KIND_LAST + 1):
-        assert c.KIND_NAMES[k].endswith("_LEFT" if k & 1 else "_RIGHT")
-        assert c.KIND_NAMES[k & ~1] == c.KIND_NAMES[k].replace("_LEFT", "_RIGHT")
-    assert c.kind_name(99) == "?99"
+    assert len(framekinds.KIND_NAMES) == framekinds.N_KINDS
+    for k, name in enumerate(framekinds.KIND_NAMES):
+        assert getattr(framekinds, name) == k and framekinds.kind_name(k) == name
+    for k in range(framekinds.AXIS_KIND_FIRST, framekinds.AXIS_KIND_LAST + 1):
+        assert framekinds.KIND_NAMES[k].endswith("_LEFT" if k & 1 else "_RIGHT")
+        assert framekinds.KIND_NAMES[k & ~1] == framekinds.KIND_NAMES[k].replace("_LEFT", "_RIGHT")
+    assert framekinds.kind_name(99) == "?99"
 
 
 def test_classify_message_filters_frame_types() -> None:
@@ -555,51 +616,54 @@ def test_classify_message_filters_frame_types() -> None:
         return can.Message(**{"arbitration_id": 0x09, "data": bytes(8), "is_extended_id": False,
                               **kw})  # fmt: skip
 
-    assert c.classify_message(msg()) == c.ENCODER_RIGHT
-    assert c.classify_message(msg(data=bytes(4))) == c.BAD_LENGTH
-    assert c.classify_message(msg(is_extended_id=True)) == c.UNKNOWN
-    assert c.classify_message(msg(is_remote_frame=True, data=None, dlc=8)) == c.UNKNOWN
-    assert c.classify_message(msg(is_error_frame=True)) == c.UNKNOWN
-    assert c.classify_message(msg(arbitration_id=0x2E)) == c.TORQUE_LEFT
+    assert framekinds.classify_message(msg()) == framekinds.ENCODER_RIGHT
+    assert framekinds.classify_message(msg(data=bytes(4))) == framekinds.BAD_LENGTH
+    assert framekinds.classify_message(msg(is_extended_id=True)) == framekinds.UNKNOWN
+    assert (
+        framekinds.classify_message(msg(is_remote_frame=True, data=None, dlc=8))
+        == framekinds.UNKNOWN
+    )
+    assert framekinds.classify_message(msg(is_error_frame=True)) == framekinds.UNKNOWN
+    assert framekinds.classify_message(msg(arbitration_id=0x2E)) == framekinds.TORQUE_LEFT
 
 
 def test_configurable_node_ids() -> None:
-    fc = c.FrameClassifier(right=3, left=4, firmware=0x20, sim=0x21)
-    assert fc.classify(3 << 5 | 0x09, 8) == c.ENCODER_RIGHT
-    assert fc.classify(4 << 5 | 0x0E, 8) == c.TORQUE_LEFT
-    assert fc.classify(0x20 << 5 | 0x01, 8) == c.CONTROLLER_STATUS
-    assert fc.classify(0x21 << 5 | 0x02, 8) == c.SIM_POSE_PHI
-    assert fc.classify(0x09, 8) == c.UNKNOWN  # node 0 is nobody now
-    assert fc.ids[c.ENCODER_LEFT] == 4 << 5 | 0x09
-    assert fc.axis_id(1, c.CMD_SET_INPUT_TORQUE) == 4 << 5 | 0x0E
-    assert c.DEFAULT_CLASSIFIER.ids[c.SIM_POSE_XY] == c.ID_SIM_POSE_XY
+    fc = framekinds.FrameClassifier(right=3, left=4, firmware=0x20, sim=0x21)
+    assert fc.classify(3 << 5 | 0x09, 8) == framekinds.ENCODER_RIGHT
+    assert fc.classify(4 << 5 | 0x0E, 8) == framekinds.TORQUE_LEFT
+    assert fc.classify(0x20 << 5 | 0x01, 8) == framekinds.CONTROLLER_STATUS
+    assert fc.classify(0x21 << 5 | 0x02, 8) == framekinds.SIM_POSE_PHI
+    assert fc.classify(0x09, 8) == framekinds.UNKNOWN  # node 0 is nobody now
+    assert fc.ids[framekinds.ENCODER_LEFT] == 4 << 5 | 0x09
+    assert fc.axis_id(1, frametable.CMD_SET_INPUT_TORQUE) == 4 << 5 | 0x0E
+    assert framekinds.DEFAULT_CLASSIFIER.ids[framekinds.SIM_POSE_XY] == frametable.ID_SIM_POSE_XY
     with pytest.raises(ValueError, match="distinct"):
-        c.FrameClassifier(right=1, left=1)
+        framekinds.FrameClassifier(right=1, left=1)
 
 
 def test_arbitration_id_and_split_id() -> None:
     for node in range(64):
         for cmd in range(32):
-            arb = c.arbitration_id(node, cmd)
-            assert arb == node << 5 | cmd and c.split_id(arb) == (node, cmd)
+            arb = frametable.arbitration_id(node, cmd)
+            assert arb == node << 5 | cmd and frametable.split_id(arb) == (node, cmd)
     for bad in ((64, 0), (0, 32), (-1, 0)):
         with pytest.raises(ValueError):
-            c.arbitration_id(*bad)
+            frametable.arbitration_id(*bad)
     with pytest.raises(ValueError):
-        c.split_id(0x800)
+        frametable.split_id(0x800)
 
 
 # ------------------------------------------------------------ hostile payloads
 @settings(max_examples=500, deadline=None)
 @given(arb_id=st.integers(0, 2047) | st.integers(-(2**31), 2**31), payload=st.binary(max_size=8))
 def test_any_payload_on_any_id_never_raises(arb_id: int, payload: bytes) -> None:
-    kind = c.classify(arb_id, len(payload))
-    assert 0 <= kind < c.N_KINDS
+    kind = framekinds.classify(arb_id, len(payload))
+    assert 0 <= kind < framekinds.N_KINDS
     for dec in DECODERS:
         r = dec(payload)
         assert r is None or isinstance(r, tuple | int | float)
         assert (r is None) == (len(payload) != 8) or dec.__name__.endswith("_checked")
-    if len(payload) == 8 and kind not in (c.UNKNOWN, c.BAD_LENGTH):
+    if len(payload) == 8 and kind not in (framekinds.UNKNOWN, framekinds.BAD_LENGTH):
         name = next(m.name for m in DB.messages if spec(m.name)[4] == kind)
         DB.decode_message(name, payload)  # and cantools agrees it is a frame of that kind
 

@@ -511,12 +511,12 @@ def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
     frame kind; a line it does not know sends the file to can.LogReader."""
     from hil.framenames import frame_name
     from hil.launcher.canlog import _data_id, _tally, log_frames
-    from protocol import codec
+    from protocol import codec, framekinds, frametable
 
     torque = codec.encode_input_torque(bytearray(8), -1.5)
-    frames = [*FRAMES, can.Message(arbitration_id=codec.ID_TORQUE_RIGHT, data=torque,
+    frames = [*FRAMES, can.Message(arbitration_id=frametable.ID_TORQUE_RIGHT, data=torque,
                                    is_extended_id=False),
-              can.Message(arbitration_id=codec.ID_ENCODER_LEFT, is_remote_frame=True,
+              can.Message(arbitration_id=frametable.ID_ENCODER_LEFT, is_remote_frame=True,
                           is_extended_id=False),
               can.Message(is_error_frame=True)]  # fmt: skip
     log = sockdir / "kinds.log"
@@ -527,7 +527,7 @@ def test_run_log_tally_equals_python_cans_reader(sockdir: Path) -> None:
 
     def reference(path: Path) -> dict[str, object]:
         return _tally(
-            (codec.classify_message(m), frame_name(m), bytes(m.data), _data_id(m))
+            (framekinds.classify_message(m), frame_name(m), bytes(m.data), _data_id(m))
             for m in can.LogReader(str(path))
         )
 

@@ -45,7 +45,7 @@ from hil.launcher.canlog import log_frames
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, frametable
 from protocol.bus import EmbeddedBusServer
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -150,7 +150,7 @@ def test_dropped_feedback_ends_in_a_safe_fault_never_a_hang(clean: dict[str, Any
     assert tr[: n + 1] == clean["tr"][: n + 1] and tl[: n + 1] == clean["tl"][: n + 1]
     assert tr[-1] == 0.0 and tl[-1] == 0.0
     assert ctl["rx_by_kind"]  # counters present
-    assert s["emulator"]["axis_states"] == [codec.IDLE, codec.IDLE]
+    assert s["emulator"]["axis_states"] == [frametable.IDLE, frametable.IDLE]
 
 
 # ------------------------------------------------------ 2: safety reactions, in process
@@ -192,13 +192,13 @@ def test_non_finite_estimate_is_a_safe_stop_and_never_reaches_the_bus() -> None:
                                 NodeConfig(seconds=5.0), log=lambda s: None)  # fmt: skip
             assert node.run() == Fault.NON_FINITE
             time.sleep(0.2)
-            assert emu.axes[0].state == codec.IDLE and emu.axes[1].state == codec.IDLE
+            assert emu.axes[0].state == frametable.IDLE and emu.axes[1].state == frametable.IDLE
             assert emu.axes[0].error == 0  # it never saw a NaN torque
         assert "non-finite" in node.why and node.cycles == PoisonedController.at
         t = sniff.torques()
         assert all(map(math.isfinite, t)) and t[-2:] == [0.0, 0.0]
         state, _, bits, _ = sniff.last_status()
-        assert state == codec.STATE_FAULT and bits & Fault.NON_FINITE.bit
+        assert state == frametable.STATE_FAULT and bits & Fault.NON_FINITE.bit
         assert node.acknowledged and not node.estop_sent
     finally:
         sniff.close()
@@ -226,7 +226,7 @@ def test_stale_feedback_with_live_drives_goes_idle_acknowledged() -> None:
     ch = f"st-{uuid.uuid4()}"
     sniff = Sniffer(ch)
     cut = threading.Event()
-    enc = {codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT}
+    enc = {frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT}
     try:
         with emulator(ch, "realtime") as emu:
             bus = FaultyBus(vbus(ch), "drop=1,dir=recv",
@@ -243,7 +243,7 @@ def test_stale_feedback_with_live_drives_goes_idle_acknowledged() -> None:
             assert fault == Fault.STALE_FEEDBACK
             assert time.monotonic() - t0 < 1.5 + STALE_LIMIT + 2.0
             time.sleep(0.2)
-            assert [ax.state for ax in emu.axes] == [codec.IDLE, codec.IDLE]
+            assert [ax.state for ax in emu.axes] == [frametable.IDLE, frametable.IDLE]
             assert [ax.error for ax in emu.axes] == [0, 0]  # a clean IDLE, no watchdog
         s = node.summary()
         assert s["acknowledged"] and not s["estop_sent"]
@@ -252,10 +252,10 @@ def test_stale_feedback_with_live_drives_goes_idle_acknowledged() -> None:
         faults = [line for line in logs if "FAULT" in line]
         assert len(faults) == 1 and "\n" not in faults[0] and "stale-feedback" in faults[0]
         state, _, bits, _ = sniff.last_status()
-        assert state == codec.STATE_FAULT and bits == Fault.STALE_FEEDBACK.bit
+        assert state == frametable.STATE_FAULT and bits == Fault.STALE_FEEDBACK.bit
         assert sniff.torques()[-2:] == [0.0, 0.0]
         states = [codec.decode_set_axis_state(m.data) for m in sniff.of(0x007)]
-        assert states[-1] == codec.IDLE
+        assert states[-1] == frametable.IDLE
     finally:
         sniff.close()
 
@@ -366,8 +366,8 @@ def test_kill_9_of_the_firmware_watchdog_zeroes_both_axes(nodes: Nodes, bus_url:
         emu.send_signal(signal.SIGTERM)
         assert emu.wait(10) == 0
         s = summary(nodes, f"{tag}-emu")
-        assert s["axis_errors"] == [codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED] * 2
-        assert s["axis_states"] == [codec.IDLE, codec.IDLE]
+        assert s["axis_errors"] == [frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED] * 2
+        assert s["axis_states"] == [frametable.IDLE, frametable.IDLE]
         trips = s["watchdog_trips"]
         assert None not in trips
         trip.append(max(trips) - t_kill)
@@ -389,7 +389,7 @@ def test_launcher_reports_which_process_died_and_how(tmp_path: Path) -> None:
     assert s["controller"] is None  # it never wrote its summary: it was killed
     # the drives went safe on their own, within the watchdog timeout of the death
     assert s["safety"]["axes_left_closed_loop_after_s"] <= WATCHDOG + 0.3
-    assert s["emulator"]["axis_errors"] == [codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED] * 2
+    assert s["emulator"]["axis_errors"] == [frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED] * 2
     assert s["processes"]["emulator"]["reason"] == "SIGTERM"  # stopped afterwards, by us
     # both files complete and parseable up to the moment of death
     again = json.loads((tmp_path / "summary.json").read_text())
@@ -441,7 +441,7 @@ def test_ctrl_c_and_sigterm_stop_everything_in_order(tmp_path: Path, how: str) -
     assert emu["returncode"] == 0 and emu["reason"] == "SIGTERM"
     # the controller stopped first: the drives were alive to acknowledge IDLE
     assert s["controller"]["acknowledged"] and not s["controller"]["estop_sent"]
-    assert s["emulator"]["axis_states"] == [codec.IDLE, codec.IDLE]
+    assert s["emulator"]["axis_states"] == [frametable.IDLE, frametable.IDLE]
     assert s["emulator"]["axis_errors"] == [0, 0]
     frames = log_frames(tmp_path / "can.log")
     assert_all_finite(*frames["torques"])

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from hil.faults.fuzzframes import GROUPS, KINDS, FrameFuzzer, parse_kinds
-from protocol import codec
+from protocol import codec, framekinds
 from protocol.configtools import ConfigError
 from protocol.onemaster import emulator_own_ids, firmware_own_ids
 
@@ -22,39 +22,39 @@ def test_same_seed_same_frames_other_seed_other_frames() -> None:
 
 
 def test_kinds_make_what_they_say() -> None:
-    cls = codec.DEFAULT_CLASSIFIER
+    cls = framekinds.DEFAULT_CLASSIFIER
     owned = set(firmware_own_ids(cls)) | set(emulator_own_ids(cls))
     for kind in KINDS:
         fz = FrameFuzzer(kind, seed=1)
         for _, m in fz.frames(2000):
             k = cls.classify_message(m)
             if kind == "random":  # never a well-formed axis frame, nor any node's own id
-                assert not codec.AXIS_KIND_FIRST <= k <= codec.AXIS_KIND_LAST
+                assert not framekinds.AXIS_KIND_FIRST <= k <= framekinds.AXIS_KIND_LAST
                 assert m.is_extended_id or m.arbitration_id not in owned
             elif kind == "badlen":
-                assert k == codec.BAD_LENGTH
+                assert k == framekinds.BAD_LENGTH
             elif kind == "flood":
-                assert m.arbitration_id == 0 and k == codec.UNKNOWN
+                assert m.arbitration_id == 0 and k == framekinds.UNKNOWN
             elif kind == "encoder":
-                assert k in (codec.ENCODER_RIGHT, codec.ENCODER_LEFT)
+                assert k in (framekinds.ENCODER_RIGHT, framekinds.ENCODER_LEFT)
                 pos, vel = codec.decode_encoder_estimates(m.data)
                 assert not (math.isfinite(pos) and math.isfinite(vel)) or (
                     abs(pos) >= 1e8 or abs(vel) >= 1e3
                 )
             elif kind == "torque":
-                assert k in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT)
+                assert k in (framekinds.TORQUE_RIGHT, framekinds.TORQUE_LEFT)
                 t = codec.decode_input_torque(m.data)
                 assert t is not None and (not math.isfinite(t) or abs(t) >= 1e6)
             elif kind == "heartbeat":
-                assert k in (codec.HEARTBEAT_RIGHT, codec.HEARTBEAT_LEFT)
+                assert k in (framekinds.HEARTBEAT_RIGHT, framekinds.HEARTBEAT_LEFT)
             elif kind == "estop":
-                assert k in (codec.ESTOP_RIGHT, codec.ESTOP_LEFT)
+                assert k in (framekinds.ESTOP_RIGHT, framekinds.ESTOP_LEFT)
             elif kind == "state":
-                assert k in range(codec.AXIS_KIND_FIRST, codec.AXIS_KIND_LAST + 1)
+                assert k in range(framekinds.AXIS_KIND_FIRST, framekinds.AXIS_KIND_LAST + 1)
             elif kind == "foreign":  # other nodes' commands: nobody's own id here
-                assert k == codec.UNKNOWN and m.arbitration_id not in owned
+                assert k == framekinds.UNKNOWN and m.arbitration_id not in owned
             elif kind == "project":  # the firmware's or the emulator's own ids
-                assert k >= codec.CONTROLLER_STATUS and m.arbitration_id in owned
+                assert k >= framekinds.CONTROLLER_STATUS and m.arbitration_id in owned
             elif kind == "rtr":
                 assert m.is_remote_frame
 
@@ -74,7 +74,7 @@ def test_absorb_never_uses_a_nodes_own_ids_and_disrupt_impersonates() -> None:
     ``disrupt`` kind but ``estop`` sends with some node's own ids (protocol.onemaster)."""
     from protocol.onemaster import SecondSenderWatch, emulator_request_ids
 
-    cls = codec.DEFAULT_CLASSIFIER
+    cls = framekinds.DEFAULT_CLASSIFIER
     for kind in KINDS:
         fw = SecondSenderWatch(firmware_own_ids(cls))
         emu = SecondSenderWatch(emulator_own_ids(cls), request_ids=emulator_request_ids(cls))

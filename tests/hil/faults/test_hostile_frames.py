@@ -23,7 +23,7 @@ from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.axis import AXIS_ERROR_MOTOR_FAILED
 from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
 from plant_emulator.physics.plant import Plant
-from protocol import codec
+from protocol import codec, framekinds, frametable
 
 ROOT = Path(__file__).resolve().parents[3]
 N_FUZZ = 100_000
@@ -137,7 +137,8 @@ def _message(draw_id: int, ext: bool, rtr: bool, err: bool, fd: bool, data: byte
 frames = st.lists(
     st.builds(
         _message,
-        st.integers(0, 0x1FFFFFFF) | st.sampled_from(sorted(set(codec.DEFAULT_CLASSIFIER.ids))),
+        st.integers(0, 0x1FFFFFFF)
+        | st.sampled_from(sorted(set(framekinds.DEFAULT_CLASSIFIER.ids))),
         st.booleans(),
         st.booleans(),
         st.booleans(),
@@ -161,7 +162,7 @@ def test_any_frame_sequence_is_counted_exactly_once(batch: list[can.Message]) ->
 
 def test_firmware_rejects_bad_estimates_at_decode() -> None:
     node = firmware_node()
-    enc = codec.ID_ENCODER_RIGHT
+    enc = frametable.ID_ENCODER_RIGHT
     for pos, vel, reason in [
         (math.nan, 0.0, "non-finite"),
         (0.0, math.inf, "non-finite"),
@@ -183,39 +184,46 @@ def test_firmware_rejects_bad_estimates_at_decode() -> None:
 def test_emulator_nan_torque_latches_motor_failed_and_idle() -> None:
     node = emulator_node()
     for side in (0, 1):
-        node.axes[side].set_controller_mode(codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH)
-        node.axes[side].set_axis_state(codec.CLOSED_LOOP_CONTROL, node.now())
-    tq = codec.ID_TORQUE_LEFT
+        node.axes[side].set_controller_mode(
+            frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH
+        )
+        node.axes[side].set_axis_state(frametable.CLOSED_LOOP_CONTROL, node.now())
+    tq = frametable.ID_TORQUE_LEFT
     node.handle(can.Message(arbitration_id=tq, is_extended_id=False,
                             data=codec.encode_input_torque(bytearray(8), 2.0)))  # fmt: skip
     assert node.axes[1].applied_torque() == 2.0
     nan = bytearray(b"\x00\x00\xc0\x7f") + bytearray(4)
     node.handle(can.Message(arbitration_id=tq, is_extended_id=False, data=nan))
     left, right = node.axes[1], node.axes[0]
-    assert left.error & AXIS_ERROR_MOTOR_FAILED and left.state == codec.IDLE
+    assert left.error & AXIS_ERROR_MOTOR_FAILED and left.state == frametable.IDLE
     assert left.applied_torque() == 0.0
-    assert right.state == codec.CLOSED_LOOP_CONTROL and right.error == 0  # only that axis
+    assert right.state == frametable.CLOSED_LOOP_CONTROL and right.error == 0  # only that axis
     # the latched error refuses closed loop until cleared (by a person)
-    node.axes[1].set_axis_state(codec.CLOSED_LOOP_CONTROL, node.now())
-    assert left.state == codec.IDLE
+    node.axes[1].set_axis_state(frametable.CLOSED_LOOP_CONTROL, node.now())
+    assert left.state == frametable.IDLE
 
 
 def test_emulator_ignores_frames_for_other_nodes() -> None:
     node = emulator_node()
     for side in (0, 1):
-        node.axes[side].set_controller_mode(codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH)
-        node.axes[side].set_axis_state(codec.CLOSED_LOOP_CONTROL, node.now())
+        node.axes[side].set_controller_mode(
+            frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH
+        )
+        node.axes[side].set_axis_state(frametable.CLOSED_LOOP_CONTROL, node.now())
     n = 0
     for other in (2, 5, 0x0F, 0x20, 0x3F):
         for cmd, data in [
-            (codec.CMD_ESTOP, b""),
-            (codec.CMD_SET_AXIS_STATE, codec.encode_set_axis_state(bytearray(8), codec.IDLE)),
-            (codec.CMD_SET_INPUT_TORQUE, b"\x00\x00\xc0\x7f" + bytes(4)),
+            (frametable.CMD_ESTOP, b""),
+            (
+                frametable.CMD_SET_AXIS_STATE,
+                codec.encode_set_axis_state(bytearray(8), frametable.IDLE),
+            ),
+            (frametable.CMD_SET_INPUT_TORQUE, b"\x00\x00\xc0\x7f" + bytes(4)),
         ]:
-            node.handle(can.Message(arbitration_id=codec.arbitration_id(other, cmd),
+            node.handle(can.Message(arbitration_id=frametable.arbitration_id(other, cmd),
                                     is_extended_id=False, data=data))  # fmt: skip
             n += 1
-    assert all(ax.state == codec.CLOSED_LOOP_CONTROL and ax.error == 0 for ax in node.axes)
+    assert all(ax.state == frametable.CLOSED_LOOP_CONTROL and ax.error == 0 for ax in node.axes)
     assert node.summary()["dropped"]["unknown-id"] == n and node.consumed == 0
 
 
@@ -225,8 +233,8 @@ def test_emulator_watchdog_zeroes_torque() -> None:
     node = EmulatorNode(StubBus(), plant, EmulatorNodeConfig(watchdog_timeout=0.2),
                         log=lambda s: None, clock=lambda: t[0])  # fmt: skip
     for ax in node.axes:
-        ax.set_controller_mode(codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH)
-        ax.set_axis_state(codec.CLOSED_LOOP_CONTROL, t[0])
+        ax.set_controller_mode(frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH)
+        ax.set_axis_state(frametable.CLOSED_LOOP_CONTROL, t[0])
         ax.set_input_torque(3.0, t[0])
     t[0] += 0.19
     node._check_watchdogs(t[0])
@@ -234,9 +242,9 @@ def test_emulator_watchdog_zeroes_torque() -> None:
     t[0] += 0.02
     node._check_watchdogs(t[0])
     for ax in node.axes:
-        assert ax.state == codec.IDLE and ax.applied_torque() == 0.0
-        assert ax.error & codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
+        assert ax.state == frametable.IDLE and ax.applied_torque() == 0.0
+        assert ax.error & frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
     assert node.summary()["watchdog_trips"] == [t[0], t[0]]
     # the error went out at once in a heartbeat
-    hb = [m for m in node.bus.sent if m.arbitration_id == codec.ID_HEARTBEAT_RIGHT]
-    assert codec.decode_heartbeat(hb[-1].data) == (codec.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, 1)
+    hb = [m for m in node.bus.sent if m.arbitration_id == frametable.ID_HEARTBEAT_RIGHT]
+    assert codec.decode_heartbeat(hb[-1].data) == (frametable.AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, 1)

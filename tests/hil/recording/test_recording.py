@@ -20,7 +20,7 @@ mcap_reader = pytest.importorskip("mcap.reader", reason="mcap (the viz extra) is
 
 from hil.launcher import RunOptions, run_hil  # noqa: E402
 from hil.recording import channels as vc  # noqa: E402
-from protocol import codec  # noqa: E402
+from protocol import frametable  # noqa: E402
 from protocol.hardware import WireUnits, load_profile  # noqa: E402
 from tests.support import ROOT, child_env  # noqa: E402
 
@@ -68,7 +68,7 @@ def test_channels_schemas_and_encodings_are_the_documented_ones(lockstep_run: Pa
     # signals that the run sent as a data frame (Controller_Instant is realtime only;
     # the Get_ replies the pre-flight does not ask for are never sent)
     sent = {f.arbitration_id for f in _log_frames(lockstep_run) if not f.is_remote_frame}
-    assert codec.ID_CONTROLLER_INSTANT not in sent
+    assert frametable.ID_CONTROLLER_INSTANT not in sent
     for m in DBC.messages:
         if m.signals and m.frame_id in sent:
             want[f"/can/{m.name}"] = (f"dualcan.{m.name}", "jsonschema", "json")

@@ -21,7 +21,7 @@ from hil.recording import channels as vc  # noqa: E402
 from hil.recording.reader import McapFrameReader  # noqa: E402
 from hil.recording.stream import FLUSH_PERIOD  # noqa: E402
 from hil.recording.writer import frame_steps  # noqa: E402
-from protocol import codec  # noqa: E402
+from protocol import frametable  # noqa: E402
 from protocol.relayrecord import TIMESTAMP_OFFSET, candump_line, pack_frame  # noqa: E402
 from tests.support import child_env  # noqa: E402
 
@@ -30,7 +30,9 @@ def _lines(first: int, n: int, t0: float) -> str:
     """``n`` candump lines, as the relay writes them: encoder pairs and a torque."""
     out = []
     for i in range(first, first + n):
-        arb = (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT, codec.ID_TORQUE_RIGHT)[i % 3]
+        arb = (frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT, frametable.ID_TORQUE_RIGHT)[
+            i % 3
+        ]
         msg = can.Message(arbitration_id=arb, is_extended_id=False, data=i.to_bytes(8, "little"))
         rec = bytearray(pack_frame(msg))
         struct.pack_into("<d", rec, TIMESTAMP_OFFSET, t0 + i * 1e-3)  # as the relay stamps

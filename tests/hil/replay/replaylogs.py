@@ -14,7 +14,7 @@ import can
 
 from firmware.core.controller import Controller
 from hil.replay.settings import Settings, build_controller_config, resolve_settings
-from protocol import codec
+from protocol import codec, frametable, telemetry
 
 
 def msg(arb_id: int, data: bytes | bytearray, t: float) -> can.Message:
@@ -50,42 +50,55 @@ def synthetic_frames(
 
     out: list[can.Message] = []
     buf = bytearray(8)
-    out.append(msg(codec.ID_SET_CONTROLLER_MODE_RIGHT, codec.encode_set_controller_mode(
-        bytearray(8), codec.TORQUE_CONTROL, codec.INPUT_MODE_PASSTHROUGH), at()))  # fmt: skip
-    for arb in (codec.ID_TORQUE_RIGHT, codec.ID_TORQUE_LEFT):
+    out.append(msg(frametable.ID_SET_CONTROLLER_MODE_RIGHT, codec.encode_set_controller_mode(
+        bytearray(8), frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH),
+        at()))  # fmt: skip
+    for arb in (frametable.ID_TORQUE_RIGHT, frametable.ID_TORQUE_LEFT):
         out.append(msg(arb, codec.encode_input_torque(buf, 0.0), at()))
-    for arb in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT):
-        out.append(msg(arb, codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL), at()))
+    for arb in (frametable.ID_SET_AXIS_STATE_RIGHT, frametable.ID_SET_AXIS_STATE_LEFT):
+        out.append(msg(arb, codec.encode_set_axis_state(buf, frametable.CLOSED_LOOP_CONTROL), at()))
     for j in range(idle_stream):
-        for arb in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT):
+        for arb in (frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT):
             out.append(msg(arb, codec.encode_encoder_estimates(buf, 0.0, 0.0), at()))
         if j == 0:
-            for arb in (codec.ID_HEARTBEAT_RIGHT, codec.ID_HEARTBEAT_LEFT):
-                out.append(msg(arb, codec.encode_heartbeat(buf, 0, codec.IDLE), at()))
+            for arb in (frametable.ID_HEARTBEAT_RIGHT, frametable.ID_HEARTBEAT_LEFT):
+                out.append(msg(arb, codec.encode_heartbeat(buf, 0, frametable.IDLE), at()))
     if idle_stream:
-        for arb in (codec.ID_HEARTBEAT_RIGHT, codec.ID_HEARTBEAT_LEFT):
-            out.append(msg(arb, codec.encode_heartbeat(buf, 0, codec.CLOSED_LOOP_CONTROL), at()))
+        for arb in (frametable.ID_HEARTBEAT_RIGHT, frametable.ID_HEARTBEAT_LEFT):
+            out.append(
+                msg(arb, codec.encode_heartbeat(buf, 0, frametable.CLOSED_LOOP_CONTROL), at())
+            )
     pos = [0.0, 0.0]
     for k in range(n + 1):
         vel = (0.02 * k + 0.001 * math.sin(k), 0.019 * k)
         pos = [codec.f32(pos[0] + vel[0] * 0.05), codec.f32(pos[1] + vel[1] * 0.05)]
         v = (codec.f32(vel[0]), codec.f32(vel[1]))
         if k == bad_estimate_at:
-            out.append(msg(codec.ID_ENCODER_LEFT, codec.encode_encoder_estimates(
+            out.append(msg(frametable.ID_ENCODER_LEFT, codec.encode_encoder_estimates(
                 buf, math.nan, 0.0), at()))  # fmt: skip
-        for side, arb in enumerate((codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)):
+        for side, arb in enumerate((frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT)):
             out.append(msg(arb, codec.encode_encoder_estimates(buf, pos[side], v[side]), at()))
         if k == n:
             break  # the firmware has done its n cycles: safe stop follows
         tau = ctrl.step(pos[0], pos[1], v[0], v[1])
         if k != lose_torque_at:
-            out.append(msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), at()))
-            out.append(msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), at()))
+            out.append(
+                msg(frametable.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), at())
+            )
+            out.append(msg(frametable.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), at()))
     stop = [
-        msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), at()),
-        msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), at()),
-        msg(codec.ID_SET_AXIS_STATE_RIGHT, codec.encode_set_axis_state(buf, codec.IDLE), at()),
-        msg(codec.ID_SET_AXIS_STATE_LEFT, codec.encode_set_axis_state(buf, codec.IDLE), at()),
+        msg(frametable.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), at()),
+        msg(frametable.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), at()),
+        msg(
+            frametable.ID_SET_AXIS_STATE_RIGHT,
+            codec.encode_set_axis_state(buf, frametable.IDLE),
+            at(),
+        ),
+        msg(
+            frametable.ID_SET_AXIS_STATE_LEFT,
+            codec.encode_set_axis_state(buf, frametable.IDLE),
+            at(),
+        ),
     ]
     if pre_stop_pair:
         return out + stop
@@ -119,15 +132,15 @@ def synthetic_realtime(seed: int = 0, lag_at=(3, 11), skip_after: int = 6) -> li
     def enc(side: int, t: float) -> can.Message:
         vel = 0.5 + 0.3 * math.sin(3 * t + side)
         pos = 0.5 * (t - t0) + 0.1 * side
-        return msg((codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)[side],
+        return msg((frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT)[side],
                     codec.encode_encoder_estimates(buf, pos, vel), t)  # fmt: skip
 
     out = [
-        msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
-        msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
+        msg(frametable.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
+        msg(frametable.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), t0 - 0.2),
         msg(
-            codec.ID_SET_AXIS_STATE_RIGHT,
-            codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL),
+            frametable.ID_SET_AXIS_STATE_RIGHT,
+            codec.encode_set_axis_state(buf, frametable.CLOSED_LOOP_CONTROL),
             t0 - 0.2,
         ),
     ]
@@ -141,17 +154,21 @@ def synthetic_realtime(seed: int = 0, lag_at=(3, 11), skip_after: int = 6) -> li
         last = k
         rtr = [can.Message(arbitration_id=a, is_extended_id=False, is_remote_frame=True,
                            dlc=8, timestamp=d + 0.0010)
-               for a in (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)]  # fmt: skip
+               for a in (frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT)]  # fmt: skip
         answers = [enc(0, d + 0.0015), enc(1, d + 0.0017)]
         before = [m for m in out if not m.is_remote_frame and m.arbitration_id in
-                  (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)]  # fmt: skip
+                  (frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT)]  # fmt: skip
         used = before[-2:] if k in lag_at else answers
         vals = {m.arbitration_id: codec.decode_encoder_estimates(m.data) for m in used}
-        (pr, vr), (pl, vl) = vals[codec.ID_ENCODER_RIGHT], vals[codec.ID_ENCODER_LEFT]
+        (pr, vr), (pl, vl) = vals[frametable.ID_ENCODER_RIGHT], vals[frametable.ID_ENCODER_LEFT]
         tau = ctrl.step(pr, pl, vr, vl)
         out += rtr + answers
-        out.append(msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), d + 0.003))
-        out.append(msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), d + 0.0031))
+        out.append(
+            msg(frametable.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), d + 0.003)
+        )
+        out.append(
+            msg(frametable.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), d + 0.0031)
+        )
         for m in range(1, 5):  # the drives' cyclic estimates until the next deadline
             out += [enc(s, d + 0.01 * m + 0.0001 * s) for s in (0, 1)]
     return out
@@ -198,7 +215,7 @@ def synthetic_instants(plan: list[Plan], seed: int = 0) -> list[can.Message]:
     ctrl = Controller(build_controller_config(unlimited(st)))
     T, t0 = 0.05, 100.0
     buf = bytearray(8)
-    ids = (codec.ID_ENCODER_RIGHT, codec.ID_ENCODER_LEFT)
+    ids = (frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT)
 
     def enc(side: int, t: float) -> can.Message:
         vel = 0.5 + 0.3 * math.sin(3 * t + side)
@@ -206,11 +223,12 @@ def synthetic_instants(plan: list[Plan], seed: int = 0) -> list[can.Message]:
         return msg(ids[side], codec.encode_encoder_estimates(buf, pos, vel), t)
 
     def torques(tau: tuple[float, float], t: float) -> list[can.Message]:
-        r = msg(codec.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), t)
-        return [r, msg(codec.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), t + 1e-4)]
+        r = msg(frametable.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, tau[0]), t)
+        return [r, msg(frametable.ID_TORQUE_LEFT, codec.encode_input_torque(buf, tau[1]), t + 1e-4)]
 
-    out = [msg(a, codec.encode_set_axis_state(buf, codec.CLOSED_LOOP_CONTROL), t0 - 0.3)
-           for a in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT)]  # fmt: skip
+    out = [msg(a, codec.encode_set_axis_state(buf, frametable.CLOSED_LOOP_CONTROL), t0 - 0.3)
+           for a in (frametable.ID_SET_AXIS_STATE_RIGHT,
+                     frametable.ID_SET_AXIS_STATE_LEFT)]  # fmt: skip
     out += [enc(s, t0 - 0.25 + 1e-4 * s) for s in (0, 1)]
     out += torques((0.0, 0.0), t0 - 0.2) + torques((0.0, 0.0), t0 - 0.1)
     last = -1
@@ -226,15 +244,16 @@ def synthetic_instants(plan: list[Plan], seed: int = 0) -> list[can.Message]:
         last = k
         tau = control_instant(ctrl, reason, vals[0][0], vals[1][0], vals[0][1], vals[1][1])
         out += race + rtr + answers + torques(tau, d + 0.003)
-        digests = [codec.sample_digest(m.data) for m in used]
-        frame = codec.encode_controller_instant(
+        digests = [telemetry.sample_digest(m.data) for m in used]
+        frame = telemetry.encode_controller_instant(
             bytearray(8), k, reason, instant_flags(ctrl, reason), *digests
         )
-        out.append(msg(codec.ID_CONTROLLER_INSTANT, frame, d + 0.0032))
+        out.append(msg(frametable.ID_CONTROLLER_INSTANT, frame, d + 0.0032))
         for m in range(1, 5):  # the drives' cyclic estimates until the next deadline
             out += [enc(s, d + 0.01 * m + 0.0001 * s) for s in (0, 1)]
     t_end = t0 + (plan[-1][0] - plan[0][0] + 1) * T
     out += torques((0.0, 0.0), t_end)
-    out += [msg(a, codec.encode_set_axis_state(buf, codec.IDLE), t_end + 1e-3)
-            for a in (codec.ID_SET_AXIS_STATE_RIGHT, codec.ID_SET_AXIS_STATE_LEFT)]  # fmt: skip
+    out += [msg(a, codec.encode_set_axis_state(buf, frametable.IDLE), t_end + 1e-3)
+            for a in (frametable.ID_SET_AXIS_STATE_RIGHT,
+                     frametable.ID_SET_AXIS_STATE_LEFT)]  # fmt: skip
     return out

@@ -9,7 +9,7 @@ import can
 from replaylogs import synthetic_frames, write_log
 
 from hil import cli
-from protocol import codec
+from protocol import codec, frametable
 
 
 def replay_main(*argv: str, capsys) -> tuple[int, str, str]:
@@ -36,7 +36,7 @@ def test_unusable_logs_exit_2_with_one_line(tmp_path, capsys):
     hb = tmp_path / "heartbeats.log"
     with can.CanutilsLogWriter(str(hb)) as w:
         for i in range(20):
-            msg = can.Message(arbitration_id=codec.ID_HEARTBEAT_RIGHT, is_extended_id=False,
+            msg = can.Message(arbitration_id=frametable.ID_HEARTBEAT_RIGHT, is_extended_id=False,
                               data=bytes(codec.encode_heartbeat(bytearray(8), 0, 8)),
                               timestamp=float(i))  # fmt: skip
             w.on_message_received(msg)

@@ -16,7 +16,7 @@ from hil.replay.engine import replay
 from hil.replay.log import load_log
 from hil.replay.settings import build_controller_config, resolve_settings
 from hil.replay.verdict import exit_code
-from protocol import codec
+from protocol import codec, frametable, telemetry
 
 
 def _replay(tmp_path: Path, frames: list[can.Message], seed: int = 0):  # type: ignore[no-untyped-def]
@@ -27,10 +27,10 @@ def _replay(tmp_path: Path, frames: list[can.Message], seed: int = 0):  # type: 
 
 
 def _instant_frames(frames: list[can.Message]) -> list[int]:
-    return [i for i, m in enumerate(frames) if m.arbitration_id == codec.ID_CONTROLLER_INSTANT]
+    return [i for i, m in enumerate(frames) if m.arbitration_id == frametable.ID_CONTROLLER_INSTANT]
 
 
-@pytest.mark.parametrize("k0", [0, codec.DEADLINE_WRAP - 6], ids=["k0", "wrapping"])
+@pytest.mark.parametrize("k0", [0, frametable.DEADLINE_WRAP - 6], ids=["k0", "wrapping"])
 def test_every_decision_replays_bit_for_bit(tmp_path, k0):
     plan = instant_plan(k0)
     res = _replay(tmp_path, synthetic_instants(plan))
@@ -55,7 +55,7 @@ def test_the_estimates_the_node_ran_on_are_found_by_their_digest(tmp_path):
         t = step.t - 0.003  # the deadline of the step
         want = 0.0009 if use == "race" else 0.0015
         # the right estimate it ran on is the one stamped at deadline + want
-        stamped = [m for m in frames if m.arbitration_id == codec.ID_ENCODER_RIGHT
+        stamped = [m for m in frames if m.arbitration_id == frametable.ID_ENCODER_RIGHT
                    and abs(m.timestamp - (t + want)) < 1e-7]  # fmt: skip
         assert len(stamped) == 1
         pos, vel = codec.decode_encoder_estimates(stamped[0].data)  # type: ignore[misc]
@@ -80,13 +80,13 @@ def _with(frames: list[can.Message], n: int, data: bytes | None) -> list[can.Mes
 
 
 def _decoded(frames: list[can.Message], n: int) -> tuple[int, int, int, int, int]:
-    v = codec.decode_controller_instant(frames[_instant_frames(frames)[n]].data)
+    v = telemetry.decode_controller_instant(frames[_instant_frames(frames)[n]].data)
     assert v is not None
     return v
 
 
 def _encoded(k: int, reason: int, flags: int, sr: int, sl: int) -> bytes:
-    return bytes(codec.encode_controller_instant(bytearray(8), k, reason, flags, sr, sl))
+    return bytes(telemetry.encode_controller_instant(bytearray(8), k, reason, flags, sr, sl))
 
 
 def test_a_missing_or_corrupt_instant_frame_is_named_at_its_step(tmp_path):
@@ -105,7 +105,7 @@ def test_a_missing_or_corrupt_instant_frame_is_named_at_its_step(tmp_path):
         "decision: the firmware classified deadline 3 as skipped-deadline, this firmware's "
         "policy gives a timed decision": _encoded(k, SKIPPED, flags, sr, sl),
         "decision: the firmware did not learn, this firmware learnt": _encoded(
-            k, reason, flags & ~codec.INSTANT_LEARNT, sr, sl
+            k, reason, flags & ~frametable.INSTANT_LEARNT, sr, sl
         ),
     }
     for why, data in cases.items():
@@ -118,7 +118,7 @@ def test_a_missing_or_corrupt_instant_frame_is_named_at_its_step(tmp_path):
 
 def test_a_log_without_instant_frames_replays_as_before_with_a_note(tmp_path):
     frames = [m for m in synthetic_instants(instant_plan())
-              if m.arbitration_id != codec.ID_CONTROLLER_INSTANT]  # fmt: skip
+              if m.arbitration_id != frametable.ID_CONTROLLER_INSTANT]  # fmt: skip
     res = _replay(tmp_path, frames)
     assert not res.exact
     assert any("no Controller_Instant frames" in n and "cannot be expected" in n

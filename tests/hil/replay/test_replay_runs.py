@@ -24,7 +24,7 @@ from pathlib import Path
 import can
 import pytest
 
-from protocol import codec
+from protocol import codec, framekinds
 
 REPO = Path(__file__).resolve().parents[3]
 MISMATCH = re.compile(
@@ -65,10 +65,10 @@ def recorded_torques(log: Path) -> list[tuple[float, float]]:
     r: list[float] = []
     left: list[float] = []
     for msg in can.LogReader(str(log)):
-        kind = codec.classify_message(msg)
-        if kind == codec.TORQUE_RIGHT:
+        kind = framekinds.classify_message(msg)
+        if kind == framekinds.TORQUE_RIGHT:
             r.append(codec.decode_input_torque(msg.data))
-        elif kind == codec.TORQUE_LEFT:
+        elif kind == framekinds.TORQUE_LEFT:
             left.append(codec.decode_input_torque(msg.data))
     return list(zip(r, left))
 
@@ -178,10 +178,10 @@ def instant_torques(log: Path) -> list[tuple[float, float]]:
     """The torque pair before each Controller_Instant frame, in order: the steps."""
     pairs, last = [], [0.0, 0.0]
     for msg in can.LogReader(str(log)):
-        kind = codec.classify_message(msg)
-        if kind in (codec.TORQUE_RIGHT, codec.TORQUE_LEFT):
+        kind = framekinds.classify_message(msg)
+        if kind in (framekinds.TORQUE_RIGHT, framekinds.TORQUE_LEFT):
             last[kind & 1] = codec.decode_input_torque(msg.data)  # type: ignore[call-overload]
-        elif kind == codec.CONTROLLER_INSTANT:
+        elif kind == framekinds.CONTROLLER_INSTANT:
             pairs.append((last[0], last[1]))
     return pairs
 
