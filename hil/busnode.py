@@ -125,7 +125,7 @@ def bus_server(args: argparse.Namespace) -> Any:
     """The server the options name (not started): the relay, or python-can-remote's."""
     if args.interface == RELAY:
         return RelayServer(args.channel, args.log)
-    from protocol.remote import EmbeddedBusServer
+    from protocol.remoteserver import EmbeddedBusServer
 
     return EmbeddedBusServer(
         args.host, args.port, args.channel, token_file=getattr(args, "token_file", None)

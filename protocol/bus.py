@@ -16,8 +16,9 @@ Every dualcan node talks to a python-can :class:`can.BusABC` obtained from
    is a URL (``ws://bus:54701/``), ``interface="remote"`` on it.
 
 ``interface="remote"`` (python-can-remote, :mod:`protocol.remote`) stays available: its
-server is ``dualcan bus --interface remote``, its default URL ``$DUALCAN_BUS`` if that is
-a URL, else ``ws://127.0.0.1:54701/``. It is imported only when used.
+server (:mod:`protocol.remoteserver`) is ``dualcan bus --interface remote``, its default
+URL ``$DUALCAN_BUS`` if that is a URL, else ``ws://127.0.0.1:54701/``. It is imported only
+when used.
 
 User errors (unknown interface, missing network device, no server listening, a config
 file that does not exist) raise :class:`BusOpenError`, a :class:`ValueError` with a
@@ -65,10 +66,14 @@ IN_PROCESS_ONLY: Final = frozenset({"virtual"})
 
 def __getattr__(name: str) -> Any:
     """python-can-remote's classes, imported on first use (start-up time)."""
-    if name in ("EmbeddedBusServer", "RemoteBus"):
+    if name == "EmbeddedBusServer":
+        from protocol import remoteserver
+
+        return remoteserver.EmbeddedBusServer
+    if name == "RemoteBus":
         from protocol import remote
 
-        return getattr(remote, name)
+        return remote.RemoteBus
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

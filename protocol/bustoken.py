@@ -2,7 +2,7 @@
 
 python-can-remote has no authentication: anyone who reaches the port drives the motors,
 and on one machine every local user reaches ``127.0.0.1``. So our server
-(:class:`protocol.remote.EmbeddedBusServer`) refuses a WebSocket upgrade that does not
+(:class:`protocol.remoteserver.EmbeddedBusServer`) refuses a WebSocket upgrade that does not
 carry its token (HTTP 401), and never serves without one:
 
 * the server takes ``$DUALCAN_BUS_TOKEN`` if set, else draws 256 random bits

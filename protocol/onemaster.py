@@ -8,7 +8,7 @@ transmit identifiers, since no transport of dualcan hands a node its own frames 
 * python-can buses do not echo a client's frames unless it asks for
   ``receive_own_messages`` (SocketCAN: ``CAN_RAW_RECV_OWN_MSGS`` off, the default;
   python-can's ``virtual`` bus skips the sender's queue; the relay
-  (:mod:`protocol.relay`) and python-can-remote's server (:mod:`protocol.remote`, a
+  (:mod:`protocol.relay`) and python-can-remote's server (:mod:`protocol.remoteserver`, a
   ``virtual`` bus per client) forward a client's frame to every *other* client). The
   nodes open their bus with ``receive_own_messages=False`` whatever a python-can
   config says (:func:`node_bus_options`), so this holds on every interface;

@@ -156,7 +156,7 @@ def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
         return RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
                       thread_server=relay, sockdir=sockdir)  # fmt: skip
     if kind == "remote":
-        from protocol.remote import EmbeddedBusServer
+        from protocol.remoteserver import EmbeddedBusServer
 
         server = EmbeddedBusServer(port=0, channel=f"dualcan-{os.getpid()}")
         url = server.start()

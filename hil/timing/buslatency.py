@@ -42,7 +42,7 @@ import numpy as np
 
 from protocol import strictjson
 from protocol.bus import open_bus
-from protocol.remote import EmbeddedBusServer
+from protocol.remoteserver import EmbeddedBusServer
 
 PING_ID = 0x7F0
 PONG_ID = 0x7F1

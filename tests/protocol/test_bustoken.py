@@ -25,7 +25,8 @@ from protocol.bus import open_bus
 from protocol.bustoken import ENV_TOKEN, ENV_TOKEN_FILE, TOKEN_HEADER, read_token, write_token
 from protocol.errors import BusOpenError
 from protocol.relay import Relay
-from protocol.remote import EmbeddedBusServer, _TimeoutWebSocket
+from protocol.remote import _TimeoutWebSocket
+from protocol.remoteserver import EmbeddedBusServer
 
 NOBODY = 65534
 
