@@ -12,7 +12,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from support import msg, vbus
 
@@ -52,6 +52,9 @@ from protocol.hardware import CEILINGS, HardwareProfile, load_profile
         max_size=25,
     ),
 )
+# sigma**2 rounds one ulp below sigma*sigma, the prior-breadth rule's own product
+@example(mode="dual", w0_seed=0, sigma_f=0.0, sigma_g=0.22883521797224943, limit=12.0,
+         steps=[(0.0, 0.0, 0.0, 0.0)] * 2)  # fmt: skip
 def test_commanded_torque_never_exceeds_the_limit(
     mode: str,
     w0_seed: int,
@@ -64,7 +67,7 @@ def test_commanded_torque_never_exceeds_the_limit(
     after float32 rounding; saturated steps and the law's peak are counted; the
     estimator's Γ is built from the torque actually commanded."""
     est = EstimatorConfig(
-        p0_f=max(sigma_f**2, 1e-4), p0_g=max(sigma_g**2, 1e-4),
+        p0_f=max(sigma_f * sigma_f, 1e-4), p0_g=max(sigma_g * sigma_g, 1e-4),
         w0_sigma_f=sigma_f, w0_sigma_g=sigma_g,
     )  # fmt: skip
     ctrl = Controller(
