@@ -15,6 +15,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 from hil.nodeargs import add_hardware_argument
 
@@ -89,48 +93,108 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
-def _run_design(args: argparse.Namespace) -> int:
+@dataclass
+class _Study:
+    """What differs between one campaign and a designed experiment; the rest of
+    :func:`run` (executor, progress, interruption, exit code) is the same path."""
+
+    hardware: Any
+    #: what the banner says is about to run (before ``on HOW -> OUT``)
+    what: str
+    out: Path
+    #: (executor, resume, progress) -> the result
+    start: Callable[[Any, bool, bool], Any]
+    #: the hint to continue an interrupted run, and partial outputs
+    stopped: Callable[[Any], None]
+    #: (result, wall, how) -> exit code, after the complete outputs are written
+    finish: Callable[[Any, float, str], int]
+
+
+def _design_study(args: argparse.Namespace) -> _Study:
     from hil.montecarlo.design_report import write_design_outputs
     from hil.montecarlo.design_run import run_design
-    from hil.montecarlo.executors import make_executor, shutdown_executor
     from hil.montecarlo.options import build_design_run
-    from hil.nodeargs import drive_limits_line
 
     drun, out = build_design_run(args)
     for c in drun.cells:
         drun.campaign(c).check()
-    print(drive_limits_line(drun.hardware))
-    ex, close, how = make_executor(args.workers, args.scheduler)
     n = len(drun.cells) * drun.trials * len(drun.modes)
-    print(
-        f"dualcan montecarlo: design '{drun.design.name}': {len(drun.cells)} cells x "
-        f"{drun.trials} trials x {len(drun.modes)} modes ({n} runs of {drun.base.seconds:g} s, "
-        f"base scenario '{drun.base.name}') on {how} -> {out}",
-        file=sys.stderr,
-    )
-    t0 = time.perf_counter()
-    res = None
-    try:
-        res = run_design(drun, out, ex, resume=args.resume, progress=not args.no_progress)
-    finally:
-        shutdown_executor(ex, cancel=res is None or not res.complete)
-        if close is not None:
-            close()
-    wall = time.perf_counter() - t0
-    for e in res.errors:
-        print(f"dualcan montecarlo: executor error: {e}", file=sys.stderr)
-    if not res.complete:
+
+    def stopped(res: Any) -> None:
         print(
             f"dualcan montecarlo: {'interrupted' if res.interrupted else 'incomplete'}; "
             f"continue with 'dualcan montecarlo --design {args.design} --out {out} --resume'",
             file=sys.stderr,
         )
-        return 130 if res.interrupted else 1
-    timing = {"wall_time_s": wall, "new_runs": res.new, "executor": how}
-    text = write_design_outputs(drun, out, res, timing, plots=not args.no_plots)
-    print(text)
-    print(f"\n{res.new} new runs in {res.wall_time:.1f} s on {how}; wrote {out}/design.txt")
-    return 0
+
+    def finish(res: Any, wall: float, how: str) -> int:
+        timing = {"wall_time_s": wall, "new_runs": res.new, "executor": how}
+        print(write_design_outputs(drun, out, res, timing, plots=not args.no_plots))
+        print(f"\n{res.new} new runs in {res.wall_time:.1f} s on {how}; wrote {out}/design.txt")
+        return 0
+
+    return _Study(
+        drun.hardware,
+        f"design '{drun.design.name}': {len(drun.cells)} cells x "
+        f"{drun.trials} trials x {len(drun.modes)} modes ({n} runs of {drun.base.seconds:g} s, "
+        f"base scenario '{drun.base.name}')",
+        out,
+        lambda ex, resume, progress: run_design(drun, out, ex, resume=resume, progress=progress),
+        stopped,
+        finish,
+    )
+
+
+def _campaign_study(args: argparse.Namespace) -> _Study:
+    from hil.montecarlo.campaign_run import run_campaign
+    from hil.montecarlo.options import build_campaign
+    from hil.montecarlo.outputs import write_outputs, write_partial_summary
+    from hil.montecarlo.results import Row
+    from hil.outdir import prepare_out
+
+    camp, out = build_campaign(args)
+    camp.check()
+    # created (a new folder by default), checked writable and free, before any worker
+    out = prepare_out(args.out, out, force=args.resume, flag="--resume")
+    sc = camp.scenario
+    n = camp.trials * len(camp.variants())
+
+    def stopped(res: Any) -> None:
+        done = sum(1 for r in res.rows if int(r["trial"]) < camp.trials)
+        print(
+            f"dualcan montecarlo: {'interrupted' if res.interrupted else 'incomplete'}: "
+            f"{done} of {res.total} runs in {out}/results.csv; continue with "
+            f"'dualcan montecarlo --out {out} --resume'",
+            file=sys.stderr,
+        )
+        write_partial_summary(camp, out, res.rows)
+
+    def finish(res: Any, wall: float, how: str) -> int:
+        timing = {
+            "wall_time_s": wall,
+            "campaign_wall_time_s": res.wall_time,
+            "new_runs": res.new,
+            "executor": how,
+        }
+        summary = write_outputs(camp, out, res.rows, plots=not args.no_plots, timing=timing)
+        print("\n".join(summary["report"]))
+        plots = "" if args.no_plots else ", " + ", ".join(summary["plots"])
+        print(
+            f"\n{res.new} new runs in {res.wall_time:.1f} s on {how}; wrote {out}/results.csv, "
+            f"summary.json, table1.txt" + plots
+        )
+        failed = res.errors or any(Row.parse(r).error for r in res.rows)
+        return 1 if failed else 0
+
+    return _Study(
+        camp.hardware,
+        f"{camp.trials} trials x {len(camp.variants())} variants "
+        f"({n} runs of {sc.seconds:g} s, scenario '{sc.name}')",
+        out,
+        lambda ex, resume, progress: run_campaign(camp, out, ex, resume=resume, progress=progress),
+        stopped,
+        finish,
+    )
 
 
 def _print_problems(skipped_lines: int, errors: list[str]) -> None:
@@ -144,60 +208,27 @@ def _print_problems(skipped_lines: int, errors: list[str]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.design:
-        return _run_design(args)
-    from hil.montecarlo.campaign_run import run_campaign
+    """One campaign, or with ``--design`` a designed experiment: checked, then run on
+    the executor (shut down, cancelling what is left, whatever ends it), then either
+    the outputs (complete) or the hint to resume (interrupted: 130, incomplete: 1)."""
     from hil.montecarlo.executors import make_executor, shutdown_executor
-    from hil.montecarlo.options import build_campaign
-    from hil.montecarlo.outputs import write_outputs, write_partial_summary
-    from hil.montecarlo.results import Row
     from hil.nodeargs import drive_limits_line
-    from hil.outdir import prepare_out
 
-    camp, out = build_campaign(args)
-    camp.check()
-    # created (a new folder by default), checked writable and free, before any worker
-    out = prepare_out(args.out, out, force=args.resume, flag="--resume")
+    study = _design_study(args) if args.design else _campaign_study(args)
     ex, close, how = make_executor(args.workers, args.scheduler)
-    sc = camp.scenario
-    n = camp.trials * len(camp.variants())
-    print(drive_limits_line(camp.hardware))
-    print(
-        f"dualcan montecarlo: {camp.trials} trials x {len(camp.variants())} variants "
-        f"({n} runs of {sc.seconds:g} s, scenario '{sc.name}') on {how} -> {out}",
-        file=sys.stderr,
-    )
+    print(drive_limits_line(study.hardware))
+    print(f"dualcan montecarlo: {study.what} on {how} -> {study.out}", file=sys.stderr)
     t0 = time.perf_counter()
     res = None
     try:
-        res = run_campaign(camp, out, ex, resume=args.resume, progress=not args.no_progress)
+        res = study.start(ex, args.resume, not args.no_progress)
     finally:
         shutdown_executor(ex, cancel=res is None or not res.complete)
         if close is not None:
             close()
     wall = time.perf_counter() - t0
-    _print_problems(res.skipped_lines, res.errors)
+    _print_problems(getattr(res, "skipped_lines", 0), res.errors)
     if not res.complete:
-        done = sum(1 for r in res.rows if int(r["trial"]) < camp.trials)
-        print(
-            f"dualcan montecarlo: {'interrupted' if res.interrupted else 'incomplete'}: "
-            f"{done} of {res.total} runs in {out}/results.csv; continue with "
-            f"'dualcan montecarlo --out {out} --resume'",
-            file=sys.stderr,
-        )
-        write_partial_summary(camp, out, res.rows)
+        study.stopped(res)
         return 130 if res.interrupted else 1
-    timing = {
-        "wall_time_s": wall,
-        "campaign_wall_time_s": res.wall_time,
-        "new_runs": res.new,
-        "executor": how,
-    }
-    summary = write_outputs(camp, out, res.rows, plots=not args.no_plots, timing=timing)
-    print("\n".join(summary["report"]))
-    print(
-        f"\n{res.new} new runs in {res.wall_time:.1f} s on {how}; wrote {out}/results.csv, "
-        f"summary.json, table1.txt" + ("" if args.no_plots else ", " + ", ".join(summary["plots"]))
-    )
-    failed = res.errors or any(Row.parse(r).error for r in res.rows)
-    return 1 if failed else 0
+    return study.finish(res, wall, how)
