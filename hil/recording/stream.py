@@ -36,6 +36,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
 
+from hil.samplegate import ClosedLoopGate
+
 FLUSH_PERIOD = 0.5  #: read the log and finish a chunk this often [s]
 QUIET = 1.0  #: after SIGTERM: the log has not grown for this long: the bus is done [s]
 
@@ -56,8 +58,7 @@ class FramePlacer:
         self._enc_right = frametable.ID_ENCODER_RIGHT
         self._heartbeat = {frametable.ID_HEARTBEAT_RIGHT: 0, frametable.ID_HEARTBEAT_LEFT: 1}
         self._set_state = {frametable.ID_SET_AXIS_STATE_RIGHT, frametable.ID_SET_AXIS_STATE_LEFT}
-        self._closed = [False, False]
-        self._heartbeats = False
+        self._gate = ClosedLoopGate()
         self._idle_requested = False
         self._count = 0
 
@@ -67,8 +68,7 @@ class FramePlacer:
         if side is not None and not is_remote:
             hb = c.decode_heartbeat(data)
             if hb is not None:
-                self._heartbeats = True
-                self._closed[side] = hb[1] == f.CLOSED_LOOP_CONTROL
+                self._gate.heartbeat(side, hb[1])
         elif arbitration_id in self._set_state and not is_remote:
             requested = c.decode_set_axis_state(data)
             if requested == f.IDLE and self._count:
@@ -76,7 +76,7 @@ class FramePlacer:
         elif (
             arbitration_id == self._enc_right
             and not is_remote
-            and (not self._heartbeats or (self._closed[0] and self._closed[1]))
+            and self._gate.counts()
             and not self._idle_requested
         ):
             self._count += 1

@@ -21,6 +21,7 @@ from typing import Any
 
 import can
 
+from hil.samplegate import ClosedLoopGate
 from protocol import codec, framekinds, frametable, telemetry
 
 #: event codes of :class:`ReplayInput` ``events``
@@ -205,16 +206,12 @@ def confirmed_at(events: list[tuple[Any, ...]], start: int, end: int) -> int:
     the request at ``start`` (``start`` if the log holds no heartbeats, e.g. filtered
     to the exchange): as the firmware, estimates before it are the drives' cyclic
     stream while IDLE, no step's sample."""
-    closed = [False, False]
-    seen = False
+    gate = ClosedLoopGate()
     for i in range(start + 1, end):
         e = events[i]
-        if e[0] == HEARTBEAT:
-            seen = True
-            closed[e[1]] = e[2] == frametable.CLOSED_LOOP_CONTROL
-            if closed[0] and closed[1]:
-                return i
-    return end if seen else start
+        if e[0] == HEARTBEAT and gate.heartbeat(e[1], e[2]):
+            return i
+    return end if gate.heartbeats else start
 
 
 def segment(events: list[tuple[Any, ...]], notes: list[str]) -> tuple[int, int, set[int]]:
