@@ -9,17 +9,14 @@ from pathlib import Path
 from typing import Any
 
 from firmware.core.config import MODES
-from hil.nodeargs import (
+from hil.cliargs import (
     add_bus_arguments,
     add_feedback_argument,
     add_hardware_argument,
     add_live_argument,
     add_scenario_argument,
-    duration_or_zero,
-    install_stop_handlers,
-    period,
-    save_npz,
 )
+from hil.nodeargs import duration_or_zero, install_stop_handlers, period, save_npz
 from hil.stall import cycle_stall
 from protocol import strictjson
 

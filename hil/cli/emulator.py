@@ -5,15 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hil.nodeargs import (
-    add_bus_arguments,
-    add_hardware_argument,
-    add_scenario_argument,
-    duration,
-    install_stop_handlers,
-    period,
-    save_npz,
-)
+from hil.cliargs import add_bus_arguments, add_hardware_argument, add_scenario_argument
+from hil.nodeargs import duration, install_stop_handlers, period, save_npz
 from protocol import strictjson
 
 

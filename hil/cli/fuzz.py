@@ -24,7 +24,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.nodeargs import add_bus_arguments, install_stop_handlers
+from hil.cliargs import add_bus_arguments
+from hil.nodeargs import install_stop_handlers
 from protocol import strictjson
 
 PROG = "dualcan fuzz"

@@ -17,7 +17,8 @@ import sys
 from typing import TYPE_CHECKING
 
 from firmware.core.config import MODES
-from hil.nodeargs import add_scenario_argument, period
+from hil.cliargs import add_scenario_argument
+from hil.nodeargs import period
 
 if TYPE_CHECKING:
     from hil.timing.options import JitterOptions
@@ -120,14 +121,14 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="saturate each wheel torque at ± this [N·m], at most the drives' "
         "(default: the hardware profile's)",
     )
-    from hil.nodeargs import add_hardware_argument
+    from hil.cliargs import add_hardware_argument
 
     add_hardware_argument(p, drive_facing=True)
 
 
 def _add_loop_group(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("the controller's loop (passed to the controller process)")
-    from hil.nodeargs import add_feedback_argument
+    from hil.cliargs import add_feedback_argument
 
     add_feedback_argument(g)  # type: ignore[arg-type]
     g.add_argument(

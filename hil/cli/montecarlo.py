@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.nodeargs import add_hardware_argument
+from hil.cliargs import add_hardware_argument
 
 
 # long because it is the table of the subcommand's options, in --help order

@@ -8,13 +8,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from firmware.core.config import MODES
-from hil.nodeargs import (
-    add_feedback_argument,
-    add_hardware_argument,
-    add_live_argument,
-    duration,
-    period,
-)
+from hil.cliargs import add_feedback_argument, add_hardware_argument, add_live_argument
+from hil.nodeargs import duration, period
 from hil.scenario import SCENARIOS
 
 if TYPE_CHECKING:

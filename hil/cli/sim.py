@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from firmware.core.config import MODES
-from hil.nodeargs import add_hardware_argument
+from hil.cliargs import add_hardware_argument
 from hil.scenario import SCENARIOS
 from protocol import strictjson
 
