@@ -10,21 +10,178 @@ the values (durations, periods) stay in :mod:`hil.nodeargs`.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from typing import Any
+
+#: an ``argparse`` parser or one of its argument groups
+Options = argparse._ActionsContainer
+
+#: ``--gc``: the loop's garbage-collector policies (``[node] gc_policy``)
+GC_POLICIES = ("freeze", "disable", "off")
+#: ``--clock``: a step per exchange as fast as possible, or deadlines on the wall clock
+CLOCKS = ("lockstep", "realtime")
 
 
-def add_scenario_argument(p: argparse.ArgumentParser) -> None:
+def add_mode_argument(
+    p: Options, default: str | None = "dual", help: str = "controller mode"
+) -> None:
+    """``--mode``: the controller mode (firmware.core.config.MODES)."""
+    from firmware.core.config import MODES
+
+    p.add_argument("--mode", choices=MODES, default=default, help=help)
+
+
+def add_seed_argument(p: Options, help: str, default: int | None = 0) -> None:
+    """``--seed N``: what it seeds is the command's to say."""
+    p.add_argument("--seed", type=int, default=default, help=help)
+
+
+def add_scenario_argument(
+    p: Options,
+    default: str | None = "paper",
+    help: str = "named scenario, see docs/reproduction.md",
+) -> None:
     """``--scenario NAME``: one of the named scenarios (hil/scenario.py)."""
     from hil.scenario import SCENARIOS
 
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default=default, help=help)
+
+
+def add_seconds_argument(
+    p: Options, help: str, type: Callable[[str], float] = float, default: float | None = None
+) -> None:
+    """``--seconds S``: how long the command runs (its own bounds, where it has them)."""
+    p.add_argument("--seconds", type=type, default=default, help=help)
+
+
+def add_period_argument(p: Options, help: str, default: str | None = None) -> None:
+    """``--period T``: the sampling interval, 1 ms..1 s (:func:`hil.nodeargs.period`)."""
+    from hil.nodeargs import period
+
+    p.add_argument("--period", type=period, default=default, help=help)
+
+
+def add_clock_argument(p: Options, help: str, default: str | None = "lockstep") -> None:
+    """``--clock lockstep|realtime`` (lockstep by default)."""
+    p.add_argument("--clock", choices=CLOCKS, default=default, help=help)
+
+
+#: ``--config`` of the commands that run the closed loop in one process (sim, montecarlo)
+SCENARIO_CONTROLLER_CONFIG_HELP = (
+    "TOML with [scenario] and [controller] tables (docs/config.md; default: none)"
+)
+
+
+def add_config_argument(p: Options, help: str) -> None:
+    """``--config FILE``: the TOML tables the command reads (docs/config.md)."""
+    p.add_argument("--config", metavar="FILE", help=help)
+
+
+def add_out_argument(p: Options, help: str) -> None:
+    """``--out DIR``: the output folder (checked by :func:`hil.outdir.prepare_out`)."""
+    p.add_argument("--out", metavar="DIR", help=help)
+
+
+def add_force_argument(p: Options) -> None:
+    """``--force``: an ``--out`` folder that holds a run may be reused."""
     p.add_argument(
-        "--scenario",
-        choices=sorted(SCENARIOS),
-        default="paper",
-        help="named scenario, see docs/reproduction.md",
+        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
     )
 
 
-def add_feedback_argument(p: argparse.ArgumentParser) -> None:
+def add_dry_run_bus_arguments(p: Options) -> None:
+    """``--interface``/``--channel`` of a dry run: the bus its node processes join."""
+    p.add_argument(
+        "--interface",
+        "-i",
+        help="python-can interface (default: embedded bus); one that lives inside one "
+        "process (virtual) is refused: the nodes are processes",
+    )
+    p.add_argument(
+        "--channel",
+        "-c",
+        help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
+    )
+
+
+def add_faults_argument(p: Options, help: str) -> None:
+    """``--faults SPEC``: faults on a node's bus (hil.faults.spec, docs/faults.md)."""
+    p.add_argument("--faults", metavar="SPEC", help=help)
+
+
+def add_torque_limit_argument(p: Options, metavar: str | None = None) -> None:
+    """``--torque-limit``: the firmware's saturation (hil.nodeargs.firmware_torque_limit)."""
+    p.add_argument(
+        "--torque-limit",
+        type=float,
+        metavar=metavar,
+        help="saturate each wheel torque at ± this [N·m], at most the drives' "
+        "(default: the hardware profile's)",
+    )
+
+
+def add_watchdog_argument(p: Options, help: str) -> None:
+    """``--watchdog``: the axes' torque watchdog (protocol.hardware.check_timeout)."""
+    from hil.nodeargs import duration
+
+    p.add_argument("--watchdog", type=duration, help=help)
+
+
+def add_spin_margin_argument(p: Options, type: Callable[[str], float], help: str) -> None:
+    """``--spin-margin``: the loop's busy-wait before each deadline (``[node] spin_margin``)."""
+    p.add_argument("--spin-margin", type=type, help=help)
+
+
+def add_gc_argument(p: Options, help: str) -> None:
+    """``--gc``: the loop's GC policy (``[node] gc_policy``)."""
+    p.add_argument("--gc", choices=GC_POLICIES, help=help)
+
+
+def add_affinity_argument(p: Options, help: str, type: Callable[[str], Any] = str) -> None:
+    """``--affinity CPUS``: pin the loop (refused pins are reported, not fatal)."""
+    p.add_argument("--affinity", type=type, help=help)
+
+
+def add_fifo_argument(p: Options, help: str, type: Callable[[str], int] = int) -> None:
+    """``--fifo PRIO``: SCHED_FIFO priority, if permitted."""
+    p.add_argument("--fifo", type=type, metavar="PRIO", help=help)
+
+
+#: ``--status-file`` of a node process
+NODE_STATUS_HELP = "JSON status for healthchecks, >= 1 Hz (default: none)"
+
+
+def add_status_file_argument(p: Options, help: str = NODE_STATUS_HELP) -> None:
+    """``--status-file PATH``: JSON status for healthchecks (protocol.status)."""
+    p.add_argument("--status-file", metavar="PATH", help=help)
+
+
+def add_summary_argument(
+    p: Options, help: str = "write a JSON summary here on exit (default: none)"
+) -> None:
+    """``--summary PATH``: a node's JSON summary, written on exit."""
+    p.add_argument("--summary", metavar="PATH", help=help)
+
+
+def add_timing_out_argument(p: Options, help: str) -> None:
+    """``--timing-out PATH``: a node's timing records, .npz."""
+    p.add_argument("--timing-out", metavar="PATH", help=help)
+
+
+def add_no_progress_argument(p: Options, help: str = "no progress bar") -> None:
+    """``--no-progress``: no progress bar on stderr."""
+    p.add_argument("--no-progress", action="store_true", help=help)
+
+
+def number_of_seconds(text: str) -> float:
+    """A number of seconds, the first half of an argparse type (its bounds the command's)."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+
+
+def add_feedback_argument(p: Options) -> None:
     """``--feedback rtr|cyclic``: the realtime loop's feedback source (``[node] feedback``)."""
     p.add_argument(
         "--feedback",
@@ -81,10 +238,9 @@ def add_bus_arguments(p: argparse.ArgumentParser, filters: bool = False) -> None
             help="receive every frame on the bus (default: acceptance filters for the ids "
             "the node consumes, as a CAN controller's hardware filters)",
         )
-    g.add_argument(
-        "--faults",
-        metavar="SPEC",
-        help="inject faults on this node's bus, e.g. drop=0.05,delay=2ms,dir=recv,seed=1 "
+    add_faults_argument(
+        g,
+        "inject faults on this node's bus, e.g. drop=0.05,delay=2ms,dir=recv,seed=1 "
         "(see docs/faults.md; default: none, or the config's [faults])",
     )
 

@@ -27,6 +27,7 @@ from types import FrameType
 
 from hil import lifeline
 from hil.busnode import STATUS_PERIOD, BusStatus, apply_bus_config, bus_server, exposure_warning
+from hil.cliargs import add_config_argument, number_of_seconds
 from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, RELAY, BusOpenError
 
 
@@ -41,20 +42,14 @@ def _port(text: str) -> int:
 
 
 def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    value = number_of_seconds(text)
     if not 0 < value < 1e6:
         raise argparse.ArgumentTypeError(f"seconds must be > 0, got {text}")
     return value
 
 
 def _linger(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    value = number_of_seconds(text)
     if not 0 <= value <= 60:
         raise argparse.ArgumentTypeError(f"linger must be 0..60 s, got {text}")
     return value
@@ -62,10 +57,8 @@ def _linger(text: str) -> float:
 
 # long because one add_argument per option, in --help order
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML with a [bus] table: host, port, channel (docs/config.md; default: none)",
+    add_config_argument(
+        parser, "TOML with a [bus] table: host, port, channel (docs/config.md; default: none)"
     )
     parser.add_argument(
         "--interface",

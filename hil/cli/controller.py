@@ -8,46 +8,46 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from firmware.core.config import MODES
 from hil.cliargs import (
+    add_affinity_argument,
     add_bus_arguments,
+    add_clock_argument,
+    add_config_argument,
     add_feedback_argument,
+    add_fifo_argument,
+    add_gc_argument,
     add_hardware_argument,
     add_live_argument,
+    add_mode_argument,
+    add_period_argument,
     add_scenario_argument,
+    add_seconds_argument,
+    add_seed_argument,
+    add_spin_margin_argument,
+    add_status_file_argument,
+    add_summary_argument,
+    add_timing_out_argument,
+    add_torque_limit_argument,
 )
-from hil.nodeargs import duration_or_zero, install_stop_handlers, period, save_npz
+from hil.nodeargs import duration_or_zero, install_stop_handlers, save_npz
 from hil.stall import cycle_stall
 from protocol import strictjson
 
 
-# long because one add_argument per option, in --help order
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p, filters=True)
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML: [scenario], [controller], [node], [faults] (docs/config.md; default: none)",
+    add_config_argument(
+        p, "TOML: [scenario], [controller], [node], [faults] (docs/config.md; default: none)"
     )
-    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
-    p.add_argument(
-        "--clock",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
-        help="lockstep: a step per estimate pair, as fast as possible; realtime: deadlines every T",
+    add_mode_argument(p)
+    add_clock_argument(
+        p, "lockstep: a step per estimate pair, as fast as possible; realtime: deadlines every T"
     )
     add_scenario_argument(p)
-    p.add_argument("--seed", type=int, default=0, help="trial seed (initial weights ŵ0)")
-    p.add_argument("--period", type=period, help="sampling interval T, 1ms..1s (default: 50ms)")
-    p.add_argument(
-        "--seconds", type=float, help="run this long [s], then stop safely (default: forever)"
-    )
-    p.add_argument(
-        "--torque-limit",
-        type=float,
-        help="saturate each wheel torque at ± this [N·m], at most the drives' "
-        "(default: the hardware profile's)",
-    )
+    add_seed_argument(p, "trial seed (initial weights ŵ0)")
+    add_period_argument(p, "sampling interval T, 1ms..1s (default: 50ms)")
+    add_seconds_argument(p, "run this long [s], then stop safely (default: forever)")
+    add_torque_limit_argument(p)
     add_hardware_argument(p, drive_facing=True)
     add_feedback_argument(p)
     p.add_argument(
@@ -55,37 +55,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         help="realtime: feedback older than N·T is a fault (default: [node] stale_periods, 5)",
     )
-    p.add_argument(
-        "--spin-margin",
-        type=duration_or_zero,
-        help="realtime: busy-wait before each deadline (default: [node] spin_margin, 200us)",
+    add_spin_margin_argument(
+        p,
+        duration_or_zero,
+        "realtime: busy-wait before each deadline (default: [node] spin_margin, 200us)",
     )
-    p.add_argument(
-        "--gc",
-        choices=("freeze", "disable", "off"),
-        help="GC policy in the loop (default: [node] gc_policy, freeze)",
+    add_gc_argument(p, "GC policy in the loop (default: [node] gc_policy, freeze)")
+    add_affinity_argument(
+        p, "realtime: pin to CPUs, e.g. 1 or 0,1, reported if refused (default: not pinned)"
     )
-    p.add_argument(
-        "--affinity",
-        help="realtime: pin to CPUs, e.g. 1 or 0,1, reported if refused (default: not pinned)",
-    )
-    p.add_argument(
-        "--fifo",
-        type=int,
-        metavar="PRIO",
-        help="realtime: SCHED_FIFO priority if permitted (default: not asked for)",
-    )
-    p.add_argument(
-        "--status-file",
-        metavar="PATH",
-        help="JSON status for healthchecks, >= 1 Hz (default: none)",
-    )
-    p.add_argument(
-        "--summary", metavar="PATH", help="write a JSON summary here on exit (default: none)"
-    )
-    p.add_argument(
-        "--timing-out", metavar="PATH", help="write per-cycle timing records, .npz (default: none)"
-    )
+    add_fifo_argument(p, "realtime: SCHED_FIFO priority if permitted (default: not asked for)")
+    add_status_file_argument(p)
+    add_summary_argument(p)
+    add_timing_out_argument(p, "write per-cycle timing records, .npz (default: none)")
     p.add_argument(
         "--steps-out", metavar="PATH", help="write the per-step record, .npz (default: none)"
     )

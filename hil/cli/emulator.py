@@ -5,36 +5,36 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hil.cliargs import add_bus_arguments, add_hardware_argument, add_scenario_argument
-from hil.nodeargs import duration, install_stop_handlers, period, save_npz
+from hil.cliargs import (
+    add_bus_arguments,
+    add_clock_argument,
+    add_config_argument,
+    add_hardware_argument,
+    add_period_argument,
+    add_scenario_argument,
+    add_seconds_argument,
+    add_seed_argument,
+    add_status_file_argument,
+    add_summary_argument,
+    add_timing_out_argument,
+    add_watchdog_argument,
+)
+from hil.nodeargs import duration, install_stop_handlers, save_npz
 from protocol import strictjson
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p, filters=True)
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML: [scenario], [emulator], [faults] (docs/config.md; default: none)",
-    )
-    p.add_argument(
-        "--clock",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
-        help="lockstep: one step per torque pair; realtime: the wall clock",
-    )
+    add_config_argument(p, "TOML: [scenario], [emulator], [faults] (docs/config.md; default: none)")
+    add_clock_argument(p, "lockstep: one step per torque pair; realtime: the wall clock")
     add_scenario_argument(p)
-    p.add_argument("--seed", type=int, default=0, help="trial seed (robot and noise)")
-    p.add_argument("--period", type=period, help="sampling interval T (default: scenario's, 50ms)")
-    p.add_argument(
-        "--seconds",
-        type=float,
-        help="stop after this much simulated time [s] (default: when the controller ends)",
+    add_seed_argument(p, "trial seed (robot and noise)")
+    add_period_argument(p, "sampling interval T (default: scenario's, 50ms)")
+    add_seconds_argument(
+        p, "stop after this much simulated time [s] (default: when the controller ends)"
     )
-    p.add_argument(
-        "--watchdog",
-        type=duration,
-        help="axis torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
+    add_watchdog_argument(
+        p, "axis torque watchdog, at most 1s (default: the hardware profile's, 0.5s)"
     )
     add_hardware_argument(p, drive_facing=True)
     p.add_argument(
@@ -47,23 +47,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--idle-exit", type=duration, help="exit if no frame for this long (default: 30s)"
     )
-    p.add_argument(
-        "--status-file",
-        metavar="PATH",
-        help="JSON status for healthchecks, >= 1 Hz (default: none)",
-    )
-    p.add_argument(
-        "--summary", metavar="PATH", help="write a JSON summary here on exit (default: none)"
-    )
+    add_status_file_argument(p)
+    add_summary_argument(p)
     p.add_argument(
         "--truth-out",
         metavar="PATH",
         help="write the float64 true pose per step, .npz (default: none)",
     )
-    p.add_argument(
-        "--timing-out",
-        metavar="PATH",
-        help="write per-estimate send records (.npz) for the e2e latency of dualcan jitter "
+    add_timing_out_argument(
+        p,
+        "write per-estimate send records (.npz) for the e2e latency of dualcan jitter "
         "(default: none)",
     )
     p.add_argument("--timing-seconds", type=float, default=120.0, help=argparse.SUPPRESS)

@@ -24,7 +24,13 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from hil.cliargs import add_bus_arguments
+from hil.cliargs import (
+    add_bus_arguments,
+    add_config_argument,
+    add_seconds_argument,
+    add_seed_argument,
+    add_summary_argument,
+)
 from hil.nodeargs import install_stop_handlers
 from protocol import strictjson
 
@@ -64,11 +70,7 @@ def _count(text: str) -> int:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(p)
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML: [fuzz] and [faults] for this bus (docs/config.md; default: none)",
-    )
+    add_config_argument(p, "TOML: [fuzz] and [faults] for this bus (docs/config.md; default: none)")
     p.add_argument(
         "--kinds",
         help="comma-separated kinds or groups (default: all): random, badlen, flood, encoder, "
@@ -77,17 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rate", type=_rate, help="frames per second, or 'max' (default) as fast as possible"
     )
-    p.add_argument(
-        "--seconds", type=_positive, help="stop after this long [s] (default: on a signal)"
-    )
+    add_seconds_argument(p, "stop after this long [s] (default: on a signal)", type=_positive)
     p.add_argument("--count", type=_count, help="stop after this many frames (default: no count)")
-    p.add_argument("--seed", type=int, help="seed of the frame sequence (default: 0)")
+    add_seed_argument(p, "seed of the frame sequence (default: 0)", default=None)
     p.add_argument("--right-node", type=int, help="node ID of the right axis (default: 0)")
     p.add_argument("--left-node", type=int, help="node ID of the left axis (default: 1)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
-    p.add_argument(
-        "--summary", metavar="PATH", help="write the report as JSON here on exit (default: none)"
-    )
+    add_summary_argument(p, "write the report as JSON here on exit (default: none)")
 
 
 def run(args: argparse.Namespace) -> int:

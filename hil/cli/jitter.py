@@ -16,9 +16,27 @@ import dataclasses
 import sys
 from typing import TYPE_CHECKING
 
-from firmware.core.config import MODES
-from hil.cliargs import add_scenario_argument
-from hil.nodeargs import period
+from hil.cliargs import (
+    add_affinity_argument,
+    add_config_argument,
+    add_dry_run_bus_arguments,
+    add_faults_argument,
+    add_feedback_argument,
+    add_fifo_argument,
+    add_force_argument,
+    add_gc_argument,
+    add_hardware_argument,
+    add_mode_argument,
+    add_no_progress_argument,
+    add_out_argument,
+    add_period_argument,
+    add_scenario_argument,
+    add_seconds_argument,
+    add_seed_argument,
+    add_spin_margin_argument,
+    add_torque_limit_argument,
+    number_of_seconds,
+)
 
 if TYPE_CHECKING:
     from hil.timing.options import JitterOptions
@@ -49,10 +67,7 @@ def _cpus(text: str) -> tuple[int, ...]:
 
 
 def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    value = number_of_seconds(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"seconds must be > 0, got {text!r}")
     return value
@@ -73,79 +88,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     _add_loop_group(p)
     _add_cyclictest_group(p)
     p.add_argument("--no-plot", action="store_true", help="do not write jitter.png")
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML run configuration for the dry run, as dualcan run (default: none)",
-    )
+    add_config_argument(p, "TOML run configuration for the dry run, as dualcan run (default: none)")
     p.add_argument(
         "--reanalyse",
         metavar="DIR",
         help="rebuild jitter.json/png of an earlier run in DIR from its records, runs nothing "
         "(default: measure a new run)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_no_progress_argument(p)
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The dry run's options, as for ``dualcan run``."""
-    p.add_argument("--period", type=period, default="50ms", help="loop period T, 1ms..1s")
-    p.add_argument("--seconds", type=_seconds, default=60.0, help="run length [s]")
-    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
-    p.add_argument("--seed", type=int, default=0, help="trial seed")
+    add_period_argument(p, "loop period T, 1ms..1s", default="50ms")
+    add_seconds_argument(p, "run length [s]", type=_seconds, default=60.0)
+    add_mode_argument(p)
+    add_seed_argument(p, "trial seed")
     add_scenario_argument(p)
-    p.add_argument(
-        "--interface",
-        "-i",
-        help="python-can interface (default: embedded bus); one that lives inside one "
-        "process (virtual) is refused: the nodes are processes",
-    )
-    p.add_argument(
-        "--channel",
-        "-c",
-        help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
-    )
-    p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-jitter-...)")
-    p.add_argument(
-        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
-    )
-    p.add_argument(
-        "--faults",
-        metavar="SPEC",
-        help="faults on the controller's bus (docs/faults.md; default: none)",
-    )
-    p.add_argument(
-        "--torque-limit",
-        type=float,
-        metavar="NM",
-        help="saturate each wheel torque at ± this [N·m], at most the drives' "
-        "(default: the hardware profile's)",
-    )
-    from hil.cliargs import add_hardware_argument
-
+    add_dry_run_bus_arguments(p)
+    add_out_argument(p, "output folder (default: runs/<time>-jitter-...)")
+    add_force_argument(p)
+    add_faults_argument(p, "faults on the controller's bus (docs/faults.md; default: none)")
+    add_torque_limit_argument(p, metavar="NM")
     add_hardware_argument(p, drive_facing=True)
 
 
 def _add_loop_group(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("the controller's loop (passed to the controller process)")
-    from hil.cliargs import add_feedback_argument
-
-    add_feedback_argument(g)  # type: ignore[arg-type]
-    g.add_argument(
-        "--spin-margin",
-        type=_margin,
-        help="busy-wait before each deadline (default: 200us; 0 = sleep)",
+    add_feedback_argument(g)
+    add_spin_margin_argument(
+        g, _margin, "busy-wait before each deadline (default: 200us; 0 = sleep)"
     )
-    g.add_argument("--gc", choices=("freeze", "disable", "off"), help="GC policy (default: freeze)")
-    g.add_argument(
-        "--affinity", type=_cpus, help="pin the loop to CPUs, e.g. 1 or 0,1 (default: not pinned)"
-    )
-    g.add_argument(
-        "--fifo",
-        type=_prio,
-        metavar="PRIO",
-        help="SCHED_FIFO priority, also for cyclictest (default: not asked for)",
-    )
+    add_gc_argument(g, "GC policy (default: freeze)")
+    add_affinity_argument(g, "pin the loop to CPUs, e.g. 1 or 0,1 (default: not pinned)", _cpus)
+    add_fifo_argument(g, "SCHED_FIFO priority, also for cyclictest (default: not asked for)", _prio)
     g.add_argument("--inject-stall", metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
 
 

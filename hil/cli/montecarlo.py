@@ -20,13 +20,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.cliargs import add_hardware_argument
+from hil.cliargs import (
+    SCENARIO_CONTROLLER_CONFIG_HELP,
+    add_config_argument,
+    add_hardware_argument,
+    add_no_progress_argument,
+    add_out_argument,
+    add_scenario_argument,
+    add_seconds_argument,
+    add_seed_argument,
+)
 
 
-# long because it is the table of the subcommand's options, in --help order
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from hil.montecarlo.stats import MIN_TRIALS_SPREAD, MIN_TRIALS_VARIANCE, MIN_TRIALS_Z
-    from hil.scenario import SCENARIOS
 
     p.add_argument(
         "--trials",
@@ -37,28 +44,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         f"{MIN_TRIALS_Z}, the orderings of variances {MIN_TRIALS_VARIANCE}; below that they "
         "print 'n/a (needs >= N trials)', never a verdict (docs/reproduction.md)",
     )
-    p.add_argument(
-        "--seconds", type=float, default=None, help="duration of a trial [s] (default: 180)"
-    )
+    add_seconds_argument(p, "duration of a trial [s] (default: 180)")
     p.add_argument(
         "--modes",
         default=None,
         help="comma-separated modes (default: hce,cautious,dual,tna)",
     )
-    p.add_argument(
-        "--seed", type=int, default=None, help="seed of trial 0; trial i has seed+i (default: 0)"
+    add_seed_argument(p, "seed of trial 0; trial i has seed+i (default: 0)", default=None)
+    add_scenario_argument(
+        p, default=None, help="named scenario (default: paper, or the campaign's with --resume)"
     )
-    p.add_argument(
-        "--scenario",
-        choices=sorted(SCENARIOS),
-        default=None,
-        help="named scenario (default: paper, or the campaign's with --resume)",
-    )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML with [scenario] and [controller] tables (docs/config.md; default: none)",
-    )
+    add_config_argument(p, SCENARIO_CONTROLLER_CONFIG_HELP)
     p.add_argument(
         "--sweep",
         metavar="NAME=V1,V2,...",
@@ -84,13 +80,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "the paper's claims, docs/reproduction.md) or a TOML design file (default: none, "
         "one campaign of --scenario)",
     )
-    p.add_argument("--out", metavar="DIR", help="output folder (default: a new one under runs/)")
+    add_out_argument(p, "output folder (default: a new one under runs/)")
     p.add_argument(
         "--resume", action="store_true", help="continue the campaign in --out from its results"
     )
     add_hardware_argument(p, drive_facing=False)
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_no_progress_argument(p, "no progress bar on stderr")
 
 
 @dataclass

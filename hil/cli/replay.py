@@ -18,9 +18,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from firmware.core.config import MODES
-from hil.nodeargs import period
-from hil.scenario import SCENARIOS
+from hil.cliargs import (
+    add_clock_argument,
+    add_config_argument,
+    add_mode_argument,
+    add_period_argument,
+    add_scenario_argument,
+    add_seed_argument,
+)
 from protocol import strictjson
 
 PROG = "dualcan replay"
@@ -30,20 +35,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "log", help="a CAN log python-can reads (.log candump, .blf, .asc, .csv) or a run.mcap"
     )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML run configuration ([scenario], [controller], [node]): the firmware "
+    add_config_argument(
+        p,
+        "TOML run configuration ([scenario], [controller], [node]): the firmware "
         "settings to replay with (default: the run's own, from summary.json)",
     )
-    p.add_argument("--mode", choices=MODES, help="controller mode (default: the run's)")
-    p.add_argument("--seed", type=int, help="trial seed (default: the run's, else 0)")
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), help="default: the run's, else paper")
-    p.add_argument("--period", type=period, help="sampling interval T (default: the run's)")
-    p.add_argument(
-        "--clock",
-        choices=("lockstep", "realtime"),
-        help="how the log was recorded (default: the run's, else detected from the log)",
+    add_mode_argument(p, default=None, help="controller mode (default: the run's)")
+    add_seed_argument(p, "trial seed (default: the run's, else 0)", default=None)
+    add_scenario_argument(p, default=None, help="default: the run's, else paper")
+    add_period_argument(p, "sampling interval T (default: the run's)")
+    add_clock_argument(
+        p, "how the log was recorded (default: the run's, else detected from the log)", default=None
     )
     p.add_argument(
         "--strict",

@@ -7,54 +7,44 @@ import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from firmware.core.config import MODES
-from hil.cliargs import add_feedback_argument, add_hardware_argument, add_live_argument
-from hil.nodeargs import duration, period
-from hil.scenario import SCENARIOS
+from hil.cliargs import (
+    add_clock_argument,
+    add_config_argument,
+    add_dry_run_bus_arguments,
+    add_faults_argument,
+    add_feedback_argument,
+    add_force_argument,
+    add_hardware_argument,
+    add_live_argument,
+    add_mode_argument,
+    add_no_progress_argument,
+    add_out_argument,
+    add_period_argument,
+    add_scenario_argument,
+    add_seconds_argument,
+    add_seed_argument,
+    add_status_file_argument,
+    add_torque_limit_argument,
+    add_watchdog_argument,
+)
 
 if TYPE_CHECKING:
     from hil.launcher.options import RunOptions
 
 
-# long because one add_argument per option, in --help order
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
-    p.add_argument("--seconds", type=float, help="run length [s] (default: the scenario's, 180)")
-    p.add_argument("--seed", type=int, default=0, help="trial seed: robot, noise, ŵ0")
-    p.add_argument(
-        "--scenario",
-        choices=sorted(SCENARIOS),
-        default="paper",
-        help="named scenario, see docs/reproduction.md",
-    )
-    p.add_argument(
-        "--clock",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
-        help="lockstep: deterministic, as fast as possible; realtime: wall clock",
-    )
-    p.add_argument(
-        "--period", type=period, help="sampling interval T, 1ms..1s (default: the scenario's, 50ms)"
-    )
-    p.add_argument(
-        "--interface",
-        "-i",
-        help="python-can interface (default: embedded bus); one that lives inside one "
-        "process (virtual) is refused: the nodes are processes",
-    )
-    p.add_argument(
-        "--channel",
-        "-c",
-        help="channel, e.g. vcan0 (with --interface socketcan; default: the embedded bus's)",
-    )
-    p.add_argument("--out", metavar="DIR", help="output folder (default: runs/<time>-...)")
-    p.add_argument(
-        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
-    )
-    p.add_argument(
-        "--faults",
-        metavar="SPEC",
-        help="faults on the controller's bus, e.g. drop=0.05,delay=2ms,dir=recv "
+    add_mode_argument(p)
+    add_seconds_argument(p, "run length [s] (default: the scenario's, 180)")
+    add_seed_argument(p, "trial seed: robot, noise, ŵ0")
+    add_scenario_argument(p)
+    add_clock_argument(p, "lockstep: deterministic, as fast as possible; realtime: wall clock")
+    add_period_argument(p, "sampling interval T, 1ms..1s (default: the scenario's, 50ms)")
+    add_dry_run_bus_arguments(p)
+    add_out_argument(p, "output folder (default: runs/<time>-...)")
+    add_force_argument(p)
+    add_faults_argument(
+        p,
+        "faults on the controller's bus, e.g. drop=0.05,delay=2ms,dir=recv "
         "(grammar: docs/faults.md; default: none, or the config's [faults])",
     )
     p.add_argument(
@@ -62,16 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="SPEC",
         help="faults on the emulator's bus, same grammar, e.g. drop=0.01,dir=send (default: none)",
     )
-    p.add_argument(
-        "--torque-limit",
-        type=float,
-        help="saturate each wheel torque at ± this [N·m], at most the drives' "
-        "(default: the hardware profile's)",
-    )
-    p.add_argument(
-        "--watchdog",
-        type=duration,
-        help="the axes' torque watchdog, at most 1s (default: the hardware profile's, 0.5s)",
+    add_torque_limit_argument(p)
+    add_watchdog_argument(
+        p, "the axes' torque watchdog, at most 1s (default: the hardware profile's, 0.5s)"
     )
     add_hardware_argument(p, drive_facing=True)
     add_feedback_argument(p)
@@ -79,13 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     stall_arguments(p)
     p.add_argument("--inject-kill", type=_kill, metavar="NODE:CYCLE", help=argparse.SUPPRESS)
-    p.add_argument(
-        "--config", metavar="FILE", help="TOML run configuration (docs/config.md; default: none)"
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--status-file", metavar="PATH", help="JSON status of the run (>= 1 Hz; default: none)"
-    )
+    add_config_argument(p, "TOML run configuration (docs/config.md; default: none)")
+    add_no_progress_argument(p)
+    add_status_file_argument(p, "JSON status of the run (>= 1 Hz; default: none)")
     p.add_argument(
         "--no-mcap", action="store_true", help="no per-step record and no run.mcap recording"
     )

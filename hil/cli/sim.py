@@ -7,9 +7,17 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from firmware.core.config import MODES
-from hil.cliargs import add_hardware_argument
-from hil.scenario import SCENARIOS
+from hil.cliargs import (
+    SCENARIO_CONTROLLER_CONFIG_HELP,
+    add_config_argument,
+    add_force_argument,
+    add_hardware_argument,
+    add_mode_argument,
+    add_out_argument,
+    add_scenario_argument,
+    add_seconds_argument,
+    add_seed_argument,
+)
 from protocol import strictjson
 
 if TYPE_CHECKING:
@@ -17,34 +25,15 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=MODES, default="dual", help="controller mode")
-    p.add_argument(
-        "--seconds", type=float, default=None, help="duration [s] (default: the scenario's, 180)"
-    )
-    p.add_argument(
-        "--seed", type=int, default=0, help="trial seed: robot, noise and initial weights"
-    )
-    p.add_argument(
-        "--scenario",
-        choices=sorted(SCENARIOS),
-        default="paper",
-        help="named scenario, see docs/reproduction.md",
-    )
-    p.add_argument(
-        "--config",
-        metavar="FILE",
-        help="TOML with [scenario] and [controller] tables (docs/config.md; default: none)",
-    )
+    add_mode_argument(p)
+    add_seconds_argument(p, "duration [s] (default: the scenario's, 180)")
+    add_seed_argument(p, "trial seed: robot, noise and initial weights")
+    add_scenario_argument(p)
+    add_config_argument(p, SCENARIO_CONTROLLER_CONFIG_HELP)
     add_hardware_argument(p, drive_facing=False)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    p.add_argument(
-        "--out",
-        metavar="DIR",
-        help="save summary.json, series.npz and path.png here (default: nothing saved)",
-    )
-    p.add_argument(
-        "--force", action="store_true", help="reuse an --out folder that holds a run (its files go)"
-    )
+    add_out_argument(p, "save summary.json, series.npz and path.png here (default: nothing saved)")
+    add_force_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
