@@ -6,18 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from mcruns import small_campaign
 
 from hil.montecarlo.campaign import Campaign, parse_sweep, scenario_with
 from hil.scenario import get_scenario
 from protocol.configtools import ConfigError
 
 
-def _campaign(trials: int = 2, seconds: float = 5.0, **kw: object) -> Campaign:
-    return Campaign(scenario=get_scenario("paper", seconds=seconds), trials=trials, **kw)  # type: ignore[arg-type]
-
-
 def test_scenario_field_sweep_runs_every_mode(tmp_path: Path) -> None:
-    camp = _campaign(
+    camp = small_campaign(
         trials=1, seconds=2.0, modes=("dual", "tna"), sweep=parse_sweep("eps_sigma=0,0.02")
     )
     specs = camp.specs()
@@ -54,7 +51,7 @@ def test_bad_sweep_fields() -> None:
 
 
 def test_q3_override_reaches_dual_only() -> None:
-    camp = _campaign(controller_overrides={"q3_scale": -0.5, "torque_limit": 80.0})
+    camp = small_campaign(controller_overrides={"q3_scale": -0.5, "torque_limit": 80.0})
     assert camp.overrides_for("dual", None) == {"q3_scale": -0.5, "torque_limit": 80.0}
     assert camp.overrides_for("hce", None) == {"torque_limit": 80.0}
     from hil.scenario import controller_config

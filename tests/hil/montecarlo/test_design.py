@@ -3,48 +3,25 @@ design, runner, analysis."""
 
 from __future__ import annotations
 
-import csv
 import itertools
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcruns import strip_wall, tiny_design
 
 from hil.montecarlo.campaign_run import run_campaign
 from hil.montecarlo.design import (
-    Design,
     DesignRun,
-    Factor,
     cell_id,
     claims_design,
     load_design,
 )
 from hil.montecarlo.design_run import run_design
 from hil.montecarlo.design_stats import analyse, cell_costs, paired_z, pitman_morgan
-from hil.montecarlo.executors import InlineExecutor, process_pool
-from hil.montecarlo.results import read_results
+from hil.montecarlo.executors import InlineExecutor
 from hil.scenario import get_scenario
-from protocol.configtools import ConfigError
-
-
-def _strip_wall(path: Path) -> list[list[str]]:
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh))
-    keep = [i for i, c in enumerate(rows[0]) if c not in ("wall_time", "cpu_time")]
-    return [[r[i] for i in keep] for r in rows]
-
-
-def _tiny(trials: int = 2, seconds: float = 2.0) -> DesignRun:
-    design = Design(
-        name="tiny",
-        factors=(
-            Factor("eps", {"eps_sigma": 0.01}, {"eps_sigma": 0.05}),
-            Factor("tna_friction", {"tna_friction": False}, {"tna_friction": True}),
-        ),
-    )
-    base = get_scenario("paper-literal", seconds=seconds)
-    return DesignRun(design=design, base=base, trials=trials, modes=("dual", "tna"))
 
 
 def test_half_fraction_is_the_resolution_vi_design() -> None:
@@ -76,13 +53,13 @@ def test_cell_scenarios_take_the_factor_levels() -> None:
 
 
 def test_design_cells_equal_each_cells_campaign_alone(tmp_path: Path) -> None:
-    run = _tiny()
+    run = tiny_design()
     res = run_design(run, tmp_path / "d", InlineExecutor(), progress=False)
     assert res.complete and res.new == 4 * 2 * 2
     for c in run.cells:
         alone = tmp_path / f"alone{cell_id(c)}"
         run_campaign(run.campaign(c), alone, InlineExecutor(), progress=False)
-        assert _strip_wall(alone / "results.csv") == _strip_wall(
+        assert strip_wall(alone / "results.csv") == strip_wall(
             tmp_path / "d" / "cells" / cell_id(c) / "results.csv"
         )
     # the cells differ (the factors reach the trials) and share their robots (CRN)
@@ -91,35 +68,8 @@ def test_design_cells_equal_each_cells_campaign_alone(tmp_path: Path) -> None:
     assert costs["--"][0, 0] == costs["-+"][0, 0]  # dual does not use TNA's model
 
 
-def test_design_interrupted_then_resumed_equals_one_run(tmp_path: Path) -> None:
-    run = _tiny(trials=3, seconds=1.5)
-    run_design(run, tmp_path / "full", InlineExecutor(), progress=False)
-    seen: list[dict[str, str]] = []
-
-    def stop_after_three(row: dict[str, str]) -> None:
-        seen.append(row)
-        if len(seen) == 3:
-            raise KeyboardInterrupt
-
-    with process_pool(2) as ex:
-        r1 = run_design(run, tmp_path / "r", ex, progress=False, on_row=stop_after_three)
-    assert r1.interrupted and not r1.complete
-    kept = sum(len(read_results(p)[0]) for p in (tmp_path / "r").glob("cells/*/results.csv"))
-    assert 3 <= kept < 24
-    r2 = run_design(run, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
-    assert r2.complete and r2.new == 24 - kept
-    for c in run.cells:
-        rel = Path("cells") / cell_id(c) / "results.csv"
-        assert _strip_wall(tmp_path / "full" / rel) == _strip_wall(tmp_path / "r" / rel)
-    with pytest.raises(ConfigError, match="already holds a design"):
-        run_design(run, tmp_path / "r", InlineExecutor(), progress=False)
-    other = DesignRun(design=run.design, base=run.base, trials=3, modes=("dual", "hce"))
-    with pytest.raises(ConfigError, match="different design"):
-        run_design(other, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
-
-
 def test_main_effect_is_high_minus_low_of_the_cells_paired_means() -> None:
-    run = _tiny(trials=4)
+    run = tiny_design(trials=4)
     rng = np.random.default_rng(1)
     rows = {}
     for c in run.cells:

@@ -7,17 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcruns import small_campaign
 
-from hil.montecarlo.campaign import Campaign
 from hil.montecarlo.report import format_table_i
 from hil.montecarlo.results import COLUMNS, Row, format_row
 from hil.montecarlo.stats import PAPER_TABLE_I, summarise
 from hil.montecarlo.trials import run_one
-from hil.scenario import get_scenario
-
-
-def _campaign(trials: int = 2, seconds: float = 5.0, **kw: object) -> Campaign:
-    return Campaign(scenario=get_scenario("paper", seconds=seconds), trials=trials, **kw)  # type: ignore[arg-type]
 
 
 def _row(trial: int, mode: str, cost: float, diverged: bool = False) -> dict[str, str]:
@@ -32,7 +27,7 @@ def _row(trial: int, mode: str, cost: float, diverged: bool = False) -> dict[str
 
 
 def test_summary_sample_variance_and_capped_count() -> None:
-    camp = _campaign(trials=4)
+    camp = small_campaign(trials=4)
     dual = [10.0, 11.0, 12.5, 9.0]
     hce = [12.0, 13.0, 9000.0, 10.0]
     rows = [_row(i, "dual", c) for i, c in enumerate(dual)]
@@ -56,7 +51,7 @@ def test_summary_sample_variance_and_capped_count() -> None:
 
 
 def test_rows_round_trip_exactly(tmp_path: Path) -> None:
-    spec = _campaign(trials=1, seconds=1.0, modes=("dual",)).specs()[0]
+    spec = small_campaign(trials=1, seconds=1.0, modes=("dual",)).specs()[0]
     row = run_one(spec)
     assert tuple(row) == COLUMNS
     parsed = Row.parse(row)

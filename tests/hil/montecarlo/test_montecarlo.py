@@ -3,7 +3,6 @@ on every executor and as ``dualcan sim``, resume, Ctrl-C, the command line."""
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import os
@@ -11,31 +10,24 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
+from mcruns import small_campaign, stop_after, strip_wall, tiny_design
 
-from hil.montecarlo.campaign import Campaign, parse_sweep
+from hil.montecarlo.campaign import parse_sweep
 from hil.montecarlo.campaign_run import run_campaign
+from hil.montecarlo.design import DesignRun, cell_id
+from hil.montecarlo.design_run import run_design
 from hil.montecarlo.executors import InlineExecutor, process_pool
 from hil.montecarlo.results import Row, read_results
 from hil.montecarlo.stats import summarise
-from hil.scenario import get_scenario
 from protocol.configtools import ConfigError
 
 ROOT = Path(__file__).resolve().parents[3]
-
-
-def _campaign(trials: int = 2, seconds: float = 5.0, **kw: object) -> Campaign:
-    return Campaign(scenario=get_scenario("paper", seconds=seconds), trials=trials, **kw)  # type: ignore[arg-type]
-
-
-def _strip_wall(path: Path) -> list[list[str]]:
-    """The results file without the measured columns (wall_time, cpu_time)."""
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh))
-    keep = [i for i, c in enumerate(rows[0]) if c not in ("wall_time", "cpu_time")]
-    return [[r[i] for i in keep] for r in rows]
 
 
 def _costs(path: Path) -> dict[tuple[int, str, str], float]:
@@ -53,7 +45,7 @@ def test_reduced_campaign_robust_ordering(tmp_path: Path) -> None:
     ("excessive control actions"), nothing diverges. Not asserted, because our
     full protocol does not show it: dual below HCE and TNA, and the variance order.
     """
-    camp = _campaign(trials=6, seconds=20.0)
+    camp = small_campaign(trials=6, seconds=20.0)
     with process_pool(2) as ex:
         run = run_campaign(camp, tmp_path, ex, progress=False)
     assert run.complete and len(run.rows) == 24
@@ -77,7 +69,7 @@ def test_same_trial_same_cost_as_sim(tmp_path: Path) -> None:
     as ``sim`` does (hil/__init__.py); OpenBLAS's threaded path would round differently
     (measured: the 180-s cost changes in the 9th digit).
     """
-    camp = _campaign(trials=2, seconds=10.0, modes=("dual", "hce"))
+    camp = small_campaign(trials=2, seconds=10.0, modes=("dual", "hce"))
     run_campaign(camp, tmp_path / "mc", InlineExecutor(), progress=False)
     costs = _costs(tmp_path / "mc" / "results.csv")
     for mode, seed in (("dual", 1), ("hce", 0)):
@@ -99,7 +91,7 @@ def test_same_trial_same_cost_as_sim(tmp_path: Path) -> None:
 @pytest.mark.parametrize("processes", [True, False])
 def test_dask_local_cluster_matches_process_pool(tmp_path: Path, processes: bool) -> None:
     distributed = pytest.importorskip("distributed")
-    camp = _campaign(trials=2, seconds=5.0)
+    camp = small_campaign(trials=2, seconds=5.0)
     with process_pool(2) as ex:
         run_campaign(camp, tmp_path / "pool", ex, progress=False)
     from hil.montecarlo.executors import dask_executor, shutdown_executor
@@ -121,8 +113,8 @@ def test_dask_local_cluster_matches_process_pool(tmp_path: Path, processes: bool
             shutdown_executor(ex, cancel=False)
             close()
     assert run.complete
-    a = _strip_wall(tmp_path / "pool" / "results.csv")
-    b = _strip_wall(tmp_path / "dask" / "results.csv")
+    a = strip_wall(tmp_path / "pool" / "results.csv")
+    b = strip_wall(tmp_path / "dask" / "results.csv")
     assert a == b and len(a) == 1 + 8
 
 
@@ -136,62 +128,100 @@ def test_dask_missing_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
 
 # ----------------------------------------------------------------- resume
 def test_resume_more_trials_equals_one_run(tmp_path: Path) -> None:
-    camp3 = _campaign(trials=3, seconds=4.0)
+    camp3 = small_campaign(trials=3, seconds=4.0)
     run_campaign(camp3, tmp_path / "full", InlineExecutor(), progress=False)
-    run_campaign(_campaign(trials=1, seconds=4.0), tmp_path / "r", InlineExecutor(), progress=False)
+    run_campaign(
+        small_campaign(trials=1, seconds=4.0), tmp_path / "r", InlineExecutor(), progress=False
+    )
     r = run_campaign(camp3, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
     assert r.complete and r.new == 8
-    assert _strip_wall(tmp_path / "full" / "results.csv") == _strip_wall(
+    assert strip_wall(tmp_path / "full" / "results.csv") == strip_wall(
         tmp_path / "r" / "results.csv"
     )
 
 
-def test_interrupted_then_resumed_equals_one_run(tmp_path: Path) -> None:
-    """KeyboardInterrupt mid-campaign (as Ctrl-C raises it): finished trials are kept."""
-    camp = _campaign(trials=8, seconds=3.0, modes=("dual", "tna"))
-    run_campaign(camp, tmp_path / "full", InlineExecutor(), progress=False)
-    seen: list[dict[str, str]] = []
+@dataclass(frozen=True)
+class _Kind:
+    """A campaign or a designed experiment, as the resume tests see it."""
 
-    def stop_after_three(row: dict[str, str]) -> None:
-        seen.append(row)
-        if len(seen) == 3:
-            raise KeyboardInterrupt
+    #: (out, executor, resume, on_row) -> the run's result
+    run: Callable[..., Any]
+    #: the results files of a run's folder, relative to it
+    files: Callable[[Path], list[Path]]
+    total: int
+    #: the word the refusals name it by
+    word: str
+    #: the same out folder, another run of this kind: refused on --resume
+    other: Callable[..., Any]
 
+
+def _campaign_kind() -> _Kind:
+    camp = small_campaign(trials=8, seconds=3.0, modes=("dual", "tna"))
+    other = small_campaign(trials=8, seconds=4.0, modes=("dual", "tna"))
+    return _Kind(
+        lambda out, ex, **kw: run_campaign(camp, out, ex, progress=False, **kw),
+        lambda out: [Path("results.csv")],
+        16,
+        "campaign",
+        lambda out, ex, **kw: run_campaign(other, out, ex, progress=False, **kw),
+    )
+
+
+def _design_kind() -> _Kind:
+    run = tiny_design(trials=3, seconds=1.5)
+    other = DesignRun(design=run.design, base=run.base, trials=3, modes=("dual", "hce"))
+    return _Kind(
+        lambda out, ex, **kw: run_design(run, out, ex, progress=False, **kw),
+        lambda out: [Path("cells") / cell_id(c) / "results.csv" for c in run.cells],
+        24,
+        "design",
+        lambda out, ex, **kw: run_design(other, out, ex, progress=False, **kw),
+    )
+
+
+@pytest.fixture(params=["campaign", "design"])
+def kind(request: pytest.FixtureRequest) -> _Kind:
+    return _campaign_kind() if request.param == "campaign" else _design_kind()
+
+
+def test_interrupted_then_resumed_equals_one_run(tmp_path: Path, kind: _Kind) -> None:
+    """KeyboardInterrupt mid-run (as Ctrl-C raises it): finished trials are kept, whole."""
+    kind.run(tmp_path / "full", InlineExecutor())
     with process_pool(2) as ex:
-        r1 = run_campaign(camp, tmp_path / "r", ex, progress=False, on_row=stop_after_three)
+        r1 = kind.run(tmp_path / "r", ex, on_row=stop_after(3))
     assert r1.interrupted and not r1.complete
-    kept, bad = read_results(tmp_path / "r" / "results.csv")
-    assert len(kept) >= 3 and bad == 0
-    r2 = run_campaign(camp, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
-    assert r2.complete and r2.new == 16 - len(kept)
-    assert _strip_wall(tmp_path / "full" / "results.csv") == _strip_wall(
-        tmp_path / "r" / "results.csv"
-    )
+    read = [read_results(tmp_path / "r" / f) for f in kind.files(tmp_path / "r")]
+    kept = sum(len(rows) for rows, _ in read)
+    assert 3 <= kept < kind.total and sum(bad for _, bad in read) == 0
+    r2 = kind.run(tmp_path / "r", InlineExecutor(), resume=True)
+    assert r2.complete and r2.new == kind.total - kept
+    for f in kind.files(tmp_path / "r"):
+        assert strip_wall(tmp_path / "full" / f) == strip_wall(tmp_path / "r" / f)
 
 
-def test_resume_rejects_a_different_campaign(tmp_path: Path) -> None:
-    run_campaign(_campaign(trials=1, seconds=2.0), tmp_path, InlineExecutor(), progress=False)
-    with pytest.raises(ConfigError, match="different campaign"):
-        run_campaign(
-            _campaign(trials=1, seconds=3.0),
-            tmp_path,
-            InlineExecutor(),
-            resume=True,
-            progress=False,
-        )
-    with pytest.raises(ConfigError, match="already holds a campaign"):
-        run_campaign(_campaign(trials=1, seconds=2.0), tmp_path, InlineExecutor(), progress=False)
+def test_a_folder_that_holds_a_run_is_refused_unless_resumed_as_the_same(
+    tmp_path: Path, kind: _Kind
+) -> None:
+    """Without resume, a folder that holds a run is refused; resumed, it must be the same
+    campaign or design (another one is refused before anything runs)."""
+    out = tmp_path / "r"
+    out.mkdir()
+    kind.run(out, InlineExecutor(), on_row=stop_after(1))
+    with pytest.raises(ConfigError, match=f"already holds a {kind.word}"):
+        kind.run(out, InlineExecutor())
+    with pytest.raises(ConfigError, match=f"different {kind.word}"):
+        kind.other(out, InlineExecutor(), resume=True)
 
 
 def test_resume_skips_a_torn_last_line(tmp_path: Path) -> None:
-    camp = _campaign(trials=2, seconds=2.0, modes=("tna",))
+    camp = small_campaign(trials=2, seconds=2.0, modes=("tna",))
     run_campaign(camp, tmp_path / "full", InlineExecutor(), progress=False)
-    run_campaign(_campaign(trials=1, seconds=2.0, modes=("tna",)), tmp_path / "r",
+    run_campaign(small_campaign(trials=1, seconds=2.0, modes=("tna",)), tmp_path / "r",
                  InlineExecutor(), progress=False)  # fmt: skip
     with (tmp_path / "r" / "results.csv").open("a") as fh:
         fh.write("1,1,tna,,,12.5")  # a write cut short by a crash
     run_campaign(camp, tmp_path / "r", InlineExecutor(), resume=True, progress=False)
-    assert _strip_wall(tmp_path / "full" / "results.csv") == _strip_wall(
+    assert strip_wall(tmp_path / "full" / "results.csv") == strip_wall(
         tmp_path / "r" / "results.csv"
     )
 
@@ -221,19 +251,19 @@ def test_ctrl_c_on_the_command_line_then_resume(tmp_path: Path) -> None:
     assert 4 <= len(kept) < 48 and bad == 0
     done = subprocess.run([*cmd, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    camp = _campaign(trials=24, seconds=6.0, modes=("dual", "tna"))
+    camp = small_campaign(trials=24, seconds=6.0, modes=("dual", "tna"))
     run_campaign(camp, tmp_path / "ref", InlineExecutor(), progress=False)
-    assert _strip_wall(out / "results.csv") == _strip_wall(tmp_path / "ref" / "results.csv")
+    assert strip_wall(out / "results.csv") == strip_wall(tmp_path / "ref" / "results.csv")
 
 
 # ----------------------------------------------------------------- sweeps
 def test_q3_sweep_endpoints_are_hce_and_cautious(tmp_path: Path) -> None:
     """Q3 = −Q1 is HCE and Q3 = 0 is cautious (Remark 3.6): the same numbers."""
     sw = parse_sweep("q3_scale=-1,-0.8,0")
-    camp = _campaign(trials=2, seconds=3.0, sweep=sw)
+    camp = small_campaign(trials=2, seconds=3.0, sweep=sw)
     assert camp.variants() == [("dual", -1.0), ("dual", -0.8), ("dual", 0.0)]
     run_campaign(camp, tmp_path / "sw", InlineExecutor(), progress=False)
-    ref = _campaign(trials=2, seconds=3.0, modes=("hce", "cautious", "dual"))
+    ref = small_campaign(trials=2, seconds=3.0, modes=("hce", "cautious", "dual"))
     run_campaign(ref, tmp_path / "ref", InlineExecutor(), progress=False)
     a, b = _costs(tmp_path / "sw" / "results.csv"), _costs(tmp_path / "ref" / "results.csv")
     for i in range(2):
@@ -270,7 +300,7 @@ def test_same_trial_same_cost_as_sim_with_the_drive_limits(tmp_path: Path) -> No
     from protocol.hardware import load_profile
 
     hw = load_profile()
-    camp = dataclasses.replace(_campaign(trials=2, seconds=10.0, modes=("hce",)), hardware=hw)
+    camp = dataclasses.replace(small_campaign(trials=2, seconds=10.0, modes=("hce",)), hardware=hw)
     run_campaign(camp, tmp_path / "mc", InlineExecutor(), progress=False)
     costs = _costs(tmp_path / "mc" / "results.csv")
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
