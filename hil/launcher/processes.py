@@ -102,15 +102,8 @@ def start_recorder(opts: RunOptions, out: Path, period: float) -> subprocess.Pop
 def finish_recorder(p: subprocess.Popen[bytes] | None, grace: float = 10.0) -> None:
     """The log is complete: SIGINT has the recorder read the rest and finish its file
     (the launcher then replaces it by the full recording)."""
-    if p is None or p.poll() is not None:
-        return
-    with contextlib.suppress(ProcessLookupError):
-        p.send_signal(signal.SIGINT)
-    try:
-        p.wait(grace)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait(5)
+    if p is not None and p.poll() is None:
+        _signal_then_kill(p, signal.SIGINT, grace)
 
 
 def describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
@@ -124,13 +117,18 @@ def describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]
 
 def terminate(p: subprocess.Popen[bytes], grace: float) -> None:
     if p.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(grace)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
+        _signal_then_kill(p, signal.SIGTERM, grace)
+
+
+def _signal_then_kill(p: subprocess.Popen[bytes], sig: int, grace: float) -> None:
+    """``sig`` (the child's own clean stop), ``grace`` seconds for it, then SIGKILL."""
+    with contextlib.suppress(ProcessLookupError):
+        p.send_signal(sig)
+    try:
+        p.wait(grace)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(5)
 
 
 def read_json(path: Path) -> dict[str, Any] | None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import ctypes
 import math
 import time
+from typing import Any
 
 from hil.montecarlo.campaign import TrialSpec
 from hil.montecarlo.results import format_row
@@ -62,6 +63,20 @@ def worker_init(parent: int | None = None) -> None:
     _blas_limited = True
 
 
+def _row(spec: TrialSpec, outcome: dict[str, Any]) -> dict[str, str]:
+    """The ``results.csv`` row of ``spec``'s trial: which trial it is, then its outcome."""
+    return format_row(
+        {
+            "trial": spec.trial,
+            "seed": spec.seed,
+            "mode": spec.mode,
+            "sweep_param": spec.sweep_param,
+            "sweep_value": spec.sweep_value,
+            **outcome,
+        }
+    )
+
+
 def run_one(spec: TrialSpec) -> dict[str, str]:
     """Run one trial and return its ``results.csv`` row (strings, exactly as written).
 
@@ -82,13 +97,9 @@ def run_one(spec: TrialSpec) -> dict[str, str]:
             hardware=spec.hardware,
         )
     except Exception as exc:  # a bug, not a divergence: keep it visible
-        return format_row(
+        return _row(
+            spec,
             {
-                "trial": spec.trial,
-                "seed": spec.seed,
-                "mode": spec.mode,
-                "sweep_param": spec.sweep_param,
-                "sweep_value": spec.sweep_value,
                 "cost": math.nan,
                 "capped": False,
                 "diverged": False,
@@ -98,15 +109,11 @@ def run_one(spec: TrialSpec) -> dict[str, str]:
                 "wall_time": time.perf_counter() - t0,
                 "cpu_time": time.thread_time() - c0,
                 "fault": f"exception: {type(exc).__name__}: {exc}".replace("\n", " "),
-            }
+            },
         )
-    return format_row(
+    return _row(
+        spec,
         {
-            "trial": spec.trial,
-            "seed": spec.seed,
-            "mode": spec.mode,
-            "sweep_param": spec.sweep_param,
-            "sweep_value": spec.sweep_value,
             "cost": res.cost,
             "capped": res.diverged,  # hil.trial caps every diverged trial
             "diverged": res.diverged,
@@ -116,5 +123,5 @@ def run_one(spec: TrialSpec) -> dict[str, str]:
             "wall_time": res.wall_time,
             "cpu_time": time.thread_time() - c0,
             "fault": res.fault,
-        }
+        },
     )

@@ -9,19 +9,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 
-import hil.plots
 from hil.cli import main
 from hil.plots import distance_text, path_title, plot_cost_distribution, plot_fig2, plot_path
-
-
-@pytest.fixture
-def figs(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
-    got: list[Any] = []
-    real = hil.plots._save
-    monkeypatch.setattr(hil.plots, "_save", lambda fig, out: (got.append(fig), real(fig, out))[1])
-    return got
 
 
 def test_the_path_title_says_T_for_sim_and_run(tmp_path: Path, figs: list[Any]) -> None:

@@ -68,13 +68,8 @@ def test_worst_error_is_the_largest_distance() -> None:
 
 
 def test_worst_distance_on_a_long_run_leaves_out_the_start_transient(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, figs: list[Any]
 ) -> None:
-    figs: list[Any] = []
-    real_save = hil.plots._save
-    monkeypatch.setattr(
-        hil.plots, "_save", lambda fig, out: (figs.append(fig), real_save(fig, out))[1]
-    )
     ref = np.zeros((600, 2))  # 30 s at T = 50 ms
     robot = np.zeros((600, 2))
     robot[0] = (0.7, 0.0)  # the start offset
@@ -85,13 +80,8 @@ def test_worst_distance_on_a_long_run_leaves_out_the_start_transient(
 
 
 def test_path_plot_draws_the_reference_above_and_marks_what_matters(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, figs: list[Any]
 ) -> None:
-    figs: list[Any] = []
-    real_save = hil.plots._save
-    monkeypatch.setattr(
-        hil.plots, "_save", lambda fig, out: (figs.append(fig), real_save(fig, out))[1]
-    )
     t = np.linspace(0, 2 * np.pi, 50)
     ref = np.c_[np.cos(t), np.sin(t)]
     robot = ref + 0.01
