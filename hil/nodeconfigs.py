@@ -62,7 +62,7 @@ def _node_changes(args: argparse.Namespace, ncfg: Any, T: float) -> dict[str, ob
 def emulator_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any]:
     """(scenario, EmulatorNodeConfig, hardware profile) of ``dualcan emulator``: the
     file's tables, the command line winning, all checked."""
-    from plant_emulator.node import EmulatorNodeConfig
+    from plant_emulator.config import EmulatorNodeConfig
     from protocol.configtools import check_record_rows, check_seconds, replace_checked
 
     sc, _ = load_run_config(args.config, args.scenario, period=args.period)

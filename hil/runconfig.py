@@ -15,7 +15,7 @@ Example::
     [node]               # the firmware node (firmware.node.NodeConfig)
     stale_periods = 5
 
-    [emulator]           # the emulator node (plant_emulator.node.EmulatorNodeConfig)
+    [emulator]           # the emulator node (plant_emulator.config.EmulatorNodeConfig)
     watchdog_timeout = 0.5
 
     [faults]             # fault injection on the node's bus (hil.faults.spec grammar)
@@ -102,7 +102,7 @@ def check_run_config(
     from firmware.node import NodeConfig, check_period_timeouts
     from hil.nodeargs import check_table, firmware_torque_limit
     from hil.scenario import controller_config, with_fields
-    from plant_emulator.node import EmulatorNodeConfig
+    from plant_emulator.config import EmulatorNodeConfig
 
     sc, over = load_run_config(path, scenario)
     if period is not None:

@@ -56,7 +56,7 @@ def _tables() -> list[ConfigTable]:
     from hil.faults.fuzzconfig import FuzzConfig
     from hil.faults.nodebus import FaultsTable
     from hil.scenario import Scenario
-    from plant_emulator.node import EmulatorNodeConfig
+    from plant_emulator.config import EmulatorNodeConfig
 
     return [
         ConfigTable("scenario", Scenario, f"{RUNS}, emulator, controller, replay",

@@ -24,7 +24,7 @@ def _schemas() -> dict[str, tuple[set[str], str]]:
     from hil.faults.fuzzconfig import FuzzConfig
     from hil.faults.nodebus import FaultsTable
     from hil.scenario import Scenario
-    from plant_emulator.node import EmulatorNodeConfig
+    from plant_emulator.config import EmulatorNodeConfig
 
     def keys(cls: type) -> set[str]:
         return {f.name for f in dataclasses.fields(cls) if f.init}
@@ -33,7 +33,7 @@ def _schemas() -> dict[str, tuple[set[str], str]]:
         "scenario": (keys(Scenario) | {"name"}, "hil.scenario.Scenario"),
         "controller": (keys(ControllerConfig), "firmware.core.config.ControllerConfig"),
         "node": (keys(NodeConfig), "firmware.node.NodeConfig"),
-        "emulator": (keys(EmulatorNodeConfig), "plant_emulator.node.EmulatorNodeConfig"),
+        "emulator": (keys(EmulatorNodeConfig), "plant_emulator.config.EmulatorNodeConfig"),
         "faults": (keys(FaultsTable), "hil.faults.nodebus"),
         "bus": (keys(BusFileConfig), "hil.busnode.BusFileConfig"),
         "fuzz": (keys(FuzzConfig), "hil.faults.fuzzconfig.FuzzConfig"),

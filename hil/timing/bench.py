@@ -89,7 +89,8 @@ def bench_lockstep_virtual(seconds: float = 60.0, seed: int = 0) -> dict[str, fl
 
     from firmware.node import FirmwareNode, NodeConfig
     from hil.scenario import controller_config, get_scenario, plant_config
-    from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+    from plant_emulator.config import EmulatorNodeConfig
+    from plant_emulator.node import EmulatorNode
 
     ch = f"bench-{uuid.uuid4()}"
     sc = get_scenario("paper", seconds=seconds)

@@ -16,7 +16,8 @@ from firmware.faults import Fault
 from firmware.node import FirmwareNode, NodeConfig
 from hil.scenario import controller_config, get_scenario, plant_config
 from hil.trial import pose_error_norm, run_trial
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 
 ROOT = Path(__file__).resolve().parents[2]

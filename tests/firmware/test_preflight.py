@@ -17,7 +17,8 @@ from firmware.core.controller import Controller
 from firmware.faults import Fault
 from firmware.node import FirmwareNode, NodeConfig
 from hil.scenario import controller_config, get_scenario, plant_config
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 from protocol import codec, frametable
 from protocol.hardware import HardwareProfile, load_profile

@@ -28,7 +28,8 @@ from plant_emulator.axis import (
     AXIS_ERROR_MOTOR_FAILED,
     CONTROLLER_ERROR_OVERSPEED,
 )
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 from protocol import codec, frametable
 from protocol.configtools import ConfigError

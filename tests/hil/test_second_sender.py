@@ -35,7 +35,8 @@ from firmware.faults import Fault
 from hil.launcher import RunOptions, run_hil
 from hil.launcher.canlog import log_frames
 from hil.scenario import get_scenario, plant_config
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 from protocol import codec, framekinds, frametable, telemetry
 from protocol.bus import open_bus

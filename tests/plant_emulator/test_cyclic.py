@@ -22,8 +22,9 @@ import pytest
 
 from hil.cli import main
 from hil.scenario import get_scenario, plant_config
+from plant_emulator.config import EmulatorNodeConfig
 from plant_emulator.cyclic import RATE_MS_MAX, Periodic
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 from protocol import frametable
 from protocol.configtools import ConfigError

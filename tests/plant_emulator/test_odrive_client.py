@@ -17,7 +17,8 @@ import pytest
 
 from hil.scenario import get_scenario, plant_config
 from plant_emulator.cansimple import ODRIVE_COMMANDS, odrive_frame
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 
 # ODrive's CANSimple command ids, as its documentation lists them

@@ -15,8 +15,9 @@ import pytest
 from support import msg, vbus
 
 from hil.scenario import get_scenario, plant_config, with_fields
+from plant_emulator.config import EmulatorNodeConfig
 from plant_emulator.gearbox import Gearbox, battery
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 from protocol import codec, frametable
 from protocol.hardware import HardwareProfile, load_profile

@@ -20,7 +20,7 @@ import pytest
 
 from firmware.node import NodeConfig
 from hil.cli import main
-from plant_emulator.node import EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
 from protocol.configtools import ConfigError, from_mapping
 
 ROOT = Path(__file__).resolve().parents[3]

@@ -48,7 +48,7 @@ def test_every_key_has_a_row_under_its_table() -> None:
 
 
 def test_field_comments_are_read_from_the_source() -> None:
-    from plant_emulator.node import EmulatorNodeConfig
+    from plant_emulator.config import EmulatorNodeConfig
 
     c = field_comments(EmulatorNodeConfig)
     assert c["overspeed"].startswith("divergence guard [rad/s]: a wheel faster than this")

@@ -43,7 +43,8 @@ from hil.faults.faultybus import FaultyBus
 from hil.launcher import RunOptions, run_hil
 from hil.launcher.canlog import log_frames
 from hil.scenario import controller_config, get_scenario, plant_config
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 from protocol import codec, frametable
 from protocol.bus import EmbeddedBusServer

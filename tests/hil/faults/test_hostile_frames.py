@@ -21,7 +21,8 @@ from firmware.node import FirmwareNode, NodeConfig
 from hil.faults.fuzzframes import FrameFuzzer
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.axis import AXIS_ERROR_MOTOR_FAILED
-from plant_emulator.node import EmulatorNode, EmulatorNodeConfig
+from plant_emulator.config import EmulatorNodeConfig
+from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
 from protocol import codec, framekinds, frametable
 
