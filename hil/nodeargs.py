@@ -148,7 +148,7 @@ def renamed_key(table: dict[str, Any], where: str) -> str | None:
     if where == "emulator":
         from plant_emulator.cyclic import RENAMED_KEYS
     elif where == "node":
-        from firmware.node import RENAMED_KEYS
+        from firmware.nodeconfig import RENAMED_KEYS
     else:
         return None
     old = next((k for k in RENAMED_KEYS if k in table), None)

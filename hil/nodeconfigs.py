@@ -16,7 +16,7 @@ def controller_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any, An
     """(scenario, ControllerConfig, NodeConfig, hardware profile) of ``dualcan
     controller``: the file's tables, the command line winning, all checked."""
     from firmware.core.config import ControllerConfig
-    from firmware.node import NodeConfig, check_period_timeouts
+    from firmware.nodeconfig import NodeConfig, check_period_timeouts
     from protocol.configtools import replace_checked
 
     sc, ctrl_over = load_run_config(args.config, args.scenario, period=args.period)

@@ -12,7 +12,7 @@ Example::
     q3_scale = -0.5      # only with mode = "dual"
     torque_limit = 10.0   # at most the hardware profile's (12 N·m) where drives are involved
 
-    [node]               # the firmware node (firmware.node.NodeConfig)
+    [node]               # the firmware node (firmware.nodeconfig.NodeConfig)
     stale_periods = 5
 
     [emulator]           # the emulator node (plant_emulator.config.EmulatorNodeConfig)
@@ -99,7 +99,7 @@ def check_run_config(
     inject faults (``hil.faults.nodebus.check_faults_table``, then the spec's grammar).
     Otherwise a typo there would surface as a failed run. Returns the firmware's torque
     saturation [N·m] (None: none)."""
-    from firmware.node import NodeConfig, check_period_timeouts
+    from firmware.nodeconfig import NodeConfig, check_period_timeouts
     from hil.nodeargs import check_table, firmware_torque_limit
     from hil.scenario import controller_config, with_fields
     from plant_emulator.config import EmulatorNodeConfig

@@ -51,7 +51,7 @@ RUNS = "run, sim, montecarlo, jitter"
 def _tables() -> list[ConfigTable]:
     """Every table of a config file, in the order documented (imports wait till here)."""
     from firmware.core.config import ControllerConfig
-    from firmware.node import NodeConfig
+    from firmware.nodeconfig import NodeConfig
     from hil.busnode import BusFileConfig
     from hil.faults.fuzzconfig import FuzzConfig
     from hil.faults.nodebus import FaultsTable

@@ -19,7 +19,7 @@ from protocol.configtools import ConfigError
 def _schemas() -> dict[str, tuple[set[str], str]]:
     """table -> (the keys it knows, where they are documented)."""
     from firmware.core.config import ControllerConfig
-    from firmware.node import NodeConfig
+    from firmware.nodeconfig import NodeConfig
     from hil.busnode import BusFileConfig
     from hil.faults.fuzzconfig import FuzzConfig
     from hil.faults.nodebus import FaultsTable
@@ -32,7 +32,7 @@ def _schemas() -> dict[str, tuple[set[str], str]]:
     return {
         "scenario": (keys(Scenario) | {"name"}, "hil.scenario.Scenario"),
         "controller": (keys(ControllerConfig), "firmware.core.config.ControllerConfig"),
-        "node": (keys(NodeConfig), "firmware.node.NodeConfig"),
+        "node": (keys(NodeConfig), "firmware.nodeconfig.NodeConfig"),
         "emulator": (keys(EmulatorNodeConfig), "plant_emulator.config.EmulatorNodeConfig"),
         "faults": (keys(FaultsTable), "hil.faults.nodebus"),
         "bus": (keys(BusFileConfig), "hil.busnode.BusFileConfig"),

@@ -1,6 +1,6 @@
 """Lockstep replay (exact): one core step per new pair of estimates, torques bit for bit.
 
-As :meth:`firmware.node.FirmwareNode._run_lockstep`, a cycle runs when a new, valid
+As :meth:`firmware.loops.Loops._run_lockstep`, a cycle runs when a new, valid
 estimate of *both* axes has arrived (estimates that the node would drop, non-finite
 or out of range, do not count) after both axes' heartbeats confirmed closed loop
 (the drives' cyclic estimates while IDLE are no step's), on the newest values. The

@@ -192,7 +192,7 @@ def build_controller_config(st: Settings) -> ControllerConfig:
 
 def node_limits(config: str | None) -> dict[str, Any]:
     """Node ids and plausibility limits of the firmware node (``[node]`` table)."""
-    from firmware.node import NodeConfig
+    from firmware.nodeconfig import NodeConfig
     from hil.nodeargs import check_table
     from hil.runconfig import load_table
 

@@ -87,7 +87,8 @@ def bench_lockstep_virtual(seconds: float = 60.0, seed: int = 0) -> dict[str, fl
 
     import can
 
-    from firmware.node import FirmwareNode, NodeConfig
+    from firmware.node import FirmwareNode
+    from firmware.nodeconfig import NodeConfig
     from hil.scenario import controller_config, get_scenario, plant_config
     from plant_emulator.config import EmulatorNodeConfig
     from plant_emulator.node import EmulatorNode

@@ -214,7 +214,7 @@ class ProbedNode(FirmwareNode):
 def measure_allocations() -> dict[str, Any]:
     """Run the node's realtime loop at T = 1 ms; traced memory after cycle 1000 and 11000."""
     from firmware.core.controller import Controller
-    from firmware.node import NodeConfig
+    from firmware.nodeconfig import NodeConfig
     from hil.scenario import controller_config, get_scenario
 
     ch = f"alloc-{uuid.uuid4()}"

@@ -13,7 +13,8 @@ from support import vbus
 from firmware.core.controller import Controller
 from firmware.core.reference import Reference
 from firmware.faults import Fault
-from firmware.node import FirmwareNode, NodeConfig
+from firmware.node import FirmwareNode
+from firmware.nodeconfig import NodeConfig
 from hil.scenario import controller_config, get_scenario, plant_config
 from hil.trial import pose_error_norm, run_trial
 from plant_emulator.config import EmulatorNodeConfig

@@ -15,7 +15,8 @@ from support import Sniffer, vbus
 
 from firmware.core.controller import Controller
 from firmware.faults import Fault
-from firmware.node import FirmwareNode, NodeConfig
+from firmware.node import FirmwareNode
+from firmware.nodeconfig import NodeConfig
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.config import EmulatorNodeConfig
 from plant_emulator.node import EmulatorNode

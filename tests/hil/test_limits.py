@@ -18,7 +18,7 @@ from support import msg, vbus
 
 from firmware.core.config import MODES, ControllerConfig, EstimatorConfig
 from firmware.core.controller import Controller
-from firmware.node import NodeConfig
+from firmware.nodeconfig import NodeConfig
 from hil.cli import main
 from hil.nodeargs import check_table
 from hil.runconfig import load_table
@@ -313,7 +313,7 @@ def test_the_resulting_stale_limit_is_bounded(capsys: pytest.CaptureFixture[str]
     err = capsys.readouterr().err
     assert code == 2 and "stale limit" in err and "ceiling" in err
     # 40 × 50 ms = 2 s is at the ceiling: accepted (checked without a bus)
-    from firmware.node import check_period_timeouts
+    from firmware.nodeconfig import check_period_timeouts
 
     assert check_period_timeouts(NodeConfig(stale_periods=40), 0.05) == pytest.approx(2.0)
 

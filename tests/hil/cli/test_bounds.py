@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware.node import NodeConfig
+from firmware.nodeconfig import NodeConfig
 from hil.cli import main
 from plant_emulator.config import EmulatorNodeConfig
 from protocol.configtools import ConfigError, from_mapping

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware.node import NodeConfig
+from firmware.nodeconfig import NodeConfig
 from hil.cli import main
 from protocol.configtools import ConfigError
 

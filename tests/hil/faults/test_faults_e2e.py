@@ -38,7 +38,8 @@ from support import Nodes, Sniffer, child_env, vbus
 
 from firmware.core.controller import Controller
 from firmware.faults import Fault
-from firmware.node import FirmwareNode, NodeConfig
+from firmware.node import FirmwareNode
+from firmware.nodeconfig import NodeConfig
 from hil.faults.faultybus import FaultyBus
 from hil.launcher import RunOptions, run_hil
 from hil.launcher.canlog import log_frames

@@ -17,7 +17,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from firmware.core.controller import Controller
-from firmware.node import FirmwareNode, NodeConfig
+from firmware.node import FirmwareNode
+from firmware.nodeconfig import NodeConfig
 from hil.faults.fuzzframes import FrameFuzzer
 from hil.scenario import controller_config, get_scenario, plant_config
 from plant_emulator.axis import AXIS_ERROR_MOTOR_FAILED
