@@ -13,7 +13,7 @@ import time
 from firmware.faults import Fault
 from firmware.nodestate import SIDE, StopError
 from firmware.preflight import describe_axis
-from firmware.sampling import REGULAR, control_instant, skip_to
+from firmware.sampling import REGULAR, skip_to
 from firmware.scheduler import FixedRateLoop
 from firmware.wire import WireEdge
 from protocol import frametable
@@ -123,10 +123,8 @@ class Loops(WireEdge):
         self.enc_used[0], self.enc_used[1] = self.enc_count[0], self.enc_count[1]
         self.used_digest[0], self.used_digest[1] = self.enc_digest[0], self.enc_digest[1]
         t0 = time.perf_counter_ns()
-        if self.cycles == self.cfg.inject_stall_at:
-            time.sleep(self.cfg.inject_stall_s)
         pos, vel, w = self.enc_pos, self.enc_vel, self.units.wheel
-        tau = control_instant(ctrl, reason, w(pos[0]), w(pos[1]), w(vel[0]), w(vel[1]))
+        tau = self.core_instant(ctrl, reason, w(pos[0]), w(pos[1]), w(vel[0]), w(vel[1]))
         t1 = time.perf_counter_ns()
         if ctrl.fault is not None:
             raise StopError(Fault.NON_FINITE, f"core fault: {ctrl.fault}")

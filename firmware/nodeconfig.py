@@ -46,8 +46,6 @@ class NodeConfig:
     then, more under load (docs/timing.md); on a real board set it to 0. ``max_speed``
     [turns/s] and ``max_position`` [turns] bound plausible encoder values, in the wire's
     units (the motor shaft's, with a hardware profile).
-    ``inject_stall_at``/``inject_stall_s`` put a sleep into the core step of one cycle: a
-    test hook for the timing machinery.
     """
 
     clock: Clock = "lockstep"
@@ -95,8 +93,6 @@ class NodeConfig:
     regular_tolerance: float = DEFAULT_TOLERANCE
     #: pre-flight: how long to wait for the replies to each request [s] (ceiling 5 s)
     preflight_timeout: float = 1.0
-    inject_stall_at: int | None = None
-    inject_stall_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):

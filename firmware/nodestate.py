@@ -18,7 +18,7 @@ import numpy as np
 
 from firmware.faults import Fault
 from firmware.nodeconfig import NodeConfig, check_period_timeouts
-from firmware.sampling import CyclicFeedback, SamplingPolicy
+from firmware.sampling import CyclicFeedback, SamplingPolicy, control_instant
 from firmware.scheduler import FixedRateLoop
 from firmware.steplog import StepLog
 from protocol import framekinds, frametable
@@ -44,6 +44,8 @@ BAD_LENGTH, UNKNOWN_ID, NON_FINITE, OUT_OF_RANGE = range(4)
 PREFLIGHT_GETS = (frametable.CMD_GET_MOTOR_ERROR, frametable.CMD_GET_ENCODER_ERROR,
                   frametable.CMD_GET_BUS_VOLTAGE_CURRENT,
                   frametable.CMD_GET_ENCODER_ESTIMATES)  # fmt: skip
+#: the core's instant: (controller, reason, wheel pos right, left, vel right, left)
+CoreInstant = Callable[["Controller", int, float, float, float, float], tuple[float, float]]
 
 
 class StopError(Exception):
@@ -91,6 +93,9 @@ class NodeState:
             self.stale_limit = rt_stale_limit
         else:
             self.stale_limit = cfg.lockstep_timeout
+        #: the core's instant (firmware.sampling.control_instant): the one seam a test
+        #: harness may wrap from outside (``dualcan controller --inject-stall``)
+        self.core_instant: CoreInstant = control_instant
         self._alloc_frames()
         self._alloc_receive_state()
         self._alloc_records()

@@ -54,8 +54,6 @@ def _node_changes(args: argparse.Namespace, ncfg: Any, T: float) -> dict[str, ob
     if args.timing_out and not ncfg.record_capacity:
         secs = args.seconds or 600.0
         changes["record_capacity"] = check_record_rows(round(secs / T) + 16, "--seconds/--period")
-    if args.inject_stall:
-        changes["inject_stall_at"], changes["inject_stall_s"] = args.inject_stall
     return changes
 
 

@@ -27,6 +27,7 @@ import re
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -185,6 +186,23 @@ def cycle_stall(text: str) -> tuple[int, float]:
         raise argparse.ArgumentTypeError(
             f"expected CYCLE:DURATION, e.g. 20:5ms, got {text!r}"
         ) from None
+
+
+def stalled_instant(instant: Callable[..., Any], at: int, seconds: float) -> Callable[..., Any]:
+    """The firmware's core instant with the ``--inject-stall`` test hook around it: the
+    ``at``-th call (0-based: the cycle of that index) first sleeps ``seconds``, inside
+    the core's timed step. Wraps :attr:`firmware.nodestate.NodeState.core_instant` from
+    outside, so the production cycle carries no test hook."""
+    calls = 0
+
+    def stalled(*args: Any) -> Any:
+        nonlocal calls
+        if calls == at:
+            time.sleep(seconds)
+        calls += 1
+        return instant(*args)
+
+    return stalled
 
 
 def stall_arguments(p: argparse.ArgumentParser) -> None:

@@ -105,6 +105,10 @@ def run(args: argparse.Namespace) -> int:
     node = FirmwareNode(
         bus, Controller(ccfg), ncfg, StatusWriter(args.status_file, "controller"), hardware=hw
     )
+    if args.inject_stall:  # the timing machinery's test hook, wrapped around the core
+        from hil.stall import stalled_instant
+
+        node.core_instant = stalled_instant(node.core_instant, *args.inject_stall)
     if args.steps_out:
         from firmware.steplog import StepLog
 
@@ -139,7 +143,11 @@ def _step_log_rows(args: argparse.Namespace, T: float) -> int:
 def _save_outputs(args: argparse.Namespace, node: Any, T: float) -> None:
     """--summary, --timing-out and --steps-out, whatever ended the run."""
     if args.summary:
-        Path(args.summary).write_text(strictjson.dumps(node.summary()) + "\n")
+        summary = node.summary()
+        if args.inject_stall:  # what hil.timing.loop reads of the test hook
+            at, secs = args.inject_stall
+            summary["inject_stall"] = {"inject_stall_at": at, "inject_stall_s": secs}
+        Path(args.summary).write_text(strictjson.dumps(summary) + "\n")
     if args.timing_out:
         save_npz(args.timing_out, {"T": T, **node.timing_arrays()})
     if node.steps is not None:

@@ -152,7 +152,7 @@ def build_report(
         "sample_timeout_s": (ctl.get("config") or {}).get("sample_timeout")
         or min(opts.period / 4, 5e-3),
     }
-    report["injected_stall"] = injected_stall(z, ctl.get("config") or {})
+    report["injected_stall"] = injected_stall(z, ctl.get("inject_stall") or {})
     ct_window = None
     if ct is not None:
         start = int(loop["t0_ns"])
