@@ -16,7 +16,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from firmware.scheduler import FixedRateLoop, GcPolicy, LoopStats
+from firmware.looprecords import LoopStats
+from firmware.scheduler import FixedRateLoop, GcPolicy
 from hil.timing.compare import compare, to_json
 from hil.timing.cyclictest import (
     CYCLICTEST_MISSING,

@@ -7,7 +7,7 @@ compute and decide. Keys are documented in docs/timing.md. Definitions (all per
 executed cycle unless noted):
 
 - **lateness**: wake-up lateness ``wake − deadline`` of every start attempt, the
-  stalled ones included (:meth:`firmware.scheduler.CycleRecords.wake_lateness_ns`):
+  stalled ones included (:meth:`firmware.looprecords.CycleRecords.wake_lateness_ns`):
   what cyclictest samples. ``lateness_cycles``: executed cycles only (``< T``).
 - **core_compute**: the pure controller step (``Controller.step``), in the node.
 - **cycle_work**: the loop's ``compute_ns``, wake to end of cycle: drain, RTR

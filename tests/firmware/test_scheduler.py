@@ -21,7 +21,8 @@ import pytest
 from support import FakeClock
 
 from firmware import scheduler
-from firmware.scheduler import CycleRecords, FixedRateLoop
+from firmware.looprecords import CycleRecords
+from firmware.scheduler import FixedRateLoop
 
 MS = 1_000_000
 
