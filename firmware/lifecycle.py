@@ -1,10 +1,10 @@
 """The firmware node's life cycle: start-up into closed loop, and the safe stop.
 
-Its own room because it changes with the drives' state machine (docs/hardware.md
-"Start-up"): wait for both heartbeats, pre-flight, Set_Controller_Mode, zero torque,
-CLOSED_LOOP_CONTROL confirmed; and the one way every run ends: torques 0, axes IDLE,
-the fault on the status frame, Estop when IDLE is not acknowledged (or a second
-master is on the bus).
+Its own room because it changes with the drives' state machine (docs/hardware.md,
+"6. What the controller does on the bus"): wait for both heartbeats, pre-flight,
+Set_Controller_Mode, zero torque, CLOSED_LOOP_CONTROL confirmed; and the one way
+every run ends: torques 0, axes IDLE, the fault on the status frame, Estop when IDLE
+is not acknowledged (or a second master is on the bus).
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
 """The firmware node's pre-flight: what it checks of each axis before any torque.
 
 Its own room because it changes with what a careful engineer checks on a bench
-(docs/hardware.md "Pre-flight"): the latched axis, motor and encoder errors, the bus
-voltage against the profile, a finite encoder estimate, each by RTR with a bounded
-wait and a named refusal (exit 6); then the profile's Set_Limits.
+(docs/hardware.md, "6. What the controller does on the bus"): the latched axis,
+motor and encoder errors, the bus voltage against the profile, a finite encoder
+estimate, each by RTR with a bounded wait and a named refusal (exit 6); then the
+profile's Set_Limits.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """The firmware node's edge to the bus: receiving, sending, telemetry, instants.
 
 Its own room because it changes with the wire (CANSimple frames, their checks and
-counts, the telemetry and Controller_Instant frames of protocol.codec), as ODrive's
+counts, the telemetry and Controller_Instant frames; protocol.framekinds classifies,
+protocol.codec and protocol.telemetry encode and decode), as ODrive's
 ``communication/can/can_simple`` is the one place its protocol lives: a frame is
 classified, validated and stored (``handle``), or encoded into a preallocated message
 and sent; one master per identifier is watched here.
@@ -37,7 +38,7 @@ def _monotonic_ns_of(wall: float, now_wall: float) -> int:
 
 class WireEdge(NodeState):
     """The node's edge to the bus: every frame received is classified, checked and
-    stored here, every frame sent leaves from here (CANSimple, protocol.codec)."""
+    stored here, every frame sent leaves from here (CANSimple and the project's frames)."""
 
     # ================================================================ receiving
     # long because every kind's checks sit in one dispatch: the receive path of every
