@@ -1,4 +1,8 @@
-"""Package boundaries of DESIGN.md: firmware and plant_emulator never import each other."""
+"""Package boundaries of DESIGN.md and the sizes a reader can hold.
+
+firmware and plant_emulator never import each other, protocol imports neither; the
+rooms of hil/ import one way; no module of any package over 400 lines, no function
+over 60 without its written reason."""
 
 from __future__ import annotations
 
@@ -39,10 +43,20 @@ def test_package_imports_only_what_design_allows(package: str) -> None:
 
 
 @pytest.mark.parametrize(
-    ("package", "forbidden"), [("firmware", "plant_emulator"), ("plant_emulator", "firmware")]
+    ("package", "forbidden"),
+    [
+        ("firmware", "plant_emulator"),
+        ("plant_emulator", "firmware"),
+        ("protocol", "firmware"),
+        ("protocol", "plant_emulator"),
+        ("protocol", "hil"),
+    ],
 )
-def test_importing_a_node_package_does_not_load_the_other(package: str, forbidden: str) -> None:
-    """Dynamic check too: import every module of one package, the other is never loaded."""
+def test_importing_a_package_does_not_load_what_it_may_not_import(
+    package: str, forbidden: str
+) -> None:
+    """Dynamic check too: import every module of one package, the forbidden one is
+    never loaded (lazy imports and imports of imports included)."""
     mods = [
         ".".join(p.relative_to(ROOT).with_suffix("").parts)
         for p in (ROOT / package).rglob("*.py")
@@ -164,17 +178,32 @@ def _long_functions(path: Path) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("room", [*STUDIES, "shared", CLI])
-def test_modules_and_functions_of_hil_stay_readable(room: str) -> None:
-    """No module of hil/ over 400 lines; no function over 60 without its reason above it."""
+def _unreadable(files: list[Path]) -> list[str]:
+    """Modules over MAX_MODULE_LINES and functions over MAX_FUNCTION_LINES without reason."""
     bad = []
-    for f in sorted((ROOT / "hil").rglob("*.py")):
-        if _room(_module_of(f)) != room:
-            continue
+    for f in files:
         n = len(f.read_text().splitlines())
         if n > MAX_MODULE_LINES:
             bad.append(f"{f.relative_to(ROOT)}: {n} lines")
         bad += _long_functions(f)
+    return bad
+
+
+@pytest.mark.parametrize("room", [*STUDIES, "shared", CLI])
+def test_modules_and_functions_of_hil_stay_readable(room: str) -> None:
+    """No module of hil/ over 400 lines; no function over 60 without its reason above it."""
+    files = [f for f in sorted((ROOT / "hil").rglob("*.py")) if _room(_module_of(f)) == room]
+    assert files
+    bad = _unreadable(files)
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("package", sorted(ALLOWED))
+def test_modules_and_functions_of_the_node_packages_stay_readable(package: str) -> None:
+    """The same rule for firmware/, plant_emulator/ and protocol/."""
+    files = sorted((ROOT / package).rglob("*.py"))
+    assert files
+    bad = _unreadable(files)
     assert not bad, "\n".join(bad)
 
 
