@@ -158,9 +158,20 @@ def test_the_room_checker_has_teeth(tmp_path: Path) -> None:
 # ------------------------------------------------------------ sizes a reader can hold
 MAX_MODULE_LINES = 400
 MAX_FUNCTION_LINES = 60
-#: A function may be longer when the comment line right above it (or above its
-#: decorators) says why, starting with this.
+#: A function may be longer when the comment block right above it (or above its
+#: decorators) says why, in a line starting with this.
 LONG_REASON = "# long because"
+
+
+def _reason_above(lines: list[str], first: int) -> bool:
+    """A line of the comment block right above line ``first`` (1-based) starts with
+    LONG_REASON (the reason may run on over the lines below it)."""
+    i = first - 2
+    while i >= 0 and lines[i].strip().startswith("#"):
+        if lines[i].strip().startswith(LONG_REASON):
+            return True
+        i -= 1
+    return False
 
 
 def _long_functions(path: Path) -> list[str]:
@@ -172,8 +183,7 @@ def _long_functions(path: Path) -> list[str]:
             continue
         length = (node.end_lineno or node.lineno) - node.lineno + 1
         first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
-        above = lines[first - 2].strip() if first >= 2 else ""
-        if length > MAX_FUNCTION_LINES and not above.startswith(LONG_REASON):
+        if length > MAX_FUNCTION_LINES and not _reason_above(lines, first):
             out.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {length} lines")
     return out
 
@@ -214,6 +224,10 @@ def test_the_size_checker_has_teeth(tmp_path: Path) -> None:
     assert len(_long_functions_at(f)) == 1
     f.write_text(f"{LONG_REASON} it is a table\ndef long():\n{body}\n")
     assert _long_functions_at(f) == []
+    f.write_text(f"{LONG_REASON} it is a table,\n# read as one\ndef long():\n{body}\n")
+    assert _long_functions_at(f) == []  # a reason may take more than one line
+    f.write_text(f"{LONG_REASON} it is a table\n\ndef long():\n{body}\n")
+    assert len(_long_functions_at(f)) == 1  # ... right above it, not further up
 
 
 def _long_functions_at(path: Path) -> list[str]:
