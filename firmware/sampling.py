@@ -241,12 +241,22 @@ class SamplingPolicy:
         self._send_prev = send_ns
 
     def summary(self) -> dict[str, object]:
-        """Counts by reason, the learning intervals and the coasted instants."""
+        """Counts by reason, the learning intervals, the coasted instants, and the share
+        of instants on which the law ran on a regular sample (None before any)."""
         by = {r: int(n) for r, n in zip(INTERVAL_REASONS, self.counts)}
+        instants = int(self.counts.sum())
         return {
             "tolerance": self.tolerance,
             "by_reason": by,
+            "instants": instants,
             "learnt": by["regular"],
-            "not_learnt": int(self.counts.sum()) - by["regular"],
+            "not_learnt": instants - by["regular"],
             "coasted": by["stale-sample"],
+            "regular_share": regular_share(by["regular"], instants),
         }
+
+
+def regular_share(regular: int, instants: int) -> float | None:
+    """The share of instants whose interval was regular: the law ran on a fresh sample
+    T after the previous one and the estimator (12) learnt (None: no instant yet)."""
+    return regular / instants if instants > 0 else None

@@ -188,6 +188,10 @@ def _print_outcome(s: dict[str, Any]) -> None:
             f"emulator exit {procs['emulator']['returncode']}"
         )
     print(_saturation_line(s))
+    sm = s.get("sampling") or {}
+    if s["options"]["clock"] == "realtime" and sm.get("regular_share") is not None:
+        print(f"regular samples: {sm['regular']} of {sm['instants']} instants "
+              f"({100 * sm['regular_share']:.1f} %), coasted {sm['coasted']}")  # fmt: skip
     files = ("can.log", "summary.json", "path.png", "run.mcap")
     written = [f for f in files if (Path(out) / f).exists()]
     print(f"outputs: {out}/{', '.join(written)}")

@@ -145,6 +145,24 @@ def _add_bus_verdict(
         summary["fault"], summary["fault_reason"] = bus_fault
 
 
+def sampling_summary(clock: str, ctl: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The share of instants on which the law ran on a regular sample: the controller's
+    count in realtime (firmware/sampling.py); in lockstep every step is one interval of
+    exactly T on the simulated clock, so every executed step is regular."""
+    if not ctl:
+        return None
+    if clock == "lockstep":
+        n = int(ctl.get("cycles") or 0)
+        return {"instants": n, "regular": n, "regular_share": 1.0 if n else None,
+                "coasted": 0, "by": "lockstep: every step is one interval of T"}  # fmt: skip
+    iv = ctl.get("intervals") or {}
+    if not iv:
+        return None
+    return {"instants": iv.get("instants"), "regular": iv.get("learnt"),
+            "regular_share": iv.get("regular_share"), "coasted": iv.get("coasted"),
+            "by": "realtime: the controller's classification of each interval"}  # fmt: skip
+
+
 def _summary(
     opts: RunOptions,
     out: Path,
@@ -174,6 +192,7 @@ def _summary(
         "cycles": cycles,
         "wall_time_s": wall,
         "steps_per_second": (cycles / loop_s) if loop_s else None,
+        "sampling": sampling_summary(opts.clock, c.summary),
         "cost": truth["cost"] if truth else None,
         "cost_source": f"truth.npz (float64 true pose) on {truth['grid']}" if truth else None,
         "evaluation": {k: v for k, v in truth.items() if k != "pose"} if truth else None,

@@ -165,6 +165,24 @@ def work_adjusted_misses(lateness_ns: npt.ArrayLike, period_ns: int, work_ns: in
     return int(lost.sum())
 
 
+#: The share of instants on which the law must run on a regular sample: a loop that
+#: meets its deadlines but coasts or stops learning on more than 1 % of them does not
+#: control the robot as the paper's model (5) assumes (docs/timing.md, "Acceptance").
+REGULAR_SHARE_MIN = 0.99
+
+
+def regular_samples_rule(sampling: dict[str, Any] | None) -> dict[str, Any]:
+    """``{rule, ours, bound, holds}`` on the share of regular instants (None: the
+    controller reported no instants, e.g. it faulted before its loop)."""
+    share = None if sampling is None else sampling.get("regular_share")
+    return {
+        "rule": "share of instants on which the law ran on a regular sample >= 99 %",
+        "ours": share,
+        "bound": REGULAR_SHARE_MIN,
+        "holds": None if share is None else share >= REGULAR_SHARE_MIN,
+    }
+
+
 def _rule(text: str, value: int | None, bound: int | None) -> dict[str, Any]:
     holds = None if value is None or bound is None else value <= bound
     return {"rule": text, "ours": value, "bound": bound, "holds": holds}
@@ -205,6 +223,7 @@ def acceptance(
             ours,
             None if ct_work is None else ct_work + 1,
         ),
+        "regular_samples": regular_samples_rule(report.get("sampling")),
         "preferred": PREFERRED_RULE,
         "why": WHY_PREFERRED,
         "no_drift": bool(report["drift"]["on_grid"] and not report["drift"]["accumulates"]),
@@ -225,6 +244,10 @@ def failed_rules(acc: dict[str, Any]) -> list[str]:
         r = acc.get(key) or {}
         if r.get("holds") is False:
             out.append(f"{key}: {r['ours']}, the rule allows {r['bound']} ({r['rule']})")
+    r = acc.get("regular_samples") or {}
+    if r.get("holds") is False:
+        out.append(f"regular_samples: {100 * r['ours']:.1f} % of the instants, the rule asks "
+                   f">= {100 * r['bound']:.0f} % ({r['rule']})")  # fmt: skip
     if acc.get("no_drift") is False:
         out.append("no_drift (the deadlines left the grid or drift accumulates)")
     if acc.get("accounting_ok") is False:

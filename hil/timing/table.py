@@ -164,6 +164,13 @@ def _per_cycle(report: dict[str, Any]) -> list[str]:
         f"late samples (not within {ls['sample_timeout_s'] * 1e3:g} ms of the deadline): "
         f"{ls['count']} of {ls['of']} cycles"
     )
+    sm = report.get("sampling")
+    if sm is not None and sm["instants"]:
+        lines.append(
+            f"regular samples: {sm['regular']} of {sm['instants']} instants "
+            f"({100 * sm['regular_share']:.1f} %: the law ran on a fresh sample T after the "
+            f"last and the estimator learnt); coasted {sm['coasted']}"
+        )
     return lines
 
 
@@ -225,6 +232,11 @@ def _acceptance(report: dict[str, Any]) -> list[str]:
         verdict = {True: "PASS", False: "FAIL", None: "n/a"}[r["holds"]]
         pref = "  (preferred)" if key == acc["preferred"] else ""
         lines.append(f"  {key:<14} {r['rule']}: {r['ours']} <= {r['bound']}: {verdict}{pref}")
+    r = acc.get("regular_samples")
+    if r is not None:
+        share = "-" if r["ours"] is None else f"{100 * r['ours']:.1f} %"
+        verdict = {True: "PASS", False: "FAIL", None: "n/a"}[r["holds"]]
+        lines.append(f"  {'regular':<14} {r['rule']}: {share}: {verdict}")
     lines.append(
         f"  no drift: {'PASS' if acc['no_drift'] else 'FAIL'}; accounting: "
         f"{'PASS' if acc['accounting_ok'] else 'FAIL'}; p99 ratio {_ratio(acc['p99_ratio'])} "

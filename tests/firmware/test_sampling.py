@@ -317,3 +317,15 @@ def test_a_late_cyclic_estimate_makes_the_spacing_irregular(fake: FakeClock) -> 
     reasons, _ = cyclic_drive(fake, 9, T, T - 1_000_000, late={5: 3_400_000})
     assert reasons[5] == "irregular-spacing" and reasons[6] == "late-torque"
     assert reasons[:5] == ["first"] + ["regular"] * 4 and reasons[7:] == ["regular"] * 2
+
+
+def test_the_summary_states_the_share_of_regular_instants() -> None:
+    policy = SamplingPolicy(T, 0.25, 8)
+    assert policy.summary()["regular_share"] is None  # no instant yet
+    for k in range(4):  # first, then three regular intervals
+        policy.classify(k, k * T, True, k * T + RTT)
+        policy.sent(k * T + RTT + WORK)
+    policy.classify(4, 4 * T, False, 4 * T + WINDOW + 1)  # a late reply: coasts
+    s = policy.summary()
+    assert (s["instants"], s["learnt"], s["coasted"]) == (5, 3, 1)
+    assert s["regular_share"] == 3 / 5

@@ -15,6 +15,7 @@ import pytest
 import hil.plots
 from hil.cli import main
 from hil.framenames import frame_name, log_channel
+from hil.launcher.summary import sampling_summary
 from hil.plots import path_title, plot_path, worst_error
 from protocol import frametable
 
@@ -58,6 +59,19 @@ def test_realtime_run_names_its_frames_and_channel(tmp_path: Path) -> None:
     channels = {line.split()[1] for line in (out / "can.log").read_text().splitlines()}
     assert len(channels) == 1 and "vcan0" not in channels, channels
     assert channels.pop().endswith("/bus.sock")  # the default: the relay bus's socket
+    # the share of regular instants is the controller's own count of its intervals
+    sm, iv = s["sampling"], s["controller"]["intervals"]
+    assert sm["instants"] == s["cycles"] == sum(iv["by_reason"].values())
+    assert sm["regular"] == iv["by_reason"]["regular"]
+    assert sm["regular_share"] == sm["regular"] / sm["instants"]
+
+
+def test_a_lockstep_step_is_regular_by_construction() -> None:
+    sm = sampling_summary("lockstep", {"cycles": 400, "intervals": None})
+    assert sm is not None
+    assert (sm["instants"], sm["regular"], sm["regular_share"]) == (400, 400, 1.0)
+    assert sampling_summary("realtime", {"cycles": 3, "intervals": None}) is None
+    assert sampling_summary("lockstep", None) is None
 
 
 def test_worst_error_is_the_largest_distance() -> None:

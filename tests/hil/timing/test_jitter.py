@@ -48,6 +48,9 @@ def _common_report_checks(out: Path, rep: dict[str, Any]) -> None:
     assert acc["ok"], acc["checks"]
     assert acc["deadlines_elapsed"] == acc["cycles"] + acc["skipped"]
     assert acc["misses"] == acc["missed_cycles"] + acc["skipped"]
+    sm = rep["sampling"]  # every executed cycle is one classified instant
+    assert sm["instants"] == acc["cycles"] == sum(sm["by_reason"].values())
+    assert rep["acceptance"]["regular_samples"]["ours"] == sm["regular"] / sm["instants"]
     assert rep["drift"]["on_grid"] and rep["drift"]["grid_error_max_ns"] == 0
     with np.load(out / "timing.npz") as z:
         lateness = z["loop_lateness_ns"]
@@ -104,7 +107,11 @@ def test_cli_injected_stall_shows_as_miss_and_compute_without_cyclictest(tmp_pat
                  "--cyclictest-binary", str(tmp_path / "no" / "cyclictest"), "--out", str(out),
                  "--no-progress")  # fmt: skip
     rep = json.loads((out / "jitter.json").read_text())
-    assert r.returncode == 0 or rep["run"]["fault"], r.stdout + r.stderr
+    # no cyclictest: the comparisons have no verdict; the share of regular samples
+    # still has one (at 2 ms with a 5-ms stall, under load, it may fail: exit 1, named)
+    failed = failed_rules(rep["acceptance"])
+    assert r.returncode == (1 if failed else 0) or rep["run"]["fault"], r.stdout + r.stderr
+    assert all(f.startswith("regular_samples") for f in failed), failed
     _common_report_checks(out, rep)
     inj = rep["injected_stall"]
     assert inj["recorded"] and inj["cycle"] == 20, inj

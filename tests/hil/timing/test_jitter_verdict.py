@@ -68,3 +68,15 @@ def test_the_lateness_panel_says_ours_busy_waits_and_cyclictest_sleeps() -> None
     assert "not like with like" not in ax.get_title()
     assert any(x.startswith("ours: pure sleep") for x in
                (t.get_text() for t in ax.get_legend().get_texts()))  # fmt: skip
+
+
+def test_a_loop_that_coasts_on_more_than_one_instant_in_a_hundred_fails(capsys) -> None:
+    from hil.timing.compare import regular_samples_rule
+
+    assert regular_samples_rule({"regular_share": 0.995})["holds"] is True
+    assert regular_samples_rule({"regular_share": 0.99})["holds"] is True
+    assert regular_samples_rule(None)["holds"] is None  # no instants: no verdict
+    acc = _acceptance(regular_samples=regular_samples_rule({"regular_share": 0.9231}))
+    assert failed_rules(acc) and failed_rules(acc)[0].startswith("regular_samples: 92.3 %")
+    assert _acceptance_code({"acceptance": acc}) == 1
+    assert "regular_samples" in capsys.readouterr().err
