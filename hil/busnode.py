@@ -27,10 +27,19 @@ class BusFileConfig:
     host: str = DEFAULT_HOST  #: address to listen on (anything but loopback exposes the robot)
     port: int = DEFAULT_PORT  #: TCP port (0: any free port, printed)
     channel: str = DEFAULT_CHANNEL  #: name of the server's python-can virtual channel
+    #: the relay's modelled CAN wire: 125k, 250k, 500k or 1M (none: frames forwarded at once)
+    bitrate: str | int | None = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"port: expected 0..65535 (0 = a free port), got {self.port!r}")
+        if self.bitrate is not None:
+            from protocol.busload import parse_bitrate
+
+            try:
+                parse_bitrate(self.bitrate)
+            except ValueError as exc:
+                raise ConfigError(f"bitrate: {exc}") from None
 
 
 def apply_bus_config(args: argparse.Namespace) -> None:
@@ -64,6 +73,20 @@ def apply_bus_config(args: argparse.Namespace) -> None:
     for name in ("host", "port", "channel"):
         if getattr(args, name) is None:
             setattr(args, name, getattr(cfg, name))
+    _apply_bitrate(args, cfg)
+
+
+def _apply_bitrate(args: argparse.Namespace, cfg: BusFileConfig) -> None:
+    """``--bitrate`` (else ``[bus] bitrate``) and ``--load-file``: the relay's wire only."""
+    from protocol.busload import parse_bitrate
+
+    if args.bitrate is None and cfg.bitrate is not None:
+        args.bitrate = parse_bitrate(cfg.bitrate)
+    if args.interface != RELAY and (args.bitrate is not None or args.load_file is not None):
+        raise ConfigError(f"--bitrate and --load-file are for --interface {RELAY} (the relay "
+                          "models the wire; python-can-remote forwards at once)")  # fmt: skip
+    if args.load_file is not None and args.bitrate is None:
+        raise ConfigError("--load-file needs --bitrate (it is the report of the modelled wire)")
 
 
 def _check_served(interface: str, channel: str | None) -> None:
@@ -96,12 +119,21 @@ def exposure_warning(args: argparse.Namespace) -> str | None:
 class RelayServer:
     """The relay served in a thread, with the few members ``dualcan bus`` uses."""
 
-    def __init__(self, path: str, log: Path | None) -> None:
+    def __init__(
+        self, path: str, log: Path | None, bitrate: int | None = None, load_file: Path | None = None
+    ) -> None:
         from protocol.relay import Relay
 
         # the log's channel field is the bus used, one token (as hil.framenames.log_channel,
         # which would import python-can into this process)
-        self.relay = Relay(path, log_path=log, log_channel="".join(path.split()) or RELAY)
+        kw: dict[str, Any] = {"log_path": log, "log_channel": "".join(path.split()) or RELAY}
+        if bitrate is None:
+            self.relay = Relay(path, **kw)
+        else:
+            from protocol.arbitration import ArbitratedRelay
+
+            self.relay = ArbitratedRelay(path, bitrate, **kw)
+        self.load_file = load_file
 
     @property
     def clients(self) -> int:
@@ -119,12 +151,25 @@ class RelayServer:
         print(f"dualcan bus: relayed {r.frames} frames; {r.connections_total} clients, "
               f"{r.rejected} disconnected for invalid records; {r.dropped_total} frames lost "
               f"to full receive buffers; clients left: {r.left}", file=sys.stderr)  # fmt: skip
+        wire = getattr(r, "wire", None)
+        if wire is not None:
+            self._report_load(wire.report())
+
+    def _report_load(self, doc: dict[str, Any]) -> None:
+        """The wire's load said on stderr and written to ``--load-file``."""
+        from hil.bitrate import load_line, write_load
+
+        print(f"dualcan bus: {load_line(doc)}", file=sys.stderr)
+        if self.load_file is not None:
+            why = write_load(doc, self.load_file)
+            if why is not None:
+                print(f"{PROG}: warning: {why}", file=sys.stderr)
 
 
 def bus_server(args: argparse.Namespace) -> Any:
     """The server the options name (not started): the relay, or python-can-remote's."""
     if args.interface == RELAY:
-        return RelayServer(args.channel, args.log)
+        return RelayServer(args.channel, args.log, args.bitrate, args.load_file)
     from protocol.remoteserver import EmbeddedBusServer
 
     return EmbeddedBusServer(

@@ -213,9 +213,10 @@ class Relay:
         """Relay until :meth:`stop`; then close every client and remove the socket."""
         flush_due = time.monotonic() + self.flush_period
         poll, listen_fd, wake_fd = self._ep.poll, self._listener.fileno(), self._wake_r
+        wait = self.flush_period / 2
         try:
             while not self._stop:
-                for fd, _ev in poll(self.flush_period / 2):
+                for fd, _ev in poll(wait):
                     if fd == listen_fd:
                         self._accept()
                     elif fd == wake_fd:
@@ -225,9 +226,15 @@ class Relay:
                 if self._log is not None and time.monotonic() >= flush_due:
                     self._log.flush()
                     flush_due = time.monotonic() + self.flush_period
+                wait = self._woken()
         finally:
             self._drain()
             self._close()
+
+    def _woken(self) -> float:
+        """The poll timeout until the next wake-up (a relay with a wire hooks here:
+        :class:`protocol.arbitration.ArbitratedRelay`)."""
+        return self.flush_period / 2
 
     def _drain(self) -> None:
         """Relay (and log) what clients sent before the stop: nothing sent is lost."""
@@ -295,8 +302,10 @@ class Relay:
                 return
         # a peer that hung up is dropped when its queued records are read (recv → 0)
 
-    def _forward(self, sender: _Client, rec: memoryview) -> None:
-        ts = time.time()
+    def _forward(self, sender: _Client, rec: memoryview, ts: float | None = None) -> None:
+        """``rec`` (a view of the relay's buffer) to every client that takes it, stamped
+        now, or at ``ts`` (Unix seconds: when its last bit ended on a wire)."""
+        ts = time.time() if ts is None else ts
         _F64.pack_into(self._buf, TIMESTAMP_OFFSET, ts)
         arb = int.from_bytes(rec[4:8], "little")
         ext = bool(rec[1] & 1)

@@ -58,7 +58,8 @@ def _linger(text: str) -> float:
 # long because one add_argument per option, in --help order
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_argument(
-        parser, "TOML with a [bus] table: host, port, channel (docs/config.md; default: none)"
+        parser,
+        "TOML with a [bus] table: host, port, channel, bitrate (docs/config.md; default: none)",
     )
     parser.add_argument(
         "--interface",
@@ -73,6 +74,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help=f"with {RELAY}: write every frame to FILE (candump -L lines, flushed every 0.5 s; "
         "default: no log)",
+    )
+    from hil.bitrate import add_bitrate_argument
+
+    add_bitrate_argument(parser)
+    parser.add_argument(
+        "--load-file",
+        type=Path,
+        metavar="FILE",
+        help="with --bitrate: on exit write the wire's load (JSON: bit rate, busy time, load, "
+        "frames and bits per id, waits for the bus) to FILE (default: only said on stderr)",
     )
     parser.add_argument(
         "--host",

@@ -111,6 +111,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_faults_argument(p, "faults on the controller's bus (docs/faults.md; default: none)")
     add_torque_limit_argument(p, metavar="NM")
     add_hardware_argument(p, drive_facing=True)
+    from hil.bitrate import add_bitrate_argument
+
+    add_bitrate_argument(p)
 
 
 def _add_loop_group(p: argparse.ArgumentParser) -> None:
@@ -231,6 +234,10 @@ def _check(args: argparse.Namespace) -> int:
     from hil.nodeargs import check_bus_arguments
 
     check_bus_arguments(args)
+    from hil.bitrate import check_bitrate_bus, config_bitrate
+
+    args.bitrate = config_bitrate(args)
+    check_bitrate_bus(args.bitrate, args.interface, args.channel)
     return 0
 
 
@@ -261,4 +268,5 @@ def _options(args: argparse.Namespace) -> JitterOptions:
         cyclictest_cpu=args.cyclictest_cpu,
         plot=not args.no_plot,
         progress=not args.no_progress,
+        bitrate=args.bitrate,
     )

@@ -69,6 +69,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--no-mcap", action="store_true", help="no per-step record and no run.mcap recording"
     )
     add_live_argument(p)
+    from hil.bitrate import add_bitrate_argument
+
+    add_bitrate_argument(p)
 
 
 def _saturation_line(s: dict[str, object]) -> str:
@@ -122,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
     from hil.nodeargs import check_bus_arguments
 
     check_bus_arguments(args)
+    from hil.bitrate import check_bitrate_bus, config_bitrate
+
+    args.bitrate = config_bitrate(args)
+    check_bitrate_bus(args.bitrate, args.interface, args.channel)
     check_status_file(args.status_file, "run")
     opts = _run_options(args, sc.seconds, limit)
     print(drive_limits_line(hw))
@@ -165,6 +172,7 @@ def _run_options(args: argparse.Namespace, seconds: float, limit: float | None) 
         live=live_port(args.live),
         recording=not args.no_mcap,
         stall=args.stall,
+        bitrate=args.bitrate,
     )
 
 
@@ -192,6 +200,9 @@ def _print_outcome(s: dict[str, Any]) -> None:
     if s["options"]["clock"] == "realtime" and sm.get("regular_share") is not None:
         print(f"regular samples: {sm['regular']} of {sm['instants']} instants "
               f"({100 * sm['regular_share']:.1f} %), coasted {sm['coasted']}")  # fmt: skip
+    from hil.bitrate import load_line
+
+    print(load_line(s.get("bus_load")))
     files = ("can.log", "summary.json", "path.png", "run.mcap")
     written = [f for f in files if (Path(out) / f).exists()]
     print(f"outputs: {out}/{', '.join(written)}")

@@ -124,7 +124,7 @@ def _run(
             sup.found.safety["can_log_error"] = progress.error  # can.log ends at that moment
         if live is not None:
             terminate(live, 3.0)
-        bus.close()
+        bus.close(out)
         finish_recorder(recorder)  # can.log is complete
     wall = time.monotonic() - t_wall0
     code, summary = write_outputs(opts, out, sc, n_steps, (ctl, emu), wall, sup.found)

@@ -19,6 +19,7 @@ from typing import Any
 import can
 
 from hil import lifeline
+from hil.bitrate import LOAD_FILE, write_load
 from hil.framenames import log_channel
 from hil.launcher.options import RunOptions
 from hil.launcher.processes import child_env, terminate
@@ -34,16 +35,19 @@ def embedded_kind(opts: RunOptions) -> str | None:
 
 
 def start_bus_process(
-    out: Path, kind: str, timeout: float = 20.0
+    out: Path, kind: str, timeout: float = 20.0, bitrate: int | None = None
 ) -> tuple[subprocess.Popen[bytes], str, Path | None]:
     """``dualcan bus`` as a child; returns it, the channel it printed (socket path or URL)
-    and the private socket directory to remove afterwards (relay only)."""
+    and the private socket directory to remove afterwards (relay only). ``bitrate``:
+    the relay's wire, its report in ``bus_load.json``."""
     sockdir: Path | None = None
     cmd = [sys.executable, "-m", "hil", "bus"]
     if kind == RELAY:  # a private 0700 directory: only this user joins this run's bus
         sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
         cmd += ["--interface", RELAY, "--channel", str(sockdir / "bus.sock"), "--remove-dir"]
         cmd += ["--log", str(out / "can.log")]
+        if bitrate is not None:
+            cmd += ["--bitrate", str(bitrate), "--load-file", str(out / LOAD_FILE)]
     else:
         cmd += ["--interface", "remote", "--port", "0"]
     cmd += ["--linger", f"{lifeline.BUS_LINGER:g}"]  # it outlives a killed launcher's nodes
@@ -122,9 +126,13 @@ class RunBus:
             self.writer.stop()
         self.log_bus.shutdown()
 
-    def close(self) -> None:
+    def close(self, out: Path | None = None) -> None:
+        """Stop the bus; a wire served here leaves its report in ``out``/bus_load.json."""
         if self.thread_server is not None:
             self.thread_server.stop()
+            wire = getattr(self.thread_server, "wire", None)
+            if wire is not None and out is not None:
+                write_load(wire.report(), out / LOAD_FILE)
         if self.process is not None:
             terminate(self.process, 3.0)
         if self.sockdir is not None:
@@ -134,6 +142,8 @@ class RunBus:
 def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
     """Start the embedded bus if the options ask for it, and join it."""
     kind = embedded_kind(opts)
+    if opts.bitrate is not None and kind != RELAY:  # the CLI said so (check_bitrate_bus)
+        raise ValueError("a bit rate is the embedded relay bus's")
     log_path = out / "can.log"
     progress_only = framekinds.acceptance_filters(list(PROGRESS_IDS))
 
@@ -141,17 +151,15 @@ def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
         return can.CanutilsLogWriter(str(log_path), channel=log_channel(iface, chan))
 
     if kind is not None and opts.bus_process:
-        proc, chan, sockdir = start_bus_process(out, kind)
+        proc, chan, sockdir = start_bus_process(out, kind, bitrate=opts.bitrate)
         if kind == RELAY:  # the relay writes can.log; we follow only the progress frames
             return RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
                           process=proc, sockdir=sockdir)  # fmt: skip
         return RunBus(kind, chan, open_bus("remote", chan), writer(kind, chan), process=proc)
     if kind == RELAY:  # in a thread of this process
-        from protocol.relay import Relay
-
         sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
         path = sockdir / "bus.sock"
-        relay = Relay(path, log_path=log_path, log_channel=log_channel(RELAY, str(path)))
+        relay = _thread_relay(path, log_path, opts.bitrate)
         chan = str(relay.start().path)
         return RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
                       thread_server=relay, sockdir=sockdir)  # fmt: skip
@@ -164,3 +172,15 @@ def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
         return RunBus(kind, url, log_bus, writer(kind, url), thread_server=server)
     iface, chan, _src = resolve_bus(opts.interface, opts.channel)
     return RunBus(iface, str(chan or ""), open_bus(iface, chan), writer(iface, str(chan or "")))
+
+
+def _thread_relay(path: Path, log_path: Path, bitrate: int | None) -> Any:
+    """The relay to serve in a thread here, with the wire of ``bitrate`` if given."""
+    from protocol.relay import Relay
+
+    kw: dict[str, Any] = {"log_path": log_path, "log_channel": log_channel(RELAY, str(path))}
+    if bitrate is None:
+        return Relay(path, **kw)
+    from protocol.arbitration import ArbitratedRelay
+
+    return ArbitratedRelay(path, bitrate, **kw)

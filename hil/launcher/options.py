@@ -42,6 +42,8 @@ class RunOptions:
     live: int | None = None  #: serve the live view on this port (0: any), hil.recording.live
     recording: bool = True  #: the per-step record and run.mcap (hil.recording.writer)
     stall: StallPlan | None = None  #: freeze a node process (hil/stall.py)
+    #: the embedded relay's modelled CAN wire [bit/s] (hil/bitrate.py; None: no wire)
+    bitrate: int | None = None
 
 
 def default_out(opts: RunOptions) -> Path:

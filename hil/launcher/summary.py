@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware.faults import Fault
+from hil.bitrate import bus_load_section
 from hil.grid import evaluate_truth, reference_path
 from hil.launcher.canlog import describe_torque_verdict, log_frames, torque_verdict
 from hil.launcher.options import RunOptions
@@ -206,6 +207,7 @@ def _summary(
         "died_first": found.died_first,
         "safety": found.safety or {},
         "frames": {"total": frames["total"], "by_kind": frames["by_kind"]},
+        "bus_load": bus_load_section(out, opts.bitrate),  #: the wire's (hil/bitrate.py)
         "processes": {
             k: {
                 "pid": v.pid,

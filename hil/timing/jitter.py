@@ -144,6 +144,7 @@ def _run_options(opts: JitterOptions, out: Path) -> RunOptions:
         faults=opts.faults,
         config=opts.config,
         progress=opts.progress,
+        bitrate=opts.bitrate,
         extra_controller=tuple(_controller_flags(opts)),
         extra_emulator=(
             "--timing-out",

@@ -32,3 +32,4 @@ class JitterOptions:
     cyclictest_cpu: int | None = None
     plot: bool = True
     progress: bool = False
+    bitrate: int | None = None  #: the embedded relay's modelled wire [bit/s] (None: none)

@@ -82,6 +82,7 @@ REPORT_KEYS = (
     "host",
     "options",
     "run",
+    "bus_load",
     "realtime",
     "loop",
     "accounting",
@@ -201,11 +202,13 @@ def _head(
             "emulator": (summary.get("processes") or {}).get("emulator"),
             "fault": ctl.get("fault"),
             "bus": "embedded relay (Unix socket)"
+            + (f", a CAN wire at {opts.bitrate // 1000} kbit/s" if opts.bitrate else "")
             if opts.interface in (None, "dualcan") and opts.channel is None
             else "embedded python-can-remote on 127.0.0.1"
             if opts.interface == "remote" and opts.channel is None
             else f"{opts.interface or 'auto'}:{opts.channel or ''}",
         },
+        "bus_load": summary.get("bus_load"),  #: the run's (hil/bitrate.py)
         "files": {
             "json": str(out / "jitter.json"),
             "timing": str(out / "timing.npz"),

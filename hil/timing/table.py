@@ -128,6 +128,9 @@ def format_report(report: dict[str, Any]) -> str:
     lines += _per_cycle(report)
     lines.append("")
     lines += _counts(report)
+    from hil.bitrate import load_line
+
+    lines.append(load_line(report.get("bus_load")))
     lines += _acceptance(report)
     ct = report["cyclictest"]
     if not ct["present"]:

@@ -1,0 +1,161 @@
+"""The relay bus's bit rate as the commands take it (``--bitrate``, ``[bus] bitrate``) and
+the ``bus_load`` section of a run's summary.
+
+With a bit rate the relay serialises frames on a modelled wire
+(:mod:`protocol.arbitration`) and writes what it carried to ``bus_load.json`` in the
+run's folder; without one, the same account is made from ``can.log`` at a nominal
+1 Mbit/s: the load the run's traffic would have put on such a bus, its frames timed by
+the relay's clock, not queued (``source`` says which).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Final
+
+from protocol.busload import BITRATES, LoadAccount, parse_bitrate
+from protocol.configtools import ConfigError
+
+#: the rate a run without a bit rate is accounted at, from its CAN log
+NOMINAL_BITRATE: Final = 1_000_000
+LOAD_FILE: Final = "bus_load.json"
+_FLAGS_RTR, _FLAGS_EXT, _FLAGS_ERR, _FLAGS_FD = 2, 1, 4, 8
+
+
+def bitrate(text: str) -> int:
+    """argparse type of ``--bitrate``: 125k, 250k, 500k or 1M (or the same in bit/s)."""
+    try:
+        return parse_bitrate(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_bitrate_argument(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--bitrate RATE``: the embedded relay bus's modelled wire (default: none)."""
+    p.add_argument(
+        "--bitrate",
+        type=bitrate,
+        metavar="RATE",
+        help=f"give the embedded relay bus a CAN 2.0 wire at RATE ({', '.join(BITRATES)}): "
+        "frames go one at a time, lowest identifier first, each for its stuffed length, "
+        "and reach their readers at their last bit (docs/timing.md, \"The wire's own "
+        'timing"; default: none, every frame forwarded at once)',
+    )
+
+
+def config_bitrate(args: argparse.Namespace) -> int | None:
+    """``--bitrate``, else the config file's ``[bus] bitrate``, else None."""
+    if getattr(args, "bitrate", None) is not None:
+        return int(args.bitrate)
+    path = getattr(args, "config", None)
+    if not path:
+        return None
+    from hil.busnode import BusFileConfig
+    from hil.runconfig import load_table
+    from protocol.configtools import from_mapping
+
+    cfg = from_mapping(BusFileConfig, load_table(path, "bus"), "bus")
+    return None if cfg.bitrate is None else parse_bitrate(cfg.bitrate)
+
+
+def check_bitrate_bus(rate: int | None, interface: str | None, channel: str | None) -> None:
+    """A bit rate is the embedded relay's: not for a bus given by name (exit 2)."""
+    if rate is not None and (channel is not None or interface not in (None, "dualcan")):
+        raise ConfigError(
+            "--bitrate is for the embedded relay bus (no --interface/--channel): a real or "
+            "another bus has its own bit timing"
+        )
+
+
+def bus_load_section(out: Path, rate: int | None) -> dict[str, Any] | None:
+    """The run's ``bus_load``: the relay wire's report (``bus_load.json``) with a bit
+    rate; without one, the would-be load at :data:`NOMINAL_BITRATE` from ``can.log``;
+    None with no log."""
+    if rate is not None:
+        try:
+            doc: dict[str, Any] = json.loads((out / LOAD_FILE).read_text())
+            return doc
+        except (OSError, ValueError) as exc:
+            return {"bitrate": rate, "load": None, "reason": f"no report of the wire: {exc}"}
+    try:
+        return log_load(out / "can.log", NOMINAL_BITRATE)
+    except OSError:
+        return None
+
+
+def log_load(path: Path, rate: int) -> dict[str, Any]:
+    """The account of the frames of a candump log at ``rate``: each frame ended at its
+    timestamp and began its length earlier (a bus without a wire did not queue them)."""
+    acc = LoadAccount(rate)
+    with open(path, encoding="ascii", errors="replace") as f:
+        for line in f:
+            parsed = _frame_of_line(line)
+            if parsed is None:
+                continue
+            ts, arb, flags, dlc, data = parsed
+            bits = acc.bits_of(arb, flags, dlc, data)
+            acc.add(arb, flags, bits, ts - acc.seconds(bits), ts)
+    return acc.report(
+        f"can.log at a nominal {rate // 1000} kbit/s (no --bitrate: what this traffic "
+        "would load such a bus with, not queued)"
+    )
+
+
+def _frame_of_line(line: str) -> tuple[float, int, int, int, bytes] | None:
+    """(timestamp, id, relay flags, DLC, data) of one ``candump -L`` line, or None."""
+    parts = line.split()
+    if len(parts) < 3 or not parts[0].startswith("("):
+        return None
+    try:
+        ts = float(parts[0].strip("()"))
+        ident, _, data = parts[2].partition("#")
+        arb = int(ident, 16)
+    except ValueError:
+        return None
+    flags = _FLAGS_EXT if len(ident) > 3 else 0
+    if flags and arb & 0x20000000:  # CAN_ERR_FLAG: an error frame
+        return (ts, 0, _FLAGS_ERR, 0, b"") if math.isfinite(ts) else None
+    if data[:1] == "#":  # CAN FD: flags digit, then the payload
+        flags |= _FLAGS_FD
+        data = data[2:]
+    if data[:1] in ("R", "r"):
+        dlc = int(data[1:], 16) if data[1:2].isalnum() else 0
+        return ts, arb, flags | _FLAGS_RTR, dlc, b""
+    try:
+        payload = bytes.fromhex(data)
+    except ValueError:
+        return None
+    return ts, arb, flags, len(payload), payload
+
+
+def write_load(doc: dict[str, Any], path: Path) -> str | None:
+    """The wire's report written to ``path`` atomically; why not, if it could not be."""
+    from protocol import strictjson
+
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(strictjson.dumps(doc) + "\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        return f"cannot write {path}: {exc}"
+    return None
+
+
+def load_line(section: dict[str, Any] | None) -> str:
+    """``bus load 23.4 % of 1 Mbit/s (the relay's wire; 41 ids, waits p99 130 µs)``."""
+    if not section or section.get("load") is None:
+        why = (section or {}).get("reason", "no frames")
+        return f"bus load: not known ({why})"
+    name = section.get("bitrate_name", section.get("bitrate"))
+    text = f"bus load {100 * section['load']:.1f} % at {name}bit/s"
+    if "wait_p99_s" in section:
+        return (
+            f"{text} (the relay's wire: {section['frames']} frames, waits for the bus "
+            f"p50 {section['wait_p50_s'] * 1e6:.0f} / p99 {section['wait_p99_s'] * 1e6:.0f} "
+            f"/ max {section['wait_max_s'] * 1e6:.0f} µs, {section['tx_overflow']} refused)"
+        )
+    return f"{text} (would-be, from can.log: no --bitrate, frames not queued)"
