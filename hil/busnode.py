@@ -27,7 +27,9 @@ class BusFileConfig:
     host: str = DEFAULT_HOST  #: address to listen on (anything but loopback exposes the robot)
     port: int = DEFAULT_PORT  #: TCP port (0: any free port, printed)
     channel: str = DEFAULT_CHANNEL  #: name of the server's python-can virtual channel
-    #: the relay's modelled CAN wire: 125k, 250k, 500k or 1M (none: frames forwarded at once)
+    #: the embedded relay's CAN wire, "125k", "250k", "500k" or "1M" (or in bit/s): frames
+    #: serialised by identifier, each for its stuffed length (docs/timing.md); unset: none,
+    #: every frame forwarded at once. Read by dualcan run and jitter too (--bitrate wins)
     bitrate: str | int | None = None
 
     def __post_init__(self) -> None:

@@ -73,7 +73,8 @@ def _tables() -> list[ConfigTable]:
                     "The plant-emulator node. `clock` and `max_sim_seconds` are set by the "
                     "command line."),
         ConfigTable("faults", FaultsTable, "run, jitter, emulator, controller, fuzz"),
-        ConfigTable("bus", BusFileConfig, "bus", "Command-line flags win over the file."),
+        ConfigTable("bus", BusFileConfig, "bus; `bitrate` also run, jitter",
+                    "Command-line flags win over the file."),
         ConfigTable("fuzz", FuzzConfig, "fuzz", "Command-line options win over the file."),
     ]  # fmt: skip
 
