@@ -153,9 +153,11 @@ def load_line(section: dict[str, Any] | None) -> str:
     name = section.get("bitrate_name", section.get("bitrate"))
     text = f"bus load {100 * section['load']:.1f} % at {name}bit/s"
     if "wait_p99_s" in section:
+        us = {k: v * 1e6 for k, v in section.items() if k.endswith("_s")}
         return (
-            f"{text} (the relay's wire: {section['frames']} frames, waits for the bus "
-            f"p50 {section['wait_p50_s'] * 1e6:.0f} / p99 {section['wait_p99_s'] * 1e6:.0f} "
-            f"/ max {section['wait_max_s'] * 1e6:.0f} µs, {section['tx_overflow']} refused)"
+            f"{text} (the relay's wire: {section['frames']} frames; waits for the bus p50 "
+            f"{us['wait_p50_s']:.0f} / p99 {us['wait_p99_s']:.0f} / max {us['wait_max_s']:.0f} "
+            f"µs; handed on after their last bit p50 {us['handed_late_p50_s']:.0f} / p99 "
+            f"{us['handed_late_p99_s']:.0f} µs; {section['tx_overflow']} refused)"
         )
     return f"{text} (would-be, from can.log: no --bitrate, frames not queued)"

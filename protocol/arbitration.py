@@ -27,6 +27,7 @@ transmit queue is full refuses them.
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import os
 import select
@@ -58,6 +59,37 @@ class _Frame:
         self.start = self.end = 0.0
 
 
+class Durations:
+    """A histogram of durations [s]: exact zeros apart, then bins of ``WAIT_BIN_S``."""
+
+    def __init__(self) -> None:
+        self.zeros = 0
+        self.bins = [0] * WAIT_BINS  #: the last bin holds every longer one
+        self.max = 0.0
+
+    def add(self, d: float) -> None:
+        if d > 0:
+            self.bins[min(int(d / WAIT_BIN_S), WAIT_BINS - 1)] += 1
+            self.max = max(self.max, d)
+        else:
+            self.zeros += 1
+
+    def quantile(self, q: float) -> float:
+        """0 if that many were zero, else the upper edge of the bin it falls in."""
+        seen, total = self.zeros, self.zeros + sum(self.bins)
+        if seen >= q * total:
+            return 0.0
+        for i, n in enumerate(self.bins):
+            seen += n
+            if seen >= q * total:
+                return (i + 1) * WAIT_BIN_S
+        return WAIT_BINS * WAIT_BIN_S  # pragma: no cover - the last bin holds the rest
+
+    def summary(self, name: str) -> dict[str, float | int]:
+        return {f"{name}_nonzero": sum(self.bins), f"{name}_p50_s": self.quantile(0.5),
+                f"{name}_p99_s": self.quantile(0.99), f"{name}_max_s": self.max}  # fmt: skip
+
+
 class Wire:
     """One CAN wire at ``bitrate``: :meth:`offer` frames, :meth:`due` takes those whose
     last bit has ended by a time, :meth:`next_end` says when the next one ends."""
@@ -69,9 +101,9 @@ class Wire:
         self.on_wire: _Frame | None = None
         self.free_at = -math.inf  #: when the last frame's intermission ended
         self.overflow = 0  #: frames refused: their sender had QUEUE_MAX waiting
-        self.zero_waits = 0  #: frames that found the bus free
-        self.waited = [0] * WAIT_BINS  #: the others' time from arrival to start of frame
-        self.wait_max = 0.0
+        self.waits = Durations()  #: from a frame's arrival to its start of frame
+        #: from a frame's end to when the relay handed it on (the model's lag, the host's)
+        self.handed_late = Durations()
         self._seq = 0
 
     def offer(self, rec: bytes, sender: object, now: float) -> bool:
@@ -105,12 +137,7 @@ class Wire:
             del self.queues[id(win.sender)]
         win.start, win.end = t, t + self.account.seconds(win.bits)
         self.on_wire = win
-        wait = t - win.arrived
-        if wait > 0:
-            self.waited[min(int(wait / WAIT_BIN_S), WAIT_BINS - 1)] += 1
-        else:
-            self.zero_waits += 1
-        self.wait_max = max(self.wait_max, wait)
+        self.waits.add(t - win.arrived)
 
     def due(self, now: float) -> list[_Frame]:
         """The frames whose last bit ended by ``now``, in the order the wire carried
@@ -128,6 +155,7 @@ class Wire:
             self.on_wire, self.free_at = None, f.end
             self.account.add(int.from_bytes(f.rec[4:8], "little"), f.rec[1], f.bits,
                              f.start, f.end)  # fmt: skip
+            self.handed_late.add(now - f.end if math.isfinite(now) else 0.0)
             done.append(f)
 
     def next_end(self) -> float | None:
@@ -136,27 +164,12 @@ class Wire:
             self._start_next()
         return None if self.on_wire is None else self.on_wire.end
 
-    def wait_quantile(self, q: float) -> float:
-        """The ``q`` quantile of the time frames waited for the bus [s]: 0 if as many
-        found it free, else the upper edge of its 10-µs bin."""
-        total = self.zero_waits + sum(self.waited)
-        seen = self.zero_waits
-        if seen >= q * total:
-            return 0.0
-        for i, n in enumerate(self.waited):
-            seen += n
-            if seen >= q * total:
-                return (i + 1) * WAIT_BIN_S
-        return WAIT_BINS * WAIT_BIN_S  # pragma: no cover - the last bin holds the rest
-
     def report(self) -> dict[str, Any]:
         """The account's ``bus_load`` section, with the waits and the overflow."""
         return self.account.report(
             "the relay's wire (frames serialised at the bit rate)",
-            waited_frames=sum(self.waited),
-            wait_p50_s=self.wait_quantile(0.5),
-            wait_p99_s=self.wait_quantile(0.99),
-            wait_max_s=self.wait_max,
+            **self.waits.summary("wait"),
+            **self.handed_late.summary("handed_late"),
             tx_overflow=self.overflow,
         )
 
@@ -171,6 +184,12 @@ class ArbitratedRelay(Relay):
         self._now = time.monotonic()  #: when the relay woke for the frames it reads
         self._fresh = True  #: no frame read yet in this wake-up
         self._wall = time.time() - time.monotonic()  #: monotonic → Unix seconds
+
+    def serve(self) -> None:
+        """The relay's loop, its timer wake-ups (a frame's end) with 1 µs of slack, not
+        Linux's default 50 µs: a frame is 47..135 µs at 1 Mbit/s."""
+        _tight_timer_slack()
+        super().serve()
 
     def _forward(self, sender: Any, rec: Any, ts: float | None = None) -> None:
         if ts is not None:  # a frame whose last bit has ended: to its readers
@@ -210,3 +229,13 @@ class ArbitratedRelay(Relay):
             self._hand_on(math.inf)
             if self.wire._seq == before:
                 return
+
+
+def _tight_timer_slack() -> None:
+    """``prctl(PR_SET_TIMERSLACK, 1000)`` for this thread (Linux; elsewhere nothing)."""
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        import ctypes
+        import ctypes.util
+
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, in ns

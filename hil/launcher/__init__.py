@@ -12,7 +12,9 @@ folder:
   On the embedded relay bus (the default) the relay process writes it itself; on any
   other bus a logger client here does (python-can's ``CanutilsLogWriter``);
 * ``summary.json``: cost, errors, timing, frame counts by kind (the firmware's RTR
-  requests as ``RTR_GET_ENCODER_ESTIMATES_RIGHT``/``_LEFT``), exit codes and reasons;
+  requests as ``RTR_GET_ENCODER_ESTIMATES_RIGHT``/``_LEFT``), the bus load
+  (``bus_load``: the relay wire's with ``bitrate``, else the would-be load at 1 Mbit/s
+  from ``can.log``: :mod:`hil.bitrate`), exit codes and reasons;
 * ``path.png``: reference (thin, on top) vs robot path, start, end and the worst
   distance marked, ``FAILED (why)`` in the title of a failed run;
 * the nodes' own ``controller.json``, ``emulator.json``, ``truth.npz`` (float64 true

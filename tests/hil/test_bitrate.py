@@ -121,3 +121,22 @@ def test_a_run_reports_its_wire_and_the_log_agrees(tmp_path: Path) -> None:
     assert "no --bitrate" in s["bus_load"]["source"]
     assert not (tmp_path / "b" / "bus_load.json").exists()
     assert json.loads((tmp_path / "a" / "bus_load.json").read_text())["frames"] == wire["frames"]
+
+
+def test_without_a_bitrate_every_bus_server_is_the_plain_relay(tmp_path: Path) -> None:
+    """Off by default: ``dualcan bus`` and a run's relay in a thread are today's relay,
+    not a wire that happens to be fast."""
+    import argparse
+
+    from hil.busnode import bus_server
+    from hil.launcher.bus import _thread_relay
+    from protocol.relay import Relay
+
+    args = argparse.Namespace(interface="dualcan", channel=str(tmp_path / "a.sock"), log=None,
+                              bitrate=None, load_file=None)  # fmt: skip
+    for relay in (bus_server(args).relay, _thread_relay(tmp_path / "b.sock", tmp_path / "l", None)):
+        try:
+            assert type(relay) is Relay
+        finally:
+            relay.stop()
+            relay._close()

@@ -84,7 +84,7 @@ def test_a_frame_that_arrives_to_a_free_bus_starts_at_once() -> None:
     w.offer(rec(0x001), b, now=1.0)  # long after the first one ended
     done = w.due(2.0)
     assert [ident(f) for f in done] == [0x300, 0x001]
-    assert done[1].start == 1.0 and w.wait_max == 0.0
+    assert done[1].start == 1.0 and w.waits.max == 0.0
 
 
 def test_the_load_is_the_sum_of_the_durations() -> None:
