@@ -22,6 +22,7 @@ must cross the wire within it (the firmware's ``sample_timeout``, T/4 by default
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Final
 
@@ -45,7 +46,8 @@ class FrameSet:
     feedback: str = "rtr"  #: rtr (a request pair per cycle) or cyclic
     heartbeat_rate_ms: float = 100.0
     #: the drives' cyclic estimates (0: off); with cyclic feedback at most two sample
-    #: windows (the firmware's rule: at T = 1 ms, 0.5 ms)
+    #: windows (the firmware's rule), in whole ms, at least 1 (ODrive's fastest: at
+    #: T = 1 ms that needs the window widened to T/2, as "Feedback source" does)
     encoder_rate_ms: float = 10.0
     telemetry_hz: float = 10.0
     truth_hz: float = 10.0  #: the emulator's Sim_Pose pair (0: a robot's bus)
@@ -57,7 +59,7 @@ class FrameSet:
     def stream_ms(self, T: float) -> float:
         """The cyclic estimates' period [ms] at control period ``T``."""
         if self.feedback == "cyclic":
-            return min(self.encoder_rate_ms, 2e3 * sample_window(T))
+            return max(1.0, min(self.encoder_rate_ms, math.floor(2e3 * sample_window(T))))
         return self.encoder_rate_ms
 
     def bits_per_second(self, T: float) -> float:

@@ -22,6 +22,7 @@ def test_the_load_counts_the_frame_set() -> None:
     per_second = (40 + 20 + 200 + 20) * 135
     assert f.load(0.01, 1_000_000) == pytest.approx((per_cycle * 100 + per_second) / 1e6)
     assert FrameSet(feedback="cyclic").bits_per_cycle() == 3 * 135
-    # cyclic feedback at 1 ms needs a stream of two windows (0.5 ms): 4000 estimates/s
-    assert FrameSet(feedback="cyclic").stream_ms(0.001) == pytest.approx(0.5)
+    # cyclic feedback: a stream of two windows in whole ms, ODrive's 1 ms at the fastest
+    assert FrameSet(feedback="cyclic").stream_ms(0.01) == 5.0
+    assert FrameSet(feedback="cyclic").stream_ms(0.001) == 1.0
     assert FrameSet().sample_wire_s(1_000_000) == pytest.approx(380e-6)  # > T/4 at 1 ms
