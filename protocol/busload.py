@@ -90,7 +90,7 @@ class LoadAccount:
     def report(self, source: str, **extra: Any) -> dict[str, Any]:
         """The ``bus_load`` section: load = busy time over the time from the first frame's
         start to the last one's end (the run's own traffic, not the bus's idle start-up)."""
-        window = (self.last - self.first) if self.first is not None and self.last else 0.0
+        window = 0.0 if self.first is None or self.last is None else self.last - self.first
         return {
             "bitrate": self.bitrate,
             "bitrate_name": bitrate_name(self.bitrate),

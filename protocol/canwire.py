@@ -32,7 +32,6 @@ its error flag, delimiter and intermission (6 + 8 + 3).
 
 from __future__ import annotations
 
-import re
 from typing import Final
 
 __all__ = [
@@ -68,61 +67,96 @@ def _crc_table() -> tuple[int, ...]:
 _TABLE: Final = _crc_table()
 
 
-def crc15(bits: str) -> int:
-    """The CRC-15 of a destuffed bit stream (SOF..data, ``"0"``/``"1"``), the shift
-    register of the Bosch CAN 2.0 spec, section 3.1.1: ``CRC_RG`` shifted left, xor
-    0x4599 when the bit shifted in differs from ``CRC_RG(14)``. Whole bytes of the
-    stream's tail go through :data:`_TABLE`, the head bit by bit."""
-    head = len(bits) % 8
+def _crc(value: int, length: int) -> int:
+    """CRC-15 of the ``length`` bits of ``value`` (MSB first), a byte at a time: zeros
+    put in front to fill the first byte leave a register that starts at 0 at 0."""
     reg = 0
-    for b in bits[:head]:
-        nxt = (b == "1") ^ ((reg >> 14) & 1)
-        reg = (reg << 1) & 0x7FFF
-        if nxt:
-            reg ^= CRC15_POLY
-    for i in range(head, len(bits), 8):
-        reg = ((reg << 8) & 0x7FFF) ^ _TABLE[((reg >> 7) ^ int(bits[i : i + 8], 2)) & 0xFF]
+    for byte in value.to_bytes((length + 7) // 8, "big"):
+        reg = ((reg << 8) & 0x7FFF) ^ _TABLE[((reg >> 7) ^ byte) & 0xFF]
     return reg
 
 
-def _header(arb: int, extended: bool, remote: bool, dlc: int) -> str:
-    """SOF through DLC: the arbitration field and the control field."""
-    rtr = "1" if remote else "0"
-    if not extended:  # SOF, id 11, RTR, IDE=0, r0=0, DLC
-        return f"0{arb & 0x7FF:011b}{rtr}00{dlc & 0xF:04b}"
-    base, ext = (arb >> 18) & 0x7FF, arb & 0x3FFFF  # SRR=1, IDE=1, then r1=r0=0
-    return f"0{base:011b}11{ext:018b}{rtr}00{dlc & 0xF:04b}"
+def crc15(bits: str) -> int:
+    """The CRC-15 of a destuffed bit stream (SOF..data, ``"0"``/``"1"``), the shift
+    register of the Bosch CAN 2.0 spec, section 3.1.1 (``CRC_RG`` shifted left, xor
+    0x4599 when the bit shifted in differs from ``CRC_RG(14)``), computed through
+    :data:`_TABLE` a byte at a time."""
+    return _crc(int(bits, 2) if bits else 0, len(bits))
+
+
+def _header(arb: int, extended: bool, remote: bool, dlc: int) -> tuple[int, int]:
+    """SOF through DLC, the arbitration and control fields: (bits, how many)."""
+    rtr = 1 if remote else 0
+    if not extended:  # SOF 0, id 11, RTR, IDE=0, r0=0, DLC 4
+        return ((arb & 0x7FF) << 7) | (rtr << 6) | (dlc & 0xF), 19
+    base, ext = (arb >> 18) & 0x7FF, arb & 0x3FFFF  # SRR=1, IDE=1, id 18, RTR, r1=r0=0
+    return (base << 27) | (3 << 25) | (ext << 7) | (rtr << 6) | (dlc & 0xF), 39
+
+
+def _region(
+    arb: int, data: bytes, extended: bool, remote: bool, dlc: int | None
+) -> tuple[int, int]:
+    """SOF..CRC sequence of a classical frame as (bits, how many), the CRC computed."""
+    bits, n = _header(arb, extended, remote, len(data) if dlc is None else dlc)
+    if not remote and data:
+        bits, n = (bits << (8 * len(data))) | int.from_bytes(data, "big"), n + 8 * len(data)
+    return (bits << 15) | _crc(bits, n), n + 15
 
 
 def stuffed_region(
     arb: int, data: bytes, *, extended: bool = False, remote: bool = False, dlc: int | None = None
 ) -> str:
     """The destuffed bits SOF..CRC sequence of a classical frame, the CRC computed."""
-    n = len(data) if dlc is None else dlc
-    bits = _header(arb, extended, remote, n)
-    if not remote and data:
-        bits += f"{int.from_bytes(data, 'big'):0{8 * len(data)}b}"
-    return bits + f"{crc15(bits):015b}"
+    bits, n = _region(arb, data, extended, remote, dlc)
+    return f"{bits:0{n}b}"
 
 
-_RUNS: Final = re.compile("0+|1+")
+def _stuff_step(state: int, value: int, n: int) -> tuple[int, int]:
+    """Stuff bits in the ``n`` bits of ``value`` from ``state`` (0: no bit yet, else
+    1 + 4·last + run − 1: the last bit's value and its run, 1..4), and the state after."""
+    last, run = (-1, 0) if state == 0 else divmod(state - 1, 4)
+    run += 1 if state else 0
+    count = 0
+    for i in range(n - 1, -1, -1):
+        b = (value >> i) & 1
+        run = run + 1 if b == last else 1
+        last = b
+        if run == _STUFF_RUN:
+            count += 1
+            last, run = 1 - b, 1  # the stuff bit, of the opposite value
+    return count, 1 + 4 * last + run - 1
+
+
+_STEPS: dict[int, tuple[tuple[int, int], ...]] = {}
+
+
+def _steps(n: int) -> tuple[tuple[int, int], ...]:
+    """``_stuff_step`` of every state and ``n``-bit chunk, made on first use."""
+    table = _STEPS.get(n)
+    if table is None:
+        table = tuple(_stuff_step(st, v, n) for st in range(9) for v in range(1 << n))
+        _STEPS[n] = table
+    return table
+
+
+def _stuff_count(bits: int, n: int) -> int:
+    """Stuff bits in the ``n`` bits of ``bits``: the head (``n`` mod 8 bits) then whole
+    bytes, each through the table of chunk steps."""
+    count = state = 0
+    head = n % 8
+    if head:
+        count, state = _steps(head)[bits >> (n - head)]
+    step8 = _steps(8)
+    for byte in (bits & ((1 << (n - head)) - 1)).to_bytes((n - head) // 8, "big"):
+        c, state = step8[state << 8 | byte]
+        count += c
+    return count
 
 
 def stuff_bit_count(bits: str) -> int:
-    """Stuff bits a transmitter inserts into ``bits`` (section 5): one after every run of
-    five equal bits, the stuff bit itself starting the next run. Run by run: a run of
-    ``L`` equal bits that a stuff bit of its value precedes (``carry`` 1) is stuffed
-    first after ``5 - carry`` bits, then after every 5 more (each stuff bit, of the
-    other value, restarts the count); one that ends on a stuff bit hands it on."""
-    count = carry = 0
-    for m in _RUNS.finditer(bits):
-        left = m.end() - m.start() - (_STUFF_RUN - carry)
-        if left < 0:
-            carry = 0
-            continue
-        count += 1 + left // _STUFF_RUN
-        carry = 1 if left % _STUFF_RUN == 0 else 0
-    return count
+    """Stuff bits a transmitter inserts into ``bits`` (``"0"``/``"1"``; section 5): one
+    after every run of five equal bits, the stuff bit itself starting the next run."""
+    return _stuff_count(int(bits, 2) if bits else 0, len(bits))
 
 
 def frame_bits(
@@ -140,8 +174,8 @@ def frame_bits(
         return ERROR_FRAME_BITS
     if fd:
         return fd_bound(len(data), extended)
-    region = stuffed_region(arb, data, extended=extended, remote=remote, dlc=dlc)
-    return len(region) + stuff_bit_count(region) + TRAILER_BITS
+    bits, n = _region(arb, data, extended, remote, dlc)
+    return n + _stuff_count(bits, n) + TRAILER_BITS
 
 
 def fd_bound(n: int, extended: bool) -> int:

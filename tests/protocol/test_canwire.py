@@ -121,6 +121,13 @@ def test_a_remote_frame_has_no_data_field_whatever_its_dlc() -> None:
 
 
 def test_extended_frames_have_their_longer_header() -> None:
+    """CAN 2.0 part B: SOF, base id 11, SRR 1, IDE 1, id extension 18, RTR, r1, r0, DLC."""
+    arb, data = 0x1ABCDE5, bytes([0xA5, 0, 0xFF])
+    fields = "0" + format(arb >> 18, "011b") + "11" + format(arb & 0x3FFFF, "018b") + "000"
+    fields += "0011" + "".join(format(b, "08b") for b in data)
+    ref = fields + format(reference_crc(fields), "015b")
+    assert stuffed_region(arb, data, extended=True) == ref
+    assert frame_bits(arb, data, extended=True) == len(reference_stuffed(ref)) + TRAILER_BITS
     bits = frame_bits(0x1ABCDE, bytes(8), extended=True)
     assert 67 + 64 <= bits <= 67 + 64 + (54 + 64 - 1) // 4
 
