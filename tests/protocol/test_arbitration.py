@@ -126,16 +126,18 @@ def sockdir() -> Iterator[Path]:
 
 
 def test_the_relay_delivers_in_arbitration_order_spaced_by_durations(sockdir: Path) -> None:
-    """At 125 kbit/s an 8-byte frame is ~1 ms: the first occupies the wire while two
-    more from two other nodes arrive; they follow lowest id first, each stamped (by the
-    relay, at its last bit) one duration after the one before it."""
+    """At 125 kbit/s an 8-byte frame is ~1 ms: four from one node keep the wire busy for
+    ~4 ms while one frame each from two other nodes arrives; those follow lowest id
+    first, each frame stamped (by the relay, at its last bit) one duration after the one
+    before it."""
     rate = 125_000
     relay = ArbitratedRelay(sockdir / "bus.sock", rate, log_path=sockdir / "can.log").start()
     buses = [can.Bus(interface="dualcan", channel=str(relay.path)) for _ in range(4)]
     try:
         reader, a, b, c = buses
         time.sleep(0.05)
-        sent = [(a, 0x001, bytes(8)), (b, 0x300, bytes([1] * 8)), (c, 0x100, bytes([2] * 8))]
+        sent = [(a, 0x001, bytes([i] * 8)) for i in range(4)]
+        sent += [(b, 0x300, bytes([0x30] * 8)), (c, 0x100, bytes([0x10] * 8))]
         for bus, arb, data in sent:
             bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
         got = [reader.recv(2.0) for _ in sent]
@@ -144,15 +146,17 @@ def test_the_relay_delivers_in_arbitration_order_spaced_by_durations(sockdir: Pa
             bus.shutdown()
         relay.stop()
     assert all(m is not None for m in got)
-    assert [m.arbitration_id for m in got] == [0x001, 0x100, 0x300]  # type: ignore[union-attr]
-    ts = [m.timestamp for m in got]  # type: ignore[union-attr]
-    for (arb, data), t0, t1 in zip([(0x100, bytes([2] * 8)), (0x300, bytes([1] * 8))], ts, ts[1:]):
+    ids = [m.arbitration_id for m in got]  # type: ignore[union-attr]
+    assert ids == [0x001] * 4 + [0x100, 0x300]
+    for prev, m in itertools.pairwise(got):
+        wire_s = frame_bits(m.arbitration_id, bytes(m.data)) / rate  # type: ignore[union-attr]
         # Unix seconds in a float64 hold ~0.2 µs: the ratio to a microsecond in a millisecond
-        assert (t1 - t0) / (frame_bits(arb, data) / rate) == pytest.approx(1.0, abs=1e-3)
+        spacing = m.timestamp - prev.timestamp  # type: ignore[union-attr]
+        assert spacing / wire_s == pytest.approx(1.0, abs=1e-3)
     rep = relay.wire.report()
-    assert rep["frames"] == 3
+    assert rep["frames"] == len(sent)
     assert rep["busy_s"] == pytest.approx(sum(frame_bits(a, d) for _, a, d in sent) / rate)
-    assert (sockdir / "can.log").read_text().count("#") == 3  # logged when delivered
+    assert (sockdir / "can.log").read_text().count("#") == len(sent)  # logged when delivered
 
 
 def test_without_a_bit_rate_the_relay_has_no_wire(sockdir: Path) -> None:
