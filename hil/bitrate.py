@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Any, Final
 
-from protocol.busload import BITRATES, LoadAccount, parse_bitrate
+from protocol.busload import LoadAccount, parse_bitrate
 from protocol.configtools import ConfigError
 
 #: the rate a run without a bit rate is accounted at, from its CAN log
@@ -32,19 +32,6 @@ def bitrate(text: str) -> int:
         return parse_bitrate(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def add_bitrate_argument(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
-    """``--bitrate RATE``: the embedded relay bus's modelled wire (default: none)."""
-    p.add_argument(
-        "--bitrate",
-        type=bitrate,
-        metavar="RATE",
-        help=f"give the embedded relay bus a CAN 2.0 wire at RATE ({', '.join(BITRATES)}): "
-        "frames go one at a time, lowest identifier first, each for its stuffed length, "
-        "and reach their readers at their last bit (docs/timing.md, \"The wire's own "
-        'timing"; default: none, every frame forwarded at once)',
-    )
 
 
 def config_bitrate(args: argparse.Namespace) -> int | None:

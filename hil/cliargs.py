@@ -104,6 +104,22 @@ def add_dry_run_bus_arguments(p: Options) -> None:
     )
 
 
+def add_bitrate_argument(p: Options) -> None:
+    """``--bitrate RATE``: the embedded relay bus's modelled CAN wire (hil/bitrate.py)."""
+    from hil.bitrate import bitrate
+    from protocol.busload import BITRATES
+
+    p.add_argument(
+        "--bitrate",
+        type=bitrate,
+        metavar="RATE",
+        help=f"give the embedded relay bus a CAN 2.0 wire at RATE ({', '.join(BITRATES)}): "
+        "frames go one at a time, lowest identifier first, each for its stuffed length, "
+        "and reach their readers at their last bit (docs/timing.md, \"The wire's own "
+        'timing"; default: none, every frame forwarded at once)',
+    )
+
+
 def add_faults_argument(p: Options, help: str) -> None:
     """``--faults SPEC``: faults on a node's bus (hil.faults.spec, docs/faults.md)."""
     p.add_argument("--faults", metavar="SPEC", help=help)

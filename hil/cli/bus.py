@@ -27,7 +27,7 @@ from types import FrameType
 
 from hil import lifeline
 from hil.busnode import STATUS_PERIOD, BusStatus, apply_bus_config, bus_server, exposure_warning
-from hil.cliargs import add_config_argument, number_of_seconds
+from hil.cliargs import add_bitrate_argument, add_config_argument, number_of_seconds
 from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, RELAY, BusOpenError
 
 
@@ -75,8 +75,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"with {RELAY}: write every frame to FILE (candump -L lines, flushed every 0.5 s; "
         "default: no log)",
     )
-    from hil.bitrate import add_bitrate_argument
-
     add_bitrate_argument(parser)
     parser.add_argument(
         "--load-file",

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 from hil.cliargs import (
     add_affinity_argument,
+    add_bitrate_argument,
     add_config_argument,
     add_dry_run_bus_arguments,
     add_faults_argument,
@@ -106,14 +107,12 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_seed_argument(p, "trial seed")
     add_scenario_argument(p)
     add_dry_run_bus_arguments(p)
+    add_bitrate_argument(p)
     add_out_argument(p, "output folder (default: runs/<time>-jitter-...)")
     add_force_argument(p)
     add_faults_argument(p, "faults on the controller's bus (docs/faults.md; default: none)")
     add_torque_limit_argument(p, metavar="NM")
     add_hardware_argument(p, drive_facing=True)
-    from hil.bitrate import add_bitrate_argument
-
-    add_bitrate_argument(p)
 
 
 def _add_loop_group(p: argparse.ArgumentParser) -> None:

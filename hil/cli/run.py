@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hil.cliargs import (
+    add_bitrate_argument,
     add_clock_argument,
     add_config_argument,
     add_dry_run_bus_arguments,
@@ -40,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_clock_argument(p, "lockstep: deterministic, as fast as possible; realtime: wall clock")
     add_period_argument(p, "sampling interval T, 1ms..1s (default: the scenario's, 50ms)")
     add_dry_run_bus_arguments(p)
+    add_bitrate_argument(p)
     add_out_argument(p, "output folder (default: runs/<time>-...)")
     add_force_argument(p)
     add_faults_argument(
@@ -69,9 +71,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--no-mcap", action="store_true", help="no per-step record and no run.mcap recording"
     )
     add_live_argument(p)
-    from hil.bitrate import add_bitrate_argument
-
-    add_bitrate_argument(p)
 
 
 def _saturation_line(s: dict[str, object]) -> str:
