@@ -53,8 +53,8 @@ def check_bitrate_bus(rate: int | None, interface: str | None, channel: str | No
     """A bit rate is the embedded relay's: not for a bus given by name (exit 2)."""
     if rate is not None and (channel is not None or interface not in (None, "dualcan")):
         raise ConfigError(
-            "--bitrate is for the embedded relay bus (no --interface/--channel): a real or "
-            "another bus has its own bit timing"
+            "--bitrate (or [bus] bitrate) is for the embedded relay bus (no --interface/"
+            "--channel): a real or another bus has its own bit timing"
         )
 
 

@@ -39,7 +39,7 @@ from protocol.canwire import arbitration_key
 from protocol.relay import Relay
 from protocol.relayrecord import FRAME_SIZE
 
-__all__ = ["QUEUE_MAX", "ArbitratedRelay", "Wire"]
+__all__ = ["QUEUE_MAX", "ArbitratedRelay", "Durations", "Wire"]
 
 QUEUE_MAX: Final = 256  #: frames one sender may have waiting for the bus
 WAIT_BIN_S: Final = 10e-6  #: resolution of the waiting-time histogram
