@@ -5,10 +5,18 @@ H_k−1 = [Φ_k−1  Γ_k−1] (Def. 3.5) and the weight vector ordered as Def. 
 ŵ = [ŵ_1ᵀ ŵ_2ᵀ ĝ_1 ĝ_2]ᵀ (length 2·L_f + 2). Filterpy runs the predictive-type
 Kalman filter of Lemma 3.1: with F = I and Q = 0 its predict step is the
 identity and is skipped; its update is (12), ŵ_k+1 = ŵ_k + K_k i_k,
-P_k+1 = P_k − K_k H_k−1 P_k (filterpy uses the algebraically equal Joseph form,
-which keeps P positive definite in floating point). After each update P is
-re-symmetrised, P ← ½(P + Pᵀ), in place: rounding in the Joseph form leaves a
-relative asymmetry of ~1e-12 that would otherwise random-walk over long runs.
+P_k+1 = P_k − K_k H_k−1 P_k, as printed.
+
+Which of filterpy's updates: ``KalmanFilter.update`` computes P in the Joseph form
+(I − KH) P (I − KH)ᵀ + K R Kᵀ, two products of n × n matrices (n = 2·L_f + 2 = 100 by
+default: ~80 µs of a ~200-µs controller step); ``KalmanFilter.update_correlated``
+with its cross-correlation M = 0 (filterpy's default, never changed here) computes
+S, K and ŵ with the same operations and P = P − K (H P), the form (12) prints, in
+O(n²). We call the second: it is (12) itself, and the covariance stays symmetric
+positive definite with the re-symmetrisation below (tested over 10⁵ steps, and
+against a textbook (12) over random steps). After each update P is re-symmetrised,
+P ← ½(P + Pᵀ), in place: rounding leaves a relative asymmetry of ~1e-12 that would
+otherwise random-walk over long runs.
 """
 
 from __future__ import annotations
@@ -87,20 +95,20 @@ class WeightEstimator:
             self.kf.predict()
         self._z[0, 0] = y0
         self._z[1, 0] = y1
-        self.kf.update(self._z, H=self.H)
+        self.kf.update_correlated(self._z, H=self.H)  # M = 0: (12) as printed
         P = self.kf.P
         np.add(P, P.T, out=self._sym)
         np.multiply(self._sym, 0.5, out=P)
 
     def warm(self) -> None:
         """Read what the next :meth:`update` reads, into scratch only: P (through P Hᵀ
-        and the re-symmetrisation's sum), filterpy's identity and H. After a sleep of
-        one period the caches hold other processes' data; this brings the update's
-        3·n² doubles back, for ~20 µs. Changes no state (``_sym`` is rewritten in
-        full before each use)."""
+        and the re-symmetrisation's sum), filterpy's M and H. After a sleep of one
+        period the caches hold other processes' data; this brings the update's 2·n²
+        doubles back. Changes no state (``_sym`` is rewritten in full before each
+        use)."""
         kf = self.kf
         np.dot(kf.P, self.H.T, out=self._pht)
-        np.dot(kf._I, self.H.T, out=self._pht)
+        np.add(kf.M, self._pht, out=self._pht)
         np.add(kf.P, kf.P.T, out=self._sym)
 
     def innovation(self) -> tuple[float, float]:

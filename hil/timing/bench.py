@@ -1,8 +1,9 @@
 """Core figures: ``python -m hil.timing.bench [--steps N] [--json]``.
 
 Median and p99 wall time of one controller ``step()`` per mode (steady state, a
-realistic input), the share of it spent inside filterpy's ``KalmanFilter.update``,
-one sampling interval of physics, one cycle's CANSimple codec work, and the wall time
+realistic input), the share of it spent inside filterpy's Kalman update
+(``KalmanFilter.update_correlated`` with M = 0: (12) as printed), one sampling
+interval of physics, one cycle's CANSimple codec work, and the wall time
 of one 180-s trial. With ``--lockstep SECONDS``: lockstep steps/s of whole ``dualcan
 run`` s over the relay bus and over python-can-remote, on python-can's in-process
 ``virtual`` bus (``--buses``, ``--runs``), beside the floor model of
@@ -42,14 +43,14 @@ def bench_step(mode: str, steps: int) -> dict[str, float]:
     kf_ns: list[int] = []
     if ctrl.adaptive:
         kf = ctrl.estimator.kf
-        inner = kf.update
+        inner = kf.update_correlated
 
         def timed_update(*a, **k):  # type: ignore[no-untyped-def]
             t = time.perf_counter_ns()
             inner(*a, **k)
             kf_ns.append(time.perf_counter_ns() - t)
 
-        kf.update = timed_update
+        kf.update_correlated = timed_update
     step_ns: list[int] = []
     gc.collect()
     for k in range(steps + 200):
