@@ -46,6 +46,7 @@ RUN_FILES = (
     "emulator.out",
     "bus.out",
     "recorder.out",
+    "recorder.json",
     "run.mcap",
 )
 

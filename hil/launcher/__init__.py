@@ -23,9 +23,12 @@ folder:
 * ``run.mcap``: the recording of all of it for Foxglove, unless ``recording`` is off or
   the viz extra is missing. While the run goes a recorder process writes the frames of
   ``can.log`` to it, a chunk at least every second (:mod:`hil.recording.stream`: a
-  ``kill -9`` leaves a readable file); when the run ends it is replaced by the full
-  recording (:mod:`hil.recording.writer`, from ``can.log``, ``truth.npz`` and the
-  firmware's per-step record ``steps.npz``).
+  ``kill -9`` leaves a readable file). In lockstep its frames are on the grid and
+  decoded as they come, and when the run ends the recorder appends the paths, the
+  truth and the firmware's per-step record ``steps.npz`` (``recorder.json`` says what
+  it wrote) while the launcher makes the summary and path.png; in realtime (or if the
+  recorder could not) the file is rewritten on the firmware's grid from ``can.log``,
+  ``truth.npz`` and ``steps.npz`` (:mod:`hil.recording.writer`).
 
 If the launcher itself dies (``kill -9``), the kernel tells every child (SIGTERM,
 :mod:`hil.lifeline`): the nodes make their safe stop and write their summaries over a
@@ -51,7 +54,7 @@ from typing import Any
 from hil.launcher.bus import open_run_bus
 from hil.launcher.options import RunOptions, default_out
 from hil.launcher.processes import (
-    finish_recorder,
+    ask_recorder_to_finish,
     node_cmd,
     spawn,
     start_live,
@@ -127,9 +130,9 @@ def _run(
         if live is not None:
             terminate(live, 3.0)
         bus.close(out)
-        finish_recorder(recorder)  # can.log is complete
+        ask_recorder_to_finish(recorder)  # can.log is complete
     wall = time.monotonic() - t_wall0
-    code, summary = write_outputs(opts, out, sc, n_steps, (ctl, emu), wall, sup.found)
+    code, summary = write_outputs(opts, out, sc, n_steps, (ctl, emu), wall, sup.found, recorder)
     status.update(
         force=True, state="stopped" if summary["ok"] else "fault",
         fault=None if summary["ok"] else f"exit-{code}", cycles=summary["cycles"],

@@ -87,23 +87,51 @@ def start_live(
     return p
 
 
+#: what the recorder says it wrote, beside run.mcap (hil.recording.stream --finish)
+RECORDER_RESULT = "recorder.json"
+
+
 def start_recorder(opts: RunOptions, out: Path, period: float) -> subprocess.Popen[bytes] | None:
     """``run.mcap`` written while the run goes (:mod:`hil.recording.stream`), from
-    ``can.log`` as the bus writes it; None without recording or the viz extra."""
+    ``can.log`` as the bus writes it, and in lockstep finished by it when the run ends;
+    None without recording or the viz extra."""
     from hil.recording import viz_available
 
     if not opts.recording or viz_available() is not None:
         return None
+    (out / RECORDER_RESULT).unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "hil.recording.stream", str(out / "can.log"),
            str(out / "run.mcap"), "--clock", opts.clock, "--period", repr(period)]  # fmt: skip
+    if opts.clock == "lockstep":
+        cmd += ["--finish", str(out / RECORDER_RESULT), "--scenario", opts.scenario,
+                "--seconds", f"{opts.seconds}"]  # fmt: skip
+        if opts.config:
+            cmd += ["--config", opts.config]
     return spawn(cmd, out / "recorder.out")
 
 
-def finish_recorder(p: subprocess.Popen[bytes] | None, grace: float = 10.0) -> None:
+def ask_recorder_to_finish(p: subprocess.Popen[bytes] | None) -> None:
     """The log is complete: SIGINT has the recorder read the rest and finish its file
-    (the launcher then replaces it by the full recording)."""
+    (in lockstep with the run's records); the launcher meanwhile makes the summary."""
     if p is not None and p.poll() is None:
-        _signal_then_kill(p, signal.SIGINT, grace)
+        with contextlib.suppress(ProcessLookupError):
+            p.send_signal(signal.SIGINT)
+
+
+def recorder_result(
+    p: subprocess.Popen[bytes] | None, out: Path, grace: float = 10.0
+) -> dict[str, Any] | None:
+    """Once the recorder has ended (SIGKILL after ``grace`` s): what it says it wrote
+    (``written`` true: run.mcap is the full recording), or None."""
+    if p is None:
+        return None
+    try:
+        p.wait(grace)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(5)
+        return None
+    return read_json(out / RECORDER_RESULT) if p.returncode == 0 else None
 
 
 def describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:

@@ -15,7 +15,7 @@ from hil.bitrate import bus_load_section
 from hil.grid import evaluate_truth, reference_path
 from hil.launcher.canlog import describe_torque_verdict, log_frames, torque_verdict
 from hil.launcher.options import RunOptions
-from hil.launcher.processes import describe, read_json, tail
+from hil.launcher.processes import describe, read_json, recorder_result, tail
 from hil.launcher.supervise import Outcome
 from protocol import strictjson
 
@@ -70,8 +70,10 @@ def write_outputs(
     nodes: tuple[subprocess.Popen[bytes], subprocess.Popen[bytes]],
     wall: float,
     found: Outcome,
+    recorder: subprocess.Popen[bytes] | None = None,
 ) -> tuple[int, dict[str, Any]]:
-    """``summary.json``, ``run.mcap`` and ``path.png`` of a finished run; its exit code."""
+    """``summary.json``, ``run.mcap`` and ``path.png`` of a finished run; its exit code.
+    ``recorder``: the process finishing run.mcap meanwhile (asked to already)."""
     procs = process_results(out, *nodes)
     c, e = procs["controller"], procs["emulator"]
     truth = evaluate_truth(out / "truth.npz", sc, n_steps, c.summary)
@@ -86,20 +88,35 @@ def write_outputs(
     )
     summary = _summary(opts, out, sc, n_steps, procs, wall, found, truth, ok, frames)
     _add_bus_verdict(summary, torque, bus_fault)
+    try:
+        if truth is not None and len(truth["pose"]):  # while the recorder finishes
+            fault = (c.summary or {}).get("fault") or f"controller exit {c.returncode}"
+            died = found.died_first and f"{found.died_first} died"
+            why = None if ok else (found.interrupted or died or fault)
+            _plot_path(opts, out, sc, n_steps, truth, summary["cost"], why)
+    finally:
+        summary["recording"] = _recording(opts, out, sc, n_steps, recorder)
+        (out / "summary.json").write_text(strictjson.dumps(summary) + "\n")
+    return run_exit_code(ok, found.interrupted), summary
+
+
+def _recording(
+    opts: RunOptions,
+    out: Path,
+    sc: Any,
+    n_steps: int,
+    recorder: subprocess.Popen[bytes] | None,
+) -> dict[str, Any]:
+    """run.mcap as the recorder finished it (lockstep), else rewritten from the run's
+    files (:mod:`hil.recording.writer`); what was written, or why not."""
+    if not opts.recording:
+        return {"written": False, "reason": "--no-mcap"}
+    done = recorder_result(recorder, out)
+    if done is not None and done.get("written"):
+        return done
     from hil.recording.writer import write_run_recording
 
-    summary["recording"] = (
-        write_run_recording(out, sc, opts.clock, n_steps)
-        if opts.recording
-        else {"written": False, "reason": "--no-mcap"}
-    )
-    (out / "summary.json").write_text(strictjson.dumps(summary) + "\n")
-    if truth is not None and len(truth["pose"]):
-        fault = (c.summary or {}).get("fault") or f"controller exit {c.returncode}"
-        died = found.died_first and f"{found.died_first} died"
-        why = None if ok else (found.interrupted or died or fault)
-        _plot_path(opts, out, sc, n_steps, truth, summary["cost"], why)
-    return run_exit_code(ok, found.interrupted), summary
+    return write_run_recording(out, sc, opts.clock, n_steps)
 
 
 def _torque_limit(ctl: dict[str, Any] | None, emu: dict[str, Any] | None) -> float | None:

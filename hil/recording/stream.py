@@ -15,12 +15,16 @@ launcher dies (:mod:`hil.lifeline`): follow the log until it has been quiet for
 :data:`QUIET` s (the nodes' safe-stop frames are logged after the launcher died), at
 most ``lifeline.RECORDER_LINGER`` s, then finish the file.
 
-When a run ends the launcher replaces this file by the full recording
-(:mod:`hil.recording.writer`: truth, the firmware's per-step values, decoded
-signals), from the run's files. What this one holds: the raw frames, bit for bit as in
-``can.log``; log times k·T placed by the lockstep rule (:class:`FramePlacer`), and in
-realtime the frame's capture time (Unix ns, the wall clock) with ``step`` −1: the
-firmware's grid is known only from its summary.
+What this file holds while the run goes: the raw frames, bit for bit as in
+``can.log``. In lockstep they are placed on k·T by the lockstep rule
+(:class:`FramePlacer`, the same as :mod:`hil.recording.writer`'s) and decoded as they
+come (the ``/can/<DBC message>`` channels), so the file is the full recording's
+frames already; with ``--finish`` (the launcher's), SIGINT then appends what only the
+run's files hold — the paths, the truth on the grid and the firmware's per-step
+record (:func:`hil.recording.writer.append_run_records`) — and writes what it wrote to
+``--result``. In realtime a frame's log time is its capture time (Unix ns, the wall
+clock) with ``step`` −1: the firmware's grid is known only from its summary, so when
+the run ends the launcher rewrites the file on that grid from the run's files.
 """
 
 from __future__ import annotations
@@ -28,13 +32,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import os
+import select
 import signal
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from hil.samplegate import ClosedLoopGate
 
@@ -112,7 +118,8 @@ class LogTail:
 
 
 class StreamRecording:
-    """An MCAP file on ``/can/frames`` only, written a batch of log lines at a time."""
+    """An MCAP file written a batch of log lines at a time: in realtime ``/can/frames``
+    only; in lockstep every channel, the frames on the grid and decoded."""
 
     def __init__(self, path: Path, clock: str, period: float) -> None:
         import foxglove
@@ -121,13 +128,13 @@ class StreamRecording:
 
         self._vc = vc
         self.ctx = foxglove.Context()
-        self.writer = foxglove.open_mcap(
-            str(path), allow_overwrite=True, context=self.ctx,
-            channel_filter=lambda ch: ch.topic == vc.T_FRAMES,
-        )  # fmt: skip
-        self.frames = vc.VizChannels(self.ctx).frames
         self.realtime = clock == "realtime"
-        self.period_ns = period * 1e9
+        only_frames = (lambda ch: ch.topic == vc.T_FRAMES) if self.realtime else None
+        self.writer = foxglove.open_mcap(
+            str(path), allow_overwrite=True, context=self.ctx, channel_filter=only_frames
+        )
+        self.ch = vc.VizChannels(self.ctx)
+        self.period = period
         self.placer = FramePlacer()
         self.n = 0
 
@@ -137,13 +144,13 @@ class StreamRecording:
 
         if not text:
             return
+        vc = self._vc
         for msg in can.CanutilsLogReader(io.StringIO(text)):
             if self.realtime:
-                k, t_ns = -1, round(msg.timestamp * 1e9)
+                self.ch.frames.log(vc.frame_message(msg, -1), log_time=round(msg.timestamp * 1e9))
             else:
                 k = self.placer.place(msg.arbitration_id, msg.is_remote_frame, msg.data)
-                t_ns = round(k * self.period_ns)
-            self.frames.log(self._vc.frame_message(msg, k), log_time=t_ns)
+                self.ch.log_frame(msg, k, vc.grid_time_ns(k, 0, self.period))
             self.n += 1
 
     def flush(self) -> None:
@@ -153,12 +160,41 @@ class StreamRecording:
         self.writer.close()
 
 
+def finish(rec: StreamRecording, args: argparse.Namespace) -> dict[str, Any]:
+    """The run's own records appended to a lockstep recording (module doc); what was
+    written, or why not (then the launcher rewrites the file)."""
+    from hil.recording.writer import append_run_records
+    from hil.runconfig import load_run_config
+
+    if rec.realtime:
+        return {"written": False, "reason": "realtime: the frames are not on the grid"}
+    t_start = time.perf_counter()
+    sc, _ = load_run_config(args.config, args.scenario, args.seconds, args.period)
+    added = append_run_records(rec.ch, args.out.parent, sc, sc.steps)
+    if added is None:
+        return {"written": False, "reason": "the firmware's grid does not start at 0"}
+    return {"written": True, "path": str(args.out), "frames": rec.n, **added,
+            "read_error": None, "finish_s": time.perf_counter() - t_start,
+            "by": "written while the run went, finished by the recorder"}  # fmt: skip
+
+
 def _args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m hil.recording.stream", description=__doc__)
     p.add_argument("log", type=Path, help="the run's can.log (followed as it grows)")
     p.add_argument("out", type=Path, help="the MCAP file to write (run.mcap)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--period", type=float, default=0.05, help="T [s] (lockstep log times k·T)")
+    p.add_argument(
+        "--finish",
+        type=Path,
+        default=None,
+        metavar="RESULT",
+        help="lockstep, on SIGINT: append the run's records from the files "
+        "beside OUT and write what was written to RESULT (JSON)",
+    )
+    p.add_argument("--scenario", default="paper", help="the run's scenario (--finish)")
+    p.add_argument("--config", default=None, help="the run's config file (--finish)")
+    p.add_argument("--seconds", type=float, default=None, help="the run's length (--finish)")
     return p.parse_args(argv)
 
 
@@ -175,23 +211,65 @@ def record(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    woken = _wakeup_pipe()  # a signal ends the wait between reads at once
     rec = StreamRecording(args.out, args.clock, args.period)
     tail = LogTail(args.log)
     t_asked: float | None = None
+    result: dict[str, Any] | None = None
     try:
         while True:
             rec.add(tail.read())
             rec.flush()
+            if rec.n and args.finish is not None:
+                _import_finish()  # once the loop runs, not beside the nodes' imports
             if asked and t_asked is None:
                 t_asked = time.monotonic()
             if asked and _done(asked[0], tail, t_asked):
                 rec.add(tail.read())
+                if asked[0] == "SIGINT" and args.finish is not None:
+                    result = _finished(rec, args)
                 return 0
-            time.sleep(FLUSH_PERIOD)
+            select.select([woken], [], [], FLUSH_PERIOD)
+            with contextlib.suppress(BlockingIOError):
+                os.read(woken, 512)
     finally:
         rec.close()
         tail.close()
+        if result is not None:
+            _write_result(args.finish, args.out, result)
         print(f"recorded {rec.n} frames to {args.out} while the run went", file=sys.stderr)
+
+
+def _wakeup_pipe() -> int:
+    """The read end of a pipe the interpreter writes a byte to on every signal."""
+    r, w = os.pipe()
+    os.set_blocking(r, False)
+    os.set_blocking(w, False)
+    signal.set_wakeup_fd(w)
+    return r
+
+
+def _import_finish() -> None:
+    import hil.recording.writer
+    import hil.runconfig  # noqa: F401
+
+
+def _finished(rec: StreamRecording, args: argparse.Namespace) -> dict[str, Any]:
+    """:func:`finish`, a failure reported (one line) rather than raised: the file keeps
+    its frames and the launcher rewrites it."""
+    try:
+        return finish(rec, args)
+    except Exception as exc:
+        return {"written": False, "reason": f"{type(exc).__name__}: {exc}"}
+
+
+def _write_result(path: Path, mcap: Path, result: dict[str, Any]) -> None:
+    """What was written, once the file is closed (its size then is final)."""
+    if result.get("written"):
+        result["bytes"] = mcap.stat().st_size
+    part = path.with_name(path.name + ".part")
+    part.write_text(json.dumps(result) + "\n")
+    os.replace(part, path)
 
 
 def _done(how: str, tail: LogTail, t_asked: float | None) -> bool:

@@ -1,8 +1,10 @@
 """``run.mcap``: the recording of a run, written after it from its files.
 
 While the run goes, :mod:`hil.recording.stream` writes the frames to ``run.mcap`` as
-they are logged (a ``kill -9`` leaves a readable file); when the run ends, this module
-replaces that file by the full recording.
+they are logged (a ``kill -9`` leaves a readable file). In lockstep that process
+finishes the file itself when the run ends (:func:`append_run_records`: the frames
+are already on the grid); in realtime, or when it could not, this module replaces
+that file by the full recording (:func:`write_run_recording`).
 
 Nothing here touches the control loop: :func:`write_run_recording` reads what a
 ``dualcan run`` left (``can.log`` through python-can's ``LogReader``, whoever wrote
@@ -171,11 +173,10 @@ def _truth_on_grid(
     return {"step": np.arange(len(ev["pose"])), "pose": ev["pose"]}
 
 
-def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
-    from hil.grid import reference_path
-
-    t_start = time.perf_counter()
-
+def _run_records(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
+    """What the run's files say beside its frames: the firmware's grid (``t0_ns``,
+    ``T``, ``clock_offset_ns``), the log times' origin, its per-step record and the
+    truth on its grid (None where a file is missing)."""
     ctl = (
         json.loads((out / "controller.json").read_text())
         if (out / "controller.json").is_file()
@@ -186,18 +187,49 @@ def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
     loop = ctl.get("loop") or {}
     t0 = int(loop.get("t0_ns") or (steps["t0_ns"] if steps is not None else 0))
     offset = int(steps["clock_offset_ns"]) if steps is not None else 0
-    grid = {"t0_ns": t0, "T": T, "clock_offset_ns": offset}
-    t_log0 = vc.log_origin_ns(clock, t0, offset)
+    return {"grid": {"t0_ns": t0, "T": T, "clock_offset_ns": offset},
+            "t_log0": vc.log_origin_ns(clock, t0, offset), "steps": steps,
+            "truth": _truth_on_grid(out, sc, n_steps, ctl)}  # fmt: skip
+
+
+def _streams(ch: vc.VizChannels, sc: Any, rec: dict[str, Any], n_steps: int) -> _Streams:
+    """The per-step rows of ``rec``, and the paths logged at the origin."""
+    from hil.grid import reference_path
+
+    st = _Streams(ch, sc, rec["t_log0"], rec["grid"]["T"])
+    st.truth, st.steps = rec["truth"], rec["steps"]
+    driven = st.truth["pose"][:, :2] if st.truth is not None else np.zeros((0, 2))
+    ch.log_paths({"reference": reference_path(sc, n_steps), "driven": driven}, rec["t_log0"])
+    return st
+
+
+def append_run_records(
+    ch: vc.VizChannels, out: Path, sc: Any, n_steps: int
+) -> dict[str, Any] | None:
+    """Finish a lockstep recording that already holds every frame (placed on k·T by
+    :class:`hil.recording.stream.FramePlacer`, decoded as they came): append the
+    paths, the truth and the firmware's per-step record, each channel in log-time
+    order in chunks of its own (MCAP's chunk index orders them against the frames).
+    None if the run's grid does not start at 0 (the frames would not be on it)."""
+    rec = _run_records(out, sc, "lockstep", n_steps)
+    if rec["t_log0"] != 0:
+        return None
+    st = _streams(ch, sc, rec, n_steps)
+    st.until(2**62)
+    return {"steps": 0 if rec["steps"] is None else len(rec["steps"]["k"])}
+
+
+def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    rec = _run_records(out, sc, clock, n_steps)
+    steps, t_log0, T = rec["steps"], rec["t_log0"], rec["grid"]["T"]
     path, part = out / RECORDING, out / (RECORDING + ".part")
     _, writer, ch = _open(part)
-    st = _Streams(ch, sc, t_log0, T)
-    st.truth, st.steps = _truth_on_grid(out, sc, n_steps, ctl), steps
-    driven = st.truth["pose"][:, :2] if st.truth is not None else np.zeros((0, 2))
-    ch.log_paths({"reference": reference_path(sc, n_steps), "driven": driven}, t_log0)
+    st = _streams(ch, sc, rec, n_steps)
     n_frames, read_error = 0, None
     reader = can.LogReader(str(out / "can.log"))
     try:
-        for msg, k in frame_steps(iter(reader), clock, grid):
+        for msg, k in frame_steps(iter(reader), clock, rec["grid"]):
             st.until(k)
             ch.log_frame(msg, k, vc.grid_time_ns(k, t_log0, T))
             n_frames += 1
@@ -210,7 +242,8 @@ def _write_run(out: Path, sc: Any, clock: str, n_steps: int) -> dict[str, Any]:
     os.replace(part, path)
     return {"written": True, "path": str(path), "frames": n_frames, "bytes": path.stat().st_size,
             "steps": 0 if steps is None else len(steps["k"]), "read_error": read_error,
-            "write_s": time.perf_counter() - t_start}  # fmt: skip
+            "write_s": time.perf_counter() - t_start,
+            "by": "rewritten from the run's files"}  # fmt: skip
 
 
 def _write_sim(out: Path, series: dict[str, np.ndarray], T: float) -> dict[str, Any]:

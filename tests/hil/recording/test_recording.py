@@ -95,11 +95,21 @@ def test_raw_frame_channel_is_can_log_bit_for_bit(lockstep_run: Path) -> None:
 
 
 def _assert_on_grid(out: Path, t0: int) -> None:
-    """Log times non-decreasing in file order, on t0 + k·T, and each cycle's torque
-    frame on the step of the firmware record that computed it."""
+    """Each channel's log times non-decreasing in file order (channels may follow one
+    another: a lockstep recording's per-step records come after its frames, in chunks
+    of their own), the whole file in log-time order through MCAP's chunk index, every
+    time on t0 + k·T, and each cycle's torque frame on the step of the firmware record
+    that computed it."""
     msgs = _messages(out / "run.mcap")
+    by_topic: dict[str, list[int]] = {}
+    for _s, c, m in msgs:
+        by_topic.setdefault(c.topic, []).append(m.log_time)
+    assert all(times == sorted(times) for times in by_topic.values())
+    with open(out / "run.mcap", "rb") as fh:
+        ordered = [m.log_time for _s, _c, m in
+                   mcap_reader.make_reader(fh).iter_messages(log_time_order=True)]  # fmt: skip
     times = [m.log_time for _s, _c, m in msgs]
-    assert times == sorted(times)
+    assert ordered == sorted(times)
     assert all((t - t0) % T_NS == 0 and t >= t0 for t in times)
     steps = np.load(out / "steps.npz")
     wire = WireUnits(load_profile())  # the run's default profile: torques at the motor
@@ -176,6 +186,35 @@ def test_replay_from_run_mcap_gives_the_can_log_verdict(lockstep_run: Path) -> N
     from_log = _replay(lockstep_run / "can.log")
     assert from_log["steps"] == 100 and from_log["bit_identical"]
     assert _replay(lockstep_run / "run.mcap") == from_log
+
+
+def _by_topic(path: Path) -> dict[str, list[tuple[int, bytes]]]:
+    got: dict[str, list[tuple[int, bytes]]] = {}
+    for _s, c, m in _messages(path):
+        got.setdefault(c.topic, []).append((m.log_time, bytes(m.data)))
+    return got
+
+
+def test_a_lockstep_recording_is_finished_by_its_recorder_not_rewritten(
+    lockstep_run: Path, tmp_path: Path
+) -> None:
+    """The file written while the run went, with the run's records appended, holds on
+    every channel the messages, times and order of one made from the run's files."""
+    from hil.recording.writer import write_run_recording
+    from hil.scenario import get_scenario
+
+    rec = json.loads((lockstep_run / "summary.json").read_text())["recording"]
+    assert rec["by"].startswith("written while the run went"), rec
+    assert rec == json.loads((lockstep_run / "recorder.json").read_text())
+    for name in ("can.log", "truth.npz", "steps.npz", "controller.json"):
+        (tmp_path / name).write_bytes((lockstep_run / name).read_bytes())
+    made = write_run_recording(tmp_path, get_scenario("paper", 5), "lockstep", 100)
+    assert made["written"] and made["frames"] == rec["frames"] and made["steps"] == rec["steps"]
+    finished, rewritten = _by_topic(lockstep_run / "run.mcap"), _by_topic(tmp_path / "run.mcap")
+    assert finished.keys() == rewritten.keys()
+    assert {vc.T_TRUTH, vc.T_STEP, vc.T_SCENE, vc.T_FRAMES} <= finished.keys()
+    for topic, msgs in rewritten.items():
+        assert finished[topic] == msgs, topic
 
 
 def test_without_the_extra_the_run_says_why(

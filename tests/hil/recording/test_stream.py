@@ -128,6 +128,12 @@ def test_sigint_finishes_at_once_and_lockstep_frames_are_placed_as_the_writer_do
     want = [(k, round(k * 0.05e9)) for _m, k in frame_steps(iter(can.LogReader(str(log))),
                                                              "lockstep", None)]  # fmt: skip
     with open(out, "rb") as fh:
-        msgs = mcap_reader.make_reader(fh).iter_messages(log_time_order=False)
-        got = [(json.loads(m.data)["step"], m.log_time) for _s, _c, m in msgs]
+        msgs = list(mcap_reader.make_reader(fh).iter_messages(log_time_order=False))
+    got = [(json.loads(m.data)["step"], m.log_time) for _s, c, m in msgs
+           if c.topic == vc.T_FRAMES]  # fmt: skip
     assert got == want and want[-1][0] == 29  # 30 steps of (right, left, torque)
+    # and decoded as they came: the right encoder's 30 estimates at their frames' times
+    enc = [m.log_time for _s, c, m in msgs if c.topic == "/can/Axis0_Get_Encoder_Estimates"]
+    assert enc == [t for (_k, t), (m, _k2) in zip(want, frame_steps(
+        iter(can.LogReader(str(log))), "lockstep", None))
+        if m.arbitration_id == frametable.ID_ENCODER_RIGHT]  # fmt: skip
