@@ -123,7 +123,8 @@ def _run(
         sup.watch()
     finally:
         sup.release()  # no child stays frozen or running, whatever happened
-        time.sleep(0.1)  # let the last frames reach the logger
+        if bus.writer is not None:
+            time.sleep(0.1)  # let the last frames reach the logger (the relay logs its own)
         bus.stop_following()
         if progress.error is not None:
             sup.found.safety["can_log_error"] = progress.error  # can.log ends at that moment

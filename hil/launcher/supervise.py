@@ -122,7 +122,8 @@ class Supervisor:
         died by a signal, and the emulator stopped."""
         while self._still_running():
             self._follow()
-            time.sleep(0.1 if self.kill_child is None else 0.01)
+            with contextlib.suppress(subprocess.TimeoutExpired):  # back at once when it ends
+                self.ctl.wait(0.1 if self.kill_child is None else 0.01)
         stop_quietly(self.stall)  # a frozen emulator must answer the safe stop and SIGTERM
         ctl, found = self.ctl, self.found
         if ctl.returncode is not None and ctl.returncode < 0 and not found.interrupted:
