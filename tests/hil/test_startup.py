@@ -11,7 +11,9 @@ from support import ROOT, child_env
 
 #: what each process of ``dualcan run`` (default bus, lockstep) must never import
 FORBIDDEN = {
-    "launcher": {"filterpy", "scipy", "can_remote", "dask", "hdrh"},  # cantools: run.mcap
+    # cantools: the recorder finishes a lockstep run.mcap (the launcher rewrites it
+    # only in realtime, or when the recorder could not)
+    "launcher": {"filterpy", "scipy", "can_remote", "dask", "hdrh", "cantools"},
     "bus": {"can", "numpy", "filterpy", "scipy", "can_remote", "cantools", "matplotlib"},
     "controller": {"matplotlib", "can_remote", "cantools", "dask", "hdrh", "tqdm"},
     "emulator": {"filterpy", "scipy", "matplotlib", "can_remote", "cantools", "dask", "tqdm"},

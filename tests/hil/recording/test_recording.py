@@ -217,6 +217,23 @@ def test_a_lockstep_recording_is_finished_by_its_recorder_not_rewritten(
         assert finished[topic] == msgs, topic
 
 
+def test_a_recorder_that_could_not_finish_leaves_the_launcher_to_rewrite(
+    lockstep_run: Path, tmp_path: Path
+) -> None:
+    """A recorder that died (no recorder.json, a failed exit): the run's files make
+    the full recording all the same."""
+    from hil.launcher.summary import _recording
+    from hil.scenario import get_scenario
+
+    for name in ("can.log", "truth.npz", "steps.npz", "controller.json"):
+        (tmp_path / name).write_bytes((lockstep_run / name).read_bytes())
+    (tmp_path / "run.mcap").write_bytes(b"cut")  # what a killed recorder may leave
+    dead = subprocess.Popen([sys.executable, "-c", "raise SystemExit(1)"])
+    rec = _recording(RunOptions(out=str(tmp_path)), tmp_path, get_scenario("paper", 5), 100, dead)
+    assert rec["written"] and rec["by"] == "rewritten from the run's files", rec
+    assert _by_topic(tmp_path / "run.mcap") == _by_topic(lockstep_run / "run.mcap")
+
+
 def test_without_the_extra_the_run_says_why(
     lockstep_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
