@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
 import select
 import signal
@@ -43,6 +42,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from hil.samplegate import ClosedLoopGate
+from protocol import strictjson
 
 FLUSH_PERIOD = 0.5  #: read the log and finish a chunk this often [s]
 QUIET = 1.0  #: after SIGTERM: the log has not grown for this long: the bus is done [s]
@@ -268,7 +268,7 @@ def _write_result(path: Path, mcap: Path, result: dict[str, Any]) -> None:
     if result.get("written"):
         result["bytes"] = mcap.stat().st_size
     part = path.with_name(path.name + ".part")
-    part.write_text(json.dumps(result) + "\n")
+    part.write_text(strictjson.dumps(result) + "\n")
     os.replace(part, path)
 
 
