@@ -58,10 +58,13 @@ def check_bitrate_bus(rate: int | None, interface: str | None, channel: str | No
         )
 
 
-def bus_load_section(out: Path, rate: int | None) -> dict[str, Any] | None:
+def bus_load_section(
+    out: Path, rate: int | None, sim_seconds: float | None = None
+) -> dict[str, Any] | None:
     """The run's ``bus_load``: the relay wire's report (``bus_load.json``) with a bit
-    rate; without one, the would-be load at :data:`NOMINAL_BITRATE` from ``can.log``;
-    None with no log."""
+    rate; without one, the would-be load at :data:`NOMINAL_BITRATE` from ``can.log``
+    (:func:`on_simulated_clock` when ``sim_seconds`` is given: a lockstep run); None
+    with no log."""
     if rate is not None:
         try:
             doc: dict[str, Any] = json.loads((out / LOAD_FILE).read_text())
@@ -69,9 +72,25 @@ def bus_load_section(out: Path, rate: int | None) -> dict[str, Any] | None:
         except (OSError, ValueError) as exc:
             return {"bitrate": rate, "load": None, "reason": f"no report of the wire: {exc}"}
     try:
-        return log_load(out / "can.log", NOMINAL_BITRATE)
+        doc = log_load(out / "can.log", NOMINAL_BITRATE)
     except OSError:
         return None
+    return doc if sim_seconds is None else on_simulated_clock(doc, sim_seconds)
+
+
+def on_simulated_clock(doc: dict[str, Any], sim_seconds: float) -> dict[str, Any]:
+    """A lockstep run's load over its simulated time (steps · T), not its wall time: a
+    lockstep loop runs many times faster than real time, so the same frames over the
+    wall-clock window would measure the loop's speed, not what a bus carrying this
+    traffic in real time would be loaded with."""
+    busy = float(doc["busy_s"])
+    return {
+        **doc,
+        "clock": "simulated",
+        "window_s": sim_seconds,
+        "load": busy / sim_seconds if sim_seconds > 0 else None,
+        "source": f"{doc['source']}; over the simulated time, steps x T",
+    }
 
 
 def log_load(path: Path, rate: int) -> dict[str, Any]:
@@ -147,4 +166,6 @@ def load_line(section: dict[str, Any] | None) -> str:
             f"µs; handed on after their last bit p50 {us['handed_late_p50_s']:.0f} / p99 "
             f"{us['handed_late_p99_s']:.0f} µs; {section['tx_overflow']} refused)"
         )
+    if section.get("clock") == "simulated":
+        return f"{text} (would-be, from can.log over the simulated time: no --bitrate)"
     return f"{text} (would-be, from can.log: no --bitrate, frames not queued)"

@@ -224,7 +224,9 @@ def _summary(
         "died_first": found.died_first,
         "safety": found.safety or {},
         "frames": {"total": frames["total"], "by_kind": frames["by_kind"]},
-        "bus_load": bus_load_section(out, opts.bitrate),  #: the wire's (hil/bitrate.py)
+        "bus_load": bus_load_section(  #: the wire's (hil/bitrate.py)
+            out, opts.bitrate, cycles * sc.T if opts.clock == "lockstep" else None
+        ),
         "processes": {
             k: {
                 "pid": v.pid,

@@ -119,6 +119,11 @@ def test_a_run_reports_its_wire_and_the_log_agrees(tmp_path: Path) -> None:
     assert code == 0
     assert s["bus_load"]["bitrate"] == NOMINAL_BITRATE
     assert "no --bitrate" in s["bus_load"]["source"]
+    # lockstep runs faster than real time: its load is over the simulated time, steps·T
+    # (over the wall clock these frames would load a 1 Mbit/s bus to nearly 100 %)
+    sim = s["bus_load"]
+    assert sim["clock"] == "simulated" and sim["window_s"] == pytest.approx(s["cycles"] * 0.05)
+    assert sim["load"] == pytest.approx(sim["busy_s"] / sim["window_s"]) and sim["load"] < 0.1
     assert not (tmp_path / "b" / "bus_load.json").exists()
     assert json.loads((tmp_path / "a" / "bus_load.json").read_text())["frames"] == wire["frames"]
 
