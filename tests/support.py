@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import subprocess
 import sys
 import time
@@ -104,6 +105,16 @@ class Nodes:
                 return True
             time.sleep(0.02)
         return False
+
+    def remote_url(self, name: str = "bus", timeout: float = 60.0) -> str:
+        """The ws:// URL a ``dualcan bus --interface remote`` child printed."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = re.search(r"ws://127\.0\.0\.1:\d+/", self.text(name))
+            if m:
+                return m.group(0)
+            time.sleep(0.05)
+        raise AssertionError(f"the bus did not start: {self.text(name)}")
 
     def close(self) -> None:
         for p in self.procs:

@@ -11,7 +11,6 @@ sent on a bus that is gone). Both summaries count what failed.
 from __future__ import annotations
 
 import json
-import re
 import signal
 import time
 from pathlib import Path
@@ -20,19 +19,9 @@ from firmware.faults import Fault
 from tests.support import Nodes
 
 
-def _url(nodes: Nodes, timeout: float = 60.0) -> str:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        m = re.search(r"ws://127\.0\.0\.1:\d+/", nodes.text("bus"))
-        if m:
-            return m.group(0)
-        time.sleep(0.05)
-    raise AssertionError(f"the bus did not start: {nodes.text('bus')}")
-
-
 def test_killing_the_bus_under_both_nodes(nodes: Nodes, tmp_path: Path) -> None:
     bus = nodes.spawn("bus", "bus", "--port", "0")
-    url = _url(nodes)
+    url = nodes.remote_url()
     common = ("--interface", "remote", "--channel", url, "--clock", "realtime")
     emu = nodes.spawn("emulator", "emulator", *common, "--summary", str(tmp_path / "emu.json"))
     ctl = nodes.spawn("controller", "controller", *common, "--seconds", "600",

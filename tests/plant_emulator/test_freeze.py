@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import threading
 import time
@@ -25,16 +24,6 @@ from protocol.bus import open_bus
 from tests.support import Nodes
 
 
-def _url(nodes: Nodes, timeout: float = 60.0) -> str:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        m = re.search(r"ws://127\.0\.0\.1:\d+/", nodes.text("bus"))
-        if m:
-            return m.group(0)
-        time.sleep(0.05)
-    raise AssertionError(f"the bus did not start: {nodes.text('bus')}")
-
-
 def _send(bus: can.BusABC, arb: int, data: bytes | bytearray) -> None:
     bus.send(can.Message(arbitration_id=arb, is_extended_id=False, data=data))
 
@@ -43,7 +32,7 @@ def test_sigstop_longer_than_the_watchdog_applies_no_torque_after_resume(
     nodes: Nodes, tmp_path: Path
 ) -> None:
     nodes.spawn("bus", "bus", "--port", "0")
-    url = _url(nodes)
+    url = nodes.remote_url()
     emu = nodes.spawn("emulator", "emulator", "--interface", "remote", "--channel", url,
                       "--clock", "realtime", "--watchdog", "0.3", "--idle-exit", "30s",
                       "--summary", str(tmp_path / "emu.json"),
