@@ -178,6 +178,7 @@ def sampling_summary(clock: str, ctl: dict[str, Any] | None) -> dict[str, Any] |
         return None
     return {"instants": iv.get("instants"), "regular": iv.get("learnt"),
             "regular_share": iv.get("regular_share"), "coasted": iv.get("coasted"),
+            "by_reason": iv.get("by_reason"),
             "by": "realtime: the controller's classification of each interval"}  # fmt: skip
 
 

@@ -154,7 +154,7 @@ def build_report(
         "sample_timeout_s": (ctl.get("config") or {}).get("sample_timeout")
         or min(opts.period / 4, 5e-3),
     }
-    report["sampling"] = sampling_section(ctl.get("intervals"))
+    report["sampling"] = summary.get("sampling")  #: the run's (hil/launcher/summary.py)
     report["injected_stall"] = injected_stall(z, ctl.get("inject_stall") or {})
     ct_window = None
     if ct is not None:
@@ -328,21 +328,6 @@ def _compare_with_cyclictest(
         else int(loop["misses"]) / int(cmp["missed_deadlines"]["cyclictest"]),
     }
     report["acceptance"] = acceptance(report, cmp, ct_runs, ct_work, la)
-
-
-def sampling_section(intervals: dict[str, Any] | None) -> dict[str, Any] | None:
-    """What the controller did with each instant's sample (firmware/sampling.py): the
-    instants, how many were regular (the law ran on a fresh sample T after the last
-    one and the estimator learnt), the share, the coasted ones and every reason."""
-    if not intervals:
-        return None
-    return {
-        "instants": intervals.get("instants"),
-        "regular": intervals.get("learnt"),
-        "regular_share": intervals.get("regular_share"),
-        "coasted": intervals.get("coasted"),
-        "by_reason": intervals.get("by_reason"),
-    }
 
 
 def _overrun_late_sample(z: dict[str, np.ndarray]) -> int:
