@@ -128,8 +128,12 @@ def _torque_limit(ctl: dict[str, Any] | None, emu: dict[str, Any] | None) -> flo
     if lim is None:
         d = (emu or {}).get("drive_limits") or {}
         tl, cl, kt = d.get("torque_lim"), d.get("current_lim"), d.get("torque_constant")
-        if all(isinstance(v, int | float) for v in (tl, cl, kt)):
-            lim = min(max(cl * kt, 0.0), tl)  # type: ignore[operator]
+        if (
+            isinstance(tl, int | float)
+            and isinstance(cl, int | float)
+            and isinstance(kt, int | float)
+        ):
+            lim = min(max(cl * kt, 0.0), tl)
     return float(lim) if isinstance(lim, int | float) else None
 
 

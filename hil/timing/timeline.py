@@ -35,7 +35,10 @@ def cyclictest_grid(result: CyclictestResult) -> I64:
     interval = max(1, int(result.period_ns))
     steps = np.maximum(1, -(-L // interval))  # ceil, at least one
     gaps = np.diff(cyc) - 1
-    return int(cyc[0]) + np.concatenate([[0], np.cumsum(steps[:-1] + np.maximum(gaps, 0))])
+    out: np.ndarray = int(cyc[0]) + np.concatenate(
+        [[0], np.cumsum(steps[:-1] + np.maximum(gaps, 0))]
+    )
+    return out.astype(np.int64, copy=False)
 
 
 def cyclictest_deadlines(result: CyclictestResult) -> tuple[I64, dict[str, Any]] | None:
