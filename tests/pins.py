@@ -17,6 +17,22 @@ run (the float32 wire rounds the float64 difference away). The tolerances below 
 change of behaviour does to a pinned number: the same 60-s HCE trial with Q2 0.1 %
 larger moves its cost by 2.4e-4 relative, k_d = 0.001 by 1.2e-4, a noise σ_ε 0.1 %
 larger by 4.6e-5 (50-240x PIN_RTOL).
+
+That was one row on one pair of kernels. A fresh AMD EPYC (Zen 4, AVX-512) machine with
+numpy 2.4.6 (and with 2.3.5: the same figures; with numpy's AVX-512 and OpenBLAS's
+own kernels switched off: the same again) later moved three HCE rows by more:
+trial 0 cost 1.1e-6 relative, trial 3 cost 1.4e-4 and its final error 4.0e-5 m
+(3 %), while dual, cautious and TNA stayed within 5e-12. A closed loop with a float32
+wire amplifies a last-bit difference whenever it flips one float32 rounding, and
+HCE's certainty-equivalent law (the raw estimate ĝ in the denominator of (14))
+amplifies most: moving the controller's initial x by 1e-12 m moves the 60-s costs of
+trials 0 and 3 by 3e-8 to 2.2e-6 in every mode, by 1e-11 m up to 3.8e-5 (cautious).
+So a closed-loop trial's cost and final error are compared within CLOSED_LOOP_RTOL
+and CLOSED_LOOP_ATOL_M: 7x and 2.5x the largest differences seen across machines.
+What that still catches: a structural change, not a parameter's 1 %: Q2 1 % larger
+moves the same costs by 3e-5 to 5e-4, R_eps 1 % by 2e-5 to 1.8e-4, k_d = 0.01 by
+2e-5 to 7e-4 (trials 0 and 3, each mode). The sharp guards are the bit-for-bit ones
+on one machine (sim == lockstep run == replay; the same campaign twice).
 """
 
 from __future__ import annotations
@@ -24,10 +40,11 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-#: relative tolerance of a pinned float64 result (a cost, a peak torque)
+#: relative tolerance of a pinned float64 result of an open computation (a peak torque)
 PIN_RTOL = 1e-6
-#: absolute tolerance of a pinned small float64 distance [m] (a final pose error)
-PIN_ATOL_M = 5e-7
+#: relative tolerance of a closed-loop trial's cost, and absolute of its final error [m]
+CLOSED_LOOP_RTOL = 1e-3
+CLOSED_LOOP_ATOL_M = 1e-4
 #: relative tolerance of a float32 wire value: ~170 float32 steps, for the closed loop's
 #: spreading of one flipped rounding over the frames that follow it
 WIRE_RTOL = 1e-5

@@ -16,7 +16,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pins import PIN_ATOL_M, close_to_pin, signals_close, wire_tolerance
+from pins import (
+    CLOSED_LOOP_ATOL_M,
+    CLOSED_LOOP_RTOL,
+    PIN_RTOL,
+    close_to_pin,
+    signals_close,
+    wire_tolerance,
+)
 from support import ROOT, child_env
 
 from protocol import codec, frametable
@@ -24,7 +31,11 @@ from protocol import codec, frametable
 GOLDEN = ROOT / "tests" / "golden"
 TIMING_COLUMNS = ("wall_time", "cpu_time")  # how long a trial took, not what it computed
 #: float64 results of a trial, compared within the pin's tolerance (tests/pins.py)
-FLOAT_COLUMNS = {"cost": 0.0, "final_error": PIN_ATOL_M, "max_torque": 0.0}
+FLOAT_COLUMNS = {
+    "cost": (CLOSED_LOOP_RTOL, 0.0),
+    "final_error": (0.0, CLOSED_LOOP_ATOL_M),
+    "max_torque": (PIN_RTOL, 0.0),
+}
 #: Frames timed by the wall clock, not by the exchange: the axes' heartbeats (every
 #: 100 ms of wall time, so their count follows the run's duration) and Controller_Timing
 #: (the loop's measured lateness and compute time).
@@ -93,7 +104,8 @@ def results_differ(got: dict[str, str], want: dict[str, str]) -> list[str]:
     for col, w in want.items():
         g = got[col]
         if col in FLOAT_COLUMNS and g and w:
-            if not close_to_pin(float(g), float(w), atol=FLOAT_COLUMNS[col]):
+            rtol, atol = FLOAT_COLUMNS[col]
+            if not close_to_pin(float(g), float(w), rtol, atol):
                 bad.append(col)
         elif g != w:
             bad.append(col)
@@ -143,14 +155,16 @@ def test_lockstep_frames_and_replay_verdict_are_pinned(tmp_path: Path) -> None:
 
 
 def test_the_results_pin_tolerates_kernels_not_behaviour() -> None:
-    """The cost a fresh AMD EPYC gave for trial 0 HCE passes; a cost moved as a 0.1 %
-    change of a noise level moves it (4.6e-5 relative), a changed flag, do not."""
-    want = {"trial": "0", "mode": "hce", "cost": "59.422673793447004",
-            "final_error": "0.0016608932641240864", "max_torque": "199.23062133789062",
+    """Trial 3 HCE as a fresh AMD EPYC computed it (its cost 1.4e-4 relative and its final
+    error 4e-5 m from the pin) passes; a cost 2e-3 off (a structural change), a changed
+    flag or a peak torque moved at the 1e-4 level do not."""
+    want = {"trial": "3", "mode": "hce", "cost": "59.87697587955669",
+            "final_error": "0.001344945910977257", "max_torque": "199.23062133789062",
             "diverged": "false"}  # fmt: skip
-    assert results_differ({**want, "cost": "59.422673538896525",
-                           "final_error": "0.0016608909130925579"}, want) == []  # fmt: skip
-    assert results_differ({**want, "cost": "59.42541028664639"}, want) == ["cost"]
+    assert results_differ({**want, "cost": "59.86845232189201",
+                           "final_error": "0.0013049896387587689"}, want) == []  # fmt: skip
+    assert results_differ({**want, "cost": "59.75"}, want) == ["cost"]
+    assert results_differ({**want, "final_error": "0.00146"}, want) == ["final_error"]
     assert results_differ({**want, "diverged": "true"}, want) == ["diverged"]
     assert results_differ({**want, "max_torque": "199.25"}, want) == ["max_torque"]
 

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from pins import close_to_pin
+from pins import CLOSED_LOOP_RTOL, close_to_pin
 
 from firmware.core.controller import Controller
 from hil.scenario import controller_config, get_scenario, with_fields
@@ -23,7 +23,7 @@ PAPER_SEED3_COST = {"dual": 67.44407015140605, "tna": 67.8502262564418}
 def test_paper_scenario_cost_is_pinned() -> None:
     for mode, cost in PAPER_SEED3_COST.items():
         got = run_trial(mode, seed=3, scenario="paper").cost  # type: ignore[arg-type]
-        assert close_to_pin(got, cost), (mode, got, cost)
+        assert close_to_pin(got, cost, CLOSED_LOOP_RTOL), (mode, got, cost)
 
 
 def test_paper_literal_tna_gets_nominal_values_and_no_friction() -> None:
