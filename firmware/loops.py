@@ -15,8 +15,14 @@ from firmware.nodestate import SIDE, StopError
 from firmware.preflight import describe_axis
 from firmware.sampling import REGULAR, skip_to
 from firmware.scheduler import FixedRateLoop
+from firmware.streamphase import PhaseDecision, decide_phase
 from firmware.wire import WireEdge
 from protocol import frametable
+
+#: At most this long [s] watching the drives' stream before a realtime loop on its phase
+#: (16 broadcasts of a 10-ms stream take 0.16 s; a stream slower than 60 ms is not
+#: measured in time, and the grid is then free, said why).
+STREAM_WATCH_S = 1.0
 
 
 class Loops(WireEdge):
@@ -176,10 +182,33 @@ class Loops(WireEdge):
             self._check_peers()
             self._cycle(0)
 
+    def _deadline_phase(self) -> PhaseDecision | None:
+        """Cyclic feedback on a stream phase: watch the drives' broadcasts afresh (they
+        come in every state; zero torques fed meanwhile, every 50 ms) and decide the
+        grid's phase (firmware.streamphase). None: the free grid by choice."""
+        if self.cfg.feedback != "cyclic" or self.cfg.deadline_phase != "stream":
+            return None
+        T_ns = round(self.T * 1e9)
+        t_end = time.monotonic() + STREAM_WATCH_S
+        self.stream.reset()  # the stream as it is now, not during the start-up's traffic
+        while not self.stream.full() and time.monotonic() < t_end:
+            self._send_torques(0.0, 0.0)
+            t_feed = min(t_end, time.monotonic() + 0.05)
+            while (left := t_feed - time.monotonic()) > 0:
+                msg = self._recv(left)
+                if msg is not None:
+                    self.handle(msg)
+            self._check_peers()
+        phase = decide_phase(self.stream, T_ns, self.cyclic.window_ns)
+        self.log(f"dualcan controller: deadline phase: {phase.why}"
+                 + ("" if phase.locked else "; a free grid"))  # fmt: skip
+        return phase
+
     def _run_realtime(self) -> None:
         cfg = self.cfg
         n = self.n_cycles
         affinity = set(cfg.cpu_affinity) if cfg.cpu_affinity else None
+        self.phase = self._deadline_phase()
         loop = FixedRateLoop(
             self.T,
             capacity=cfg.record_capacity,
@@ -188,6 +217,8 @@ class Loops(WireEdge):
             cpu_affinity=affinity,
             sched_fifo_priority=cfg.sched_fifo_priority,
             warm=self.ctrl.warm,
+            poll=self._poll_one,
+            phase_ns=self.phase.phase_ns if self.phase is not None else None,
         )
         self.loop = loop
         last_k = -1

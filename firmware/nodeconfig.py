@@ -28,6 +28,7 @@ from protocol.hardware import (
 
 Clock = Literal["lockstep", "realtime"]
 Feedback = Literal["rtr", "cyclic"]
+DeadlinePhase = Literal["stream", "free"]
 SIDE = ("0 (right)", "1 (left)")
 #: Keys of the ``[node]`` table that an older release named otherwise (old: message).
 RENAMED_KEYS = {
@@ -81,9 +82,14 @@ class NodeConfig:
     rx_record_capacity: int | None = None
     #: realtime feedback: "rtr" (request both estimates at each deadline; the default: right
     #: with any encoder_rate_ms) or "cyclic" (the newest of the drives' cyclic estimates, no
-    #: request, no round trip; needs encoder_rate_ms <= 2 sample windows, e.g. 5 ms at
-    #: T = 50 ms; docs/timing.md "Feedback source" has both measured)
+    #: request, no round trip; needs T a whole multiple of encoder_rate_ms, with the
+    #: deadlines on the stream's phase, or encoder_rate_ms <= 2 sample windows; docs/timing.md
+    #: "Feedback source" has both measured)
     feedback: Feedback = "rtr"
+    #: realtime, cyclic feedback: "stream" puts the deadlines just after the drives'
+    #: broadcasts (firmware/streamphase.py; a free grid when T is not a whole multiple
+    #: of the stream's period), "free" starts the grid one period after the set-up
+    deadline_phase: DeadlinePhase = "stream"
     #: the sample window (default min(T/4, 5 ms)): rtr replies must arrive within it
     #: after the deadline's request, a cyclic sample be taken within it of the deadline
     sample_timeout: float | None = None
@@ -112,6 +118,10 @@ class NodeConfig:
             )
         if self.feedback not in FEEDBACK_SOURCES:
             raise ConfigError(f"feedback: expected rtr or cyclic, got {self.feedback!r}")
+        if self.deadline_phase not in ("stream", "free"):
+            raise ConfigError(
+                f"deadline_phase: expected stream or free, got {self.deadline_phase!r}"
+            )
         if self.gc_policy not in ("freeze", "disable", "off"):
             raise ConfigError(f"gc_policy: expected freeze, disable or off, got {self.gc_policy!r}")
         if not 0.0 < self.regular_tolerance < 1.0:  # also rejects NaN

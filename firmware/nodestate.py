@@ -21,6 +21,7 @@ from firmware.nodeconfig import NodeConfig, check_period_timeouts
 from firmware.sampling import CyclicFeedback, SamplingPolicy, control_instant
 from firmware.scheduler import FixedRateLoop
 from firmware.steplog import StepLog
+from firmware.streamphase import PhaseDecision, StreamWatch
 from protocol import framekinds, frametable
 from protocol.configtools import (
     MAX_RECORD_ROWS,
@@ -141,6 +142,8 @@ class NodeState:
         )
         self.sample_fresh = True  # realtime: this deadline's sample is fresh (sampling.py)
         self.cyclic = CyclicFeedback(round(self.sample_timeout * 1e9))
+        self.stream = StreamWatch()  # the drives' broadcasts, for the deadlines' phase
+        self.phase: PhaseDecision | None = None  # realtime: where the grid started, why
         self.sample_ns = 0  # monotonic: when they had (or the window closed)
         self.m_status = _msg(frametable.ID_CONTROLLER_STATUS)
         self.m_track = _msg(frametable.ID_TRACKING_ERROR)

@@ -37,6 +37,8 @@ class NodeSummary(NodeState):
             "late_samples": self.late_samples,
             "feedback": self.cfg.feedback if self.cfg.clock == "realtime" else "lockstep",
             "intervals": self.sampling.summary() if self.cfg.clock == "realtime" else None,
+            # where the realtime grid started, and why (firmware/streamphase.py)
+            "phase": dataclasses.asdict(self.phase) if self.phase is not None else None,
             "max_abs_torque": self.max_abs_torque,
             "cost_estimate": self.ctrl.cost_estimate,  # Σ‖e_k‖ on odometry, not the truth
             "torque_limit": self.ctrl.cfg.torque_limit,

@@ -92,6 +92,12 @@ Overflow = Literal["stop", "ring"]
 MIN_PERIOD_NS = 10_000
 
 
+def first_deadline(phase_ns: int, period_ns: int, earliest_ns: int) -> int:
+    """The first instant ``phase_ns + m·period_ns`` (m whole, of either sign) at or after
+    ``earliest_ns``: a grid on a given phase, started no earlier than ``earliest_ns``."""
+    return earliest_ns + (phase_ns - earliest_ns) % period_ns
+
+
 class FixedRateLoop(LoopRecords):
     """Fixed-rate loop on absolute monotonic deadlines; see the module docstring.
 
@@ -105,6 +111,10 @@ class FixedRateLoop(LoopRecords):
     ``warm``: called once at the start of each spin (never when the wake is already at
     or past the deadline): read-only work that brings the step's data and code back
     into the caches after the sleep; its time counts as spin.
+    ``poll``: called over and over while the loop spins (never while it sleeps): a
+    non-blocking read of the bus, so that frames arriving in the spin are handled
+    before the deadline instead of after it; its time counts as spin.
+    ``phase_ns``: the grid's phase for ``with loop:`` (:meth:`start`'s ``t0_ns``).
     """
 
     __slots__ = (
@@ -116,6 +126,8 @@ class FixedRateLoop(LoopRecords):
         "_k",
         "_pending_skipped",
         "_pending_stall",
+        "_phase",
+        "_poll",
         "_priority",
         "_rt_saved",
         "_running",
@@ -136,6 +148,8 @@ class FixedRateLoop(LoopRecords):
         cpu_affinity: set[int] | frozenset[int] | None = None,
         sched_fifo_priority: int | None = None,
         warm: Callable[[], None] | None = None,
+        poll: Callable[[], None] | None = None,
+        phase_ns: int | None = None,
     ) -> None:
         period_ns = round(period_s * 1e9)
         if period_ns < MIN_PERIOD_NS:
@@ -149,6 +163,8 @@ class FixedRateLoop(LoopRecords):
         if overflow not in ("stop", "ring"):
             raise ValueError(f"overflow must be 'stop' or 'ring', got {overflow!r}")
         self._warm = warm
+        self._poll = poll
+        self._phase = phase_ns
         self._cpu_affinity = None if cpu_affinity is None else frozenset(cpu_affinity)
         self._priority = sched_fifo_priority
         self._alloc_records(
@@ -182,8 +198,10 @@ class FixedRateLoop(LoopRecords):
     def start(self, t0_ns: int | None = None) -> None:
         """Apply the GC and realtime policies and fix the grid.
 
-        ``t0_ns`` is the first deadline (default: one period from now). Counters and
-        records are reset. Pair with :meth:`close` (or use ``with loop:``).
+        ``t0_ns``: the grid's phase, an instant the grid passes through; the first
+        deadline is the first ``t0_ns + m·T`` (m whole) at least one period after the
+        set-up (default: one period after it, any phase; :func:`first_deadline`).
+        Counters and records are reset. Pair with :meth:`close` (or use ``with loop:``).
         """
         if self._running:
             raise RuntimeError("FixedRateLoop already started")
@@ -208,7 +226,8 @@ class FixedRateLoop(LoopRecords):
             self._restore()
             raise
         self._running = True
-        self._t0 = time.monotonic_ns() + self._period_ns if t0_ns is None else int(t0_ns)
+        earliest = time.monotonic_ns() + self._period_ns
+        self._t0 = earliest if t0_ns is None else first_deadline(t0_ns, self._period_ns, earliest)
 
     def _restore(self) -> None:
         restore_realtime(self._rt_saved)
@@ -228,7 +247,7 @@ class FixedRateLoop(LoopRecords):
         self._restore()
 
     def __enter__(self) -> FixedRateLoop:
-        self.start()
+        self.start(self._phase)
         return self
 
     def __exit__(
@@ -276,7 +295,10 @@ class FixedRateLoop(LoopRecords):
                 if self._warm is not None and now < deadline:
                     self._warm()  # the step's data and kernels back in cache
                     now = mono()
+                poll = self._poll
                 while now < deadline:
+                    if poll is not None:
+                        poll()  # what arrives in the spin is handled before the deadline
                     now = mono()
                 spin = now - spin_start
             late = now - deadline

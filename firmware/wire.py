@@ -68,7 +68,9 @@ class WireEdge(NodeState):
             now_wall = time.time()
             ts = msg.timestamp
             self.enc_time[side] = ts if 0.0 < now_wall - ts < 10.0 else now_wall
-            self.cyclic.received(side, _monotonic_ns_of(self.enc_time[side], now_wall))
+            taken_ns = _monotonic_ns_of(self.enc_time[side], now_wall)
+            self.cyclic.received(side, taken_ns)
+            self.stream.received(side, taken_ns)
             self.enc_count[side] += 1
             self.enc_digest[side] = telemetry.sample_digest(msg.data)
             self.consumed += 1
@@ -119,6 +121,12 @@ class WireEdge(NodeState):
             return self.bus.recv(timeout=max(0.0, timeout))
         except (can.CanError, OSError, ValueError) as exc:
             raise StopError(Fault.BUS_ERROR, f"receive failed: {exc}") from None
+
+    def _poll_one(self) -> None:
+        """Handle one frame if one is queued (the loop's spin calls this)."""
+        msg = self._recv(0.0)
+        if msg is not None:
+            self.handle(msg)
 
     def _drain(self) -> None:
         """Handle everything queued, at most ``max_rx_per_cycle`` frames and

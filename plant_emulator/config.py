@@ -48,6 +48,10 @@ class EmulatorNodeConfig:
     #: 1000 rad/s: a guard can be loosened, never switched off
     overspeed: float = 300.0
     estimate_capacity: int = 0  #: rows of the per-estimate send records (timing; 0: none)
+    #: realtime: busy-wait this long [s] before each cyclic estimate broadcast, so that it
+    #: leaves on its instant as a drive's timer sends it, not a sleep's overshoot late
+    #: (0: sleep to it); at most 5 ms
+    broadcast_spin: float = 200e-6
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -60,6 +64,9 @@ class EmulatorNodeConfig:
         if m is not None and not 0 < m <= MAX_SECONDS:
             raise ConfigError(f"max_sim_seconds: expected 0 < seconds <= 86400 (24 h), got {m!r}")
         check_emulator_bounds(self)
+        b = self.broadcast_spin
+        if isinstance(b, bool) or not isinstance(b, int | float) or not 0.0 <= b <= 5e-3:
+            raise ConfigError(f"broadcast_spin: expected 0 .. 0.005 s, got {b!r}")
 
 
 #: ceilings (docs/hardware.md, "Bounds of every number"): divergence guard [rad/s],

@@ -254,6 +254,25 @@ class Stepping:
             self.cyclic_estimates += 1
         return self.enc_wall.wait(now, self.hb_wall.wait(now, 0.05))
 
+    def _listen_until(self, wake: float) -> None:
+        """Realtime: handle frames until ``wake``. From ``broadcast_spin`` before an
+        estimate broadcast the wait is busy (frames handled as they come, physics ticks
+        met on time), so the broadcast leaves on its instant: a sleep on a shared
+        machine overshoots by 0.1–1 ms, which a drive's timer does not."""
+        nxt = self.enc_wall.next
+        spin_from = wake
+        if self.cfg.broadcast_spin > 0.0 and nxt is not None:
+            spin_from = min(wake, nxt - self.cfg.broadcast_spin)
+        msg = self._recv(spin_from - self.now())
+        while msg is not None:
+            self.handle(msg)
+            msg = self._recv(0.0) if self.now() < spin_from else None
+        if spin_from < wake and self.now() >= spin_from:  # the broadcast's own spin
+            while self.now() < wake:
+                msg = self._recv(0.0)
+                if msg is not None:
+                    self.handle(msg)
+
     def _run_realtime(self) -> None:
         cfg = self.cfg
         next_truth = self.now()
@@ -272,10 +291,7 @@ class Stepping:
                     self.stop(f"simulated {self.sim_step * self.plant.cfg.T:.3f} s")
                     break
                 wake = min(wake, self._t0 + (self._tick + 1) * self._h)
-            msg = self._recv(wake - self.now())
-            while msg is not None:
-                self.handle(msg)
-                msg = self._recv(0.0) if self.now() < wake else None
+            self._listen_until(wake)
             now = self.now()
             self._check_watchdogs(now)
             self._check_one_master()

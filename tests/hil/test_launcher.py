@@ -152,6 +152,12 @@ def test_cyclic_feedback_source_runs_the_robot_without_a_request(tmp_path: Path)
     assert ctl["max_abs_torque"] > 0.5 and min(emu["torque_commands"]) >= ctl["cycles"]
     assert emu["cyclic"]["encoder_rate_ms"] == 5
     assert emu["cyclic"]["estimate_pairs_on_schedule"] >= 5.0 / 0.005 * 0.5
+    # the deadlines follow the stream: 50 ms is ten of its periods, measured before the
+    # loop; the grid passes through the decided phase and stays absolute
+    phase, loop = ctl["phase"], ctl["loop"]
+    assert phase["locked"], phase
+    assert phase["stream_period_ns"] == pytest.approx(5e6, rel=0.2)
+    assert (loop["t0_ns"] - phase["phase_ns"]) % loop["period_ns"] == 0
 
 
 # ------------------------------------------------------------------ the CLI

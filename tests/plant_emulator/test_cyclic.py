@@ -335,3 +335,71 @@ def test_the_summary_counts_the_cyclic_frames() -> None:
     n_hb = sum(1 for s in bus.sent if s[2] == HB)  # axis 0's heartbeats
     assert cyc["heartbeats_on_schedule"] == n_hb
     assert frametable.AXIS_RIGHT == 0
+
+
+# ------------------------------------------------------- the broadcast on its instant
+class _Listener:
+    """What ``Stepping._listen_until`` uses of the node, on a fake clock that advances
+    50 µs a read: the receive timeouts it asks for, the frames it handles."""
+
+    def __init__(self, spin: float, next_broadcast: float | None) -> None:
+        self.cfg = EmulatorNodeConfig(clock="realtime", broadcast_spin=spin)
+        self.enc_wall = Periodic(1.0)
+        self.enc_wall.next = next_broadcast
+        self.t = 0.0
+        self.timeouts: list[float] = []
+        self.handled: list[float] = []
+        self.queued = [0.0105]  # a torque frame arrives 10.5 ms in
+
+    def now(self) -> float:
+        self.t += 50e-6
+        return self.t
+
+    def _recv(self, timeout: float) -> object | None:
+        self.timeouts.append(timeout)
+        if self.queued and self.queued[0] <= self.t + max(timeout, 0.0):
+            self.t = max(self.t, self.queued.pop(0))
+            return object()
+        self.t += max(timeout, 0.0)
+        return None
+
+    def handle(self, msg: object) -> None:
+        self.handled.append(self.t)
+
+
+def _listen(spin: float, wake: float, nxt: float | None) -> _Listener:
+    from plant_emulator.stepping import Stepping
+
+    node = _Listener(spin, nxt)
+    Stepping._listen_until(node, wake)  # type: ignore[arg-type]
+    return node
+
+
+def test_the_wait_before_a_broadcast_is_busy_for_its_last_spin() -> None:
+    node = _listen(1e-3, wake=0.012, nxt=0.012)
+    assert node.timeouts[0] == pytest.approx(0.011 - 50e-6, abs=1e-9)  # slept to the spin
+    assert node.handled == [pytest.approx(0.0105)]  # a frame in the sleep: handled, back
+    node.queued = [0.0115]  # a frame in the spin
+    from plant_emulator.stepping import Stepping
+
+    node.timeouts.clear()
+    Stepping._listen_until(node, 0.012)  # type: ignore[arg-type]
+    assert len(node.timeouts) > 5 and all(t == 0.0 for t in node.timeouts[1:])  # polled
+    assert node.handled[-1] == pytest.approx(0.0115, abs=60e-6)  # within one poll of it
+    assert 0.012 <= node.t < 0.012 + 100e-6  # out at the broadcast's instant
+
+
+def test_no_spin_before_a_physics_tick_or_when_off() -> None:
+    tick = _listen(1e-3, wake=0.005, nxt=0.012)  # the next wake is a tick, far from it
+    off = _listen(0.0, wake=0.012, nxt=0.012)  # broadcast_spin = 0: sleep to it
+    assert tick.timeouts == [pytest.approx(0.005 - 50e-6, abs=1e-9)]
+    # off: slept to the frame at 10.5 ms, took what was queued, and went back
+    assert off.timeouts[0] == pytest.approx(0.012 - 50e-6, abs=1e-9)
+    assert len(off.timeouts) == 2 and off.t < 0.011
+
+
+def test_broadcast_spin_is_bounded() -> None:
+    for bad in (-1e-6, 0.006, float("nan"), True):
+        with pytest.raises(ConfigError, match="broadcast_spin"):
+            EmulatorNodeConfig(broadcast_spin=bad)
+    assert EmulatorNodeConfig().broadcast_spin == 200e-6
