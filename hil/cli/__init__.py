@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -173,11 +174,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"dualcan {chosen if chosen in COMMANDS else ''}: interrupted", file=sys.stderr)
         _handled_interrupt()
         return 130
+    except BrokenPipeError:  # the reader of our output left (`dualcan run | head -1`)
+        return _reader_gone()
     finally:
         if old_term is signal.SIG_DFL:
             signal.signal(signal.SIGTERM, old_term)
         if old_int is signal.default_int_handler:
             signal.signal(signal.SIGINT, old_int)
+
+
+def _reader_gone() -> int:
+    """Stop as a command whose reader has gone does (SIGPIPE's exit status, 141), with no
+    traceback; the command's own clean-up (nodes stopped, outputs written) has run on
+    the way out. Standard output goes to /dev/null, so the interpreter's final flush
+    finds nothing to fail on."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return 128 + signal.SIGPIPE
 
 
 def _main(argv: list[str], chosen: str | None) -> int:

@@ -173,3 +173,20 @@ def test_an_interrupt_swallowed_while_the_command_imports_still_stops_it(
     monkeypatch.setitem(cli.COMMANDS, "swallow", ("swallower", "swallows an interrupt"))
     monkeypatch.setattr(cli, "_interrupted", False)
     assert cli.main(["swallow"]) == 130
+
+
+def test_a_reader_that_leaves_ends_the_run_quietly_with_sigpipes_status(tmp_path: Path) -> None:
+    """``dualcan run | head -1``: once the reader has gone, the run stops as a command
+    whose pipe broke does (141 = 128 + SIGPIPE), without a traceback, and its outputs
+    are still written."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", "--seconds", "3", "--no-progress", "--out", "r"],
+        cwd=tmp_path, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    assert p.stdout is not None and p.stderr is not None
+    first = p.stdout.readline()
+    p.stdout.close()  # the reader leaves after one line
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 128 + signal.SIGPIPE, err
+    assert first.startswith(b"drive limits:") and "Traceback" not in err, err
+    assert (tmp_path / "r" / "summary.json").is_file()
