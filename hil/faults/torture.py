@@ -5,10 +5,11 @@
 
 Per cell (period × frozen process × stall length, plus a stall-free cell per period
 and the lossy-bus cell): runs completed without fault (and the faults by reason),
-max |τ| against the torque limit, recovery time (from SIGCONT until the true pose
-error on the firmware's grid is back under twice its median over the second before
-the stall), cost against the stall-free run of the same seed and period and against
-the lockstep run of the same seed and T (in process, = ``dualcan sim``), skipped
+max |τ| of the torque frames against the torque limit in the same (wire) units, N·m
+at the motor behind a gearbox (the firmware's own figure), recovery time (from SIGCONT
+until the true pose error on the firmware's grid is back under twice its median over
+the second before the stall), cost against the stall-free run of the same seed and
+period and against the lockstep run of the same seed and T (in process, = ``dualcan sim``), skipped
 deadlines and coasted instants. Run i of every cell uses seed i. Runs are made one
 after the other (2 cores: parallel realtime runs would time each other). Writes
 ``torture.json`` and prints the table; docs/timing.md "Stall torture" reads it.
@@ -36,6 +37,9 @@ from hil.trial import run_trial
 from protocol import strictjson
 
 LOSSY = "drop=0.05,delay=uniform:0:2ms,dir=recv"
+#: float32's machine epsilon: a torque frame carries the clipped torque rounded to
+#: float32, so it may lie up to half of this above the limit, relatively
+FLOAT32_EPS = 2.0**-23
 
 
 @dataclass(frozen=True)
@@ -115,7 +119,8 @@ def one_run(cell: Cell, i: int, args: argparse.Namespace, root: Path) -> dict[st
         "exit_code": code,
         "ok": bool(s.get("ok")),
         "reason": None if s.get("ok") else (c.get("reason") or s.get("interrupted")),
-        "max_torque": s.get("max_torque"),
+        "max_torque": s.get("max_torque"),  # the largest torque frame, wire units
+        "wire_torque_limit": c.get("wire_torque_limit"),  # the limit in the same units
         "cost": s.get("cost"),
         "steps_evaluated": (s.get("evaluation") or {}).get("steps_evaluated"),
         "skipped": loop.get("skipped"),
@@ -155,10 +160,13 @@ def summarise(
         if not run["ok"]:
             faults[str(run["reason"])] = faults.get(str(run["reason"]), 0) + 1
     max_tau = max((run["max_torque"] or 0.0 for run in runs), default=0.0)
+    wire_lim = wire_limit(runs, lim)
     return {
         "cell": cell.name, "runs": len(runs), "completed": sum(run["ok"] for run in runs),
         "faults": faults, "max_torque": max_tau, "torque_limit": lim,
-        "within_limit": max_tau <= lim,
+        "wire_torque_limit": wire_lim,
+        # a frame carries float32: the clipped torque may round up by half an ulp
+        "within_limit": max_tau <= wire_lim * (1.0 + FLOAT32_EPS),
         "stalls": sum(run["stalls_done"] for run in runs),
         "recovered": len(got), "recovery_p50_s": _med(got),
         "recovery_max_s": max(got, default=None),
@@ -169,19 +177,27 @@ def summarise(
     }  # fmt: skip
 
 
+def wire_limit(runs: list[dict[str, Any]], lim: float) -> float:
+    """The torque limit in the units the torque frames carry (N·m at the motor behind a
+    gearbox): the firmware's own figure from a run; ``lim`` (the wheel's) only when no
+    run reported one (no hardware profile: the wire carries wheel torques)."""
+    got = [run["wire_torque_limit"] for run in runs if run.get("wire_torque_limit")]
+    return float(max(got)) if got else lim
+
+
 def _f(x: float | None, fmt: str) -> str:
     return "—" if x is None else format(x, fmt)
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    head = ("| cell | completed | max abs τ / limit [N·m] | recovered | recovery p50 / max [s] "
-            "| cost / clean p50 / max | cost / lockstep p50 / max | skipped | coasted "
-            "| faults |")  # fmt: skip
+    head = ("| cell | completed | max abs τ / limit [N·m, wire] | recovered "
+            "| recovery p50 / max [s] | cost / clean p50 / max | cost / lockstep p50 / max "
+            "| skipped | coasted | faults |")  # fmt: skip
     lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(
-            f"| {r['cell']} | {r['completed']}/{r['runs']} | {r['max_torque']:.1f} / "
-            f"{r['torque_limit']:g} | {r['recovered']}/{r['stalls']} | "
+            f"| {r['cell']} | {r['completed']}/{r['runs']} | {r['max_torque']:.4g} / "
+            f"{r['wire_torque_limit']:.4g} | {r['recovered']}/{r['stalls']} | "
             f"{_f(r['recovery_p50_s'], '.2f')} / {_f(r['recovery_max_s'], '.2f')} | "
             f"{_f(r['cost_ratio_p50'], '.3f')} / {_f(r['cost_ratio_max'], '.3f')} | "
             f"{_f(r['vs_lockstep_p50'], '.3f')} / {_f(r['vs_lockstep_max'], '.3f')} | "
