@@ -32,18 +32,21 @@ Pure: instants in, instants out (ns, one clock); no clock read, no I/O.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 #: Broadcasts remembered per axis (enough for a median of the intervals).
-HISTORY = 16
+HISTORY = 64
 #: The deadline follows this share of the remembered broadcasts (their phase's quantile).
 PHASE_QUANTILE = 0.75
 #: Fewest intervals per axis before the stream's period is taken as measured.
 MIN_INTERVALS = 3
-#: T is a whole multiple of P if T/P is within this of a whole number: the stream's
-#: phase then moves at most this share of P from one deadline to the next, were P
-#: measured exactly (a jittery stream's P is measured to about 1 %).
-MULTIPLE_TOLERANCE = 0.1
+#: The broadcasts keep one phase on a grid if the mean of their phases as unit vectors is
+#: at least this long: late jitter spread evenly over 0.6 of the grid's period still
+#: gives 0.5; a grid 2 % off the stream's walks 64 broadcasts 1.3 times round (0.2).
+MIN_COHERENCE = 0.5
+#: A grid T/n is a candidate if the measured (median) period is within this share of it.
+GRID_SPREAD = 0.25
 #: The lead is half the sample window, at most this [ns]: the bus crossing and the read.
 LEAD_CEILING_NS = 250_000
 _NEVER = -(1 << 62)
@@ -83,36 +86,48 @@ class StreamWatch:
         return min(self._next) >= HISTORY
 
     def period_ns(self) -> int | None:
-        """The stream's period P as measured (None before :data:`MIN_INTERVALS`
-        intervals of each axis): the remembered span over the periods it holds, each
-        interval counted as the whole number of median intervals nearest to it (a
-        broadcast lost, or skipped in a stall, makes one interval two), so P is good
-        to the broadcasts' jitter divided by the count."""
+        """The stream's period as measured: the median interval between broadcasts of
+        both axes (None before :data:`MIN_INTERVALS` intervals of each)."""
         gaps: list[int] = []
         for side in (0, 1):
             t = self.instants(side)
             if len(t) <= MIN_INTERVALS:
                 return None
             gaps += [b - a for a, b in itertools.pairwise(t)]
-        median = sorted(gaps)[len(gaps) // 2]
-        if median <= 0:
-            return None
-        periods = sum(max(1, round(g / median)) for g in gaps)
-        return round(sum(gaps) / periods)
+        return sorted(gaps)[len(gaps) // 2]
 
-    def phase_ns(self, period_ns: int) -> int | None:
-        """A broadcast instant of the stream's grid of period ``period_ns``: the newest
-        pair's instant moved to the :data:`PHASE_QUANTILE` of every remembered
-        broadcast's offset from it (broadcasts come late of their grid, never early:
-        the deadline then follows most of them, not the median one)."""
+    def coherence(self, grid_ns: int) -> tuple[float, int]:
+        """How well every remembered broadcast keeps one phase on a grid of period
+        ``grid_ns``: the length R of the mean of their phases as unit vectors (1: one
+        instant of the grid each; a grid a few % off walks them round the circle over
+        the remembered span, R near 0), and that mean phase as an instant [ns]."""
         ref = self.newest_pair_ns()
-        if ref is None:
+        if ref is None or grid_ns <= 0:
+            return 0.0, 0
+        c = s = 0.0
+        n = 0
+        for side in (0, 1):
+            for t in self.instants(side):
+                a = math.tau * ((t - ref) % grid_ns) / grid_ns
+                c += math.cos(a)
+                s += math.sin(a)
+                n += 1
+        mean = math.atan2(s, c) % math.tau
+        return math.hypot(c, s) / n, ref + round(mean / math.tau * grid_ns)
+
+    def phase_ns(self, grid_ns: int) -> int | None:
+        """A broadcast instant of the stream's grid of period ``grid_ns``: the mean
+        phase moved to the :data:`PHASE_QUANTILE` of every remembered broadcast's
+        offset from it (broadcasts come late of their grid, never early: the deadline
+        then follows most of them, not the mean one)."""
+        r, mean = self.coherence(grid_ns)
+        if r == 0.0:
             return None
-        half = period_ns // 2
+        half = grid_ns // 2
         offsets = sorted(
-            (t - ref + half) % period_ns - half for side in (0, 1) for t in self.instants(side)
+            (t - mean + half) % grid_ns - half for side in (0, 1) for t in self.instants(side)
         )
-        return ref + offsets[min(len(offsets) - 1, int(PHASE_QUANTILE * len(offsets)))]
+        return mean + offsets[min(len(offsets) - 1, int(PHASE_QUANTILE * len(offsets)))]
 
     def newest_pair_ns(self) -> int | None:
         """The instant both axes' newest broadcasts were in: the later of the two."""
@@ -127,14 +142,23 @@ def lead_ns(window_ns: int) -> int:
     return min(window_ns // 2, LEAD_CEILING_NS)
 
 
-def whole_multiple(period_ns: int, stream_ns: int) -> bool:
-    """T is a whole multiple of the stream's period P (T/P within
-    :data:`MULTIPLE_TOLERANCE` of a whole number): every deadline can follow a broadcast."""
-    if stream_ns <= 0:
-        return False
-    ratio = period_ns / stream_ns
-    n = round(ratio)
-    return n >= 1 and abs(ratio - n) <= MULTIPLE_TOLERANCE
+def stream_grid(watch: StreamWatch, period_ns: int) -> tuple[int, float] | None:
+    """The grid T/n (n whole, ≥ 1) the broadcasts keep best, among the whole numbers
+    nearest T over the measured period, and its coherence R (None: not measured).
+    Every deadline can follow a broadcast only on such a grid: T a whole multiple of
+    the stream's period."""
+    p = watch.period_ns()
+    if p is None or p <= 0:
+        return None
+    n0 = round(period_ns / p)
+    best: tuple[int, float] | None = None
+    for n in (n0 - 1, n0, n0 + 1):
+        # a grid the measured period is near (a stream slower than the loop has none)
+        if n >= 1 and abs(period_ns / n - p) <= GRID_SPREAD * period_ns / n:
+            r, _ = watch.coherence(period_ns // n)
+            if best is None or r > best[1]:
+                best = (period_ns // n, r)
+    return best
 
 
 @dataclass(frozen=True)
@@ -151,23 +175,30 @@ class PhaseDecision:
 
 
 def decide_phase(watch: StreamWatch, period_ns: int, window_ns: int) -> PhaseDecision:
-    """Lock the grid to the stream if it was measured and T is a whole multiple of
-    its period; otherwise a free grid, with the reason."""
+    """Lock the grid to the stream if its broadcasts keep one phase (coherence at least
+    :data:`MIN_COHERENCE`) on a grid of T/n; otherwise a free grid, with the reason."""
     lead = lead_ns(window_ns)
     p = watch.period_ns()
-    if p is None or watch.newest_pair_ns() is None:
+    grid = stream_grid(watch, period_ns)
+    if p is None or grid is None:
         why = (
             f"the drives' stream was not measured ({watch.seen(0)} and {watch.seen(1)} "
             f"estimates watched, {MIN_INTERVALS + 1} of each needed)"
         )
         return PhaseDecision(False, why, None, p, lead)
-    if not whole_multiple(period_ns, p):
-        why = f"T = {period_ns / 1e6:g} ms is not a whole multiple of the stream's {p / 1e6:.3f} ms"
+    grid_ns, r = grid
+    if r < MIN_COHERENCE:
+        why = (
+            f"T = {period_ns / 1e6:g} ms is not a whole multiple of the stream's "
+            f"{p / 1e6:.3f} ms (its broadcasts keep no phase on a {grid_ns / 1e6:.3f}-ms "
+            f"grid: coherence {r:.2f} < {MIN_COHERENCE})"
+        )
         return PhaseDecision(False, why, None, p, lead)
-    # the broadcasts' grid is taken as T/n exactly (n whole): the measured median is
-    # only good to the broadcasts' jitter, and the offsets are taken modulo the grid
-    pair = watch.phase_ns(period_ns // round(period_ns / p))
-    if pair is None:  # pragma: no cover - period_ns() needs both axes seen
+    phase = watch.phase_ns(grid_ns)
+    if phase is None:  # pragma: no cover - coherence > 0 needs both axes seen
         return PhaseDecision(False, "no broadcast pair", None, p, lead)
-    why = f"deadlines {lead / 1e3:.0f} µs after the drives' {p / 1e6:.3f}-ms broadcasts"
-    return PhaseDecision(True, why, pair + lead, p, lead)
+    why = (
+        f"deadlines {lead / 1e3:.0f} µs after the drives' broadcasts every "
+        f"{grid_ns / 1e6:g} ms (measured {p / 1e6:.3f} ms, coherence {r:.2f})"
+    )
+    return PhaseDecision(True, why, phase + lead, p, lead)

@@ -24,7 +24,7 @@ from firmware.streamphase import (
     StreamWatch,
     decide_phase,
     lead_ns,
-    whole_multiple,
+    stream_grid,
 )
 
 MS = 1_000_000
@@ -46,14 +46,18 @@ def test_the_period_is_the_mean_interval_when_nothing_was_lost() -> None:
     rng = random.Random(1)
     # broadcasts on a 1-ms grid, each 0..400 µs late (a sleeping twin's jitter)
     w = watched([j * MS + rng.randrange(0, 400_000) for j in range(HISTORY)])
-    assert w.period_ns() == pytest.approx(MS, rel=0.03)
-    assert whole_multiple(MS, w.period_ns() or 0)
+    assert w.period_ns() == pytest.approx(MS, rel=0.2)
+    grid = stream_grid(w, MS)
+    assert grid is not None and grid[0] == MS and grid[1] > 0.6
 
 
-def test_a_lost_broadcast_counts_two_periods() -> None:
+def test_a_lost_broadcast_keeps_the_grid() -> None:
     grid = [j * 10 * MS for j in range(HISTORY + 1)]
-    del grid[7]  # one broadcast lost: span over intervals would say 10.7 ms
-    assert watched(grid).period_ns() == 10 * MS
+    del grid[7]  # one broadcast lost: one interval of 20 ms
+    w = watched(grid)
+    got = stream_grid(w, 50 * MS)
+    assert w.period_ns() == 10 * MS and got is not None
+    assert got[0] == 10 * MS and got[1] > 0.99  # axis 1 is 100 µs after axis 0
 
 
 def test_too_few_broadcasts_measure_nothing() -> None:
@@ -63,16 +67,27 @@ def test_too_few_broadcasts_measure_nothing() -> None:
     assert not d.locked and d.phase_ns is None and "not measured" in d.why
 
 
-def test_whole_multiples() -> None:
-    assert whole_multiple(50 * MS, 10 * MS) and whole_multiple(10 * MS, 10 * MS)
-    assert whole_multiple(10 * MS, 2 * MS + 30_000)  # measured 1.5 % off: jitter
-    assert whole_multiple(50 * MS, 4_970_551)  # 10.06 periods, as a jittery twin measured
-    assert not whole_multiple(50 * MS, 7 * MS)  # 7.14 periods
-    assert not whole_multiple(10 * MS, 2 * MS + 100_000)  # 4.76 periods
-    assert not whole_multiple(10 * MS, 3 * MS)  # 3.33 periods
-    assert not whole_multiple(1 * MS, 10 * MS)  # a stream slower than the loop
-    assert not whole_multiple(1 * MS, 1_700_000)  # 0.59: not one period either
-    assert not whole_multiple(T, 0)
+def grid_of(period_ns: int, stream_ns: int, jitter_ns: int = 0) -> tuple[int, float] | None:
+    rng = random.Random(4)
+    w = watched([j * stream_ns + rng.randrange(0, jitter_ns + 1) for j in range(HISTORY)])
+    return stream_grid(w, period_ns)
+
+
+def test_the_grid_the_broadcasts_keep() -> None:
+    for T_, P, jitter in ((50 * MS, 10 * MS, 0), (10 * MS, 10 * MS, 2 * MS),
+                          (50 * MS, 5 * MS, 2 * MS), (MS, MS, 400_000)):  # fmt: skip
+        got = grid_of(T_, P, jitter)
+        assert got is not None and got[0] == P and got[1] >= 0.6, (T_, P, got)
+    # a stream 2 % off any grid T/n walks round the circle over 64 broadcasts
+    for T_, P in ((50 * MS, 7 * MS), (10 * MS, 2 * MS + 100_000), (10 * MS, 3 * MS)):
+        got = grid_of(T_, P)
+        assert got is not None and got[1] < 0.5, (T_, P, got)
+    assert grid_of(MS, 10 * MS) is None  # a stream slower than the loop: no grid
+
+
+def test_a_stream_off_every_grid_is_not_locked() -> None:
+    d = decide_phase(watched([j * 7 * MS for j in range(HISTORY)]), 50 * MS, WINDOW)
+    assert not d.locked and "not a whole multiple" in d.why
 
 
 def test_the_lead_is_half_the_window_with_a_ceiling() -> None:
@@ -93,12 +108,6 @@ def test_the_phase_follows_three_broadcasts_in_four() -> None:
     late = sorted(lateness)
     assert late[HISTORY // 2] <= offset <= late[-1]
     assert sum(x <= offset for x in lateness) >= 0.75 * HISTORY
-
-
-def test_no_lock_when_t_is_not_a_whole_multiple() -> None:
-    w = watched([j * 3 * MS for j in range(HISTORY)])
-    d = decide_phase(w, T, WINDOW)
-    assert not d.locked and d.phase_ns is None and "whole multiple" in d.why
 
 
 def test_first_deadline_is_on_the_phase_at_or_after_the_earliest() -> None:
