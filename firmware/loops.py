@@ -204,6 +204,15 @@ class Loops(WireEdge):
                  + ("" if phase.locked else "; a free grid"))  # fmt: skip
         return phase
 
+    def _warm_up(self) -> None:
+        """Before a deadline: the shadow's dry step on the newest sample (the step's code,
+        numpy's and filterpy's, back in cache), then the real estimator's P read."""
+        shadow = self.shadow
+        if shadow is not None:
+            w, pos, vel = self.units.wheel, self.enc_pos, self.enc_vel
+            shadow.step(w(pos[0]), w(pos[1]), w(vel[0]), w(vel[1]), learn=True)
+        self.ctrl.warm()
+
     def _run_realtime(self) -> None:
         cfg = self.cfg
         n = self.n_cycles
@@ -216,7 +225,8 @@ class Loops(WireEdge):
             gc_policy=cfg.gc_policy,
             cpu_affinity=affinity,
             sched_fifo_priority=cfg.sched_fifo_priority,
-            warm=self.ctrl.warm,
+            warm=self._warm_up,
+            warm_lead_s=self.warm_lead,
             poll=self._poll_one,
             phase_ns=self.phase.phase_ns if self.phase is not None else None,
         )

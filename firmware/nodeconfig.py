@@ -73,6 +73,12 @@ class NodeConfig:
     max_position: float = 1e7
     #: [s] busy-wait this long before each deadline (0: pure sleep); at most T
     spin_margin: float = 200e-6
+    #: [s] realtime: wake this long before the spin margin and warm the caches with a
+    #: dry step of a shadow controller (the same code on arrays of its own) and a read of
+    #: the estimator's P, then spin to the deadline; 0: only the read of P, at the
+    #: spin's start; unset: 400 µs at T >= 5 ms, 0 below (a shorter sleep leaves them
+    #: warm); at most T/4
+    warm_lead: float | None = None
     gc_policy: GcPolicy = "freeze"
     cpu_affinity: tuple[int, ...] | None = None
     sched_fifo_priority: int | None = None
@@ -172,6 +178,17 @@ def check_node_timeouts(cfg: NodeConfig) -> None:
         check_timeout("sample_timeout", cfg.sample_timeout)
 
 
+#: the default warm lead [s] at T >= WARM_FROM [s] (NodeConfig.warm_lead)
+WARM_LEAD, WARM_FROM = 400e-6, 5e-3
+
+
+def warm_lead(cfg: NodeConfig, T: float) -> float:
+    """The warm lead the realtime loop uses at period T [s] (``warm_lead`` resolved)."""
+    if cfg.warm_lead is not None:
+        return float(cfg.warm_lead)
+    return WARM_LEAD if T >= WARM_FROM - 1e-12 else 0.0
+
+
 def check_period_timeouts(cfg: NodeConfig, T: float) -> float:
     """The stale limit max(stale_periods·T, stale_floor) [s], checked against its
     ceiling, and ``sample_timeout`` <= T/2; returns the realtime stale limit."""
@@ -185,6 +202,11 @@ def check_period_timeouts(cfg: NodeConfig, T: float) -> float:
     sm = cfg.spin_margin
     if not (isinstance(sm, int | float) and 0.0 <= sm <= T):  # also rejects NaN
         raise ConfigError(f"spin_margin: expected 0 .. T = {T:g} s of busy-wait, got {sm!r}")
+    wl = cfg.warm_lead
+    if wl is not None and not (
+        isinstance(wl, int | float) and not isinstance(wl, bool) and 0.0 <= wl <= T / 4
+    ):
+        raise ConfigError(f"warm_lead: expected 0 .. T/4 = {T / 4:g} s, got {wl!r}")
     st = cfg.sample_timeout
     if st is not None and st > T / 2:
         raise ConfigError(f"sample_timeout: {st:g} s is more than half the period T = {T:g} s")

@@ -17,7 +17,7 @@ import can
 import numpy as np
 
 from firmware.faults import Fault
-from firmware.nodeconfig import NodeConfig, check_period_timeouts
+from firmware.nodeconfig import NodeConfig, check_period_timeouts, warm_lead
 from firmware.sampling import CyclicFeedback, SamplingPolicy, control_instant
 from firmware.scheduler import FixedRateLoop
 from firmware.steplog import StepLog
@@ -90,6 +90,10 @@ class NodeState:
         self.telemetry_every = cfg.telemetry_every or max(1, round(0.1 / self.T))
         self._status_every = max(1, round(0.5 / self.T))  # status file at ~2 Hz, any T
         rt_stale_limit = check_period_timeouts(cfg, self.T)
+        #: realtime: the shadow controller whose dry step warms the caches before each
+        #: deadline (the same code on arrays of its own; its results are never used)
+        self.warm_lead = warm_lead(cfg, self.T) if cfg.clock == "realtime" else 0.0
+        self.shadow = type(controller)(controller.cfg) if self.warm_lead > 0 else None
         if cfg.clock == "realtime":
             self.stale_limit = rt_stale_limit
         else:

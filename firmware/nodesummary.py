@@ -39,6 +39,7 @@ class NodeSummary(NodeState):
             "intervals": self.sampling.summary() if self.cfg.clock == "realtime" else None,
             # where the realtime grid started, and why (firmware/streamphase.py)
             "phase": dataclasses.asdict(self.phase) if self.phase is not None else None,
+            "warm_lead_s": self.warm_lead,  # the shadow's dry step before each deadline
             "max_abs_torque": self.max_abs_torque,
             "cost_estimate": self.ctrl.cost_estimate,  # Σ‖e_k‖ on odometry, not the truth
             "torque_limit": self.ctrl.cfg.torque_limit,

@@ -108,12 +108,13 @@ class FixedRateLoop(LoopRecords):
     ``overflow``: ``"stop"`` (keep the first ``capacity`` cycles) | ``"ring"``.
     ``cpu_affinity``, ``sched_fifo_priority``: optional; failures are reported in
     :attr:`realtime_report`, never raised.
-    ``warm``: called once at the start of each spin (never when the wake is already at
-    or past the deadline): read-only work that brings the step's data and code back
-    into the caches after the sleep; its time counts as spin.
-    ``poll``: called over and over while the loop spins (never while it sleeps): a
-    non-blocking read of the bus, so that frames arriving in the spin are handled
-    before the deadline instead of after it; its time counts as spin.
+    ``warm``: called once at the start of each spin (not when the wake is at or past
+    the deadline): work that brings the step's data and code back into the caches.
+    ``warm_lead_s``: with ``warm``, wake this much before the spin margin, so that a
+    warm-up longer than the margin ends before the deadline (all of it is spin).
+    ``poll``: called over and over while the loop spins, never while it sleeps (a
+    non-blocking read of the bus: what arrives in the spin is handled before the
+    deadline). Their time counts as spin.
     ``phase_ns``: the grid's phase for ``with loop:`` (:meth:`start`'s ``t0_ns``).
     """
 
@@ -135,6 +136,7 @@ class FixedRateLoop(LoopRecords):
         "_stop",
         "_wake",
         "_warm",
+        "_warm_lead_ns",
     )
 
     def __init__(
@@ -150,6 +152,7 @@ class FixedRateLoop(LoopRecords):
         warm: Callable[[], None] | None = None,
         poll: Callable[[], None] | None = None,
         phase_ns: int | None = None,
+        warm_lead_s: float = 0.0,
     ) -> None:
         period_ns = round(period_s * 1e9)
         if period_ns < MIN_PERIOD_NS:
@@ -163,6 +166,9 @@ class FixedRateLoop(LoopRecords):
         if overflow not in ("stop", "ring"):
             raise ValueError(f"overflow must be 'stop' or 'ring', got {overflow!r}")
         self._warm = warm
+        if not 0.0 <= warm_lead_s < period_s:
+            raise ValueError(f"warm_lead_s must be in [0, period), got {warm_lead_s!r}")
+        self._warm_lead_ns = round(warm_lead_s * 1e9)
         self._poll = poll
         self._phase = phase_ns
         self._cpu_affinity = None if cpu_affinity is None else frozenset(cpu_affinity)
@@ -277,6 +283,7 @@ class FixedRateLoop(LoopRecords):
         T = self._period_ns
         t0 = self._t0
         margin = self._margin_ns
+        lead = self._warm_lead_ns if self._warm is not None else 0
         k = self._k
         deadline = t0 + k * T
         mono = time.monotonic_ns
@@ -287,7 +294,7 @@ class FixedRateLoop(LoopRecords):
         now = mono()
         while True:
             if now < deadline:
-                target = deadline - margin
+                target = deadline - margin - lead
                 while now < target:
                     sleep((target - now) * 1e-9)
                     now = mono()
