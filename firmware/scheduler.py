@@ -54,9 +54,9 @@ GC policy
     was enabled, and the freeze is undone (``gc.unfreeze()``) unless objects were
     already frozen before the loop started (then someone else owns the freeze).
 
-Realtime options (never required)
-    ``cpu_affinity`` and ``sched_fifo_priority``, applied and restored around the loop
-    (:mod:`firmware.realtime`); a failure is reported, never raised.
+Realtime options (never required): ``cpu_affinity``, ``sched_fifo_priority``, applied
+and restored around the loop (:mod:`firmware.realtime`); a failure is reported, never
+raised. Warm-up, polling and the grid's phase: the class's docstring.
 
 Usage::
 
@@ -112,9 +112,8 @@ class FixedRateLoop(LoopRecords):
     the deadline): work that brings the step's data and code back into the caches.
     ``warm_lead_s``: with ``warm``, wake this much before the spin margin, so that a
     warm-up longer than the margin ends before the deadline (all of it is spin).
-    ``poll``: called over and over while the loop spins, never while it sleeps (a
-    non-blocking read of the bus: what arrives in the spin is handled before the
-    deadline). Their time counts as spin.
+    ``poll``: called over and over in the spin, never in the sleep (a non-blocking read
+    of the bus: what arrives is handled before the deadline). All of it counts as spin.
     ``phase_ns``: the grid's phase for ``with loop:`` (:meth:`start`'s ``t0_ns``).
     """
 
