@@ -90,6 +90,7 @@ REPORT_KEYS = (
     "metrics",
     "late_samples",
     "sampling",
+    "phase",
     "e2e_matching",
     "injected_stall",
     "cyclictest",
@@ -155,6 +156,8 @@ def build_report(
         or min(opts.period / 4, 5e-3),
     }
     report["sampling"] = summary.get("sampling")  #: the run's (hil/launcher/summary.py)
+    #: where the grid started and why (firmware/streamphase.py), and the warm-up's lead
+    report["phase"] = {"deadlines": ctl.get("phase"), "warm_lead_s": ctl.get("warm_lead_s")}
     report["injected_stall"] = injected_stall(z, ctl.get("inject_stall") or {})
     ct_window = None
     if ct is not None:

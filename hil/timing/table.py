@@ -174,6 +174,9 @@ def _per_cycle(report: dict[str, Any]) -> list[str]:
             f"({100 * sm['regular_share']:.1f} %: the law ran on a fresh sample T after the "
             f"last and the estimator learnt); coasted {sm['coasted']}"
         )
+    ph = (report.get("phase") or {}).get("deadlines")
+    if ph is not None:
+        lines.append(f"deadline phase: {ph['why']}" + ("" if ph["locked"] else "; a free grid"))
     return lines
 
 

@@ -78,6 +78,8 @@ def test_cli_jitter_10ms_3s_writes_the_documented_report(tmp_path: Path) -> None
     _common_report_checks(out, rep)
     assert rep["options"]["period"] == 0.01 and rep["options"]["seconds"] == 3
     assert rep["loop"]["period_ns"] == 10 * MS
+    # RTR feedback: a free grid, by choice; the shadow's warm-up 400 µs before the spin
+    assert rep["phase"] == {"deadlines": None, "warm_lead_s": 400e-6}
     assert "per cycle [us]" in r.stdout and "accounting: deadlines" in r.stdout
     assert rep["e2e_matching"]["available"] and rep["metrics"]["e2e"]["count"] > 0
     # the strict e2e can never be shorter than the node's "first estimate after send"
