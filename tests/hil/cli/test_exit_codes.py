@@ -76,8 +76,8 @@ def readme_table() -> dict[str, str]:
 
 def test_the_readme_table_is_the_contract() -> None:
     table = readme_table()
-    assert set(table) == {"0", "1", "2", "130", "3–11"}, table
-    assert table["0"] == table["1"] == table["2"] == "all"
+    assert set(table) == {"0", "1", "2", "130", "141", "3–11"}, table
+    assert table["0"] == table["1"] == table["2"] == table["141"] == "all"
     assert table["3–11"] == "`controller` only"
     assert set(re.findall(r"`(\w+)`", table["130"])) <= set(COMMANDS)
 
