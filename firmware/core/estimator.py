@@ -23,9 +23,9 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from filterpy.kalman import KalmanFilter
 
 from firmware.core.config import EstimatorConfig
+from firmware.core.kalman import KalmanFilter
 
 F64 = npt.NDArray[np.float64]
 

@@ -15,7 +15,8 @@ FORBIDDEN = {
     # only in realtime, or when the recorder could not)
     "launcher": {"filterpy", "scipy", "can_remote", "dask", "hdrh", "cantools"},
     "bus": {"can", "numpy", "filterpy", "scipy", "can_remote", "cantools", "matplotlib"},
-    "controller": {"matplotlib", "can_remote", "cantools", "dask", "hdrh", "tqdm"},
+    # scipy: filterpy's KalmanFilter alone (firmware/core/kalman.py)
+    "controller": {"scipy", "matplotlib", "can_remote", "cantools", "dask", "hdrh", "tqdm"},
     "emulator": {"filterpy", "scipy", "matplotlib", "can_remote", "cantools", "dask", "tqdm"},
 }
 
