@@ -95,16 +95,28 @@ def on_simulated_clock(doc: dict[str, Any], sim_seconds: float) -> dict[str, Any
 
 def log_load(path: Path, rate: int) -> dict[str, Any]:
     """The account of the frames of a candump log at ``rate``: each frame ended at its
-    timestamp and began its length earlier (a bus without a wire did not queue them)."""
+    timestamp and began its length earlier (a bus without a wire did not queue them).
+    The frames' bits are computed together (:mod:`hil.wirebits`), then added up per
+    identifier: the same account as adding the frames one by one."""
+    import numpy as np
+
+    from hil.wirebits import many_frame_bits
+
     acc = LoadAccount(rate)
     with open(path, encoding="ascii", errors="replace") as f:
-        for line in f:
-            parsed = _frame_of_line(line)
-            if parsed is None:
-                continue
-            ts, arb, flags, dlc, data = parsed
-            bits = acc.bits_of(arb, flags, dlc, data)
-            acc.add(arb, flags, bits, ts - acc.seconds(bits), ts)
+        frames = [p for p in map(_frame_of_line, f) if p is not None]
+    if frames:
+        ts, arbs, flags, dlcs, datas = zip(*frames, strict=True)
+        bits = many_frame_bits(arbs, flags, dlcs, datas)
+        keys, row_of = np.unique(np.array(arbs, dtype=np.int64) * 16 + flags,
+                                 return_inverse=True)  # fmt: skip
+        counts = np.bincount(row_of, minlength=len(keys))
+        sums = np.zeros(len(keys), dtype=np.int64)
+        np.add.at(sums, row_of, bits)
+        for key, n, b in zip(keys.tolist(), counts.tolist(), sums.tolist(), strict=True):
+            acc.add_frames(key >> 4, key & 15, n, b)
+        acc.first = ts[0] - acc.seconds(int(bits[0]))
+        acc.last = ts[-1]
     return acc.report(
         f"can.log at a nominal {rate // 1000} kbit/s (no --bitrate: what this traffic "
         "would load such a bus with, not queued)"

@@ -114,3 +114,14 @@ def preexec(sig: int = signal.SIGKILL) -> Callable[[], None]:
         die_with_parent(sig, parent)
 
     return in_child
+
+
+def exit_without_collecting() -> None:
+    """Only the interpreter's exit follows (a command's own process, at its end): what
+    is alive now dies with the process, so the collector's last passes over it are
+    skipped (``gc.freeze``; matplotlib's figure, numpy and python-can: 0.1 s of the
+    launcher's exit, docs/timing.md). Objects are still released, files closed and
+    ``atexit`` run as at any exit."""
+    import gc
+
+    gc.freeze()

@@ -72,15 +72,20 @@ class LoadAccount:
 
     def add(self, arb: int, flags: int, bits: int, start: float, end: float) -> None:
         """One frame on the wire from ``start`` to ``end`` [s], ``bits`` long."""
-        self.frames += 1
-        self.bits += bits
-        name = f"0x{arb:03X}" + (" RTR" if flags & 2 else "") + (" ext" if flags & 1 else "")
-        row = self.by_id.setdefault(name, [0, 0])
-        row[0] += 1
-        row[1] += bits
+        self.add_frames(arb, flags, 1, bits)
         if self.first is None:
             self.first = start
         self.last = end
+
+    def add_frames(self, arb: int, flags: int, frames: int, bits: int) -> None:
+        """``frames`` frames of one identifier, ``bits`` long in all (the caller keeps
+        :attr:`first` and :attr:`last`: :meth:`add` does)."""
+        self.frames += frames
+        self.bits += bits
+        name = f"0x{arb:03X}" + (" RTR" if flags & 2 else "") + (" ext" if flags & 1 else "")
+        row = self.by_id.setdefault(name, [0, 0])
+        row[0] += frames
+        row[1] += bits
 
     @property
     def busy_s(self) -> float:

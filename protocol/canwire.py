@@ -35,6 +35,7 @@ from __future__ import annotations
 from typing import Final
 
 __all__ = [
+    "CRC_TABLE",
     "ERROR_FRAME_BITS",
     "TRAILER_BITS",
     "arbitration_key",
@@ -42,6 +43,7 @@ __all__ = [
     "fd_bound",
     "frame_bits",
     "stuff_bit_count",
+    "stuff_steps",
     "stuffed_region",
 ]
 
@@ -65,6 +67,9 @@ def _crc_table() -> tuple[int, ...]:
 
 
 _TABLE: Final = _crc_table()
+#: the byte-at-a-time CRC-15 step (:func:`_crc`): register ``r`` and byte ``b`` give
+#: ``((r << 8) & 0x7FFF) ^ CRC_TABLE[((r >> 7) ^ b) & 0xFF]`` (for array forms of it)
+CRC_TABLE: Final = _TABLE
 
 
 def _crc(value: int, length: int) -> int:
@@ -137,6 +142,13 @@ def _steps(n: int) -> tuple[tuple[int, int], ...]:
         table = tuple(_stuff_step(st, v, n) for st in range(9) for v in range(1 << n))
         _STEPS[n] = table
     return table
+
+
+def stuff_steps(n: int) -> tuple[tuple[int, int], ...]:
+    """The stuffing step of every state and ``n``-bit chunk (for array forms of
+    :func:`stuff_bit_count`): entry ``state · 2ⁿ + chunk`` is (stuff bits in the chunk,
+    the state after it); state 0 is "no bit yet", the one a frame starts in."""
+    return _steps(n)
 
 
 def _stuff_count(bits: int, n: int) -> int:

@@ -157,6 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     global _interrupted
     _interrupted = False  # each call starts unasked (tests call main in one process)
     lifeline.from_env()  # a child of a dualcan command dies with it (hil.lifeline)
+    own_process = argv is None  # the command line's (dualcan, python -m hil), not a test's
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if not a.startswith("-")), None)
     old_term = signal.getsignal(signal.SIGTERM)
@@ -181,6 +182,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, old_term)
         if old_int is signal.default_int_handler:
             signal.signal(signal.SIGINT, old_int)
+        if own_process:
+            lifeline.exit_without_collecting()
 
 
 def _reader_gone() -> int:

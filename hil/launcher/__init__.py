@@ -56,6 +56,7 @@ from hil.launcher.options import RunOptions, default_out
 from hil.launcher.processes import (
     ask_recorder_to_finish,
     node_cmd,
+    recorder_to_the_fore,
     spawn,
     start_live,
     start_recorder,
@@ -122,6 +123,7 @@ def _run(
     try:
         sup.watch()
     finally:
+        recorder_to_the_fore(recorder)  # the loop is over
         sup.release()  # no child stays frozen or running, whatever happened
         if bus.writer is not None:
             time.sleep(0.1)  # let the last frames reach the logger (the relay logs its own)

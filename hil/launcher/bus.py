@@ -84,6 +84,8 @@ PROGRESS_IDS = (
     frametable.ID_HEARTBEAT_RIGHT,
     frametable.ID_HEARTBEAT_LEFT,
 )
+#: the launcher's follower receives with this timeout, and sees a stop within it [s]
+FOLLOW_TIMEOUT = 0.02
 
 
 @dataclass
@@ -106,7 +108,9 @@ class RunBus:
         writer, if it writes ``can.log``: flushed every half second)."""
         writer = self.writer
         listeners: list[can.Listener] = [progress] if writer is None else [writer, progress]
-        self.notifier = can.Notifier(self.log_bus, listeners, timeout=0.1)
+        # its thread sees the stop flag between receives: after the nodes' last frame
+        # stop_following waits out one receive (0.1 s: 0.05 s of the end on average)
+        self.notifier = can.Notifier(self.log_bus, listeners, timeout=FOLLOW_TIMEOUT)
         stop_flush = self.stop_flush = threading.Event()
 
         def flusher() -> None:

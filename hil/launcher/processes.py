@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -118,6 +119,16 @@ def ask_recorder_to_finish(p: subprocess.Popen[bytes] | None) -> None:
             p.send_signal(signal.SIGINT)
 
 
+def recorder_to_the_fore(p: subprocess.Popen[bytes] | None) -> None:
+    """The loop is over: the recorder (niced, :mod:`hil.recording.stream`) back at the
+    launcher's own priority, to catch up with the log and finish the file; it is on the
+    path to the command's exit. Lowering a nice value needs CAP_SYS_NICE: without it
+    the recorder stays where it is."""
+    if p is not None and p.poll() is None:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, p.pid, os.getpriority(os.PRIO_PROCESS, 0))
+
+
 def recorder_result(
     p: subprocess.Popen[bytes] | None, out: Path, grace: float = 10.0
 ) -> dict[str, Any] | None:
@@ -126,12 +137,32 @@ def recorder_result(
     if p is None:
         return None
     try:
-        p.wait(grace)
+        wait_exit(p, grace)
     except subprocess.TimeoutExpired:
         p.kill()
         p.wait(5)
         return None
     return read_json(out / RECORDER_RESULT) if p.returncode == 0 else None
+
+
+def wait_exit(p: subprocess.Popen[bytes], timeout: float) -> int:
+    """``p.wait(timeout)``, woken by the child's exit itself: Popen.wait with a timeout
+    polls, sleeping up to 50 ms between looks, and four such waits stand between a
+    run's last frame and its summary. Linux's pidfd becomes readable when the process
+    ends; elsewhere (or without pidfd) this is ``p.wait(timeout)``."""
+    if p.poll() is not None:
+        return p.returncode
+    try:
+        fd = os.pidfd_open(p.pid)  # the child is not reaped yet: poll() said so
+    except (AttributeError, OSError):
+        return p.wait(timeout)
+    try:
+        ready, _, _ = select.select([fd], [], [], timeout)
+    finally:
+        os.close(fd)
+    if not ready:
+        raise subprocess.TimeoutExpired(p.args, timeout)
+    return p.wait()  # it has ended: reaped at once
 
 
 def describe(p: subprocess.Popen[bytes] | None) -> tuple[int | None, str | None]:
@@ -153,7 +184,7 @@ def _signal_then_kill(p: subprocess.Popen[bytes], sig: int, grace: float) -> Non
     with contextlib.suppress(ProcessLookupError):
         p.send_signal(sig)
     try:
-        p.wait(grace)
+        wait_exit(p, grace)
     except subprocess.TimeoutExpired:
         p.kill()
         p.wait(5)

@@ -18,7 +18,7 @@ from typing import Any
 import can
 
 from hil.launcher.options import RunOptions
-from hil.launcher.processes import terminate
+from hil.launcher.processes import terminate, wait_exit
 from hil.stall import StallInjector, stop_quietly
 from protocol import codec, frametable, telemetry
 from protocol.status import StatusWriter
@@ -123,7 +123,7 @@ class Supervisor:
         while self._still_running():
             self._follow()
             with contextlib.suppress(subprocess.TimeoutExpired):  # back at once when it ends
-                self.ctl.wait(0.1 if self.kill_child is None else 0.01)
+                wait_exit(self.ctl, 0.1 if self.kill_child is None else 0.01)
         stop_quietly(self.stall)  # a frozen emulator must answer the safe stop and SIGTERM
         ctl, found = self.ctl, self.found
         if ctl.returncode is not None and ctl.returncode < 0 and not found.interrupted:

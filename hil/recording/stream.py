@@ -2,7 +2,8 @@
 
 ``python -m hil.recording.stream CAN_LOG MCAP --clock ... --period T`` runs beside a
 ``dualcan run`` (started by the launcher, niced: it never competes with the loop for
-its priority). Every :data:`FLUSH_PERIOD` it reads the lines the bus has added to
+its priority; once the loop is over the launcher puts it back at its own priority, if
+it may). Every :data:`FLUSH_PERIOD` it reads the lines the bus has added to
 ``can.log`` (flushed every 0.5 s by the relay or the launcher's logger), writes them
 on ``/can/frames`` and finishes the MCAP chunk (``MCAPWriter.flush``: chunk written,
 file flushed). So a ``kill -9`` of the run, or of this process, leaves a file whose
@@ -289,7 +290,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     lifeline.from_env()  # dies (SIGTERM, then bounded) with the launcher
     with contextlib.suppress(OSError):
         os.nice(10)  # the loop first
-    return record(_args(argv))
+    code = record(_args(argv))
+    if argv is None:  # the process's own: the launcher waits for its exit
+        lifeline.exit_without_collecting()
+    return code
 
 
 if __name__ == "__main__":

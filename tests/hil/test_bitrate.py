@@ -4,14 +4,16 @@ with it reports the relay wire's load, one without it the would-be load from can
 from __future__ import annotations
 
 import json
+import random
 from pathlib import Path
 
 import pytest
 
-from hil.bitrate import NOMINAL_BITRATE, log_load
+from hil.bitrate import NOMINAL_BITRATE, _frame_of_line, log_load
 from hil.cli import main
 from hil.launcher import RunOptions, run_hil
-from protocol.busload import parse_bitrate
+from hil.wirebits import many_frame_bits
+from protocol.busload import LoadAccount, parse_bitrate
 from protocol.canwire import frame_bits
 
 COMMANDS = {
@@ -96,6 +98,52 @@ def test_the_log_account_reads_every_kind_of_line(tmp_path: Path) -> None:
     ]
     assert rep["frames"] == 4 and rep["bits"] == sum(bits)
     assert set(rep["by_id"]) == {"0x009", "0x009 RTR", "0x1ABCDE00 ext", "0x000"}
+
+
+def test_the_frames_bits_together_are_each_frames_own() -> None:
+    """hil.wirebits in columns against protocol.canwire frame by frame: every shape
+    (standard, extended, remote with any DLC, 0..8 bytes, error, FD), random ids and
+    payloads, and payloads made of long runs (the most stuff bits)."""
+    rng = random.Random(5)
+    rows = []
+    for _ in range(3000):
+        flags = rng.choice([0, 0, 1, 2, 3, 4, 8, 9])
+        arb = rng.getrandbits(29 if flags & 1 else 11)
+        n = 0 if flags & 2 else rng.randint(0, 8)
+        data = bytes(rng.choice([0, 0xFF, rng.getrandbits(8)]) for _ in range(n))
+        rows.append((arb, flags, rng.randint(0, 15) if flags & 2 else n, data))
+    arbs, flags, dlcs, datas = zip(*rows, strict=True)
+    got = many_frame_bits(arbs, flags, dlcs, datas).tolist()
+    want = [frame_bits(a, d, extended=bool(f & 1), remote=bool(f & 2), dlc=c,
+                       error=bool(f & 4), fd=bool(f & 8))
+            for a, f, c, d in rows]  # fmt: skip
+    assert got == want
+
+
+def test_the_log_account_is_the_frame_by_frame_one(tmp_path: Path) -> None:
+    """log_load's totals equal a LoadAccount fed one frame at a time, to the last
+    float (first start, per-id bits, shares)."""
+    rng = random.Random(9)
+    lines, t = [], 1.0
+    for _ in range(2000):
+        t += rng.random() * 1e-3
+        ident = rng.choice(["009", "00E", "02E", "201", "1ABCDE00", "20000080"])
+        kind = rng.random()
+        data = "R" if kind < 0.2 else ("#1" if kind < 0.25 else "") + rng.randbytes(
+            rng.randint(0, 8)).hex().upper()  # fmt: skip
+        lines.append(f"({t:.6f}) ch {ident}#{data} R\n")
+    lines.insert(7, "not a frame line\n")
+    log = tmp_path / "can.log"
+    log.write_text("".join(lines))
+    acc = LoadAccount(1_000_000)
+    for line in lines:
+        parsed = _frame_of_line(line)
+        if parsed is not None:
+            ts, arb, fl, dlc, data = parsed
+            bits = acc.bits_of(arb, fl, dlc, data)
+            acc.add(arb, fl, bits, ts - acc.seconds(bits), ts)
+    got = log_load(log, 1_000_000)
+    assert got == acc.report(got["source"]) and got["frames"] == 2000
 
 
 def test_a_run_reports_its_wire_and_the_log_agrees(tmp_path: Path) -> None:
