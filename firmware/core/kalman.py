@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+import threading
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
@@ -45,13 +46,17 @@ def _deferred(name: str) -> ModuleType:
     mod = importlib.util.module_from_spec(spec)
     loader = spec.loader
     ran: list[bool] = []
+    lock = threading.RLock()  # one thread runs the __init__, another waits for it
 
     def __getattr__(attr: str) -> Any:  # noqa: N807 - the module protocol (PEP 562)
-        if ran:  # its __init__ has run (or is running): the name is not there
-            raise AttributeError(f"module {name!r} has no attribute {attr!r}")
-        ran.append(True)
-        loader.exec_module(mod)  # the real __init__, in this module
-        return getattr(mod, attr)
+        with lock:
+            if not ran:
+                ran.append(True)
+                loader.exec_module(mod)  # the real __init__, in this module
+        try:  # it has run (or is running, in this thread): the name is there or not
+            return mod.__dict__[attr]
+        except KeyError:
+            raise AttributeError(f"module {name!r} has no attribute {attr!r}") from None
 
     mod.__getattr__ = __getattr__  # type: ignore[method-assign]
     sys.modules[name] = mod
