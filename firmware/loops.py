@@ -8,6 +8,7 @@ instant, both torques, records, telemetry), and the two clocks that run it.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 from firmware.faults import Fault
@@ -183,10 +184,12 @@ class Loops(WireEdge):
             self._cycle(0)
 
     def _deadline_phase(self) -> PhaseDecision | None:
-        """Cyclic feedback on a stream phase: watch the drives' broadcasts afresh (they
-        come in every state; zero torques fed meanwhile, every 50 ms) and decide the
-        grid's phase (firmware.streamphase). None: the free grid by choice."""
-        if self.cfg.feedback != "cyclic" or self.cfg.deadline_phase != "stream":
+        """Cyclic (or auto) feedback on a stream phase: watch the drives' broadcasts
+        afresh (they come in every state; zero torques fed meanwhile, every 50 ms) and
+        decide the grid's phase (firmware.streamphase); ``auto`` becomes cyclic if the
+        grid locks, else rtr (``self.feedback``). None: the free grid by choice."""
+        self.feedback = "rtr" if self.cfg.feedback == "auto" else self.cfg.feedback
+        if self.cfg.feedback == "rtr" or self.cfg.deadline_phase != "stream":
             return None
         T_ns = round(self.T * 1e9)
         t_end = time.monotonic() + STREAM_WATCH_S
@@ -200,6 +203,11 @@ class Loops(WireEdge):
                     self.handle(msg)
             self._check_peers()
         phase = decide_phase(self.stream, T_ns, self.cyclic.window_ns)
+        if self.cfg.feedback == "auto":  # the cyclic stream only if the grid locks to it
+            self.feedback = "cyclic" if phase.locked else "rtr"
+            self.log(f"dualcan controller: feedback auto: {self.feedback}")
+            if not phase.locked:
+                phase = dataclasses.replace(phase, why=f"{phase.why}; RTR at each deadline")
         self.log(f"dualcan controller: deadline phase: {phase.why}"
                  + ("" if phase.locked else "; a free grid"))  # fmt: skip
         return phase
@@ -244,7 +252,7 @@ class Loops(WireEdge):
                 last_k = k
                 try:
                     self._drain()
-                    if cfg.feedback == "rtr":
+                    if self.feedback == "rtr":
                         self._sample()
                     else:
                         self._sample_cyclic(deadline)

@@ -27,7 +27,7 @@ from protocol.hardware import (
 )
 
 Clock = Literal["lockstep", "realtime"]
-Feedback = Literal["rtr", "cyclic"]
+Feedback = Literal["rtr", "cyclic", "auto"]
 DeadlinePhase = Literal["stream", "free"]
 SIDE = ("0 (right)", "1 (left)")
 #: Keys of the ``[node]`` table that an older release named otherwise (old: message).
@@ -90,7 +90,8 @@ class NodeConfig:
     #: with any encoder_rate_ms) or "cyclic" (the newest of the drives' cyclic estimates, no
     #: request, no round trip; needs T a whole multiple of encoder_rate_ms, with the
     #: deadlines on the stream's phase, or encoder_rate_ms <= 2 sample windows; docs/timing.md
-    #: "Feedback source" has both measured)
+    #: "Feedback source" has both measured) or "auto" (cyclic if the deadlines lock to
+    #: the drives' stream, deadline_phase "stream", else rtr; said before the loop)
     feedback: Feedback = "rtr"
     #: realtime, cyclic feedback: "stream" puts the deadlines just after the drives'
     #: broadcasts (firmware/streamphase.py; a free grid when T is not a whole multiple
@@ -123,7 +124,7 @@ class NodeConfig:
                 f"max_rx_per_cycle: expected an integer >= 1, got {self.max_rx_per_cycle!r}"
             )
         if self.feedback not in FEEDBACK_SOURCES:
-            raise ConfigError(f"feedback: expected rtr or cyclic, got {self.feedback!r}")
+            raise ConfigError(f"feedback: expected rtr, cyclic or auto, got {self.feedback!r}")
         if self.deadline_phase not in ("stream", "free"):
             raise ConfigError(
                 f"deadline_phase: expected stream or free, got {self.deadline_phase!r}"

@@ -147,6 +147,8 @@ class NodeState:
         self.sample_fresh = True  # realtime: this deadline's sample is fresh (sampling.py)
         self.cyclic = CyclicFeedback(round(self.sample_timeout * 1e9))
         self.stream = StreamWatch()  # the drives' broadcasts, for the deadlines' phase
+        #: the realtime loop's feedback source: the configured one, ``auto`` resolved
+        self.feedback: str = "rtr" if cfg.feedback == "auto" else cfg.feedback
         self.phase: PhaseDecision | None = None  # realtime: where the grid started, why
         self.sample_ns = 0  # monotonic: when they had (or the window closed)
         self.m_status = _msg(frametable.ID_CONTROLLER_STATUS)

@@ -35,7 +35,7 @@ class NodeSummary(NodeState):
             "cycles": self.cycles,
             "misses": self.misses,
             "late_samples": self.late_samples,
-            "feedback": self.cfg.feedback if self.cfg.clock == "realtime" else "lockstep",
+            "feedback": self.feedback if self.cfg.clock == "realtime" else "lockstep",
             "intervals": self.sampling.summary() if self.cfg.clock == "realtime" else None,
             # where the realtime grid started, and why (firmware/streamphase.py)
             "phase": dataclasses.asdict(self.phase) if self.phase is not None else None,

@@ -55,8 +55,9 @@ INTERVAL_REASONS = (
 )
 REGULAR, FIRST, STALE_SAMPLE, SKIPPED, STALE_PREVIOUS, LATE_TORQUE, SPACING = range(7)
 DEFAULT_TOLERANCE = 0.25  #: fraction of T; the sample window is at most T/4 too
-#: Where the realtime loop's feedback comes from (``[node] feedback``).
-FEEDBACK_SOURCES = ("rtr", "cyclic")
+#: Where the realtime loop's feedback comes from (``[node] feedback``); ``auto`` is
+#: resolved to one of the other two before the loop starts (firmware.loops).
+FEEDBACK_SOURCES = ("rtr", "cyclic", "auto")
 _NEVER = -(1 << 62)  # [ns]: no estimate yet
 
 

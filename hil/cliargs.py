@@ -198,15 +198,17 @@ def number_of_seconds(text: str) -> float:
 
 
 def add_feedback_argument(p: Options) -> None:
-    """``--feedback rtr|cyclic``: the realtime loop's feedback source (``[node] feedback``)."""
+    """``--feedback rtr|cyclic|auto``: the realtime loop's feedback source (``[node]
+    feedback``)."""
     p.add_argument(
         "--feedback",
-        choices=("rtr", "cyclic"),
-        help="realtime feedback source: rtr (an RTR for both estimates at each deadline) or "
-        "cyclic (the newest of the drives' cyclic estimates, no request: no round trip, but "
-        "it needs the drives' encoder_rate_ms at most twice the sample window, e.g. 5 at "
-        "50ms); default: [node] feedback, rtr, right with any encoder_rate_ms "
-        '(docs/timing.md, "Feedback source", has both measured)',
+        choices=("rtr", "cyclic", "auto"),  # firmware.sampling.FEEDBACK_SOURCES
+        help="realtime feedback source: rtr (an RTR for both estimates at each deadline), "
+        "cyclic (the newest of the drives' cyclic estimates, no request, no round trip; "
+        "the deadlines put just after the drives' broadcasts when T is a whole multiple "
+        "of encoder_rate_ms) or auto (cyclic if the deadlines lock to the stream, else "
+        "rtr); default: [node] feedback, rtr "
+        '(docs/timing.md, "Feedback source", has them measured)',
     )
 
 

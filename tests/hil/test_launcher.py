@@ -160,6 +160,29 @@ def test_cyclic_feedback_source_runs_the_robot_without_a_request(tmp_path: Path)
     assert (loop["t0_ns"] - phase["phase_ns"]) % loop["period_ns"] == 0
 
 
+@pytest.mark.parametrize(
+    ("rate_ms", "source"),
+    [(10, "cyclic"), (7, "rtr")],  # ODrive's default stream; one T = 50 ms is no multiple of
+)
+def test_auto_feedback_is_the_stream_if_the_deadlines_lock_to_it(
+    rate_ms: int, source: str, tmp_path: Path
+) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[emulator]\nencoder_rate_ms = {rate_ms}\n")
+    code, s = run_hil(RunOptions(mode="dual", seconds=3, clock="realtime", out=str(tmp_path / "r"),
+                                 progress=False, config=str(cfg),
+                                 extra_controller=("--feedback", "auto")))  # fmt: skip
+    assert code == 0, s["processes"]
+    ctl, emu = s["controller"], s["emulator"]
+    assert ctl["config"]["feedback"] == "auto" and ctl["feedback"] == source, ctl["phase"]
+    assert ctl["phase"]["locked"] is (source == "cyclic"), ctl["phase"]
+    if source == "cyclic":
+        assert emu["rtr_replies"] <= 2  # the pre-flight's request of each axis; none after
+    else:
+        assert emu["rtr_replies"] >= ctl["cycles"] > 0  # RTR at each deadline
+        assert "RTR at each deadline" in ctl["phase"]["why"]
+
+
 # ------------------------------------------------------------------ the CLI
 
 

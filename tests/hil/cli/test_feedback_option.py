@@ -26,8 +26,8 @@ def one_line(err: str, *needles: str) -> None:
 
 
 @pytest.mark.parametrize("value", ["RTR", "cyclical", "", "none"])
-def test_the_source_is_one_of_two(value: str) -> None:
-    with pytest.raises(ConfigError, match="feedback: expected rtr or cyclic"):
+def test_the_source_is_one_of_three(value: str) -> None:
+    with pytest.raises(ConfigError, match="feedback: expected rtr, cyclic or auto"):
         NodeConfig(feedback=value)  # type: ignore[arg-type]
     assert NodeConfig(feedback="cyclic").feedback == "cyclic"
 
@@ -54,7 +54,7 @@ def test_node_feedback_keys_in_the_file_exit_2_with_one_line(
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))
-def test_the_flag_takes_rtr_or_cyclic(name: str, capsys) -> None:
+def test_the_flag_takes_rtr_cyclic_or_auto(name: str, capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main([*COMMANDS[name], "--feedback", "poll"])
     assert exc.value.code == 2
