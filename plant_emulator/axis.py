@@ -179,9 +179,11 @@ class EmulatedAxis:
 
     def check_overspeed(self, vel: float) -> bool:
         """Trip on the overspeed limit at motor rate ``vel`` [turns/s]."""
+        if self.state != frametable.CLOSED_LOOP_CONTROL:
+            return False
         lim = self.limits
         trip = lim.overspeed_at(self.vel_limit) if lim is not None else None
-        if trip is not None and self.state == frametable.CLOSED_LOOP_CONTROL and abs(vel) > trip:
+        if trip is not None and abs(vel) > trip:
             self.overspeed(vel)
             return True
         return False
@@ -236,11 +238,25 @@ class EmulatedAxis:
 
     def applied_torque_counted(self, vel: float) -> float:
         """:meth:`applied_torque`, counting the steps the velocity limiter cut it, and
-        remembering the torque and the rate (Get_IQ, the bus current)."""
-        t = self.applied_torque(vel)
+        remembering the torque and the rate (Get_IQ, the bus current). One call into
+        the profile per internal step: its clamp comes back with the torque."""
         lim = self.limits
-        if lim is not None and abs(t) < abs(self.input_torque) and abs(t) < self.max_torque:
-            self.vel_limited_steps += 1
+        inp = self.input_torque
+        if (
+            self.state == frametable.CLOSED_LOOP_CONTROL
+            and self.control_mode == frametable.TORQUE_CONTROL  # torque_mode, inlined
+            and self.input_mode == frametable.INPUT_MODE_PASSTHROUGH
+        ):
+            if lim is None:
+                t = inp
+            else:
+                t, most = lim.drive_torque(inp, vel, self.vel_limit, self.current_lim)
+                if abs(t) < abs(inp) and abs(t) < most:
+                    self.vel_limited_steps += 1
+        else:
+            t = 0.0
+            if lim is not None and abs(inp) > 0.0 and self.max_torque > 0.0:
+                self.vel_limited_steps += 1
         self.applied, self.motor_vel = t, vel
         return t
 

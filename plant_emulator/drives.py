@@ -65,7 +65,8 @@ class DrivePair:
 
     @property
     def closed_loop(self) -> bool:
-        return all(ax.state == frametable.CLOSED_LOOP_CONTROL for ax in self.axes)
+        a0, a1 = self.axes
+        return a0.state == a1.state == frametable.CLOSED_LOOP_CONTROL
 
     def _wake(self, now: float) -> bool:
         """A drive's watchdog runs on the drive. If this process did not run for longer
@@ -96,9 +97,10 @@ class DrivePair:
             self._settle()
             now = self.now()
         wd = self.watchdog_timeout
-        if any(
-            ax.state == frametable.CLOSED_LOOP_CONTROL and now - ax.last_torque_time > wd
-            for ax in self.axes
+        a0, a1 = self.axes
+        cl = frametable.CLOSED_LOOP_CONTROL
+        if (a0.state == cl and now - a0.last_torque_time > wd) or (
+            a1.state == cl and now - a1.last_torque_time > wd
         ):
             # About to trip: torque commands that arrived in time may still be queued
             # behind a stall of this process (a drive reads its CAN FIFO at once).
@@ -108,6 +110,11 @@ class DrivePair:
                     break
                 self.handle(msg)
             now = self.now()
+        elif not (
+            (a0.state == cl and now - a0.last_torque_time > a0.watchdog_timeout)
+            or (a1.state == cl and now - a1.last_torque_time > a1.watchdog_timeout)
+        ):
+            return  # neither axis' watchdog is due (EmulatedAxis.check_watchdog's test)
         for ax in self.axes:
             if ax.check_watchdog(now):
                 self._drain_events()

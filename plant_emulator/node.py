@@ -118,6 +118,8 @@ class EmulatorNode(Stepping, DrivePair, CanSimpleEndpoint):
         return False
 
     def _update_status(self) -> None:
+        if not self.status.due():
+            return  # no file, or written less than its period ago: nothing to build
         fault = next((f"axis-error-{ax.error:#x}" for ax in self.axes if ax.error), None)
         if self.can_error:
             fault = "second-sender"

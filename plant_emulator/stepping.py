@@ -163,7 +163,7 @@ class Stepping:
                 self.log("dualcan emulator: both axes in closed loop: lockstep starts")
                 self._lockstep_heartbeats(now)
                 self.publish()
-            elif self.stepping and self.fresh[0] and self.fresh[1]:
+            elif self.fresh[0] and self.fresh[1] and self.stepping:
                 self._advance_T()
                 self._integrated[0] = self.axes[0].torque_commands
                 self._integrated[1] = self.axes[1].torque_commands
@@ -191,19 +191,26 @@ class Stepping:
 
     def _substep(self, record: bool) -> None:
         """One internal step h: the drives apply their torques at the motors' rates,
-        the gearbox turns them into the wheels' (hil.trial does the same arithmetic)."""
-        nr, nl = self.plant.nu
-        ax, gear = self.axes, self.gearbox
-        tr = gear.wheel_torque(ax[0].applied_torque_counted(gear.motor_rate(nr)))
-        tl = gear.wheel_torque(ax[1].applied_torque_counted(gear.motor_rate(nl)))
+        the gearbox turns them into the wheels' (hil.trial does the same arithmetic).
+        Ten of these make one lockstep interval: the gearbox's ``motor_rate`` and the
+        divergence guard's test are written out here (the same arithmetic, fewer calls)."""
+        plant, gear = self.plant, self.gearbox
+        a0, a1 = self.axes
+        ratio = gear.ratio
+        s = plant.state
+        tr = gear.wheel_torque(a0.applied_torque_counted(ratio * s[5] / TWO_PI))
+        tl = gear.wheel_torque(a1.applied_torque_counted(ratio * s[6] / TWO_PI))
         if record:
             self.records.torque(tr, tl)
-        self.plant.advance(tr, tl, n_steps=1)
-        nr, nl = self.plant.nu
-        if ax[0].check_overspeed(gear.motor_rate(nr)) | ax[1].check_overspeed(gear.motor_rate(nl)):
+        plant.advance(tr, tl, n_steps=1)
+        s = plant.state
+        nr, nl = s[5], s[6]
+        if a0.check_overspeed(ratio * nr / TWO_PI) | a1.check_overspeed(ratio * nl / TWO_PI):
             self._drain_events()
             self.send_heartbeats()  # report the error promptly, as the drive would
-        self._guard_overspeed()
+        lim = self.cfg.overspeed
+        if not (abs(nr) <= lim and abs(nl) <= lim):  # _guard_overspeed's test (also NaN)
+            self._guard_overspeed()
 
     def _guard_overspeed(self) -> None:
         """Divergence guard: a numerically exploding robot trips both drives, stopped."""

@@ -196,7 +196,10 @@ class HardwareProfile:
         """motor.cpp ``Motor::max_available_torque``: clamp(current_lim·Kt, 0,
         torque_lim) [N·m at the motor]."""
         cl = self.wire_limits[1] if current_lim is None else current_lim
-        return min(max(cl * self.torque_constant, 0.0), self.torque_lim)
+        t = cl * self.torque_constant
+        t = 0.0 if t < 0.0 else t  # max(t, 0.0), as drive_torque writes it
+        tl = self.torque_lim
+        return tl if tl < t else t  # min(t, torque_lim)
 
     def overspeed_at(self, vel_limit: float | None = None) -> float | None:
         """Motor rate [turns/s] above which the drive trips (None: error disabled)."""
@@ -216,12 +219,31 @@ class HardwareProfile:
         ±max_available_torque, ``limitVel``, clamp again). ``vel_limit`` and
         ``current_lim``: the axis' own (Set_Limits), default the profile's."""
         vl = self.wire_limits[0] if vel_limit is None else vel_limit
+        cl = self.wire_limits[1] if current_lim is None else current_lim
+        return self.drive_torque(torque, vel, vl, cl)[0]
+
+    def drive_torque(
+        self, torque: float, vel: float, vel_limit: float, current_lim: float
+    ) -> tuple[float, float]:
+        """:meth:`applied_torque` with the axis' own limits given, and the clamp it used
+        (:meth:`max_available_torque` of ``current_lim``): (applied, clamp) in one call,
+        the emulated drive's path at every internal step."""
+        # Each min(max(x, lo), hi) is written out as the builtins decide: max(a, b) is
+        # ``b if b > a else a`` and min(a, b) is ``b if b < a else a`` (the first
+        # argument unless the second compares strictly beyond it, NaN and -0.0 alike),
+        # the same floats without the calls, which were most of the drive's time.
         lim = self.max_available_torque(current_lim)
-        t = min(max(torque, -lim), lim)
+        lo = -lim
+        t = lo if lo > torque else torque
+        t = lim if lim < t else t
         if self.enable_torque_mode_vel_limit:
             g = self.vel_gain
-            t = min(max(t, (-vl - vel) * g), (vl - vel) * g)
-        return min(max(t, -lim), lim)
+            lo, hi = (-vel_limit - vel) * g, (vel_limit - vel) * g
+            t = lo if lo > t else t
+            t = hi if hi < t else t
+        lo = -lim
+        t = lo if lo > t else t
+        return (lim if lim < t else t), lim
 
     # -------------------------------------------------------------- at the wheel
     @property

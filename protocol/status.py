@@ -48,6 +48,11 @@ class StatusWriter:
         self.period = period_s
         self._last = -1e18
 
+    def due(self) -> bool:
+        """An :meth:`update` now would write (a file, and its period has passed): a
+        caller may skip building the fields otherwise."""
+        return self.path is not None and time.monotonic() - self._last >= self.period
+
     def update(self, force: bool = False, **fields: Any) -> None:
         if self.path is None:
             return

@@ -94,3 +94,32 @@ def test_wire_units_convert_in_one_place() -> None:
     assert math.isnan(u.motor_torque(math.nan))  # NaN passes (the core latches it)
     ident = WireUnits(None)
     assert ident.wheel(1.25) == 1.25 and ident.motor_torque(3.5) == 3.5
+
+
+def _drive_with_builtins(hw: HardwareProfile, torque: float, vel: float, vl: float,
+                         cl: float) -> tuple[float, float]:  # fmt: skip
+    """ODrive's Controller::update as min/max builtins (the form drive_torque writes out)."""
+    lim = min(max(cl * hw.torque_constant, 0.0), hw.torque_lim)
+    t = min(max(torque, -lim), lim)
+    if hw.enable_torque_mode_vel_limit:
+        t = min(max(t, (-vl - vel) * hw.vel_gain), (vl - vel) * hw.vel_gain)
+    return min(max(t, -lim), lim), lim
+
+
+def test_drive_torque_is_the_min_max_clamps_bit_for_bit() -> None:
+    """The comparisons drive_torque writes out choose what min/max choose, the same
+    float's bits, NaN, signed zeros and infinities included; applied_torque is it."""
+    import itertools
+    import struct
+
+    bits = lambda x: struct.pack("<d", x)  # noqa: E731 - NaN == NaN and -0.0 != 0.0
+    special = [0.0, -0.0, 1e-300, -0.4, 0.5, 1.3334, -1.3334, 2.0, -7.5, 39.99, 40.0, 55.0,
+               math.inf, -math.inf, math.nan]  # fmt: skip
+    for hw in (load_profile(), HardwareProfile(enable_torque_mode_vel_limit=False)):
+        for torque, vel, vl, cl in itertools.product(special, special[:12], (40.0, 4.0, 0.0),
+                                                      (50.0, 10.0, 0.0)):  # fmt: skip
+            got = hw.drive_torque(torque, vel, vl, cl)
+            want = _drive_with_builtins(hw, torque, vel, vl, cl)
+            assert list(map(bits, got)) == list(map(bits, want)), (torque, vel, vl, cl)
+            assert bits(hw.max_available_torque(cl)) == bits(want[1])
+            assert bits(hw.applied_torque(torque, vel, vl, cl)) == bits(want[0])
