@@ -26,26 +26,26 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import os
 import select
 import socket
 import stat
 import struct
+import termios
 import threading
 import time
 from pathlib import Path
 from typing import IO, Final
 
 from protocol.errors import BusOpenError
+from protocol.relayclient import Client, send_echo, tell_overrun
 from protocol.relayrecord import (
-    F_OWN,
     FRAME_SIZE,
     KIND_ACK,
     KIND_FRAME,
     KIND_HELLO,
-    KIND_OVERRUN,
     MAX_RECORD,
-    OVERRUN,
     TIMESTAMP_OFFSET,
     candump_line,
     frame_problem,
@@ -57,67 +57,9 @@ __all__ = ["Relay", "prepare_socket_dir"]
 BATCH: Final = 64  #: records taken from one client per wake-up
 MAX_CLIENTS: Final = 64  #: connections beyond this are closed at once (counted in refused)
 SNDBUF: Final = 1 << 20  #: requested send buffer per client [bytes] (the kernel caps it)
-_STD_ALL: Final = 0x7FF
-_EXT_ALL: Final = 0x1FFFFFFF
 _F64: Final = struct.Struct("<d")
-
-
-class _Client:
-    """One connected client: its socket, acceptance filters and counters."""
-
-    __slots__ = ("dropped", "exact", "fd", "gone", "masks", "owed", "own", "reset", "sock")
-
-    def __init__(self, sock: socket.socket) -> None:
-        self.sock = sock
-        self.fd = sock.fileno()
-        self.own = False
-        self.exact: frozenset[tuple[int, bool]] | None = None  #: None = accept all
-        self.masks: tuple[tuple[int, int, int], ...] = ()  #: the filters that are not exact
-        self.dropped = 0  #: frames lost because its socket buffer was full
-        self.owed = 0  #: of those, how many it has not been told of yet (an overrun record)
-        self.reset = False  #: it closed with frames unread (ECONNRESET seen)
-        #: a forward to it found the peer closed: nothing more is sent to it, and what it
-        #: sent before closing is still read (and logged) before it is dropped
-        self.gone = False
-
-    def set_filters(self, filters: list[tuple[int, int, int]], own: bool) -> None:
-        self.own = own
-        if not filters:
-            self.exact, self.masks = None, ()
-            return
-        exact, masks = set(), []
-        for can_id, mask, ext in filters:
-            if ext != -1 and mask == (_EXT_ALL if ext else _STD_ALL):
-                exact.add((can_id & mask, bool(ext)))
-            else:
-                masks.append((can_id, mask, ext))
-        self.exact, self.masks = frozenset(exact), tuple(masks)
-
-    def accepts(self, arb: int, extended: bool) -> bool:
-        """python-can's filter semantics (``BusABC._matches_filters``)."""
-        if self.exact is None or (arb, extended) in self.exact:
-            return True
-        for can_id, mask, ext in self.masks:
-            if (ext == -1 or ext == extended) and (arb ^ can_id) & mask == 0:
-                return True
-        return False
-
-
-def _tell_overrun(c: _Client) -> None:
-    """The overrun record: ``c`` lost ``c.owed`` frames to its full receive buffer since
-    the last record it got. Raises BlockingIOError if that buffer is still full."""
-    c.sock.send(OVERRUN.pack(KIND_OVERRUN, min(c.owed, 0xFFFFFFFF)))
-    c.owed = 0
-
-
-def _send_echo(c: _Client, buf: bytearray, rec: memoryview) -> None:
-    """The sender's own frame back to it (``receive_own_messages``), flagged ``F_OWN``
-    so that it reads ``is_rx=False``, as socketcan's echo; ``rec`` views ``buf``."""
-    buf[1] |= F_OWN
-    try:
-        c.sock.send(rec)
-    finally:
-        buf[1] &= ~F_OWN & 0xFF
+_HANGUP: Final = select.EPOLLRDHUP | select.EPOLLHUP | select.EPOLLERR
+_ROUTES_MAX: Final = 4096  #: (id, extended) pairs whose receivers are remembered at once
 
 
 def prepare_socket_dir(path: str | os.PathLike[str]) -> Path:
@@ -176,7 +118,10 @@ class Relay:
         self.connections_total = 0
         self.dropped_total = 0  #: receive overruns of the clients that left (all, once stopped)
         self.left: dict[str, int] = {}  #: clients that left, by why
-        self._clients: dict[int, _Client] = {}
+        self._clients: dict[int, Client] = {}
+        #: (id, extended) -> the clients whose filters take it and that are not gone, in
+        #: the order of _clients; forgotten whenever a client, its filters or gone change
+        self._routes: dict[tuple[int, bool], tuple[Client, ...]] = {}
         self._log: IO[str] | None = None
         if log_path is not None:
             try:
@@ -216,13 +161,13 @@ class Relay:
         wait = self.flush_period / 2
         try:
             while not self._stop:
-                for fd, _ev in poll(wait):
+                for fd, ev in poll(wait):
                     if fd == listen_fd:
                         self._accept()
                     elif fd == wake_fd:
                         os.read(wake_fd, 64)
                     else:
-                        self._service(fd)
+                        self._service(fd, ev)
                 if self._log is not None and time.monotonic() >= flush_due:
                     self._log.flush()
                     flush_due = time.monotonic() + self.flush_period
@@ -261,17 +206,34 @@ class Relay:
             sock.setblocking(False)
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF)
-            c = _Client(sock)
+            c = Client(sock)
             self._clients[c.fd] = c
+            self._routes.clear()
             self._ep.register(c.fd, select.EPOLLIN | select.EPOLLRDHUP)
             self.connections_total += 1
 
-    def _service(self, fd: int) -> None:
+    def _service(self, fd: int, events: int | None = None) -> None:
+        """Read (at most ``BATCH``) records of client ``fd`` and act on them. ``events``:
+        what epoll reported for it; unless it says hang-up or error, after the first
+        record the relay asks whether another is queued (FIONREAD: the next record's
+        size, 0 when none) rather than have ``recv`` fail with EAGAIN, whose exception
+        costs three times the question. Without ``events`` it reads until EAGAIN or the
+        end of file."""
         c = self._clients.get(fd)
         if c is None:
             return
         buf, view = self._buf, memoryview(self._buf)
-        for _ in range(BATCH):
+        queued = bytearray(4)
+        ask = events is not None and not events & _HANGUP
+        for i in range(BATCH):
+            if i and ask:
+                try:
+                    fcntl.ioctl(c.fd, termios.FIONREAD, queued)
+                except OSError:
+                    pass  # recv says what is wrong
+                else:
+                    if not any(queued):
+                        break
             try:
                 n = c.sock.recv_into(buf)
             except (BlockingIOError, InterruptedError):
@@ -292,6 +254,7 @@ class Relay:
                 self._forward(c, view[:FRAME_SIZE])
             elif kind == KIND_HELLO:
                 try:
+                    self._routes.clear()
                     c.set_filters(*unpack_hello(view, n))
                     c.sock.send(bytes([KIND_ACK]) + bytes(view[1:4]))
                 except (ValueError, OSError):
@@ -302,23 +265,28 @@ class Relay:
                 return
         # a peer that hung up is dropped when its queued records are read (recv → 0)
 
-    def _forward(self, sender: _Client, rec: memoryview, ts: float | None = None) -> None:
+    def _forward(self, sender: Client, rec: memoryview, ts: float | None = None) -> None:
         """``rec`` (a view of the relay's buffer) to every client that takes it, stamped
         now, or at ``ts`` (Unix seconds: when its last bit ended on a wire)."""
         ts = time.time() if ts is None else ts
         _F64.pack_into(self._buf, TIMESTAMP_OFFSET, ts)
-        arb = int.from_bytes(rec[4:8], "little")
-        ext = bool(rec[1] & 1)
+        key = (int.from_bytes(rec[4:8], "little"), bool(rec[1] & 1))
         self.frames += 1
-        dead: list[tuple[_Client, str]] = []
-        for c in self._clients.values():
-            if (c is sender and not c.own) or c.gone or not c.accepts(arb, ext):
+        route = self._routes.get(key)
+        if route is None:
+            if len(self._routes) >= _ROUTES_MAX:
+                self._routes.clear()
+            route = tuple(c for c in self._clients.values() if not c.gone and c.accepts(*key))
+            self._routes[key] = route
+        dead: list[tuple[Client, str]] = []
+        for c in route:
+            if (c is sender and not c.own) or c.gone:
                 continue
             try:
                 if c.owed:
-                    _tell_overrun(c)
+                    tell_overrun(c)
                 if c is sender:
-                    _send_echo(c, self._buf, rec)
+                    send_echo(c, self._buf, rec)
                 else:
                     c.sock.send(rec)
             except (BlockingIOError, InterruptedError):
@@ -328,6 +296,7 @@ class Relay:
                 # the peer has closed; records it sent before closing may still be queued
                 # here (a node's safe-stop frames): _service reads them, then drops it
                 c.gone = True
+                self._routes.clear()
             except OSError as exc:
                 dead.append((c, f"send: {errno.errorcode.get(exc.errno or 0, exc)}"))
         for c, why in dead:
@@ -335,13 +304,14 @@ class Relay:
         if self._log is not None:
             self._log.write(candump_line(rec, self.log_channel))
 
-    def _reject(self, c: _Client) -> None:
+    def _reject(self, c: Client) -> None:
         self.rejected += 1
         self._drop(c, "invalid record")
 
-    def _drop(self, c: _Client, why: str = "relay stopped") -> None:
+    def _drop(self, c: Client, why: str = "relay stopped") -> None:
         if self._clients.pop(c.fd, None) is None:
             return
+        self._routes.clear()
         self.left[why] = self.left.get(why, 0) + 1
         self.dropped_total += c.dropped
         with contextlib.suppress(OSError, ValueError):

@@ -27,21 +27,25 @@ finds the relays listening.
 from __future__ import annotations
 
 import collections
-import glob
+import logging
 import os
 import select
 import socket
-import stat
 import struct
-import tempfile
 import time
 import warnings
-from pathlib import Path
 from typing import Any, Final
 
 import can
 
 from protocol.errors import BusOpenError
+from protocol.relaypaths import (
+    ENV_BUS,
+    candidate_sockets,
+    connect_error,
+    default_socket_path,
+    relay_listens,
+)
 from protocol.relayrecord import (
     F_BRS,
     F_ERROR,
@@ -71,9 +75,8 @@ __all__ = [
     "message_problem",
 ]
 
-ENV_BUS: Final = "DUALCAN_BUS"  #: a socket path (or, with ``://``, a python-can-remote URL)
-SOCKET_NAME: Final = "bus.sock"
 ACK_SIZE: Final = HELLO.size
+_LOG: Final = logging.getLogger("can.bus")  #: python-can's BusABC.recv logs received frames here
 
 
 class RelayOpenError(BusOpenError, can.CanInitializationError):
@@ -107,18 +110,6 @@ def message_problem(msg: can.Message) -> str | None:
     if not msg.is_fd and (msg.bitrate_switch or msg.error_state_indicator):
         return "bit-rate switch and error-state indicator are CAN FD only"
     return None
-
-
-def default_socket_path() -> str:
-    """``$DUALCAN_BUS`` if it is a path, else ``$XDG_RUNTIME_DIR/dualcan/bus.sock``,
-    else ``/tmp/dualcan-<uid>/bus.sock`` (a directory only this user may enter)."""
-    env = os.environ.get(ENV_BUS, "").strip()
-    if env and "://" not in env:
-        return env
-    runtime = os.environ.get("XDG_RUNTIME_DIR", "")
-    if runtime and Path(runtime).is_dir():
-        return str(Path(runtime) / "dualcan" / SOCKET_NAME)
-    return f"/tmp/dualcan-{os.getuid()}/{SOCKET_NAME}"
 
 
 class RelayBus(can.BusABC):
@@ -159,7 +150,7 @@ class RelayBus(can.BusABC):
             sock.settimeout(None)
         except OSError as exc:
             sock.close()
-            raise RelayOpenError(_connect_error(path, exc)) from exc
+            raise RelayOpenError(connect_error(path, exc)) from exc
         self._sock = sock
         self._buf = bytearray(MAX_RECORD)
         self._poll_in = select.poll()
@@ -206,6 +197,26 @@ class RelayBus(can.BusABC):
             elif n == OVERRUN.size and self._buf[0] == KIND_OVERRUN:
                 self._overrun(OVERRUN.unpack_from(self._buf)[1])
         raise RelayOpenError(f"no answer from the bus relay at {self.channel} (not a relay?)")
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can's ``BusABC.recv``. While the relay holds the filters every frame
+        read is one to return, so that loop is written out here without its software
+        filter (a node's every frame comes this way); otherwise python-can's own."""
+        if self._early or not self._in_relay:
+            return super().recv(timeout)
+        start = time.time()
+        time_left = timeout
+        while True:
+            msg = self._recv_internal(time_left)[0]
+            if msg is not None:
+                if _LOG.isEnabledFor(self.RECV_LOGGING_LEVEL):
+                    _LOG.log(self.RECV_LOGGING_LEVEL, "Received: %s", msg)
+                return msg
+            if timeout is None:
+                continue
+            time_left = timeout - (time.time() - start)
+            if time_left <= 0:
+                return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._early:  # taken under the filters before: python-can checks the new ones
@@ -285,8 +296,8 @@ class RelayBus(can.BusABC):
         private run buses (``dualcan-run-*/bus.sock`` in the temporary directory)."""
         return [
             {"interface": "dualcan", "channel": path}
-            for path in _candidate_sockets()
-            if _relay_listens(path)
+            for path in candidate_sockets()
+            if relay_listens(path)
         ]
 
     # ---------------------------------------------------------------- internals
@@ -317,64 +328,28 @@ class RelayBus(can.BusABC):
         return can.CanOperationError(why)
 
 
-def _candidate_sockets() -> list[str]:
-    """This user's relay sockets that may be listening (their order of discovery)."""
-    found = [default_socket_path()]
-    for d in {tempfile.gettempdir(), "/tmp"}:
-        found += sorted(glob.glob(os.path.join(d, "dualcan-run-*", SOCKET_NAME)))
-        found += sorted(glob.glob(os.path.join(d, f"dualcan-{os.getuid()}", "*.sock")))
-    runtime = os.environ.get("XDG_RUNTIME_DIR", "")
-    if runtime:
-        found += sorted(glob.glob(os.path.join(runtime, "dualcan", "*.sock")))
-    return list(dict.fromkeys(found))
-
-
-def _relay_listens(path: str) -> bool:
-    """A socket of this user at ``path`` accepts a connection (a relay serves it)."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return False
-    if not stat.S_ISSOCK(st.st_mode) or st.st_uid != os.getuid():
-        return False
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-    try:
-        probe.settimeout(0.5)
-        probe.connect(path)
-        return True
-    except OSError:
-        return False
-    finally:
-        probe.close()
-
-
 def unpack_frame(rec: bytes | bytearray | memoryview, channel: str | None = None) -> can.Message:
     """The :class:`can.Message` of a frame record (:mod:`protocol.relayrecord`); the relay
-    checked it. Its own frame echoed back (``F_OWN``) reads ``is_rx=False``, as socketcan's."""
+    checked it. Its own frame echoed back (``F_OWN``) reads ``is_rx=False``, as socketcan's.
+
+    Built attribute by attribute, as ``can.Message.__init__`` sets them with a DLC and
+    bytes given (its ``check=False`` path: a remote frame's data empty, any other's a
+    bytearray), without the call's twelve keywords: every received frame comes this way."""
     _kind, flags, dlc, n, arb, ts, data = FRAME.unpack_from(rec)
-    return can.Message(
-        timestamp=ts,
-        arbitration_id=arb,
-        is_extended_id=bool(flags & F_EXTENDED),
-        is_remote_frame=bool(flags & F_REMOTE),
-        is_error_frame=bool(flags & F_ERROR),
-        is_fd=bool(flags & F_FD),
-        bitrate_switch=bool(flags & F_BRS),
-        error_state_indicator=bool(flags & F_ESI),
-        dlc=dlc,
-        data=data[:n],
-        channel=channel,
-        is_rx=not flags & F_OWN,
-    )
+    m: can.Message = _new_message(can.Message)
+    m.timestamp = ts
+    m.arbitration_id = arb
+    m.is_extended_id = bool(flags & F_EXTENDED)
+    m.is_remote_frame = remote = bool(flags & F_REMOTE)
+    m.is_error_frame = bool(flags & F_ERROR)
+    m.channel = channel
+    m.is_fd = bool(flags & F_FD)
+    m.is_rx = not flags & F_OWN
+    m.bitrate_switch = bool(flags & F_BRS)
+    m.error_state_indicator = bool(flags & F_ESI)
+    m.data = bytearray() if remote else bytearray(data[:n])
+    m.dlc = dlc
+    return m
 
 
-def _connect_error(path: str, exc: OSError) -> str:
-    if isinstance(exc, FileNotFoundError | ConnectionRefusedError):
-        why = "no bus relay listening (start one with 'dualcan bus')"
-    elif isinstance(exc, PermissionError):
-        why = "permission denied (the relay's socket belongs to another user)"
-    elif isinstance(exc, TimeoutError):
-        why = "timed out"
-    else:
-        why = exc.strerror or f"{type(exc).__name__}: {exc}"
-    return f"cannot connect to the CAN bus relay at {path}: {why}"
+_new_message = can.Message.__new__

@@ -128,16 +128,28 @@ def unpack_hello(
     return fs, bool(flags & HELLO_OWN)
 
 
+#: the head of a frame record: kind, flags, DLC, data length, arbitration id, timestamp
+_HEAD_TS: Final = struct.Struct("<BBBBId")
+#: candump's three hex digits of every standard id, formatted once
+_STD_IDENT: Final = tuple(f"{i:03X}" for i in range(0x800))
+
+
 def candump_line(rec: bytes | bytearray | memoryview, channel: str) -> str:
     """The record as one candump ``-L`` line, as python-can's ``CanutilsLogWriter``
-    writes a received frame (``can.LogReader`` reads it back)."""
-    _kind, flags, _dlc, n, arb, ts, data = FRAME.unpack_from(rec)
+    writes a received frame (``can.LogReader`` reads it back). The relay writes one
+    per frame: the head is read without the 64 data bytes, a standard id's digits
+    come from a table."""
+    _kind, flags, _dlc, n, arb, ts = _HEAD_TS.unpack_from(rec)
     if flags & F_ERROR:
         return f"({ts:f}) {channel} 20000080#\n"  # CAN_ERR_FLAG | CAN_ERR_BUSERROR, as python-can
-    ident = f"{arb:08X}" if flags & F_EXTENDED else f"{arb:03X}"
+    if flags & F_EXTENDED or arb >= 0x800:
+        ident = f"{arb:08X}" if flags & F_EXTENDED else f"{arb:03X}"
+    else:
+        ident = _STD_IDENT[arb]
     if flags & F_REMOTE:
         return f"({ts:f}) {channel} {ident}#R R\n"
+    data = rec[16 : 16 + n].hex().upper()
     if flags & F_FD:
         fd = (1 if flags & F_BRS else 0) | (2 if flags & F_ESI else 0)
-        return f"({ts:f}) {channel} {ident}##{fd:X}{data[:n].hex().upper()} R\n"
-    return f"({ts:f}) {channel} {ident}#{data[:n].hex().upper()} R\n"
+        return f"({ts:f}) {channel} {ident}##{fd:X}{data} R\n"
+    return f"({ts:f}) {channel} {ident}#{data} R\n"

@@ -70,6 +70,27 @@ def test_records_round_trip_every_frame_kind() -> None:
         assert same(unpack_frame(rec), m)
 
 
+def test_a_received_message_is_the_one_python_can_builds() -> None:
+    """unpack_frame sets a Message's attributes itself: every slot python-can has, of
+    the value and type its __init__ gives (own echo and channel included)."""
+    import struct
+
+    from protocol.relayrecord import F_OWN
+
+    for m in FRAMES:
+        for own in (False, True):
+            rec = bytearray(pack_frame(m))
+            rec[8:16] = struct.pack("<d", 1234.5)
+            rec[1] |= F_OWN if own else 0
+            got = unpack_frame(rec, "chan")
+            want = can.Message(timestamp=1234.5, channel="chan", is_rx=not own,
+                               **_fields(m), is_error_frame=m.is_error_frame)  # fmt: skip
+            for k in can.Message.__slots__:
+                if k != "__weakref__":
+                    g, w = getattr(got, k), getattr(want, k)
+                    assert (g, type(g)) == (w, type(w)), (m, k)
+
+
 def test_log_lines_read_back_as_python_can_writes_them(tmp_path: Path) -> None:
     ours, theirs = tmp_path / "ours.log", tmp_path / "theirs.log"
     w = can.CanutilsLogWriter(str(theirs), channel="dualcan")
@@ -150,6 +171,27 @@ def test_acceptance_filters_are_applied_in_the_relay(relay: Relay) -> None:
         a.send(can.Message(arbitration_id=0x7EE, is_extended_id=False))
         m = b.recv(5)
         assert m is not None and m.arbitration_id == 0x7EE
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_the_receivers_of_an_id_follow_clients_joining_and_leaving(relay: Relay) -> None:
+    """The relay remembers who takes an id; a client that joins (or leaves) after a
+    frame of that id was relayed changes who gets the next one."""
+    a, b = join(relay), join(relay)
+    m = can.Message(arbitration_id=0x123, is_extended_id=False, data=b"x")
+    try:
+        a.send(m)
+        assert (got := b.recv(5)) is not None and got.arbitration_id == 0x123
+        c = join(relay)
+        a.send(m)
+        for bus in (b, c):
+            assert (got := bus.recv(5)) is not None and got.arbitration_id == 0x123
+        b.shutdown()
+        a.send(m)
+        assert (got := c.recv(5)) is not None and got.arbitration_id == 0x123
+        c.shutdown()
     finally:
         a.shutdown()
         b.shutdown()
