@@ -33,6 +33,14 @@ class Loops(WireEdge):
     def _check_peers(self, waiting_since: float | None = None) -> None:
         self._check_one_master()
         now = time.monotonic()
+        hb_time, limit = self.hb_time, self.cfg.heartbeat_timeout
+        if (  # the healthy case, run after every frame of a lockstep wait, in one test
+            now - hb_time[0] <= limit
+            and now - hb_time[1] <= limit
+            and self.hb_state[0] == frametable.CLOSED_LOOP_CONTROL == self.hb_state[1]
+            and not (self.hb_error[0] or self.hb_error[1])
+        ):
+            return
         for s in (0, 1):
             if now - self.hb_time[s] > self.cfg.heartbeat_timeout:
                 raise StopError(

@@ -204,6 +204,7 @@ class NodeState:
         self.rx_bus_ns = np.zeros(m, dtype=np.int64)
         self.rx_read_ns = np.zeros(m, dtype=np.int64)
         self.rx_rows = 0
+        self.rx_capacity = m  #: rows of the receive records (the hot path's bound)
         self.torques_sent = 0  # Set_Input_Torque pairs sent (start-up zero included)
         self._last_tx_wall = 0.0  # wall time of the last torque send
         self._e2e_open = -1  # record index waiting for its first reflected estimate

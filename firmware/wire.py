@@ -67,8 +67,9 @@ class WireEdge(NodeState):
             self.enc_vel[side] = vel
             now_wall = time.time()
             ts = msg.timestamp
-            self.enc_time[side] = ts if 0.0 < now_wall - ts < 10.0 else now_wall
-            taken_ns = _monotonic_ns_of(self.enc_time[side], now_wall)
+            t_bus = ts if 0.0 < now_wall - ts < 10.0 else now_wall
+            self.enc_time[side] = t_bus
+            taken_ns = _monotonic_ns_of(t_bus, now_wall)
             self.cyclic.received(side, taken_ns)
             self.stream.received(side, taken_ns)
             self.enc_count[side] += 1
@@ -76,15 +77,15 @@ class WireEdge(NodeState):
             self.consumed += 1
             self.t_last_feedback = time.monotonic()
             j = self.rx_rows
-            if j < self.rx_side.shape[0]:
+            if j < self.rx_capacity:
                 self.rx_side[j] = side
                 self.rx_data[j] = int.from_bytes(msg.data, "little")
-                self.rx_bus_ns[j] = int(self.enc_time[side] * 1e9)
+                self.rx_bus_ns[j] = int(t_bus * 1e9)
                 self.rx_read_ns[j] = int(now_wall * 1e9)
                 self.rx_rows = j + 1
             i = self._e2e_open
-            if i >= 0 and self.enc_time[side] >= self._last_tx_wall:
-                self.rec_e2e_ns[i] = int((self.enc_time[side] - self._last_tx_wall) * 1e9)
+            if i >= 0 and t_bus >= self._last_tx_wall:
+                self.rec_e2e_ns[i] = int((t_bus - self._last_tx_wall) * 1e9)
                 self._e2e_open = -1
         elif kind == framekinds.HEARTBEAT_RIGHT or kind == framekinds.HEARTBEAT_LEFT:
             hb = codec.decode_heartbeat(msg.data)

@@ -257,7 +257,7 @@ class Controller:
 
     def trace_P(self) -> float:
         """trace P_k+1 (estimator health)."""
-        return float(np.trace(self.estimator.P)) if self.adaptive else 0.0
+        return float(self.estimator.P.trace()) if self.adaptive else 0.0  # np.trace's own call
 
     def G_hat(self) -> tuple[float, float]:
         """(ĝ1, ĝ2) of the current estimate."""
