@@ -123,6 +123,10 @@ class Relay:
         #: the order of _clients; forgotten whenever a client, its filters or gone change
         self._routes: dict[tuple[int, bool], tuple[Client, ...]] = {}
         self._log: IO[str] | None = None
+        #: the records relayed since the log was last written: their candump lines are
+        #: made when the relay has forwarded what it read (not between two frames of a
+        #: burst, such as a torque pair), in order, before any flush
+        self._unlogged: list[bytes] = []
         if log_path is not None:
             try:
                 self._log = open(log_path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
@@ -168,6 +172,8 @@ class Relay:
                         os.read(wake_fd, 64)
                     else:
                         self._service(fd, ev)
+                if self._unlogged:
+                    self._write_log()
                 if self._log is not None and time.monotonic() >= flush_due:
                     self._log.flush()
                     flush_due = time.monotonic() + self.flush_period
@@ -302,7 +308,14 @@ class Relay:
         for c, why in dead:
             self._drop(c, why)
         if self._log is not None:
-            self._log.write(candump_line(rec, self.log_channel))
+            self._unlogged.append(bytes(rec))
+
+    def _write_log(self) -> None:
+        """The candump lines of the records relayed since the last call, in order."""
+        if self._log is not None:
+            ch = self.log_channel
+            self._log.write("".join([candump_line(r, ch) for r in self._unlogged]))
+        self._unlogged.clear()
 
     def _reject(self, c: Client) -> None:
         self.rejected += 1
@@ -343,6 +356,7 @@ class Relay:
             self.path.unlink()
         if self._log is not None:
             with contextlib.suppress(OSError):
+                self._write_log()
                 self._log.flush()
                 self._log.close()
         self._ep.close()
