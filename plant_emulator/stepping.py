@@ -28,7 +28,7 @@ moment the node starts.
   The true pose is recorded on the simulated-time grid k·T.
 
 Each interval T is internal steps h: the drives limit and check every step, the
-gearbox turns their torques into the wheels' (:meth:`Stepping._substep`), and a
+gearbox turns their torques into the wheels' (:meth:`Stepping._substeps`), and a
 divergence guard stops a numerically exploding robot. Its own room because it
 changes with the clocks and the integration, not with the frames' contents
 (:mod:`plant_emulator.endpoint`) or a drive's faults (:mod:`plant_emulator.drives`).
@@ -186,31 +186,32 @@ class Stepping:
             self.plant.advance(tr, tl)
             self._guard_overspeed()
             return
-        for i in range(self._n_per_T):
-            self._substep(i == 0)
+        self._substeps(self._n_per_T, True)
 
-    def _substep(self, record: bool) -> None:
-        """One internal step h: the drives apply their torques at the motors' rates,
-        the gearbox turns them into the wheels' (hil.trial does the same arithmetic).
-        Ten of these make one lockstep interval: the gearbox's ``motor_rate`` and the
-        divergence guard's test are written out here (the same arithmetic, fewer calls)."""
-        plant, gear = self.plant, self.gearbox
+    def _substeps(self, n: int, record: bool) -> None:
+        """``n`` internal steps h: at each the drives apply their torques at the motors'
+        rates and the gearbox turns them into the wheels' (hil.trial does the same
+        arithmetic); ``record``: the first step's torques go into the truth. A lockstep
+        interval is ten in one call: what every step reads is looked up once, the
+        gearbox's ``motor_rate`` and the divergence guard's test written out (the same
+        arithmetic, fewer calls)."""
+        plant, records, wheel = self.plant, self.records, self.gearbox.wheel_torque
         a0, a1 = self.axes
-        ratio = gear.ratio
-        s = plant.state
-        tr = gear.wheel_torque(a0.applied_torque_counted(ratio * s[5] / TWO_PI))
-        tl = gear.wheel_torque(a1.applied_torque_counted(ratio * s[6] / TWO_PI))
-        if record:
-            self.records.torque(tr, tl)
-        plant.advance(tr, tl, n_steps=1)
-        s = plant.state
-        nr, nl = s[5], s[6]
-        if a0.check_overspeed(ratio * nr / TWO_PI) | a1.check_overspeed(ratio * nl / TWO_PI):
-            self._drain_events()
-            self.send_heartbeats()  # report the error promptly, as the drive would
-        lim = self.cfg.overspeed
-        if not (abs(nr) <= lim and abs(nl) <= lim):  # _guard_overspeed's test (also NaN)
-            self._guard_overspeed()
+        ratio, lim = self.gearbox.ratio, self.cfg.overspeed
+        for i in range(n):
+            s = plant.state
+            tr = wheel(a0.applied_torque_counted(ratio * s[5] / TWO_PI))
+            tl = wheel(a1.applied_torque_counted(ratio * s[6] / TWO_PI))
+            if record and i == 0:
+                records.torque(tr, tl)
+            plant.advance(tr, tl, n_steps=1)
+            s = plant.state
+            nr, nl = s[5], s[6]
+            if a0.check_overspeed(ratio * nr / TWO_PI) | a1.check_overspeed(ratio * nl / TWO_PI):
+                self._drain_events()
+                self.send_heartbeats()  # report the error promptly, as the drive would
+            if not (abs(nr) <= lim and abs(nl) <= lim):  # _guard_overspeed's test (also NaN)
+                self._guard_overspeed()
 
     def _guard_overspeed(self) -> None:
         """Divergence guard: a numerically exploding robot trips both drives, stopped."""
@@ -241,7 +242,7 @@ class Stepping:
             # every step h, at the instant its state represents (a stall's burst is
             # late, its states are not): the firmware's grid is placed by time
             self.records.truth_row(self.sim_step, self.plant, self._t0 + self._tick * self._h)
-            self._substep(True)
+            self._substeps(1, True)
             self._tick += 1
             if self._tick % self._n_per_T == 0:
                 self.sim_step += 1
