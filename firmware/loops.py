@@ -21,8 +21,9 @@ from firmware.wire import WireEdge
 from protocol import frametable
 
 #: At most this long [s] watching the drives' stream before a realtime loop on its phase
-#: (16 broadcasts of a 10-ms stream take 0.16 s; a stream slower than 60 ms is not
-#: measured in time, and the grid is then free, said why).
+#: (the 64 broadcasts of firmware.streamphase.HISTORY take 0.64 s of a 10-ms stream; a
+#: stream slower than 250 ms gives fewer than four intervals, and the grid is then free,
+#: said why).
 STREAM_WATCH_S = 1.0
 
 
