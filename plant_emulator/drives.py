@@ -99,22 +99,15 @@ class DrivePair:
         wd = self.watchdog_timeout
         a0, a1 = self.axes
         cl = frametable.CLOSED_LOOP_CONTROL
-        if (a0.state == cl and now - a0.last_torque_time > wd) or (
-            a1.state == cl and now - a1.last_torque_time > wd
+        if not (
+            (a0.state == cl and now - a0.last_torque_time > wd)
+            or (a1.state == cl and now - a1.last_torque_time > wd)
         ):
-            # About to trip: torque commands that arrived in time may still be queued
-            # behind a stall of this process (a drive reads its CAN FIFO at once).
-            for _ in range(1000):
-                msg = self._recv(0.0)
-                if msg is None:
-                    break
-                self.handle(msg)
-            now = self.now()
-        elif not (
-            (a0.state == cl and now - a0.last_torque_time > a0.watchdog_timeout)
-            or (a1.state == cl and now - a1.last_torque_time > a1.watchdog_timeout)
-        ):
-            return  # neither axis' watchdog is due (EmulatedAxis.check_watchdog's test)
+            return  # neither axis' watchdog is due (both axes have this node's wd)
+        # About to trip: torque commands that arrived in time may still be queued behind
+        # a stall of this process (a drive reads its CAN FIFO at once).
+        self._settle()
+        now = self.now()
         for ax in self.axes:
             if ax.check_watchdog(now):
                 self._drain_events()
