@@ -226,37 +226,33 @@ class EmulatedAxis:
             and self.input_mode == frametable.INPUT_MODE_PASSTHROUGH
         )
 
-    def applied_torque(self, vel: float = 0.0) -> float:
-        """Torque on the motor now [N·m] at motor rate ``vel`` [turns/s]: in closed-loop
-        torque mode the setpoint through the drive's limits, else 0."""
-        if self.state == frametable.CLOSED_LOOP_CONTROL and self.torque_mode:
-            lim = self.limits
-            if lim is None:
-                return self.input_torque
-            return lim.applied_torque(self.input_torque, vel, self.vel_limit, self.current_lim)
-        return 0.0
-
-    def applied_torque_counted(self, vel: float) -> float:
-        """:meth:`applied_torque`, counting the steps the velocity limiter cut it, and
-        remembering the torque and the rate (Get_IQ, the bus current). One call into
-        the profile per internal step: its clamp comes back with the torque."""
-        lim = self.limits
-        inp = self.input_torque
+    def _drive(self, vel: float) -> tuple[float, float]:
+        """(torque on the motor [N·m], the clamp it was held to) at motor rate ``vel``
+        [turns/s]: in closed-loop torque mode the setpoint through the drive's limits
+        (one call into the profile: its clamp comes back with the torque), else
+        (0, :attr:`max_torque`)."""
         if (
             self.state == frametable.CLOSED_LOOP_CONTROL
             and self.control_mode == frametable.TORQUE_CONTROL  # torque_mode, inlined
             and self.input_mode == frametable.INPUT_MODE_PASSTHROUGH
         ):
+            lim = self.limits
             if lim is None:
-                t = inp
-            else:
-                t, most = lim.drive_torque(inp, vel, self.vel_limit, self.current_lim)
-                if abs(t) < abs(inp) and abs(t) < most:
-                    self.vel_limited_steps += 1
-        else:
-            t = 0.0
-            if lim is not None and abs(inp) > 0.0 and self.max_torque > 0.0:
-                self.vel_limited_steps += 1
+                return self.input_torque, math.inf
+            return lim.drive_torque(self.input_torque, vel, self.vel_limit, self.current_lim)
+        return 0.0, self.max_torque
+
+    def applied_torque(self, vel: float = 0.0) -> float:
+        """Torque on the motor now [N·m] at motor rate ``vel`` [turns/s]: in closed-loop
+        torque mode the setpoint through the drive's limits, else 0."""
+        return self._drive(vel)[0]
+
+    def applied_torque_counted(self, vel: float) -> float:
+        """:meth:`applied_torque`, counting the steps the velocity limiter cut it, and
+        remembering the torque and the rate (Get_IQ, the bus current)."""
+        t, most = self._drive(vel)
+        if self.limits is not None and abs(t) < abs(self.input_torque) and abs(t) < most:
+            self.vel_limited_steps += 1
         self.applied, self.motor_vel = t, vel
         return t
 
