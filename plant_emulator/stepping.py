@@ -192,26 +192,22 @@ class Stepping:
         """``n`` internal steps h: at each the drives apply their torques at the motors'
         rates and the gearbox turns them into the wheels' (hil.trial does the same
         arithmetic); ``record``: the first step's torques go into the truth. A lockstep
-        interval is ten in one call: what every step reads is looked up once, the
-        gearbox's ``motor_rate`` and the divergence guard's test written out (the same
-        arithmetic, fewer calls)."""
-        plant, records, wheel = self.plant, self.records, self.gearbox.wheel_torque
+        interval is ten in one call, what every step reads looked up once."""
+        plant, records = self.plant, self.records
+        wheel, rate = self.gearbox.wheel_torque, self.gearbox.motor_rate
         a0, a1 = self.axes
-        ratio, lim = self.gearbox.ratio, self.cfg.overspeed
         for i in range(n):
             s = plant.state
-            tr = wheel(a0.applied_torque_counted(ratio * s[5] / TWO_PI))
-            tl = wheel(a1.applied_torque_counted(ratio * s[6] / TWO_PI))
+            tr = wheel(a0.applied_torque_counted(rate(s[5])))
+            tl = wheel(a1.applied_torque_counted(rate(s[6])))
             if record and i == 0:
                 records.torque(tr, tl)
             plant.advance(tr, tl, n_steps=1)
             s = plant.state
-            nr, nl = s[5], s[6]
-            if a0.check_overspeed(ratio * nr / TWO_PI) | a1.check_overspeed(ratio * nl / TWO_PI):
+            if a0.check_overspeed(rate(s[5])) | a1.check_overspeed(rate(s[6])):
                 self._drain_events()
                 self.send_heartbeats()  # report the error promptly, as the drive would
-            if not (abs(nr) <= lim and abs(nl) <= lim):  # _guard_overspeed's test (also NaN)
-                self._guard_overspeed()
+            self._guard_overspeed()
 
     def _guard_overspeed(self) -> None:
         """Divergence guard: a numerically exploding robot trips both drives, stopped."""
