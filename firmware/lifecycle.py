@@ -9,13 +9,21 @@ is not acknowledged (or a second master is on the bus).
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import time
 
 from firmware.faults import Fault
 from firmware.nodestate import SIDE, StopError
 from firmware.preflight import PreFlight
+from firmware.streamphase import PhaseDecision, decide_phase
 from protocol import codec, frametable
+
+#: At most this long [s] watching the drives' stream before a realtime loop on its phase
+#: (the 64 broadcasts of firmware.streamphase.HISTORY take 0.64 s of a 10-ms stream; a
+#: stream slower than 250 ms gives fewer than four intervals, and the grid is then free,
+#: said why).
+STREAM_WATCH_S = 1.0
 
 
 class LifeCycle(PreFlight):
@@ -40,6 +48,8 @@ class LifeCycle(PreFlight):
                 f"no heartbeat from axis {' and '.join(missing)} within {cfg.startup_timeout:g} s",
             )
         self._preflight()
+        if cfg.clock == "realtime":  # the axes IDLE: nothing moves while it watches
+            self.phase = self._deadline_phase()
         for s in (0, 1):
             codec.encode_set_controller_mode(
                 self.m_mode[s].data, frametable.TORQUE_CONTROL, frametable.INPUT_MODE_PASSTHROUGH
@@ -73,6 +83,26 @@ class LifeCycle(PreFlight):
             f"dualcan controller: axes in closed loop after {self.t_running - self.t_start:.3f} s;"
             f" {self.cfg.clock} loop, T = {self.T * 1e3:g} ms, mode {self.ctrl.cfg.mode}"
         )
+
+    def _deadline_phase(self) -> PhaseDecision | None:
+        """Cyclic (or auto) feedback on a stream phase, before the axes are armed: watch
+        the drives' broadcasts afresh (they come in every state) and decide the grid's
+        phase (firmware.streamphase); ``auto`` becomes cyclic if the grid locks, else
+        rtr (``self.feedback``). None: the free grid by choice."""
+        self.feedback = "rtr" if self.cfg.feedback == "auto" else self.cfg.feedback
+        if self.cfg.feedback == "rtr" or self.cfg.deadline_phase != "stream":
+            return None
+        self.stream.reset()  # the stream as it is now, not during the pre-flight's traffic
+        self._wait(self.stream.full, STREAM_WATCH_S)  # at most: then what was watched
+        phase = decide_phase(self.stream, round(self.T * 1e9), self.cyclic.window_ns)
+        if self.cfg.feedback == "auto":  # the cyclic stream only if the grid locks to it
+            self.feedback = "cyclic" if phase.locked else "rtr"
+            self.log(f"dualcan controller: feedback auto: {self.feedback}")
+            if not phase.locked:
+                phase = dataclasses.replace(phase, why=f"{phase.why}; RTR at each deadline")
+        self.log(f"dualcan controller: deadline phase: {phase.why}"
+                 + ("" if phase.locked else "; a free grid"))  # fmt: skip
+        return phase
 
     def _forget_estimates_before_closed_loop(self) -> None:
         """Lockstep: the drives' cyclic estimates while IDLE are not a step's sample;

@@ -8,7 +8,6 @@ instant, both torques, records, telemetry), and the two clocks that run it.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 from firmware.faults import Fault
@@ -16,15 +15,8 @@ from firmware.nodestate import SIDE, StopError
 from firmware.preflight import describe_axis
 from firmware.sampling import REGULAR, skip_to
 from firmware.scheduler import FixedRateLoop
-from firmware.streamphase import PhaseDecision, decide_phase
 from firmware.wire import WireEdge
 from protocol import frametable
-
-#: At most this long [s] watching the drives' stream before a realtime loop on its phase
-#: (the 64 broadcasts of firmware.streamphase.HISTORY take 0.64 s of a 10-ms stream; a
-#: stream slower than 250 ms gives fewer than four intervals, and the grid is then free,
-#: said why).
-STREAM_WATCH_S = 1.0
 
 
 class Loops(WireEdge):
@@ -192,35 +184,6 @@ class Loops(WireEdge):
             self._check_peers()
             self._cycle(0)
 
-    def _deadline_phase(self) -> PhaseDecision | None:
-        """Cyclic (or auto) feedback on a stream phase: watch the drives' broadcasts
-        afresh (they come in every state; zero torques fed meanwhile, every 50 ms) and
-        decide the grid's phase (firmware.streamphase); ``auto`` becomes cyclic if the
-        grid locks, else rtr (``self.feedback``). None: the free grid by choice."""
-        self.feedback = "rtr" if self.cfg.feedback == "auto" else self.cfg.feedback
-        if self.cfg.feedback == "rtr" or self.cfg.deadline_phase != "stream":
-            return None
-        T_ns = round(self.T * 1e9)
-        t_end = time.monotonic() + STREAM_WATCH_S
-        self.stream.reset()  # the stream as it is now, not during the start-up's traffic
-        while not self.stream.full() and time.monotonic() < t_end:
-            self._send_torques(0.0, 0.0)
-            t_feed = min(t_end, time.monotonic() + 0.05)
-            while (left := t_feed - time.monotonic()) > 0:
-                msg = self._recv(left)
-                if msg is not None:
-                    self.handle(msg)
-            self._check_peers()
-        phase = decide_phase(self.stream, T_ns, self.cyclic.window_ns)
-        if self.cfg.feedback == "auto":  # the cyclic stream only if the grid locks to it
-            self.feedback = "cyclic" if phase.locked else "rtr"
-            self.log(f"dualcan controller: feedback auto: {self.feedback}")
-            if not phase.locked:
-                phase = dataclasses.replace(phase, why=f"{phase.why}; RTR at each deadline")
-        self.log(f"dualcan controller: deadline phase: {phase.why}"
-                 + ("" if phase.locked else "; a free grid"))  # fmt: skip
-        return phase
-
     def _warm_up(self) -> None:
         """Before a deadline: the shadow's dry step on the newest sample (the step's code,
         numpy's and filterpy's, back in cache), then the real estimator's P read."""
@@ -234,7 +197,6 @@ class Loops(WireEdge):
         cfg = self.cfg
         n = self.n_cycles
         affinity = set(cfg.cpu_affinity) if cfg.cpu_affinity else None
-        self.phase = self._deadline_phase()
         loop = FixedRateLoop(
             self.T,
             capacity=cfg.record_capacity,

@@ -158,6 +158,11 @@ def test_cyclic_feedback_source_runs_the_robot_without_a_request(tmp_path: Path)
     assert phase["locked"], phase
     assert phase["stream_period_ns"] == pytest.approx(5e6, rel=0.2)
     assert (loop["t0_ns"] - phase["phase_ns"]) % loop["period_ns"] == 0
+    # watched with the axes IDLE, before they were armed: the robot stood still meanwhile
+    lines = (tmp_path / "r" / "controller.out").read_text().splitlines()
+    said = [i for i, ln in enumerate(lines) if "deadline phase:" in ln]
+    armed = [i for i, ln in enumerate(lines) if "axes in closed loop" in ln]
+    assert said and armed and said[0] < armed[0], lines
 
 
 @pytest.mark.parametrize(
