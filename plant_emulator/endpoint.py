@@ -87,7 +87,7 @@ class CanSimpleEndpoint:
         def stop(self, reason: str = "stopped") -> None: ...
         def _wake(self, now: float) -> bool: ...
         def _drain_events(self) -> None: ...
-        def _catch_up(self, now: float) -> bool: ...
+        def _catch_up(self, now: float) -> None: ...
 
     def _init_endpoint(self, cfg: EmulatorNodeConfig) -> None:
         """The classifier, the frames sent (allocated once) and the receive counters."""
@@ -149,6 +149,7 @@ class CanSimpleEndpoint:
         axis = self.axes[side] if base in _COMMAND_KINDS else None
         if axis is not None:
             self.consumed += 1  # a command to one of our axes (the classifier checked the DLC)
+            self._sync(self._last_rx)  # realtime: the old command held until this one
             axis.feed(self._last_rx)
         if base == framekinds.TORQUE_RIGHT and axis is not None:
             t = codec.decode_input_torque(data)
@@ -246,10 +247,11 @@ class CanSimpleEndpoint:
                 phase = math.remainder(TWO_PI * self.supply.pole_pairs * turns, TWO_PI)
                 codec.encode_sensorless_estimates(buf, phase, self.gearbox.motor_rate(nu))
 
-    def _sync(self) -> None:
-        """Realtime: the robot integrated up to now before a reading."""
+    def _sync(self, now: float | None = None) -> None:
+        """Realtime: the robot integrated up to now (or ``now``) before a reading or a
+        command: the old command held until then."""
         if self.cfg.clock == "realtime" and self.armed:
-            self._catch_up(self.now())
+            self._catch_up(self.now() if now is None else now)
 
     def reply_rtr(self, side: int) -> None:
         """Answer a remote (RTR) request for Get_Encoder_Estimates of one axis, in motor

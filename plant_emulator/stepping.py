@@ -20,12 +20,14 @@ moment the node starts.
 * **realtime**: from the moment both axes are in closed loop the robot is integrated
   in wall time, one internal step h per tick on an absolute monotonic grid (ticks
   missed in a stall are caught up: the robot keeps moving while we were not
-  looking); torques are applied by zero-order hold as they arrive; the cyclic
-  frames follow wall time in every state; a remote (RTR) request for
-  Get_Encoder_Estimates is answered at once with the robot integrated up to that
-  instant, as CANSimple allows (the firmware's ``rtr`` feedback source samples this
-  way at each deadline; its ``cyclic`` source uses the newest cyclic estimate).
-  The true pose is recorded on the simulated-time grid k·T.
+  looking), and causally inside a step: before a command is taken and before any
+  reading the robot is integrated up to that instant (part of the step h), so a
+  torque is held by zero-order hold from its arrival and every estimate, cyclic or
+  an answer to a remote (RTR) request for Get_Encoder_Estimates, reports the robot
+  at its instant, as an ODrive's 8-kHz control loop does (the firmware's ``rtr``
+  feedback source samples this way at each deadline; its ``cyclic`` source uses the
+  newest cyclic estimate). The cyclic frames follow wall time in every state. The
+  true pose is recorded at each step's tick.
 
 Each interval T is internal steps h: the drives limit and check every step, the
 gearbox turns their torques into the wheels' (:meth:`Stepping._substeps`), and a
@@ -56,6 +58,8 @@ if TYPE_CHECKING:
     from protocol.hardware import HardwareProfile
 
 TWO_PI = 2.0 * math.pi
+#: [s] realtime: a part of a step h shorter than this is left for the next reading
+PIECE_MIN = 1e-6
 
 
 class Stepping:
@@ -188,11 +192,15 @@ class Stepping:
             return
         self._substeps(self._n_per_T, True)
 
-    def _substeps(self, n: int, record: bool) -> None:
+    def _substeps(
+        self, n: int, record: bool, piece: float | None = None, completes: bool = True
+    ) -> None:
         """``n`` internal steps h: at each the drives apply their torques at the motors'
         rates and the gearbox turns them into the wheels' (hil.trial does the same
         arithmetic); ``record``: the first step's torques go into the truth. A lockstep
-        interval is ten in one call, what every step reads looked up once."""
+        interval is ten in one call, what every step reads looked up once. ``piece``
+        (realtime, ``n`` = 1): only that long [s] of the current step, up to an event
+        inside it, or (``completes``) the step's rest."""
         plant, records = self.plant, self.records
         wheel, rate = self.gearbox.wheel_torque, self.gearbox.motor_rate
         a0, a1 = self.axes
@@ -202,7 +210,10 @@ class Stepping:
             tl = wheel(a1.applied_torque_counted(rate(s[6])))
             if record and i == 0:
                 records.torque(tr, tl)
-            plant.advance(tr, tl, n_steps=1)
+            if piece is not None:
+                plant.advance_piece(tr, tl, piece, completes)
+            else:
+                plant.advance(tr, tl, n_steps=1)
             s = plant.state
             if a0.check_overspeed(rate(s[5])) | a1.check_overspeed(rate(s[6])):
                 self._drain_events()
@@ -219,32 +230,42 @@ class Stepping:
             self.plant.stop_wheels()
             self._drain_events()
 
-    def _catch_up(self, now: float) -> bool:
-        """Realtime: integrate every internal step h whose tick time has passed.
+    def _catch_up(self, now: float) -> None:
+        """Realtime: the robot integrated up to ``now``, causally: every internal step h
+        whose tick time has passed, then the part of the current one up to ``now``. So a
+        torque command is held from its arrival (the node integrates up to it before it
+        takes the command) and a reading is of the state at its instant, as on a drive
+        whose control loop (8 kHz on an ODrive) is far shorter than h.
 
         Ticks missed in a stall are integrated in a burst (the robot kept moving),
         at most one second of them (a longer stall skips the rest, counted).
-        Returns True if at least one step was integrated.
         """
         self._wake(now)  # a freeze trips the watchdogs before a step is integrated
-        due = int((now - self._t0) / self._h) - self._tick
-        if due <= 0:
-            return False
+        plant, h = self.plant, self._h
+        due = int((now - self._t0) / h) - self._tick
         if due > self._max_catchup:
             self.skipped_ticks += due - self._max_catchup
             self._tick += due - self._max_catchup
             due = self._max_catchup
-        for _ in range(due):
-            # every step h, at the instant its state represents (a stall's burst is
-            # late, its states are not): the firmware's grid is placed by time
-            self.records.truth_row(self.sim_step, self.plant, self._t0 + self._tick * self._h)
-            self._substeps(1, True)
+        for _ in range(max(due, 0)):
+            self._piece(h - plant.part, True)
             self._tick += 1
             if self._tick % self._n_per_T == 0:
                 self.sim_step += 1
+        rest = now - (self._t0 + self._tick * h) - plant.part
+        if rest >= PIECE_MIN:
+            self._piece(rest, False)
         self._integrated[0] = self.axes[0].torque_commands
         self._integrated[1] = self.axes[1].torque_commands
-        return True
+
+    def _piece(self, dt: float, completes: bool) -> None:
+        """``dt`` [s] of the current step h (``completes``: its rest). The step's truth row
+        (the pose at its tick, the instant it represents: a stall's burst is late, its
+        states are not) is written when its first piece begins."""
+        first = self.plant.part == 0.0
+        if first:
+            self.records.truth_row(self.sim_step, self.plant, self._t0 + self._tick * self._h)
+        self._substeps(1, first, max(dt, 0.0), completes)
 
     def _realtime_cyclic(self, now: float) -> float:
         """Realtime: the cyclic frames due at ``now`` (every state, from the start);

@@ -53,16 +53,20 @@ class RK4:
         dx, dy, dphi, dnr, dnl = self.rates(s[2], s[5], s[6], tau_r, tau_l)
         return dx, dy, dphi, s[5], s[6], dnr, dnl
 
-    # long because the four stages are written out, one line per state, in scalars
     def step(self, s: State, tau_r: float, tau_l: float) -> State:
-        """One classical RK4 step of length h with the torque held.
+        """One classical RK4 step of length h with the torque held (:meth:`step_by`)."""
+        return self.step_by(s, tau_r, tau_l, self.h)
+
+    # long because the four stages are written out, one line per state, in scalars
+    def step_by(self, s: State, tau_r: float, tau_l: float, h: float) -> State:
+        """One classical RK4 step of length ``h`` [s] with the torque held (the
+        realtime twin integrates part of a step h up to an event inside it).
 
         Written out in scalars: a stage needs only φ, ν_r, ν_l of the state before it
         (ṡ does not depend on x, y, θ), so the other four intermediate states are never
         formed. Every value is the same expression, in the same order, as the tuple
         form s_i = s + c·h·k_i, s' = s + h/6·(k1 + 2k2 + 2k3 + k4): the same bits.
         """
-        h = self.h
         hh = 0.5 * h  # the value of ``0.5 * h`` in ``a + 0.5 * h * b``
         f = self.rates
         x, y, ph, tr, tl, nr, nl = s

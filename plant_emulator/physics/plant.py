@@ -73,6 +73,9 @@ class Plant:
         self.state: State = (x, y, phi, 0.0, 0.0, 0.0, 0.0)
         self.t = 0.0
         self.steps = 0  # whole h-steps integrated
+        #: [s] of the current step h integrated already (realtime: up to an event inside
+        #: it, :meth:`advance_piece`); 0 between whole steps
+        self.part = 0.0
         self._n_per_T = round(cfg.T / cfg.h)
         self._td = (0.0, 0.0)  # disturbance torque τ_d of the current interval
         self.eps = (0.0, 0.0)  # ε of the current interval
@@ -103,6 +106,22 @@ class Plant:
         self.t = self.steps * self.cfg.h
         if n:
             self._z = None
+
+    def advance_piece(self, tau_r: float, tau_l: float, dt: float, completes: bool) -> None:
+        """Integrate ``dt`` [s] of the current internal step h holding τ: up to an event
+        inside it, or (``completes``) its rest, which counts it as a step. The interval's
+        disturbance is drawn where a whole step would draw it (at the start of its first
+        step), so the noise stream is a whole-step integration's."""
+        if self.part == 0.0 and self.steps % self._n_per_T == 0:
+            self._draw_disturbance()
+        self.state = self.rk4.step_by(self.state, tau_r + self._td[0], tau_l + self._td[1], dt)
+        if completes:
+            self.steps += 1
+            self.part = 0.0
+        else:
+            self.part += dt
+        self.t = self.steps * self.cfg.h + self.part
+        self._z = None
 
     def encoders(self, ratio: float = 1.0, cpr: int = 0) -> tuple[float, float, float, float]:
         """(pos_r, pos_l [turns], vel_r, vel_l [turns/s]), float32-valued: the wheels'
