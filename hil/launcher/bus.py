@@ -86,6 +86,8 @@ PROGRESS_IDS = (
 )
 #: the launcher's follower receives with this timeout, and sees a stop within it [s]
 FOLLOW_TIMEOUT = 0.02
+#: when the relay writes can.log, the launcher reads its progress frames this often [s]
+POLL_PERIOD = 0.02
 
 
 @dataclass
@@ -102,11 +104,15 @@ class RunBus:
     sockdir: Path | None = None
     notifier: can.Notifier | None = None
     stop_flush: threading.Event | None = None
+    poller: threading.Thread | None = None
 
     def follow(self, progress: can.Listener) -> None:
         """Hand every frame of the launcher's client to ``progress`` (and to the log
         writer, if it writes ``can.log``: flushed every half second)."""
         writer = self.writer
+        if writer is None:
+            self._poll(progress)
+            return
         listeners: list[can.Listener] = [progress] if writer is None else [writer, progress]
         # its thread sees the stop flag between receives: after the nodes' last frame
         # stop_following waits out one receive (0.1 s: 0.05 s of the end on average)
@@ -120,12 +126,35 @@ class RunBus:
 
         threading.Thread(target=flusher, name="can-log-flush", daemon=True).start()
 
+    def _poll(self, progress: can.Listener) -> None:
+        """The relay writes can.log; the launcher follows only the progress frames, so it
+        reads them every ``POLL_PERIOD`` instead of waiting on its socket: a frame sent
+        to a client that sleeps on a timer wakes no one, where one to a client blocked
+        in ``recv`` wakes it (a thread switch on the run's cores, ~1.5 frames a step)."""
+        bus, stop = self.log_bus, threading.Event()
+        self.stop_flush = stop
+
+        def poll() -> None:
+            last = False
+            while not last:
+                last = stop.wait(POLL_PERIOD)  # after the stop: one more read to the end
+                try:
+                    while (msg := bus.recv(0.0)) is not None:
+                        progress.on_message_received(msg)
+                except Exception as exc:  # the bus failed: the listener keeps it (once)
+                    progress.on_error(exc)
+
+        self.poller = threading.Thread(target=poll, name="follow-progress", daemon=True)
+        self.poller.start()
+
     def stop_following(self) -> None:
         """The listeners and the writer stopped, the launcher's client shut down."""
         if self.notifier is not None:
             self.notifier.stop()
         if self.stop_flush is not None:
             self.stop_flush.set()
+        if self.poller is not None:
+            self.poller.join()
         if self.writer is not None:
             self.writer.stop()
         self.log_bus.shutdown()
