@@ -43,7 +43,7 @@ def listening_addresses(port: int) -> set[str]:
 
 def test_live_view_serves_frames_during_a_lockstep_run(tmp_path: Path) -> None:
     p = subprocess.Popen(
-        [sys.executable, "-m", "hil", "run", "--live", "0", "--seconds", "600", "--no-progress",
+        [sys.executable, "-m", "hil", "run", "--live", "0", "--seconds", "3600", "--no-progress",
          "--out", str(tmp_path / "run")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=child_env(),
     )  # fmt: skip
