@@ -247,11 +247,12 @@ class EmulatedAxis:
         torque mode the setpoint through the drive's limits, else 0."""
         return self._drive(vel)[0]
 
-    def applied_torque_counted(self, vel: float) -> float:
-        """:meth:`applied_torque`, counting the steps the velocity limiter cut it, and
-        remembering the torque and the rate (Get_IQ, the bus current)."""
+    def applied_torque_counted(self, vel: float, count: bool = True) -> float:
+        """:meth:`applied_torque`, counting the steps the velocity limiter cut it (``count``:
+        an internal step's last piece, realtime), and remembering the torque and the rate
+        (Get_IQ, the bus current)."""
         t, most = self._drive(vel)
-        if self.limits is not None and abs(t) < abs(self.input_torque) and abs(t) < most:
+        if count and self.limits is not None and abs(t) < abs(self.input_torque) and abs(t) < most:
             self.vel_limited_steps += 1
         self.applied, self.motor_vel = t, vel
         return t

@@ -200,14 +200,15 @@ class Stepping:
         arithmetic); ``record``: the first step's torques go into the truth. A lockstep
         interval is ten in one call, what every step reads looked up once. ``piece``
         (realtime, ``n`` = 1): only that long [s] of the current step, up to an event
-        inside it, or (``completes``) the step's rest."""
+        inside it, or (``completes``) the step's rest; the velocity limiter's count is of
+        internal steps, taken at their last piece."""
         plant, records = self.plant, self.records
         wheel, rate = self.gearbox.wheel_torque, self.gearbox.motor_rate
         a0, a1 = self.axes
         for i in range(n):
             s = plant.state
-            tr = wheel(a0.applied_torque_counted(rate(s[5])))
-            tl = wheel(a1.applied_torque_counted(rate(s[6])))
+            tr = wheel(a0.applied_torque_counted(rate(s[5]), completes))
+            tl = wheel(a1.applied_torque_counted(rate(s[6]), completes))
             if record and i == 0:
                 records.torque(tr, tl)
             if piece is not None:

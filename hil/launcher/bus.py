@@ -113,7 +113,7 @@ class RunBus:
         if writer is None:
             self._poll(progress)
             return
-        listeners: list[can.Listener] = [progress] if writer is None else [writer, progress]
+        listeners: list[can.Listener] = [writer, progress]
         # its thread sees the stop flag between receives: after the nodes' last frame
         # stop_following waits out one receive (0.1 s: 0.05 s of the end on average)
         self.notifier = can.Notifier(self.log_bus, listeners, timeout=FOLLOW_TIMEOUT)

@@ -208,6 +208,25 @@ def test_emulator_clamps_a_forged_1e6_torque_frame_and_disarms_on_nan() -> None:
         host.shutdown()
 
 
+def test_the_velocity_limiters_count_is_of_internal_steps_however_they_are_cut() -> None:
+    """Realtime integrates a step h in pieces up to each event; the limiter's count stays
+    one per internal step it cut (taken at the step's last piece)."""
+    node = _armed_node(direct(vel_limit=0.5))
+    node.axes[0].set_input_torque(12.0, 0.0)
+    for _ in range(100):  # at the limit: the limiter cuts every step
+        node._advance_T()
+    h = node.plant.cfg.h
+    before = node.axes[0].vel_limited_steps
+    node._substeps(1, False)  # one whole step
+    assert node.axes[0].vel_limited_steps == before + 1
+    for dt in (0.3 * h, 0.2 * h):  # one step in three pieces
+        node._substeps(1, False, piece=dt, completes=False)
+    node._substeps(1, False, piece=0.5 * h, completes=True)
+    assert node.axes[0].vel_limited_steps == before + 2
+    assert node.plant.part == 0.0
+    node.bus.shutdown()
+
+
 def _armed_node(hw: HardwareProfile, log: list[str] | None = None) -> EmulatorNode:
     """An emulator node (not running) with both axes in closed-loop torque mode."""
     plant = Plant(plant_config(get_scenario("paper"), 0))
