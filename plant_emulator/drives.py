@@ -84,8 +84,10 @@ class DrivePair:
         return frozen
 
     def _settle(self) -> None:
-        """After a freeze: the commands queued behind it, in order, before the robot
-        is integrated again (at most 1000: a flood cannot hold the loop)."""
+        """After a freeze: the commands queued behind it, in order (at most 1000: a flood
+        cannot hold the loop). Realtime, the first of them has the robot integrated up to
+        now under what the axes held (IDLE if their watchdog expired in the freeze), and
+        each then takes effect from now: when in the freeze it arrived is not known."""
         for _ in range(1000):
             msg = self._recv(0.0)
             if msg is None:

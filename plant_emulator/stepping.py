@@ -256,6 +256,8 @@ class Stepping:
         rest = now - (self._t0 + self._tick * h) - plant.part
         if rest >= PIECE_MIN:
             self._piece(rest, False)
+        elif due <= 0:
+            return  # nothing integrated: the state holds no command it did not hold
         self._integrated[0] = self.axes[0].torque_commands
         self._integrated[1] = self.axes[1].torque_commands
 

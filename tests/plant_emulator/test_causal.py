@@ -47,7 +47,9 @@ def _twin() -> tuple[EmulatorNode, _Bus, list[float]]:
     node = EmulatorNode(
         bus,  # type: ignore[arg-type]
         Plant(plant_config(get_scenario("paper"), 0)),
-        EmulatorNodeConfig(clock="realtime", idle_exit=None, watchdog_timeout=1.0),
+        EmulatorNodeConfig(
+            clock="realtime", idle_exit=None, watchdog_timeout=1.0, estimate_capacity=16
+        ),
         log=lambda s: None,
         clock=lambda: clock[0],
     )
@@ -99,3 +101,13 @@ def test_an_estimate_reports_the_robot_at_its_instant() -> None:
     assert (pos, vel) == (pr, vr)
     assert vel != at_tick[2]  # (the position, in whole encoder counts, has not moved yet)
     assert node.plant.steps == 1 and node.plant.part > 0.0
+
+
+def test_an_estimate_counts_a_command_only_once_time_has_passed_under_it() -> None:
+    node, _bus, clock = _twin()
+    _torque_at(node, clock, 0.3 * H, 0.5)  # the robot integrated to 0.3 h, then it acts
+    node.handle(_frame(0, 0x09, rtr=True))  # the same instant: nothing ran under it yet
+    clock[0] = 0.3 * H + 1e-4
+    node.handle(_frame(0, 0x09, rtr=True))  # 100 µs later: the state holds it
+    applied = node.records.estimate_arrays()["est_applied"]
+    assert list(applied[-2:]) == [0, 1]

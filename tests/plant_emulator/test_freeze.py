@@ -2,10 +2,10 @@
 
 A real emulator process (realtime) is frozen with SIGSTOP for longer than its torque
 watchdog while a client keeps commanding torque, then resumed with SIGCONT. A drive's
-watchdog runs on the drive: on resume the emulator trips its watchdogs and takes the
-commands queued behind the freeze before it integrates any step, so not one physics
+watchdog runs on the drive: on resume the emulator trips its watchdogs before it
+integrates any step or takes any command queued behind the freeze, so not one physics
 step after the freeze carries the pre-freeze torque (the burst of steps it catches up
-on is integrated with the axes IDLE, torque 0)."""
+on is integrated with the axes IDLE, torque 0; the queued commands act from then)."""
 
 from __future__ import annotations
 
