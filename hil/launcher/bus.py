@@ -103,7 +103,8 @@ class RunBus:
     thread_server: Any = None
     sockdir: Path | None = None
     notifier: can.Notifier | None = None
-    stop_flush: threading.Event | None = None
+    #: stops the follower's helper thread (the log flusher, or the timer reads)
+    stop_thread: threading.Event | None = None
     poller: threading.Thread | None = None
 
     def follow(self, progress: can.Listener) -> None:
@@ -115,12 +116,12 @@ class RunBus:
             return
         listeners: list[can.Listener] = [writer, progress]
         # its thread sees the stop flag between receives: after the nodes' last frame
-        # stop_following waits out one receive (0.1 s: 0.05 s of the end on average)
+        # stop_following waits out one receive (FOLLOW_TIMEOUT)
         self.notifier = can.Notifier(self.log_bus, listeners, timeout=FOLLOW_TIMEOUT)
-        stop_flush = self.stop_flush = threading.Event()
+        stop_flush = self.stop_thread = threading.Event()
 
         def flusher() -> None:
-            while writer is not None and not stop_flush.wait(0.5):
+            while not stop_flush.wait(0.5):
                 with contextlib.suppress(Exception):
                     writer.file.flush()
 
@@ -132,7 +133,7 @@ class RunBus:
         to a client that sleeps on a timer wakes no one, where one to a client blocked
         in ``recv`` wakes it (a thread switch on the run's cores, ~1.5 frames a step)."""
         bus, stop = self.log_bus, threading.Event()
-        self.stop_flush = stop
+        self.stop_thread = stop
 
         def poll() -> None:
             last = False
@@ -151,8 +152,8 @@ class RunBus:
         """The listeners and the writer stopped, the launcher's client shut down."""
         if self.notifier is not None:
             self.notifier.stop()
-        if self.stop_flush is not None:
-            self.stop_flush.set()
+        if self.stop_thread is not None:
+            self.stop_thread.set()
         if self.poller is not None:
             self.poller.join()
         if self.writer is not None:
