@@ -5,7 +5,8 @@ estimate of *both* axes has arrived (estimates that the node would drop, non-fin
 or out of range, do not count) after both axes' heartbeats confirmed closed loop
 (the drives' cyclic estimates while IDLE are no step's), on the newest values. The
 torque frames that follow are that step's. A cycle whose torques are not in the log
-(the log ends, or the firmware stopped first) is not a step. Bit-identical torques are
+(the log ends, or the firmware stopped first) is not a step, nor are estimates logged
+after the safe stop's zero torques. Bit-identical torques are
 expected: the core is pure and both sides round to float32.
 """
 
@@ -35,13 +36,16 @@ def replay_lockstep(
     extra = 0
     k = 0
     confirmed = confirmed_at(events, start, end)
+    #: the firmware's safe stop has begun: estimates after it are no cycle's (the emulator
+    #: may step on the stop's zero torques and publish a pair before the IDLE request)
+    stopping = min(stop, default=end)
     for i in range(end):
         e = events[i]
         code = e[0]
         if i == confirmed:  # as the node: the pre-flight's and the IDLE stream's
             used[0], used[1] = count[0], count[1]  # estimates are no step's sample
         if code == ENC:
-            if not e[5]:
+            if not e[5] or i > stopping:
                 continue
             side = e[1]
             pos[side], vel[side] = e[2], e[3]

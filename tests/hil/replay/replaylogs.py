@@ -29,6 +29,7 @@ def synthetic_frames(
     bad_estimate_at: int | None = None,
     lose_torque_at: int | None = None,
     idle_stream: int = 0,
+    stop_answered: bool = False,
 ) -> list[can.Message]:
     """A lockstep session as the firmware node produces it, torques from the real core.
 
@@ -39,6 +40,8 @@ def synthetic_frames(
     ``idle_stream``: that many cyclic estimate pairs of the drives still IDLE logged
     after the CLOSED_LOOP request, then both axes' heartbeats confirming closed loop
     (the drives' stream from power-on: the emulator had not yet handled the request).
+    ``stop_answered``: the emulator steps on the safe stop's zero torques and its next
+    estimate pair is logged before the IDLE request.
     """
     st, _ = resolve_settings("/nonexistent/x.log", mode="dual", seed=seed)
     ctrl = Controller(build_controller_config(st))
@@ -89,6 +92,11 @@ def synthetic_frames(
     stop = [
         msg(frametable.ID_TORQUE_RIGHT, codec.encode_input_torque(buf, 0.0), at()),
         msg(frametable.ID_TORQUE_LEFT, codec.encode_input_torque(buf, 0.0), at()),
+        *(
+            msg(arb, codec.encode_encoder_estimates(buf, pos[side] + 0.001, 0.0), at())
+            for side, arb in enumerate((frametable.ID_ENCODER_RIGHT, frametable.ID_ENCODER_LEFT))
+            if stop_answered
+        ),
         msg(
             frametable.ID_SET_AXIS_STATE_RIGHT,
             codec.encode_set_axis_state(buf, frametable.IDLE),

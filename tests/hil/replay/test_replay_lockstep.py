@@ -31,6 +31,15 @@ def test_start_up_and_safe_stop_torques_are_not_steps(tmp_path, pre_stop_pair):
     assert not res.notes, res.notes  # a normal end needs no comment
 
 
+def test_estimates_answering_the_safe_stop_are_no_cycle(tmp_path):
+    """Both end races at once: the emulator published the pair after the last torques,
+    then stepped on the stop's zero torques and published another before the IDLE
+    request: neither is a step, and no cycle is missing its torques."""
+    res = replay_frames(tmp_path, synthetic_frames(30, stop_answered=True))
+    assert len(res.steps) == 30 and not res.mismatches
+    assert res.unanswered == 0 and not res.notes, res.notes
+
+
 @pytest.mark.parametrize("idle_stream", [1, 3])
 def test_the_drives_idle_stream_before_closed_loop_is_no_step(tmp_path, idle_stream):
     """The drives broadcast estimates while IDLE; those logged after the request, before
