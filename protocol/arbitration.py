@@ -178,6 +178,8 @@ class ArbitratedRelay(Relay):
     """:class:`protocol.relay.Relay` whose frames go through a :class:`Wire` at
     ``bitrate`` bit/s; ``load_path``: write the wire's report there (JSON) on stop."""
 
+    grants_direct = False  #: every frame crosses the wire: none goes peer to peer
+
     def __init__(self, path: str | os.PathLike[str], bitrate: int, **kwargs: Any) -> None:
         super().__init__(path, **kwargs)
         self.wire = Wire(bitrate)

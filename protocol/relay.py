@@ -12,6 +12,12 @@ The relay can write the bus's CAN log itself (``log_path``): every frame as a ca
 line, flushed at least every ``flush_period`` seconds, so the file is parseable up to
 the last flush even after ``kill -9``.
 
+Direct delivery (``direct=True``; never with a wire): clients that ask for it send their
+frames to each other over links and into the log pipe, so no frame wakes the relay; it
+introduces them (:mod:`protocol.relaymesh`), forwards for the clients without links and
+reads the pipe every ``DRAIN_PERIOD`` into can.log, in the bus's order
+(:mod:`protocol.relaylog`).
+
 Hostile clients: a record that is not a valid hello or frame disconnects its sender
 (counted in :attr:`Relay.rejected`); a client is served at most ``BATCH`` records per
 wake-up, so a flooder cannot starve the others; a receiver whose socket buffer is full
@@ -30,25 +36,26 @@ import fcntl
 import os
 import select
 import socket
-import stat
 import struct
 import termios
 import threading
 import time
-from pathlib import Path
-from typing import IO, Final
+from typing import Final
 
-from protocol.errors import BusOpenError
 from protocol.relayclient import Client, send_echo, tell_overrun
+from protocol.relaylog import CanLog, LogPipe
+from protocol.relaymesh import Mesh
+from protocol.relaypaths import prepare_socket_dir
 from protocol.relayrecord import (
+    F_DELIVERED,
     FRAME_SIZE,
     KIND_ACK,
     KIND_FRAME,
     KIND_HELLO,
     MAX_RECORD,
     TIMESTAMP_OFFSET,
-    candump_line,
     frame_problem,
+    hello_direct,
     unpack_hello,
 )
 
@@ -60,46 +67,21 @@ SNDBUF: Final = 1 << 20  #: requested send buffer per client [bytes] (the kernel
 _F64: Final = struct.Struct("<d")
 _HANGUP: Final = select.EPOLLRDHUP | select.EPOLLHUP | select.EPOLLERR
 _ROUTES_MAX: Final = 4096  #: (id, extended) pairs whose receivers are remembered at once
-
-
-def prepare_socket_dir(path: str | os.PathLike[str]) -> Path:
-    """Make ``path``'s directory (mode 0700) and check that only this user can enter it;
-    remove a stale socket left at ``path``. Returns ``path``."""
-    p = Path(path)
-    if len(os.fsencode(p)) > 107:
-        raise BusOpenError(f"socket path too long for a Unix socket (max 107 bytes): {p}")
-    d = p.parent
-    try:
-        d.mkdir(mode=0o700, parents=True, exist_ok=True)
-        st = d.stat()
-    except OSError as exc:
-        raise BusOpenError(f"cannot create the bus socket directory {d}: {exc.strerror}") from exc
-    if st.st_uid != os.getuid() or st.st_mode & 0o077:
-        raise BusOpenError(
-            f"bus socket directory {d} must belong to this user with mode 0700 "
-            f"(it has uid {st.st_uid}, mode {stat.S_IMODE(st.st_mode):04o})"
-        )
-    if p.exists() or p.is_symlink():
-        if not stat.S_ISSOCK(p.lstat().st_mode):
-            raise BusOpenError(f"{p} exists and is not a socket")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        try:
-            probe.connect(str(p))
-        except OSError:
-            p.unlink()  # stale: nobody listens
-        else:
-            raise BusOpenError(f"a bus relay already listens on {p} (another 'dualcan bus'?)")
-        finally:
-            probe.close()
-    return p
+#: how often the relay reads the log pipe while direct clients write it [s]: 1 MiB of
+#: pipe holds about 0.6 s of the busiest lockstep run's frames
+DRAIN_PERIOD: Final = 0.01
 
 
 class Relay:
     """The relay bus server on a Unix socket, served by :meth:`serve` (or a thread).
 
     ``log_path``: write every frame there as candump lines (channel ``log_channel``),
-    flushed every ``flush_period`` seconds.
+    flushed every ``flush_period`` seconds. ``direct``: grant direct delivery to the
+    clients that ask for it (a relay with a wire never does: every frame must cross it).
     """
+
+    #: whether this kind of relay may grant direct delivery at all
+    grants_direct: bool = True
 
     def __init__(
         self,
@@ -108,30 +90,24 @@ class Relay:
         log_path: str | os.PathLike[str] | None = None,
         log_channel: str = "dualcan",
         flush_period: float = 0.5,
+        direct: bool = True,
     ) -> None:
         self.path = prepare_socket_dir(path)
         self.log_channel = log_channel
         self.flush_period = flush_period
-        self.frames = 0  #: frames relayed
+        self.frames = 0  #: frames on the bus (relayed, or read from the log pipe)
+        self.forwarded = 0  #: of them, those the relay forwarded itself
         self.rejected = 0  #: clients disconnected for an invalid record
         self.refused = 0  #: connections closed at once: MAX_CLIENTS reached or no fds left
         self.connections_total = 0
         self.dropped_total = 0  #: receive overruns of the clients that left (all, once stopped)
         self.left: dict[str, int] = {}  #: clients that left, by why
+        self._numbers = iter(range(1, 1 << 32))  #: the clients' numbers in peer records
         self._clients: dict[int, Client] = {}
         #: (id, extended) -> the clients whose filters take it and that are not gone, in
         #: the order of _clients; forgotten whenever a client, its filters or gone change
         self._routes: dict[tuple[int, bool], tuple[Client, ...]] = {}
-        self._log: IO[str] | None = None
-        #: the records relayed since the log was last written: their candump lines are
-        #: made when the relay has forwarded what it read (not between two frames of a
-        #: burst, such as a torque pair), in order, before any flush
-        self._unlogged: list[bytes] = []
-        if log_path is not None:
-            try:
-                self._log = open(log_path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
-            except OSError as exc:
-                raise BusOpenError(f"cannot write the CAN log {log_path}: {exc.strerror}") from exc
+        self._log = None if log_path is None else CanLog(log_path, log_channel, flush_period)
         self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         old = os.umask(0o177)  # the socket is born 0600: no window with wider modes
         try:
@@ -148,10 +124,24 @@ class Relay:
         self._stop = False
         self._buf = bytearray(MAX_RECORD + 1)
         self._thread: threading.Thread | None = None
+        #: every frame of the bus in its order, or None without direct delivery
+        self._pipe = LogPipe() if direct and self.grants_direct else None
+        #: the direct clients and the control records owed to any client
+        self._mesh = Mesh(self._pipe.w if self._pipe is not None else None, self._routes.clear)
 
     @property
     def clients(self) -> int:
         return len(self._clients)
+
+    @property
+    def log_lost(self) -> int:
+        """Frames missing from the log: direct clients found the log pipe full."""
+        return self._pipe.lost if self._pipe is not None else 0
+
+    @property
+    def log_corrupt(self) -> int:
+        """Reads of the log pipe cut short by a malformed record."""
+        return self._pipe.corrupt if self._pipe is not None else 0
 
     def dropped(self) -> int:
         """Frames lost to full receiver buffers, over the clients connected now."""
@@ -160,7 +150,6 @@ class Relay:
     # ------------------------------------------------------------------ the loop
     def serve(self) -> None:
         """Relay until :meth:`stop`; then close every client and remove the socket."""
-        flush_due = time.monotonic() + self.flush_period
         poll, listen_fd, wake_fd = self._ep.poll, self._listener.fileno(), self._wake_r
         wait = self.flush_period / 2
         try:
@@ -172,11 +161,12 @@ class Relay:
                         os.read(wake_fd, 64)
                     else:
                         self._service(fd, ev)
-                if self._unlogged:
-                    self._write_log()
-                if self._log is not None and time.monotonic() >= flush_due:
-                    self._log.flush()
-                    flush_due = time.monotonic() + self.flush_period
+                if self._mesh.behind:
+                    self._mesh.catch_up_all()
+                if self._pipe is not None:
+                    self._read_pipe()
+                if self._log is not None:
+                    self._log.write()
                 wait = self._woken()
         finally:
             self._drain()
@@ -184,8 +174,9 @@ class Relay:
 
     def _woken(self) -> float:
         """The poll timeout until the next wake-up (a relay with a wire hooks here:
-        :class:`protocol.arbitration.ArbitratedRelay`)."""
-        return self.flush_period / 2
+        :class:`protocol.arbitration.ArbitratedRelay`): the log pipe's drain period
+        while direct clients write it."""
+        return DRAIN_PERIOD if self._mesh.direct else self.flush_period / 2
 
     def _drain(self) -> None:
         """Relay (and log) what clients sent before the stop: nothing sent is lost."""
@@ -193,6 +184,8 @@ class Relay:
             before = self.frames
             for fd in list(self._clients):
                 self._service(fd)
+            if self._pipe is not None:
+                self._read_pipe()
             if self.frames == before:
                 return
 
@@ -212,7 +205,7 @@ class Relay:
             sock.setblocking(False)
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SNDBUF)
-            c = Client(sock)
+            c = Client(sock, next(self._numbers))
             self._clients[c.fd] = c
             self._routes.clear()
             self._ep.register(c.fd, select.EPOLLIN | select.EPOLLRDHUP)
@@ -256,16 +249,25 @@ class Relay:
                 self._drop(c, "hung up with frames unread" if c.reset else "hung up")
                 return
             kind = buf[0]
+            delivered = c.direct and buf[1] & F_DELIVERED
+            if delivered:
+                buf[1] &= ~F_DELIVERED & 0xFF
             if kind == KIND_FRAME and frame_problem(view, n) is None:
-                self._forward(c, view[:FRAME_SIZE])
+                if delivered:  # on its links and in the log pipe: to the others only
+                    self.forwarded += 1
+                    self._mesh.forward_indirect(view[:FRAME_SIZE], self._clients.values())
+                else:
+                    self._forward(c, view[:FRAME_SIZE])
             elif kind == KIND_HELLO:
                 try:
                     self._routes.clear()
                     c.set_filters(*unpack_hello(view, n))
-                    c.sock.send(bytes([KIND_ACK]) + bytes(view[1:4]))
-                except (ValueError, OSError):
+                    ack = bytes([KIND_ACK]) + bytes(view[1:4])
+                except ValueError:
                     self._reject(c)
                     return
+                self._mesh.introduce(c, hello_direct(view), list(self._clients.values()))
+                self._mesh.tell(c, ack)
             else:
                 self._reject(c)
                 return
@@ -277,7 +279,11 @@ class Relay:
         ts = time.time() if ts is None else ts
         _F64.pack_into(self._buf, TIMESTAMP_OFFSET, ts)
         key = (int.from_bytes(rec[4:8], "little"), bool(rec[1] & 1))
-        self.frames += 1
+        self.forwarded += 1
+        if self._pipe is not None:  # logged before anyone has it, who might answer it
+            self._pipe.write(rec, self._take_line)  # (counted as read from the pipe)
+        else:
+            self.frames += 1
         route = self._routes.get(key)
         if route is None:
             if len(self._routes) >= _ROUTES_MAX:
@@ -287,6 +293,10 @@ class Relay:
         dead: list[tuple[Client, str]] = []
         for c in route:
             if (c is sender and not c.own) or c.gone:
+                continue
+            if c.pending and not self._mesh.catch_up(c):
+                c.dropped += 1
+                c.owed += 1
                 continue
             try:
                 if c.owed:
@@ -307,15 +317,17 @@ class Relay:
                 dead.append((c, f"send: {errno.errorcode.get(exc.errno or 0, exc)}"))
         for c, why in dead:
             self._drop(c, why)
-        if self._log is not None:
-            self._unlogged.append(bytes(rec))
+        if self._pipe is None and self._log is not None:
+            self._log.add(rec)
 
-    def _write_log(self) -> None:
-        """The candump lines of the records relayed since the last call, in order."""
+    def _read_pipe(self) -> None:
+        """The frames the log pipe holds: counted, and their lines to write."""
+        assert self._pipe is not None
+        self.frames += self._pipe.read(self._take_line)
+
+    def _take_line(self, rec: memoryview) -> None:
         if self._log is not None:
-            ch = self.log_channel
-            self._log.write("".join([candump_line(r, ch) for r in self._unlogged]))
-        self._unlogged.clear()
+            self._log.add(rec)
 
     def _reject(self, c: Client) -> None:
         self.rejected += 1
@@ -325,6 +337,7 @@ class Relay:
         if self._clients.pop(c.fd, None) is None:
             return
         self._routes.clear()
+        self._mesh.left(c, tell=not self._stop)
         self.left[why] = self.left.get(why, 0) + 1
         self.dropped_total += c.dropped
         with contextlib.suppress(OSError, ValueError):
@@ -354,15 +367,16 @@ class Relay:
             self._listener.close()
         with contextlib.suppress(OSError):
             self.path.unlink()
+        if self._pipe is not None:
+            self._read_pipe()
         if self._log is not None:
-            with contextlib.suppress(OSError):
-                self._write_log()
-                self._log.flush()
-                self._log.close()
+            self._log.close()
         self._ep.close()
         for fd in (self._wake_r, self._wake_w):
             with contextlib.suppress(OSError):
                 os.close(fd)
+        if self._pipe is not None:
+            self._pipe.close()
 
     def __enter__(self) -> Relay:
         return self.start()

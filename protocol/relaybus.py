@@ -22,6 +22,12 @@ frames lost because this client read too slowly are counted (:attr:`RelayBus.fra
 and the next ``recv`` warns (:class:`RelayOverrunWarning`); a shut-down bus raises
 :class:`can.CanOperationError`; ``can.detect_available_configs(interfaces=["dualcan"])``
 finds the relays listening.
+
+Direct delivery (``direct=True``, the default; :mod:`protocol.relaydirect`): on a relay
+without a wire, a client that does not ask for its own frames sends each frame to its
+peers itself, over links the relay set up, and into the bus's log pipe; the relay is not
+woken by it. What a client sees is the same either way: the frames its filters take,
+each stamped when it entered the bus, losses counted and warned of.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import os
 import select
 import socket
 import struct
+import threading
 import time
 import warnings
 from typing import Any, Final
@@ -39,6 +46,7 @@ from typing import Any, Final
 import can
 
 from protocol.errors import BusOpenError
+from protocol.relaydirect import DirectDelivery, unpack_frame
 from protocol.relaypaths import (
     ENV_BUS,
     candidate_sockets,
@@ -47,14 +55,6 @@ from protocol.relaypaths import (
     relay_listens,
 )
 from protocol.relayrecord import (
-    F_BRS,
-    F_ERROR,
-    F_ESI,
-    F_EXTENDED,
-    F_FD,
-    F_OWN,
-    F_REMOTE,
-    FRAME,
     FRAME_SIZE,
     HELLO,
     KIND_ACK,
@@ -73,6 +73,7 @@ __all__ = [
     "RelayOverrunWarning",
     "default_socket_path",
     "message_problem",
+    "unpack_frame",
 ]
 
 ACK_SIZE: Final = HELLO.size
@@ -112,7 +113,7 @@ def message_problem(msg: can.Message) -> str | None:
     return None
 
 
-class RelayBus(can.BusABC):
+class RelayBus(DirectDelivery, can.BusABC):
     """A python-can bus on the dualcan relay at ``channel`` (its socket path).
 
     :param channel: the relay's socket path (default :func:`default_socket_path`).
@@ -120,6 +121,8 @@ class RelayBus(can.BusABC):
     :param receive_own_messages: the relay echoes this client's own frames back.
     :param connect_timeout: bound on connecting [s].
     :param fd: report ``CanProtocol.CAN_FD`` (the relay carries FD frames either way).
+    :param direct: ask for direct delivery (granted by a relay without a wire, to a client
+        that does not ask for its own frames); ``False``: every frame through the relay.
     Other python-can options (``bitrate``, ...) are accepted and ignored: the relay
     has no bit timing.
     """
@@ -135,6 +138,7 @@ class RelayBus(can.BusABC):
         receive_own_messages: bool = False,
         connect_timeout: float = 5.0,
         fd: bool = False,
+        direct: bool = True,
         **kwargs: Any,
     ) -> None:
         self._is_shutdown = True  # until open: no "not properly shut down" warning
@@ -160,6 +164,12 @@ class RelayBus(can.BusABC):
         self._in_relay = True  #: the relay applies the filters (else python-can's software)
         self.frames_lost = 0
         self._ack_timeout = connect_timeout
+        self._want_direct = bool(direct) and not self.receive_own_messages
+        self._peers = None
+        self._ep = None
+        self._ready = []
+        self._lock = threading.Lock()
+        self._queued = bytearray(4)
         try:
             super().__init__(path, can_filters=can_filters, fd=fd, **kwargs)  # sends the hello
         except BaseException:
@@ -172,10 +182,10 @@ class RelayBus(can.BusABC):
         other set passes everything from the relay and ``_recv_internal`` says "not
         filtered", so python-can's software filtering (``BusABC._matches_filters``) runs."""
         try:
-            hello = pack_hello(filters, self.receive_own_messages)
+            hello = pack_hello(filters, self.receive_own_messages, self._want_direct)
             self._in_relay = True
         except (KeyError, TypeError, ValueError, OverflowError, struct.error):
-            hello = pack_hello(None, self.receive_own_messages)
+            hello = pack_hello(None, self.receive_own_messages, self._want_direct)
             self._in_relay = False
         self._send_record(hello, None)
         self._await_ack()
@@ -187,15 +197,15 @@ class RelayBus(can.BusABC):
         while (left := deadline - time.monotonic()) > 0:
             if not self._poll_in.poll(left * 1000.0):
                 break
-            n = self._recv_now()
+            n, fds = self._recv_fds() if self._want_direct else (self._recv_now(), [])
             if n == 0:
                 raise RelayOpenError(f"bus relay at {self.channel} closed the connection")
             if n == ACK_SIZE and self._buf[0] == KIND_ACK:
                 return
             if n == FRAME_SIZE:
                 self._early.append(unpack_frame(self._buf, self.channel))
-            elif n == OVERRUN.size and self._buf[0] == KIND_OVERRUN:
-                self._overrun(OVERRUN.unpack_from(self._buf)[1])
+            elif n > 0 and not self._control(n, fds):
+                raise self._fail(f"bus relay sent a record of {n} bytes")
         raise RelayOpenError(f"no answer from the bus relay at {self.channel} (not a relay?)")
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
@@ -223,6 +233,8 @@ class RelayBus(can.BusABC):
             return self._early.popleft(), False
         if self._lost is not None:
             raise can.CanOperationError(self._lost)
+        if self._peers is not None:
+            return self._recv_direct(timeout), self._in_relay
         while True:
             try:
                 n = self._sock.recv_into(self._buf, MAX_RECORD, socket.MSG_DONTWAIT)
@@ -277,16 +289,25 @@ class RelayBus(can.BusABC):
             if self._lost is not None:
                 raise can.CanOperationError(self._lost)
             raise InvalidFrameError(f"not sent on {self.channel}: {why}")
-        self._send_record(rec, timeout)
+        if self._peers is not None:
+            self._send_direct(rec, timeout)
+        else:
+            self._send_record(rec, timeout)
 
     def fileno(self) -> int:
-        return self._sock.fileno()
+        """What a :class:`can.Notifier` (or asyncio) waits on: the socket, or with direct
+        delivery the epoll of the socket and the links (readable when any of them is)."""
+        return self._ep.fileno() if self._ep is not None else self._sock.fileno()
 
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
         self._lost = f"Cannot operate on a closed bus (dualcan relay {self.channel} was shut down)"
         self._early.clear()
+        if self._peers is not None:
+            self._peers.close()
+        if self._ep is not None:
+            self._ep.close()
         self._sock.close()
         super().shutdown()
 
@@ -326,30 +347,3 @@ class RelayBus(can.BusABC):
     def _fail(self, why: str) -> can.CanOperationError:
         self._lost = why
         return can.CanOperationError(why)
-
-
-def unpack_frame(rec: bytes | bytearray | memoryview, channel: str | None = None) -> can.Message:
-    """The :class:`can.Message` of a frame record (:mod:`protocol.relayrecord`); the relay
-    checked it. Its own frame echoed back (``F_OWN``) reads ``is_rx=False``, as socketcan's.
-
-    Built attribute by attribute, as ``can.Message.__init__`` sets them with a DLC and
-    bytes given (its ``check=False`` path: a remote frame's data empty, any other's a
-    bytearray), without the call's twelve keywords: every received frame comes this way."""
-    _kind, flags, dlc, n, arb, ts, data = FRAME.unpack_from(rec)
-    m: can.Message = _new_message(can.Message)
-    m.timestamp = ts
-    m.arbitration_id = arb
-    m.is_extended_id = bool(flags & F_EXTENDED)
-    m.is_remote_frame = remote = bool(flags & F_REMOTE)
-    m.is_error_frame = bool(flags & F_ERROR)
-    m.channel = channel
-    m.is_fd = bool(flags & F_FD)
-    m.is_rx = not flags & F_OWN
-    m.bitrate_switch = bool(flags & F_BRS)
-    m.error_state_indicator = bool(flags & F_ESI)
-    m.data = bytearray() if remote else bytearray(data[:n])
-    m.dlc = dlc
-    return m
-
-
-_new_message = can.Message.__new__

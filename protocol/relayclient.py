@@ -17,12 +17,32 @@ _EXT_ALL: Final = 0x1FFFFFFF
 class Client:
     """One connected client: its socket, acceptance filters and counters."""
 
-    __slots__ = ("dropped", "exact", "fd", "gone", "masks", "owed", "own", "reset", "sock")
+    __slots__ = (
+        "direct",
+        "dropped",
+        "exact",
+        "fd",
+        "filters",
+        "gone",
+        "masks",
+        "number",
+        "owed",
+        "own",
+        "pending",
+        "reset",
+        "sock",
+    )
 
-    def __init__(self, sock: socket.socket) -> None:
+    def __init__(self, sock: socket.socket, number: int = 0) -> None:
         self.sock = sock
         self.fd = sock.fileno()
+        self.number = number  #: the relay's name for it in peer records (never reused)
         self.own = False
+        self.direct = False  #: it has the log pipe and links to the other direct clients
+        self.filters: list[tuple[int, int, int]] = []  #: as its hello gave them
+        #: control records owed to it, in order (with the descriptor each carries): its
+        #: buffer was full when they were due
+        self.pending: list[tuple[bytes, int | socket.socket | None]] = []
         self.exact: frozenset[tuple[int, bool]] | None = None  #: None = accept all
         self.masks: tuple[tuple[int, int, int], ...] = ()  #: the filters that are not exact
         self.dropped = 0  #: frames lost because its socket buffer was full
@@ -34,25 +54,41 @@ class Client:
 
     def set_filters(self, filters: list[tuple[int, int, int]], own: bool) -> None:
         self.own = own
-        if not filters:
-            self.exact, self.masks = None, ()
-            return
-        exact, masks = set(), []
-        for can_id, mask, ext in filters:
-            if ext != -1 and mask == (_EXT_ALL if ext else _STD_ALL):
-                exact.add((can_id & mask, bool(ext)))
-            else:
-                masks.append((can_id, mask, ext))
-        self.exact, self.masks = frozenset(exact), tuple(masks)
+        self.filters = list(filters)
+        self.exact, self.masks = compile_filters(filters)
 
     def accepts(self, arb: int, extended: bool) -> bool:
         """python-can's filter semantics (``BusABC._matches_filters``)."""
-        if self.exact is None or (arb, extended) in self.exact:
+        return accepts(self.exact, self.masks, arb, extended)
+
+
+Exact = frozenset[tuple[int, bool]] | None  #: None: every frame passes
+Masks = tuple[tuple[int, int, int], ...]
+
+
+def compile_filters(filters: list[tuple[int, int, int]]) -> tuple[Exact, Masks]:
+    """Acceptance filters ``(can_id, can_mask, extended)`` as a set of the exact ids they
+    take (a full mask and a given id type) and the masked rest; no filter takes all."""
+    if not filters:
+        return None, ()
+    exact, masks = set(), []
+    for can_id, mask, ext in filters:
+        if ext != -1 and mask == (_EXT_ALL if ext else _STD_ALL):
+            exact.add((can_id & mask, bool(ext)))
+        else:
+            masks.append((can_id, mask, ext))
+    return frozenset(exact), tuple(masks)
+
+
+def accepts(exact: Exact, masks: Masks, arb: int, extended: bool) -> bool:
+    """Whether filters compiled by :func:`compile_filters` pass a frame, with python-can's
+    semantics (``BusABC._matches_filters``)."""
+    if exact is None or (arb, extended) in exact:
+        return True
+    for can_id, mask, ext in masks:
+        if (ext == -1 or ext == extended) and (arb ^ can_id) & mask == 0:
             return True
-        for can_id, mask, ext in self.masks:
-            if (ext == -1 or ext == extended) and (arb ^ can_id) & mask == 0:
-                return True
-        return False
+    return False
 
 
 def tell_overrun(c: Client) -> None:

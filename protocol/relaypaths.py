@@ -1,7 +1,7 @@
 """Where a dualcan relay's socket is: the default path, the sockets of this user that a
-relay serves now, and why one cannot be joined (:mod:`protocol.relaybus`, whose
-names these are: it re-exports them). Its own room because it changes with where
-relays live, not with the records or the python-can contract."""
+relay serves now, why one cannot be joined (:mod:`protocol.relaybus`, whose names these
+are: it re-exports them), and its directory made safe to serve in. Its own room because
+it changes with where relays live, not with the records or the python-can contract."""
 
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ import stat
 import tempfile
 from pathlib import Path
 from typing import Final
+
+from protocol.errors import BusOpenError
 
 ENV_BUS: Final = "DUALCAN_BUS"  #: a socket path (or, with ``://``, a python-can-remote URL)
 SOCKET_NAME: Final = "bus.sock"
@@ -70,3 +72,35 @@ def connect_error(path: str, exc: OSError) -> str:
     else:
         why = exc.strerror or f"{type(exc).__name__}: {exc}"
     return f"cannot connect to the CAN bus relay at {path}: {why}"
+
+
+def prepare_socket_dir(path: str | os.PathLike[str]) -> Path:
+    """Make ``path``'s directory (mode 0700) and check that only this user can enter it;
+    remove a stale socket left at ``path``. Returns ``path``."""
+    p = Path(path)
+    if len(os.fsencode(p)) > 107:
+        raise BusOpenError(f"socket path too long for a Unix socket (max 107 bytes): {p}")
+    d = p.parent
+    try:
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = d.stat()
+    except OSError as exc:
+        raise BusOpenError(f"cannot create the bus socket directory {d}: {exc.strerror}") from exc
+    if st.st_uid != os.getuid() or st.st_mode & 0o077:
+        raise BusOpenError(
+            f"bus socket directory {d} must belong to this user with mode 0700 "
+            f"(it has uid {st.st_uid}, mode {stat.S_IMODE(st.st_mode):04o})"
+        )
+    if p.exists() or p.is_symlink():
+        if not stat.S_ISSOCK(p.lstat().st_mode):
+            raise BusOpenError(f"{p} exists and is not a socket")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            probe.connect(str(p))
+        except OSError:
+            p.unlink()  # stale: nobody listens
+        else:
+            raise BusOpenError(f"a bus relay already listens on {p} (another 'dualcan bus'?)")
+        finally:
+            probe.close()
+    return p

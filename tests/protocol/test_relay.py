@@ -299,6 +299,10 @@ def test_a_garbage_record_disconnects_its_sender_only(relay: Relay, garbage: byt
         a.send(FRAMES[1])
         m = b.recv(5)
         assert m is not None and same(m, FRAMES[1])
+        # the relay counts frames as it reads the log pipe, where a frame it forwarded
+        # comes before one sent after it: had the garbage gone on the bus, it would be
+        # counted by the time a's frame is
+        assert wait_for(lambda: relay.frames >= 1)
         assert relay.frames == 1  # nothing of the garbage went on the bus
     finally:
         bad.close()
