@@ -122,7 +122,12 @@ class RelayServer:
     """The relay served in a thread, with the few members ``dualcan bus`` uses."""
 
     def __init__(
-        self, path: str, log: Path | None, bitrate: int | None = None, load_file: Path | None = None
+        self,
+        path: str,
+        log: Path | None,
+        bitrate: int | None = None,
+        load_file: Path | None = None,
+        direct: bool = True,
     ) -> None:
         from protocol.relay import Relay
 
@@ -130,7 +135,7 @@ class RelayServer:
         # which would import python-can into this process)
         kw: dict[str, Any] = {"log_path": log, "log_channel": "".join(path.split()) or RELAY}
         if bitrate is None:
-            self.relay = Relay(path, **kw)
+            self.relay = Relay(path, direct=direct, **kw)
         else:
             from protocol.arbitration import ArbitratedRelay
 
@@ -150,9 +155,13 @@ class RelayServer:
     def stop(self) -> None:
         self.relay.stop()
         r = self.relay
-        print(f"dualcan bus: relayed {r.frames} frames; {r.connections_total} clients, "
-              f"{r.rejected} disconnected for invalid records; {r.dropped_total} frames lost "
-              f"to full receive buffers; clients left: {r.left}", file=sys.stderr)  # fmt: skip
+        print(f"dualcan bus: {r.frames} frames, {r.forwarded} of them relayed (the rest sent "
+              f"client to client); {r.connections_total} clients, {r.rejected} disconnected "
+              f"for invalid records; {r.dropped_total} frames lost to full receive buffers "
+              f"of the relay's; clients left: {r.left}", file=sys.stderr)  # fmt: skip
+        if r.log_lost or r.log_corrupt:
+            print(f"dualcan bus: warning: {r.log_lost} frames missing from the log (its pipe "
+                  f"was full), {r.log_corrupt} malformed log records", file=sys.stderr)  # fmt: skip
         wire = getattr(r, "wire", None)
         if wire is not None:
             self._report_load(wire.report())
@@ -171,7 +180,13 @@ class RelayServer:
 def bus_server(args: argparse.Namespace) -> Any:
     """The server the options name (not started): the relay, or python-can-remote's."""
     if args.interface == RELAY:
-        return RelayServer(args.channel, args.log, args.bitrate, args.load_file)
+        return RelayServer(
+            args.channel,
+            args.log,
+            args.bitrate,
+            args.load_file,
+            not getattr(args, "no_direct", False),
+        )
     from protocol.remoteserver import EmbeddedBusServer
 
     return EmbeddedBusServer(

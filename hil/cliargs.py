@@ -120,6 +120,18 @@ def add_bitrate_argument(p: Options) -> None:
     )
 
 
+def add_direct_argument(p: Options) -> None:
+    """``--no-direct``: every frame of the embedded relay bus through the relay process."""
+    p.add_argument(
+        "--no-direct",
+        action="store_true",
+        help="the embedded relay bus without direct delivery: every frame goes through the "
+        'relay process, one more hop and wake-up per frame (docs/protocol.md, "Direct '
+        'delivery"; default: clients send to each other, the relay logs; with --bitrate '
+        "every frame crosses the wire either way)",
+    )
+
+
 def add_faults_argument(p: Options, help: str) -> None:
     """``--faults SPEC``: faults on a node's bus (hil.faults.spec, docs/faults.md)."""
     p.add_argument("--faults", metavar="SPEC", help=help)

@@ -27,7 +27,12 @@ from types import FrameType
 
 from hil import lifeline
 from hil.busnode import STATUS_PERIOD, BusStatus, apply_bus_config, bus_server, exposure_warning
-from hil.cliargs import add_bitrate_argument, add_config_argument, number_of_seconds
+from hil.cliargs import (
+    add_bitrate_argument,
+    add_config_argument,
+    add_direct_argument,
+    number_of_seconds,
+)
 from protocol.bus import DEFAULT_CHANNEL, DEFAULT_HOST, DEFAULT_PORT, RELAY, BusOpenError
 
 
@@ -76,6 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "default: no log)",
     )
     add_bitrate_argument(parser)
+    add_direct_argument(parser)
     parser.add_argument(
         "--load-file",
         type=Path,

@@ -20,6 +20,7 @@ from hil.cliargs import (
     add_affinity_argument,
     add_bitrate_argument,
     add_config_argument,
+    add_direct_argument,
     add_dry_run_bus_arguments,
     add_faults_argument,
     add_feedback_argument,
@@ -108,6 +109,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_argument(p)
     add_dry_run_bus_arguments(p)
     add_bitrate_argument(p)
+    add_direct_argument(p)
     add_out_argument(p, "output folder (default: runs/<time>-jitter-...)")
     add_force_argument(p)
     add_faults_argument(p, "faults on the controller's bus (docs/faults.md; default: none)")
@@ -268,4 +270,5 @@ def _options(args: argparse.Namespace) -> JitterOptions:
         plot=not args.no_plot,
         progress=not args.no_progress,
         bitrate=args.bitrate,
+        direct=not args.no_direct,
     )

@@ -11,6 +11,7 @@ from hil.cliargs import (
     add_bitrate_argument,
     add_clock_argument,
     add_config_argument,
+    add_direct_argument,
     add_dry_run_bus_arguments,
     add_faults_argument,
     add_feedback_argument,
@@ -42,6 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_period_argument(p, "sampling interval T, 1ms..1s (default: the scenario's, 50ms)")
     add_dry_run_bus_arguments(p)
     add_bitrate_argument(p)
+    add_direct_argument(p)
     add_out_argument(p, "output folder (default: runs/<time>-...)")
     add_force_argument(p)
     add_faults_argument(
@@ -172,6 +174,7 @@ def _run_options(args: argparse.Namespace, seconds: float, limit: float | None) 
         recording=not args.no_mcap,
         stall=args.stall,
         bitrate=args.bitrate,
+        direct=not args.no_direct,
     )
 
 

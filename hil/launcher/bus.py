@@ -35,11 +35,16 @@ def embedded_kind(opts: RunOptions) -> str | None:
 
 
 def start_bus_process(
-    out: Path, kind: str, timeout: float = 20.0, bitrate: int | None = None
+    out: Path,
+    kind: str,
+    timeout: float = 20.0,
+    bitrate: int | None = None,
+    direct: bool = True,
 ) -> tuple[subprocess.Popen[bytes], str, Path | None]:
     """``dualcan bus`` as a child; returns it, the channel it printed (socket path or URL)
     and the private socket directory to remove afterwards (relay only). ``bitrate``:
-    the relay's wire, its report in ``bus_load.json``."""
+    the relay's wire, its report in ``bus_load.json``; ``direct``: whether the relay grants
+    direct delivery."""
     sockdir: Path | None = None
     cmd = [sys.executable, "-m", "hil", "bus"]
     if kind == RELAY:  # a private 0700 directory: only this user joins this run's bus
@@ -48,6 +53,8 @@ def start_bus_process(
         cmd += ["--log", str(out / "can.log")]
         if bitrate is not None:
             cmd += ["--bitrate", str(bitrate), "--load-file", str(out / LOAD_FILE)]
+        if not direct:
+            cmd += ["--no-direct"]
     else:
         cmd += ["--interface", "remote", "--port", "0"]
     cmd += ["--linger", f"{lifeline.BUS_LINGER:g}"]  # it outlives a killed launcher's nodes
@@ -185,7 +192,7 @@ def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
         return can.CanutilsLogWriter(str(log_path), channel=log_channel(iface, chan))
 
     if kind is not None and opts.bus_process:
-        proc, chan, sockdir = start_bus_process(out, kind, bitrate=opts.bitrate)
+        proc, chan, sockdir = start_bus_process(out, kind, bitrate=opts.bitrate, direct=opts.direct)
         if kind == RELAY:  # the relay writes can.log; we follow only the progress frames
             return RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
                           process=proc, sockdir=sockdir)  # fmt: skip
@@ -193,7 +200,7 @@ def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
     if kind == RELAY:  # in a thread of this process
         sockdir = Path(tempfile.mkdtemp(prefix="dualcan-run-"))
         path = sockdir / "bus.sock"
-        relay = _thread_relay(path, log_path, opts.bitrate)
+        relay = _thread_relay(path, log_path, opts.bitrate, opts.direct)
         chan = str(relay.start().path)
         return RunBus(kind, chan, open_bus(RELAY, chan, can_filters=progress_only),
                       thread_server=relay, sockdir=sockdir)  # fmt: skip
@@ -208,13 +215,13 @@ def open_run_bus(opts: RunOptions, out: Path) -> RunBus:
     return RunBus(iface, str(chan or ""), open_bus(iface, chan), writer(iface, str(chan or "")))
 
 
-def _thread_relay(path: Path, log_path: Path, bitrate: int | None) -> Any:
+def _thread_relay(path: Path, log_path: Path, bitrate: int | None, direct: bool = True) -> Any:
     """The relay to serve in a thread here, with the wire of ``bitrate`` if given."""
     from protocol.relay import Relay
 
     kw: dict[str, Any] = {"log_path": log_path, "log_channel": log_channel(RELAY, str(path))}
     if bitrate is None:
-        return Relay(path, **kw)
+        return Relay(path, direct=direct, **kw)
     from protocol.arbitration import ArbitratedRelay
 
     return ArbitratedRelay(path, bitrate, **kw)

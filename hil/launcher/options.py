@@ -44,6 +44,8 @@ class RunOptions:
     stall: StallPlan | None = None  #: freeze a node process (hil/stall.py)
     #: the embedded relay's modelled CAN wire [bit/s] (hil/bitrate.py; None: no wire)
     bitrate: int | None = None
+    #: the embedded relay grants direct delivery (protocol/relay.py; off: every frame relayed)
+    direct: bool = True
 
 
 def default_out(opts: RunOptions) -> Path:

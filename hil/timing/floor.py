@@ -2,22 +2,24 @@
 
 A lockstep cycle is strictly sequential. The firmware decodes the two encoder
 estimates and runs the core; it encodes the two torques and sends them; they cross the
-relay (one hop) to the emulator, which decodes them, integrates one interval T of
-physics, reads the encoders, encodes and sends the two estimates; they cross the relay
-back. Nothing of one cycle overlaps the next, so one cycle costs at least
+relay bus to the emulator (over a link: direct delivery, docs/protocol.md), which
+decodes them, integrates one interval T of physics, reads the encoders, encodes and
+sends the two estimates; they cross back. Nothing of one cycle overlaps the next, so
+one cycle costs at least
 
     core + physics + relay round trip (two frames each way) + codec
 
 and the loop can run at most ``1 / that`` steps per second. The pieces are measured
 alone (:mod:`hil.timing.bench`): ``core`` the dual controller's ``step()``,
 ``physics`` one interval of :class:`Plant` plus its encoders, ``relay round trip`` the
-ping-pong of two frames each way between two processes through the relay
+ping-pong of two frames each way between two processes on the relay bus
 (:mod:`hil.timing.buslatency`, burst 2: it includes python-can's send and receive in
-both clients and the four process wake-ups), ``codec`` the four CANSimple frames of a
+both clients and their wake-ups; with direct delivery two, through the relay four),
+``codec`` the four CANSimple frames of a
 cycle encoded, classified and decoded (:func:`codec_cycle_us`).
 
 What the model leaves out is what a measured loop pays on top: the telemetry, status
-and heartbeat frames (each also a relay hop), the per-step record, the launcher
+and heartbeat frames (each one more send), the per-step record, the launcher
 following progress, and waiting for a core on a loaded machine. The measured rate over
 the floor says how much that is.
 """

@@ -145,6 +145,7 @@ def _run_options(opts: JitterOptions, out: Path) -> RunOptions:
         config=opts.config,
         progress=opts.progress,
         bitrate=opts.bitrate,
+        direct=opts.direct,
         extra_controller=tuple(_controller_flags(opts)),
         extra_emulator=(
             "--timing-out",

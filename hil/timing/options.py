@@ -33,3 +33,4 @@ class JitterOptions:
     plot: bool = True
     progress: bool = False
     bitrate: int | None = None  #: the embedded relay's modelled wire [bit/s] (None: none)
+    direct: bool = True  #: the embedded relay grants direct delivery (off: every frame relayed)
