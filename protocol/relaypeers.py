@@ -17,7 +17,6 @@ loses the frame's log line (counted, and told to the relay the same way).
 from __future__ import annotations
 
 import contextlib
-import errno
 import fcntl
 import os
 import select
@@ -180,11 +179,8 @@ class Peers:
             except (BlockingIOError, InterruptedError):
                 p.dropped += 1
                 p.owed += 1
-            except OSError as exc:
-                if exc.errno in (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN, errno.EBADF):
-                    self.link_closed(link.fileno())
-                else:
-                    raise
+            except OSError:  # the peer closed its end (EPIPE, ECONNRESET), or the link broke:
+                self.link_closed(link.fileno())  # that peer's loss, not the bus's
 
     def close(self) -> None:
         for p in list(self.by_number.values()):
