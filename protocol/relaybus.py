@@ -46,6 +46,7 @@ from typing import Any, Final
 import can
 
 from protocol.errors import BusOpenError
+from protocol.relayclient import compile_filters
 from protocol.relaydirect import DirectDelivery, unpack_frame
 from protocol.relaypaths import (
     ENV_BUS,
@@ -63,6 +64,7 @@ from protocol.relayrecord import (
     OVERRUN,
     pack_frame,
     pack_hello,
+    unpack_hello,
 )
 
 __all__ = [
@@ -187,6 +189,9 @@ class RelayBus(DirectDelivery, can.BusABC):
         except (KeyError, TypeError, ValueError, OverflowError, struct.error):
             hello = pack_hello(None, self.receive_own_messages, self._want_direct)
             self._in_relay = False
+        #: what a link may bring: a peer routes by the filters the relay told it, and one
+        #: that does not (or sends under filters just changed) is filtered here
+        self._takes = compile_filters(unpack_hello(hello, len(hello))[0])
         self._send_record(hello, None)
         self._await_ack()
 

@@ -23,6 +23,7 @@ from typing import Final
 
 import can
 
+from protocol.relayclient import Exact, Masks, accepts
 from protocol.relaypeers import Peers
 from protocol.relayrecord import (
     F_BRS,
@@ -67,6 +68,7 @@ class DirectDelivery:
     _ep: select.epoll | None  #: the relay socket and the links, when direct
     _ready: list[int]  #: descriptors epoll reported readable, not yet read
     _queued: bytearray
+    _takes: tuple[Exact, Masks]  #: this client's filters, compiled (what a link may bring)
     #: held while a record is read and decoded, and while a frame is sent directly: a
     #: Notifier's thread may receive while another sends, and both read the relay's
     #: records, share the buffer, and open and close links
@@ -142,6 +144,11 @@ class DirectDelivery:
         if n == FRAME_SIZE and buf[0] == KIND_FRAME and frame_problem(buf, n) is None:
             if p.leaving:
                 self._peers.drained(p)
+            exact, masks = self._takes
+            if exact is not None and not accepts(
+                exact, masks, int.from_bytes(buf[4:8], "little"), bool(buf[1] & F_EXTENDED)
+            ):
+                return None  # not for us: our filters, as the relay would have applied them
             return unpack_frame(buf, self.channel)
         if n == OVERRUN.size and buf[0] == KIND_OVERRUN:
             self._overrun(OVERRUN.unpack_from(buf)[1])

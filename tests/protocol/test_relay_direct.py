@@ -290,6 +290,26 @@ def test_a_peer_that_sends_garbage_on_its_link_is_cut_off_the_others_go_on(
         relay.stop()
 
 
+def test_a_peer_that_ignores_our_filters_does_not_get_through_them(sockdir: Path) -> None:
+    relay = open_relay(sockdir)
+    b = RelayBus(str(relay.path), can_filters=[{"can_id": 0x10, "can_mask": 0x7FF}])
+    s, log_fd, links = _direct_raw(relay)
+    try:
+        link = links[max(links)]
+        link.send(pack_frame(frame(0x20)))  # b's filters do not take it
+        link.send(pack_frame(frame(0x10)))
+        m = b.recv(5)
+        assert m is not None and m.arbitration_id == 0x10
+        assert b.recv(0.1) is None
+    finally:
+        s.close()
+        os.close(log_fd)
+        for lk in links.values():
+            lk.close()
+        b.shutdown()
+        relay.stop()
+
+
 def test_a_malformed_log_record_is_counted_and_the_log_goes_on(sockdir: Path) -> None:
     relay = open_relay(sockdir)
     a, b = RelayBus(str(relay.path)), RelayBus(str(relay.path))
