@@ -42,7 +42,7 @@ import threading
 import time
 from typing import Final
 
-from protocol.relayclient import Client, send_echo, tell_overrun
+from protocol.relayclient import Client, offer
 from protocol.relaylog import CanLog, LogPipe
 from protocol.relaymesh import Mesh
 from protocol.relaypaths import prepare_socket_dir
@@ -294,20 +294,8 @@ class Relay:
         for c in route:
             if (c is sender and not c.own) or c.gone:
                 continue
-            if c.pending and not self._mesh.catch_up(c):
-                c.dropped += 1
-                c.owed += 1
-                continue
             try:
-                if c.owed:
-                    tell_overrun(c)
-                if c is sender:
-                    send_echo(c, self._buf, rec)
-                else:
-                    c.sock.send(rec)
-            except (BlockingIOError, InterruptedError):
-                c.dropped += 1  # a receive overrun, as a CAN controller's
-                c.owed += 1
+                offer(c, rec, self._mesh.catch_up, self._buf if c is sender else None)
             except (BrokenPipeError, ConnectionResetError):
                 # the peer has closed; records it sent before closing may still be queued
                 # here (a node's safe-stop frames): _service reads them, then drops it

@@ -6,6 +6,7 @@ client may ask of the relay (filters, echo), not with the relay's loop."""
 from __future__ import annotations
 
 import socket
+from collections.abc import Callable
 from typing import Final
 
 from protocol.relayrecord import F_OWN, KIND_OVERRUN, OVERRUN
@@ -89,6 +90,29 @@ def accepts(exact: Exact, masks: Masks, arb: int, extended: bool) -> bool:
         if (ext == -1 or ext == extended) and (arb ^ can_id) & mask == 0:
             return True
     return False
+
+
+def offer(
+    c: Client, rec: memoryview, catch_up: Callable[[Client], bool], echo: bytearray | None = None
+) -> None:
+    """One frame to ``c`` the relay's way: after what is owed to it (its control records,
+    ``catch_up``, then the count of frames it lost), never waiting: a full buffer loses
+    the frame, counted as a receive overrun. ``echo``: ``c`` sent it, and ``rec`` views
+    this buffer (:func:`send_echo`). Any other OSError is the caller's to judge."""
+    if c.pending and not catch_up(c):
+        c.dropped += 1
+        c.owed += 1
+        return
+    try:
+        if c.owed:
+            tell_overrun(c)
+        if echo is not None:
+            send_echo(c, echo, rec)
+        else:
+            c.sock.send(rec)
+    except (BlockingIOError, InterruptedError):
+        c.dropped += 1  # a receive overrun, as a CAN controller's
+        c.owed += 1
 
 
 def tell_overrun(c: Client) -> None:

@@ -21,7 +21,7 @@ import socket
 from collections.abc import Callable, Iterable
 from typing import Final
 
-from protocol.relayclient import Client, tell_overrun
+from protocol.relayclient import Client, offer
 from protocol.relayrecord import GONE, KIND_GONE, KIND_LOG, LOG, pack_peer
 
 __all__ = ["Mesh"]
@@ -115,17 +115,8 @@ class Mesh:
         clients without a link that take it, with its sender's timestamp."""
         key = (int.from_bytes(rec[4:8], "little"), bool(rec[1] & 1))
         for c in [c for c in clients if not c.direct and not c.gone and c.accepts(*key)]:
-            if c.pending and not self.catch_up(c):
-                c.dropped += 1
-                c.owed += 1
-                continue
             try:
-                if c.owed:
-                    tell_overrun(c)
-                c.sock.send(rec)
-            except (BlockingIOError, InterruptedError):
-                c.dropped += 1  # a receive overrun, as a CAN controller's
-                c.owed += 1
+                offer(c, rec, self.catch_up)
             except OSError:
                 c.gone = True
                 self._forget()
