@@ -210,7 +210,10 @@ class RelayBus(DirectDelivery, can.BusABC):
             if n == FRAME_SIZE:
                 self._early.append(unpack_frame(self._buf, self.channel))
             elif n > 0 and not self._control(n, fds):
-                raise self._fail(f"bus relay sent a record of {n} bytes")
+                raise RelayOpenError(
+                    f"bus relay at {self.channel} sent a record of {n} bytes before its "
+                    "acknowledgement (not a relay?)"
+                )
         raise RelayOpenError(f"no answer from the bus relay at {self.channel} (not a relay?)")
 
     def recv(self, timeout: float | None = None) -> can.Message | None:

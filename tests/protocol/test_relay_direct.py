@@ -11,6 +11,7 @@ import os
 import select
 import socket
 import struct
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -383,3 +384,30 @@ def test_peer_records_round_trip() -> None:
     with pytest.raises(ValueError):
         unpack_peer(rec + b"x", len(rec) + 1)
     assert struct.calcsize("<BBHI") + 64 * 12 == MAX_RECORD
+
+
+def test_a_server_that_answers_the_hello_with_an_unknown_record_is_no_relay(
+    sockdir: Path,
+) -> None:
+    """Before its acknowledgement a relay sends only frames, overruns and (to a direct
+    client) the log pipe and peers: anything else fails the open, as python-can's contract
+    has it (a CanInitializationError), and names the socket."""
+    path = sockdir / "fake.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    srv.bind(str(path))
+    srv.listen(1)
+
+    def answer() -> None:
+        conn, _ = srv.accept()
+        conn.recv(MAX_RECORD)
+        conn.send(b"\x09\x00\x00")  # no record kind 9
+        conn.recv(1)  # until the client closes
+
+    t = threading.Thread(target=answer, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(can.CanInitializationError, match="not a relay"):
+            RelayBus(str(path), connect_timeout=5)
+    finally:
+        t.join(5)
+        srv.close()
