@@ -101,12 +101,15 @@ class DirectDelivery:
                     msg = self._read_relay() if fd == relay_fd else self._read_link(fd)
                 if msg is not None:
                     return msg
-            if deadline is None:
-                events = self._ep.poll()
-            else:
-                events = self._ep.poll(max(deadline - time.monotonic(), 0.0))
-                if not events and time.monotonic() >= deadline:
-                    return None
+            try:
+                if deadline is None:
+                    events = self._ep.poll()
+                else:
+                    events = self._ep.poll(max(deadline - time.monotonic(), 0.0))
+                    if not events and time.monotonic() >= deadline:
+                        return None
+            except (ValueError, OSError) as exc:  # shut down by another thread meanwhile
+                raise can.CanOperationError(self._lost or f"bus wait failed: {exc}") from exc
             ready.extend(fd for fd, _ev in events)
 
     def _read_relay(self) -> can.Message | None:

@@ -134,11 +134,12 @@ def test_every_frame_kind_is_relayed_stamped_and_echoed_on_request(relay: Relay)
         for rx in (b, own):
             got = [rx.recv(5) for _ in FRAMES]
             assert all(g is not None and same(g, m) for g, m in zip(got, FRAMES))
-            assert all(g is not None and g.timestamp > 0 for g in got)  # stamped by the relay
+            assert all(g is not None and g.timestamp > 0 for g in got)  # stamped on the bus
         own.send(FRAMES[1])
         echoed = own.recv(5)
         assert echoed is not None and same(echoed, FRAMES[1])
-        assert relay.frames == len(FRAMES) + 1
+        # counted as the relay reads its log pipe (every 10 ms): direct frames too
+        assert wait_for(lambda: relay.frames == len(FRAMES) + 1)
     finally:
         for bus in (a, b, own):
             bus.shutdown()
