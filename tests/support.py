@@ -72,6 +72,16 @@ class Sniffer:
         return [codec.decode_input_torque(m.data) for m in list(self.frames)
                 if m.arbitration_id in ids]  # fmt: skip
 
+    def await_status(self, state: int, timeout: float = 5.0) -> tuple[int, int, int, int]:
+        """The last Controller_Status once it reports ``state`` (this sniffer's thread may
+        lag the node that sent it), or the last one after ``timeout`` seconds."""
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.of(frametable.ID_CONTROLLER_STATUS) and self.last_status()[0] == state:
+                break
+            time.sleep(0.01)
+        return self.last_status()
+
     def last_status(self) -> tuple[int, int, int, int]:
         """The last Controller_Status frame: (state, mode, fault bits, cycle)."""
         st = telemetry.decode_controller_status(self.of(frametable.ID_CONTROLLER_STATUS)[-1].data)

@@ -22,7 +22,7 @@ from hil.trial import run_trial
 from plant_emulator.config import EmulatorNodeConfig
 from plant_emulator.node import EmulatorNode
 from plant_emulator.physics.plant import Plant
-from protocol import codec, framekinds, frametable, telemetry
+from protocol import codec, framekinds, frametable
 
 
 def _emulator(channel: str, seed: int = 0, **cfg: object) -> tuple[EmulatorNode, threading.Thread]:
@@ -202,11 +202,8 @@ def test_stale_feedback_goes_safe_through_real_frames() -> None:
         assert node.acknowledged  # the fake drives went IDLE when asked
         assert drives.state == [frametable.IDLE, frametable.IDLE]
         assert [t for _, t in drives.torques[-2:]] == [0.0, 0.0]
-        st = [
-            telemetry.decode_controller_status(m.data)
-            for m in sniff.of(frametable.ID_CONTROLLER_STATUS)
-        ]
-        assert st[-1][0] == frametable.STATE_FAULT and st[-1][2] & Fault.STALE_FEEDBACK.bit
+        st = sniff.await_status(frametable.STATE_FAULT)
+        assert st[0] == frametable.STATE_FAULT and st[2] & Fault.STALE_FEEDBACK.bit
         # reaction: safe within the stale limit (+ one period, + a stall allowance)
         assert node.summary()["reaction_s"] < 0.15 + 0.05 + 0.3
     finally:

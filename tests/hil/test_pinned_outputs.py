@@ -46,6 +46,10 @@ WALL_CLOCK_IDS = ("001", "021", "204")
 #: at (step 0, the last step: no noise is drawn again), so collapsing consecutive
 #: repeats leaves exactly the exchange (two steps never read alike: velocity noise).
 ENCODER_IDS = ("009", "029")
+#: Controller_Status: one per step of the exchange (its cycle count rising), and while the
+#: firmware waits (the start-up handshake) the same status every 100 ms of wall time, so
+#: their number follows how long the handshake took: consecutive repeats collapse too.
+STATUS_IDS = ("201",)
 
 
 def exchange(payloads: list[str]) -> list[str]:
@@ -145,8 +149,12 @@ def test_lockstep_frames_and_replay_verdict_are_pinned(tmp_path: Path) -> None:
     got, want = frames_by_id(out / "can.log"), _golden_frames()
     assert sorted(got) == sorted(want)
     for arb in sorted(set(want) - set(WALL_CLOCK_IDS)):
-        g = exchange(got[arb]) if arb in ENCODER_IDS else got[arb]
-        why = frames_differ(g, want[arb], arb)
+        g, w = got[arb], want[arb]
+        if arb in ENCODER_IDS:
+            g = exchange(g)
+        elif arb in STATUS_IDS:
+            g, w = exchange(g), exchange(w)
+        why = frames_differ(g, w, arb)
         assert why is None, f"frames of id {arb} differ: {why}"
     verdict = json.loads(_dualcan("replay", "--json", str(out / "can.log")).stdout)
     assert verdict.pop("log") == str(out / "can.log")

@@ -197,10 +197,10 @@ def test_non_finite_estimate_is_a_safe_stop_and_never_reaches_the_bus() -> None:
             assert emu.axes[0].state == frametable.IDLE and emu.axes[1].state == frametable.IDLE
             assert emu.axes[0].error == 0  # it never saw a NaN torque
         assert "non-finite" in node.why and node.cycles == PoisonedController.at
+        state, _, bits, _ = sniff.await_status(frametable.STATE_FAULT)  # after the torques
+        assert state == frametable.STATE_FAULT and bits & Fault.NON_FINITE.bit
         t = sniff.torques()
         assert all(map(math.isfinite, t)) and t[-2:] == [0.0, 0.0]
-        state, _, bits, _ = sniff.last_status()
-        assert state == frametable.STATE_FAULT and bits & Fault.NON_FINITE.bit
         assert node.acknowledged and not node.estop_sent
     finally:
         sniff.close()
@@ -253,7 +253,7 @@ def test_stale_feedback_with_live_drives_goes_idle_acknowledged() -> None:
         assert "old (limit" in s["reason"]
         faults = [line for line in logs if "FAULT" in line]
         assert len(faults) == 1 and "\n" not in faults[0] and "stale-feedback" in faults[0]
-        state, _, bits, _ = sniff.last_status()
+        state, _, bits, _ = sniff.await_status(frametable.STATE_FAULT)
         assert state == frametable.STATE_FAULT and bits == Fault.STALE_FEEDBACK.bit
         assert sniff.torques()[-2:] == [0.0, 0.0]
         states = [codec.decode_set_axis_state(m.data) for m in sniff.of(0x007)]
