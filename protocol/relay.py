@@ -249,7 +249,7 @@ class Relay:
                 self._drop(c, "hung up with frames unread" if c.reset else "hung up")
                 return
             kind = buf[0]
-            delivered = c.direct and buf[1] & F_DELIVERED
+            delivered = kind == KIND_FRAME and c.direct and buf[1] & F_DELIVERED
             if delivered:
                 buf[1] &= ~F_DELIVERED & 0xFF
             if kind == KIND_FRAME and frame_problem(view, n) is None:

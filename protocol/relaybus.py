@@ -171,7 +171,6 @@ class RelayBus(DirectDelivery, can.BusABC):
         self._ep = None
         self._ready = []
         self._lock = threading.Lock()
-        self._queued = bytearray(4)
         try:
             super().__init__(path, can_filters=can_filters, fd=fd, **kwargs)  # sends the hello
         except BaseException:

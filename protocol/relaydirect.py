@@ -11,12 +11,10 @@ relay only for a peer without a link. This module is that path, a mixin of the b
 from __future__ import annotations
 
 import array
-import fcntl
 import os
 import select
 import socket
 import struct
-import termios
 import threading
 import time
 from typing import Final
@@ -24,7 +22,7 @@ from typing import Final
 import can
 
 from protocol.relayclient import Exact, Masks, accepts
-from protocol.relaypeers import Peers
+from protocol.relaypeers import Peers, record_waiting
 from protocol.relayrecord import (
     F_BRS,
     F_DELIVERED,
@@ -67,7 +65,6 @@ class DirectDelivery:
     _peers: Peers | None  #: the direct view once the relay granted it, else None
     _ep: select.epoll | None  #: the relay socket and the links, when direct
     _ready: list[int]  #: descriptors epoll reported readable, not yet read
-    _queued: bytearray
     _takes: tuple[Exact, Masks]  #: this client's filters, compiled (what a link may bring)
     #: held while a record is read and decoded, and while a frame is sent directly: a
     #: Notifier's thread may receive while another sends, and both read the relay's
@@ -191,11 +188,7 @@ class DirectDelivery:
         """Before a direct send: the relay's records waiting for us that are not frames
         (a peer joined, changed its filters or left), so that the frame goes to every
         client the relay had acknowledged when it was sent. Frames are left for ``recv``."""
-        try:
-            fcntl.ioctl(self._sock.fileno(), termios.FIONREAD, self._queued)
-        except OSError:
-            return
-        while any(self._queued):
+        while record_waiting(self._sock):
             try:
                 head = self._sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
@@ -209,10 +202,6 @@ class DirectDelivery:
                 return
             if not self._control(n, fds):
                 raise self._fail(f"bus relay sent a record of {n} bytes")
-            try:
-                fcntl.ioctl(self._sock.fileno(), termios.FIONREAD, self._queued)
-            except OSError:
-                return
 
     def _send_direct(self, rec: bytes, timeout: float | None) -> None:
         """Stamp ``rec``, write it into the log pipe, then over the links of the peers

@@ -32,9 +32,7 @@ from protocol.relayrecord import (
     unpack_peer,
 )
 
-__all__ = ["Peer", "Peers"]
-
-_INQ: Final = bytearray(4)
+__all__ = ["Peer", "Peers", "record_waiting"]
 
 _ROUTES_MAX: Final = 4096  #: (id, extended) pairs whose receivers are remembered at once
 
@@ -105,14 +103,14 @@ class Peers:
         if p is None:
             return
         self._routes.clear()
-        if p.link is not None and _queued(p.link):
+        if p.link is not None and record_waiting(p.link):
             p.leaving = True
         else:
             self._unlink(p)
 
     def drained(self, p: Peer) -> None:
         """After a read of a leaving peer's link: closed once it holds nothing more."""
-        if p.link is not None and not _queued(p.link):
+        if p.link is not None and not record_waiting(p.link):
             self._unlink(p)
 
     def link_closed(self, fd: int, invalid: bool = False) -> None:
@@ -191,10 +189,10 @@ class Peers:
             os.close(self.log_fd)
 
 
-def _queued(sock: socket.socket) -> bool:
-    """Whether a record waits on ``sock`` (``FIONREAD``: the next record's size)."""
+def record_waiting(sock: socket.socket) -> bool:
+    """Whether a record waits on ``sock`` (``FIONREAD``: the next record's size); no
+    buffer shared between callers, so any thread may ask."""
     try:
-        fcntl.ioctl(sock.fileno(), termios.FIONREAD, _INQ)
+        return any(fcntl.ioctl(sock.fileno(), termios.FIONREAD, bytes(4)))
     except OSError:
         return False
-    return any(_INQ)
