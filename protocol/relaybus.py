@@ -55,6 +55,7 @@ from protocol.relaypaths import (
     default_socket_path,
     relay_listens,
 )
+from protocol.relaypeers import wait_readable
 from protocol.relayrecord import (
     FRAME_SIZE,
     HELLO,
@@ -159,8 +160,6 @@ class RelayBus(DirectDelivery, can.BusABC):
             raise RelayOpenError(connect_error(path, exc)) from exc
         self._sock = sock
         self._buf = bytearray(MAX_RECORD)
-        self._poll_in = select.poll()
-        self._poll_in.register(sock.fileno(), select.POLLIN)
         self._lost: str | None = None
         self._early: collections.deque[can.Message] = collections.deque()
         self._in_relay = True  #: the relay applies the filters (else python-can's software)
@@ -199,7 +198,7 @@ class RelayBus(DirectDelivery, can.BusABC):
         Frames that arrive before it (under the old filters) are kept, in order."""
         deadline = time.monotonic() + self._ack_timeout
         while (left := deadline - time.monotonic()) > 0:
-            if not self._poll_in.poll(left * 1000.0):
+            if not wait_readable(self._sock.fileno(), left):
                 break
             n, fds = self._recv_fds() if self._want_direct else (self._recv_now(), [])
             if n == 0:
@@ -248,7 +247,7 @@ class RelayBus(DirectDelivery, can.BusABC):
             except BlockingIOError:
                 if timeout is not None and timeout <= 0:
                     return None, self._in_relay
-                if not self._poll_in.poll(None if timeout is None else timeout * 1000.0):
+                if not wait_readable(self._sock.fileno(), timeout):
                     return None, self._in_relay
                 n = self._recv_now()
                 if n < 0:

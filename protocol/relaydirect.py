@@ -22,7 +22,7 @@ from typing import Final
 import can
 
 from protocol.relayclient import Exact, Masks, accepts
-from protocol.relaypeers import Peers, record_waiting
+from protocol.relaypeers import Peers, record_waiting, wait_readable
 from protocol.relayrecord import (
     F_BRS,
     F_DELIVERED,
@@ -101,8 +101,10 @@ class DirectDelivery:
             try:
                 if deadline is None:
                     events = self._ep.poll()
-                else:
-                    events = self._ep.poll(max(deadline - time.monotonic(), 0.0))
+                else:  # the wait to the microsecond, then what is ready at once
+                    left = deadline - time.monotonic()
+                    ep = self._ep
+                    events = ep.poll(0) if wait_readable(ep.fileno(), left) else []
                     if not events and time.monotonic() >= deadline:
                         return None
             except (ValueError, OSError) as exc:  # shut down by another thread meanwhile
