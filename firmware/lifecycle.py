@@ -89,13 +89,14 @@ class LifeCycle(PreFlight):
         the drives' broadcasts afresh (they come in every state) and decide the grid's
         phase (firmware.streamphase); ``auto`` becomes cyclic if the grid locks, else
         rtr (``self.feedback``). None: the free grid by choice."""
-        self.feedback = "rtr" if self.cfg.feedback == "auto" else self.cfg.feedback
-        if self.cfg.feedback == "rtr" or self.cfg.deadline_phase != "stream":
+        asked = self.asked_feedback
+        self.feedback = "rtr" if asked == "auto" else asked
+        if asked == "rtr" or self.cfg.deadline_phase != "stream":
             return None
         self.stream.reset()  # the stream as it is now, not during the pre-flight's traffic
         self._wait(self.stream.full, STREAM_WATCH_S)  # at most: then what was watched
         phase = decide_phase(self.stream, round(self.T * 1e9), self.cyclic.window_ns)
-        if self.cfg.feedback == "auto":  # the cyclic stream only if the grid locks to it
+        if asked == "auto":  # the cyclic stream only if the grid locks to it
             self.feedback = "cyclic" if phase.locked else "rtr"
             self.log(f"dualcan controller: feedback auto: {self.feedback}")
             if not phase.locked:

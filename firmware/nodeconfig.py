@@ -86,13 +86,15 @@ class NodeConfig:
     #: rows of the per-estimate receive records (None: derived from ``record_capacity``,
     #: enough for both RTR replies per cycle plus cyclic estimates every 5 ms per axis)
     rx_record_capacity: int | None = None
-    #: realtime feedback: "rtr" (request both estimates at each deadline; the default: right
-    #: with any encoder_rate_ms) or "cyclic" (the newest of the drives' cyclic estimates, no
+    #: realtime feedback: "rtr" (request both estimates at each deadline; right with any
+    #: encoder_rate_ms) or "cyclic" (the newest of the drives' cyclic estimates, no
     #: request, no round trip; needs T a whole multiple of encoder_rate_ms, with the
     #: deadlines on the stream's phase, or encoder_rate_ms <= 2 sample windows; docs/timing.md
     #: "Feedback source" has both measured) or "auto" (cyclic if the deadlines lock to
-    #: the drives' stream, deadline_phase "stream", else rtr; said before the loop)
-    feedback: Feedback = "rtr"
+    #: the drives' stream, deadline_phase "stream", else rtr; said before the loop);
+    #: unset: "auto" at T < 5 ms, where a round trip and a step do not fit T/4, "rtr" from
+    #: 5 ms on
+    feedback: Feedback | None = None
     #: realtime, cyclic feedback: "stream" puts the deadlines just after the drives'
     #: broadcasts (firmware/streamphase.py; a free grid when T is not a whole multiple
     #: of the stream's period), "free" starts the grid one period after the set-up
@@ -123,7 +125,7 @@ class NodeConfig:
             raise ConfigError(
                 f"max_rx_per_cycle: expected an integer >= 1, got {self.max_rx_per_cycle!r}"
             )
-        if self.feedback not in FEEDBACK_SOURCES:
+        if self.feedback is not None and self.feedback not in FEEDBACK_SOURCES:
             raise ConfigError(f"feedback: expected rtr, cyclic or auto, got {self.feedback!r}")
         if self.deadline_phase not in ("stream", "free"):
             raise ConfigError(
@@ -181,6 +183,19 @@ def check_node_timeouts(cfg: NodeConfig) -> None:
 
 #: the default warm lead [s] at T >= WARM_FROM [s] (NodeConfig.warm_lead)
 WARM_LEAD, WARM_FROM = 400e-6, 5e-3
+
+
+#: below this period [s] an unset ``feedback`` is "auto", from it on "rtr"
+#: (NodeConfig.feedback; docs/timing.md, "Feedback source")
+AUTO_FEEDBACK_BELOW = 5e-3
+
+
+def feedback_source(cfg: NodeConfig, T: float) -> str:
+    """The feedback source asked for at period T [s]: ``feedback``, or its default by T
+    when unset ("auto" stays "auto": the node resolves it on the stream it watches)."""
+    if cfg.feedback is not None:
+        return cfg.feedback
+    return "auto" if T < AUTO_FEEDBACK_BELOW - 1e-12 else "rtr"
 
 
 def warm_lead(cfg: NodeConfig, T: float) -> float:

@@ -17,7 +17,12 @@ import can
 import numpy as np
 
 from firmware.faults import Fault
-from firmware.nodeconfig import NodeConfig, check_period_timeouts, warm_lead
+from firmware.nodeconfig import (
+    NodeConfig,
+    check_period_timeouts,
+    feedback_source,
+    warm_lead,
+)
 from firmware.sampling import CyclicFeedback, SamplingPolicy, control_instant
 from firmware.scheduler import FixedRateLoop
 from firmware.steplog import StepLog
@@ -147,8 +152,10 @@ class NodeState:
         self.sample_fresh = True  # realtime: this deadline's sample is fresh (sampling.py)
         self.cyclic = CyclicFeedback(round(self.sample_timeout * 1e9))
         self.stream = StreamWatch()  # the drives' broadcasts, for the deadlines' phase
-        #: the realtime loop's feedback source: the configured one, ``auto`` resolved
-        self.feedback: str = "rtr" if cfg.feedback == "auto" else cfg.feedback
+        #: the feedback source asked for (``feedback``, or its default at this T)
+        self.asked_feedback = feedback_source(cfg, self.T)
+        #: the realtime loop's feedback source: the one asked for, ``auto`` resolved
+        self.feedback: str = "rtr" if self.asked_feedback == "auto" else self.asked_feedback
         self.phase: PhaseDecision | None = None  # realtime: where the grid started, why
         self.sample_ns = 0  # monotonic: when they had (or the window closed)
         self.m_status = _msg(frametable.ID_CONTROLLER_STATUS)

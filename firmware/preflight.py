@@ -73,7 +73,7 @@ class PreFlight(WireEdge):
         self.encoder_error = [None, None]
         self.bus_vi = [None, None]
         seen, bad = list(self.enc_count), list(self.enc_nonfinite)
-        streamed = self.cfg.clock == "realtime" and self.cfg.feedback == "cyclic"
+        streamed = self.cfg.clock == "realtime" and self.asked_feedback == "cyclic"
 
         def has(cmd: int, s: int) -> bool:
             if cmd == frametable.CMD_GET_MOTOR_ERROR:

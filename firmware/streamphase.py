@@ -180,10 +180,16 @@ def decide_phase(watch: StreamWatch, period_ns: int, window_ns: int) -> PhaseDec
     lead = lead_ns(window_ns)
     p = watch.period_ns()
     grid = stream_grid(watch, period_ns)
-    if p is None or grid is None:
+    if p is None:
         why = (
             f"the drives' stream was not measured ({watch.seen(0)} and {watch.seen(1)} "
             f"estimates watched, {MIN_INTERVALS + 1} of each needed)"
+        )
+        return PhaseDecision(False, why, None, p, lead)
+    if grid is None:
+        why = (
+            f"T = {period_ns / 1e6:g} ms is not a whole multiple of the stream's "
+            f"{p / 1e6:.3f} ms (a stream slower than the loop)"
         )
         return PhaseDecision(False, why, None, p, lead)
     grid_ns, r = grid

@@ -219,7 +219,7 @@ def add_feedback_argument(p: Options) -> None:
         "cyclic (the newest of the drives' cyclic estimates, no request, no round trip; "
         "the deadlines put just after the drives' broadcasts when T is a whole multiple "
         "of encoder_rate_ms) or auto (cyclic if the deadlines lock to the stream, else "
-        "rtr); default: [node] feedback, rtr "
+        "rtr); default: [node] feedback, unset: auto at T < 5 ms, rtr from 5 ms on "
         '(docs/timing.md, "Feedback source", has them measured)',
     )
 

@@ -67,6 +67,16 @@ def test_too_few_broadcasts_measure_nothing() -> None:
     assert not d.locked and d.phase_ns is None and "not measured" in d.why
 
 
+def test_a_stream_slower_than_the_loop_is_said_so() -> None:
+    """A 10-ms stream (ODrive's default) under a 2-ms loop: measured, but no grid of
+    deadlines follows every broadcast, and the reason names both periods."""
+    w = watched([j * 10 * MS for j in range(HISTORY)])
+    d = decide_phase(w, 2 * MS, WINDOW)
+    assert w.period_ns() == 10 * MS and not d.locked and d.phase_ns is None
+    assert "not measured" not in d.why and "slower than the loop" in d.why, d.why
+    assert "T = 2 ms" in d.why and "10.000 ms" in d.why
+
+
 def grid_of(period_ns: int, stream_ns: int, jitter_ns: int = 0) -> tuple[int, float] | None:
     rng = random.Random(4)
     w = watched([j * stream_ns + rng.randrange(0, jitter_ns + 1) for j in range(HISTORY)])

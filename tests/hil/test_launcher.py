@@ -188,6 +188,26 @@ def test_auto_feedback_is_the_stream_if_the_deadlines_lock_to_it(
         assert "RTR at each deadline" in ctl["phase"]["why"]
 
 
+@pytest.mark.parametrize(
+    ("rate_ms", "source"),
+    [(2, "cyclic"), (10, "rtr")],  # the drives streaming at T; ODrive's default stream
+)
+def test_unset_feedback_below_5_ms_is_auto(rate_ms: int, source: str, tmp_path: Path) -> None:
+    """At T = 2 ms an unset ``[node] feedback`` is ``auto``: the drives' stream when the
+    grid locks to it, else RTR at each deadline, with the reason said."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[emulator]\nencoder_rate_ms = {rate_ms}\n")
+    opts = RunOptions(mode="dual", seconds=2, clock="realtime", period=0.002,
+                      out=str(tmp_path / "r"), progress=False, config=str(cfg))  # fmt: skip
+    code, s = run_hil(opts)
+    assert code == 0, s["processes"]
+    ctl = s["controller"]
+    assert ctl["config"]["feedback"] is None and ctl["feedback"] == source, ctl["phase"]
+    assert ctl["phase"]["locked"] is (source == "cyclic"), ctl["phase"]
+    if source == "rtr":
+        assert "slower than the loop" in ctl["phase"]["why"], ctl["phase"]
+
+
 # ------------------------------------------------------------------ the CLI
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware.nodeconfig import NodeConfig
+from firmware.nodeconfig import AUTO_FEEDBACK_BELOW, NodeConfig, feedback_source
 from hil.cli import main
 from protocol.configtools import ConfigError
 
@@ -30,6 +30,20 @@ def test_the_source_is_one_of_three(value: str) -> None:
     with pytest.raises(ConfigError, match="feedback: expected rtr, cyclic or auto"):
         NodeConfig(feedback=value)  # type: ignore[arg-type]
     assert NodeConfig(feedback="cyclic").feedback == "cyclic"
+
+
+def test_unset_the_source_follows_the_period() -> None:
+    """Unset: auto below 5 ms (where a round trip and a step do not fit T/4), RTR from
+    5 ms on; a source asked for is kept at every period."""
+    unset = NodeConfig()
+    assert unset.feedback is None and AUTO_FEEDBACK_BELOW == 5e-3
+    assert feedback_source(unset, 0.001) == "auto"
+    assert feedback_source(unset, 0.0049) == "auto"
+    assert feedback_source(unset, 0.005) == "rtr"
+    assert feedback_source(unset, 0.05) == "rtr"
+    for asked in ("rtr", "cyclic", "auto"):
+        for T in (0.001, 0.05):
+            assert feedback_source(NodeConfig(feedback=asked), T) == asked  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(
