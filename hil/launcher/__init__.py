@@ -123,9 +123,13 @@ def _run(
         node_cmd("controller", opts, bus.interface, bus.channel, out), out / "controller.out"
     )
     sup = Supervisor(opts, (ctl, emu), progress, status, out, n_steps, t_wall0, signalled)
-    cpus = None
+    cpus: list[str | None] = [None]
+
+    def place_loop() -> None:  # once the loop runs: the nodes import and start in parallel
+        cpus[0] = _place(layout, (ctl, emu), (bus.process, recorder, live))
+
+    sup.on_loop = place_loop if layout is not None else None
     try:
-        cpus = _place(layout, (ctl, emu), (bus.process, recorder, live))
         sup.watch()
     finally:
         if layout is not None:  # the loop is over: back on every CPU (run_hil may run again)
@@ -145,7 +149,7 @@ def _run(
         ask_recorder_to_finish(recorder)  # can.log is complete
     wall = time.monotonic() - t_wall0
     code, summary = write_outputs(
-        opts, out, sc, n_steps, (ctl, emu), wall, sup.found, recorder, cpus
+        opts, out, sc, n_steps, (ctl, emu), wall, sup.found, recorder, cpus[0]
     )
     status.update(
         force=True, state="stopped" if summary["ok"] else "fault",
