@@ -44,14 +44,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_dry_run_bus_arguments(p)
     add_bitrate_argument(p)
     add_direct_argument(p)
-    p.add_argument(
-        "--no-pin",
-        action="store_true",
-        help="lockstep: leave every process where the scheduler puts it (default: the two "
-        "nodes share the least busy CPU, the bus, recorder and launcher take the others: "
-        'the step is a strict sequence, docs/timing.md "The two nodes on one CPU"; '
-        "realtime runs are never placed)",
-    )
     add_out_argument(p, "output folder (default: runs/<time>-...)")
     add_force_argument(p)
     add_faults_argument(
@@ -183,7 +175,6 @@ def _run_options(args: argparse.Namespace, seconds: float, limit: float | None) 
         stall=args.stall,
         bitrate=args.bitrate,
         direct=not args.no_direct,
-        pin=not args.no_pin,
     )
 
 

@@ -46,14 +46,12 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import signal
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from hil.launcher.bus import open_run_bus
-from hil.launcher.cpus import Layout, lockstep_layout, place
 from hil.launcher.options import RunOptions, default_out
 from hil.launcher.processes import (
     ask_recorder_to_finish,
@@ -112,7 +110,6 @@ def _run(
 ) -> tuple[int, dict[str, Any]]:
     n_steps = sc.steps
     status = StatusWriter(opts.status_file, "run")
-    layout = lockstep_layout() if opts.pin and opts.clock == "lockstep" else None
     bus = open_run_bus(opts, out)
     progress = Progress()
     bus.follow(progress)
@@ -123,19 +120,9 @@ def _run(
         node_cmd("controller", opts, bus.interface, bus.channel, out), out / "controller.out"
     )
     sup = Supervisor(opts, (ctl, emu), progress, status, out, n_steps, t_wall0, signalled)
-    cpus: list[str | None] = [None]
-
-    def place_loop() -> None:  # once the loop runs: the nodes import and start in parallel
-        cpus[0] = _place(layout, (ctl, emu), (bus.process, recorder, live))
-
-    sup.on_loop = place_loop if layout is not None else None
     try:
         sup.watch()
     finally:
-        if layout is not None:  # the loop is over: back on every CPU (run_hil may run again)
-            for p in (0, recorder.pid if recorder is not None else None):
-                if p is not None:
-                    place(p, layout.nodes | layout.others)
         recorder_to_the_fore(recorder)  # the loop is over
         sup.release()  # no child stays frozen or running, whatever happened
         if bus.writer is not None:
@@ -148,28 +135,9 @@ def _run(
         bus.close(out)
         ask_recorder_to_finish(recorder)  # can.log is complete
     wall = time.monotonic() - t_wall0
-    code, summary = write_outputs(
-        opts, out, sc, n_steps, (ctl, emu), wall, sup.found, recorder, cpus[0]
-    )
+    code, summary = write_outputs(opts, out, sc, n_steps, (ctl, emu), wall, sup.found, recorder)
     status.update(
         force=True, state="stopped" if summary["ok"] else "fault",
         fault=None if summary["ok"] else f"exit-{code}", cycles=summary["cycles"],
     )  # fmt: skip
     return code, summary
-
-
-def _place(
-    layout: Layout | None,
-    nodes: tuple[subprocess.Popen[bytes], ...],
-    rest: tuple[subprocess.Popen[bytes] | None, ...],
-) -> str | None:
-    """The lockstep layout applied (:mod:`hil.launcher.cpus`): what was done, for the
-    summary, or None (not asked, realtime, or a single CPU)."""
-    if layout is None:
-        return None
-    moved = all([place(p.pid, layout.nodes) for p in nodes])
-    for p in rest:
-        if p is not None:
-            place(p.pid, layout.others)
-    place(0, layout.others)  # the launcher, with its bus follower's thread
-    return layout.describe() if moved else None

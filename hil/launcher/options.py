@@ -46,9 +46,6 @@ class RunOptions:
     bitrate: int | None = None
     #: the embedded relay grants direct delivery (protocol/relay.py; off: every frame relayed)
     direct: bool = True
-    #: lockstep: the two nodes on one CPU, the bus, recorder and launcher on the others
-    #: (hil/launcher/cpus.py; off: wherever the scheduler puts them)
-    pin: bool = True
 
 
 def default_out(opts: RunOptions) -> Path:

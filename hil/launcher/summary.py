@@ -71,11 +71,9 @@ def write_outputs(
     wall: float,
     found: Outcome,
     recorder: subprocess.Popen[bytes] | None = None,
-    cpus: str | None = None,
 ) -> tuple[int, dict[str, Any]]:
     """``summary.json``, ``run.mcap`` and ``path.png`` of a finished run; its exit code.
-    ``recorder``: the process finishing run.mcap meanwhile (asked to already); ``cpus``:
-    where the lockstep layout put the processes (None: not placed)."""
+    ``recorder``: the process finishing run.mcap meanwhile (asked to already)."""
     procs = process_results(out, *nodes)
     c, e = procs["controller"], procs["emulator"]
     truth = evaluate_truth(out / "truth.npz", sc, n_steps, c.summary)
@@ -89,7 +87,6 @@ def write_outputs(
         and bus_fault is None
     )
     summary = _summary(opts, out, sc, n_steps, procs, wall, found, truth, ok, frames)
-    summary["cpus"] = cpus
     _add_bus_verdict(summary, torque, bus_fault)
     try:
         if truth is not None and len(truth["pose"]):  # while the recorder finishes

@@ -92,8 +92,6 @@ class Supervisor:
     ) -> None:
         self.opts, self.progress, self.status, self.out = opts, progress, status, out
         self.ctl, self.emu = nodes
-        #: called once when the controller's status first reports a cycle
-        self.on_loop: Callable[[], None] | None = None
         self.n_steps, self.t_wall0, self.signalled = n_steps, t_wall0, signalled
         self.limit = opts.timeout or (
             opts.seconds * 1.5 + 60 if opts.clock == "realtime" else opts.seconds * 2 + 60
@@ -159,9 +157,6 @@ class Supervisor:
             self.plots_imported = True
         if self.stall is not None and cycle > 0:
             self.stall.start(time.monotonic())  # once: the loop is running
-        if self.on_loop is not None and cycle > 0:
-            self.on_loop()  # once: the loop is running
-            self.on_loop = None
         if self.bar is not None:
             self.bar.n = min(cycle, self.n_steps)
             self.bar.refresh()
