@@ -55,7 +55,7 @@ from protocol.relaypaths import (
     default_socket_path,
     relay_listens,
 )
-from protocol.relaypeers import wait_readable
+from protocol.relaypeers import poll_precisely, wait_readable
 from protocol.relayrecord import (
     FRAME_SIZE,
     HELLO,
@@ -160,6 +160,8 @@ class RelayBus(DirectDelivery, can.BusABC):
             raise RelayOpenError(connect_error(path, exc)) from exc
         self._sock = sock
         self._buf = bytearray(MAX_RECORD)
+        self._poll_in = select.poll()  # whole milliseconds: poll_precisely does the rest
+        self._poll_in.register(sock.fileno(), select.POLLIN)
         self._lost: str | None = None
         self._early: collections.deque[can.Message] = collections.deque()
         self._in_relay = True  #: the relay applies the filters (else python-can's software)
@@ -247,7 +249,9 @@ class RelayBus(DirectDelivery, can.BusABC):
             except BlockingIOError:
                 if timeout is not None and timeout <= 0:
                     return None, self._in_relay
-                if not wait_readable(self._sock.fileno(), timeout):
+                if timeout is None:
+                    self._poll_in.poll()
+                elif not poll_precisely(self._poll_in.poll, self._sock.fileno(), timeout):
                     return None, self._in_relay
                 n = self._recv_now()
                 if n < 0:

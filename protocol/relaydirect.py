@@ -22,7 +22,7 @@ from typing import Final
 import can
 
 from protocol.relayclient import Exact, Masks, accepts
-from protocol.relaypeers import Peers, record_waiting, wait_readable
+from protocol.relaypeers import Peers, poll_precisely, record_waiting
 from protocol.relayrecord import (
     F_BRS,
     F_DELIVERED,
@@ -101,15 +101,20 @@ class DirectDelivery:
             try:
                 if deadline is None:
                     events = self._ep.poll()
-                else:  # the wait to the microsecond, then what is ready at once
-                    left = deadline - time.monotonic()
-                    ep = self._ep
-                    events = ep.poll(0) if wait_readable(ep.fileno(), left) else []
+                else:  # to the microsecond
+                    events = poll_precisely(self._epoll_ms, self._ep.fileno(),
+                                            deadline - time.monotonic())  # fmt: skip
                     if not events and time.monotonic() >= deadline:
                         return None
             except (ValueError, OSError) as exc:  # shut down by another thread meanwhile
                 raise can.CanOperationError(self._lost or f"bus wait failed: {exc}") from exc
             ready.extend(fd for fd, _ev in events)
+
+    def _epoll_ms(self, ms: int) -> list[tuple[int, int]]:
+        """The epoll's events within ``ms`` whole milliseconds (a microsecond less in
+        seconds, which Python's rounding up makes exactly ``ms``; 0: at once)."""
+        assert self._ep is not None
+        return self._ep.poll(ms / 1000.0 - 1e-6 if ms > 0 else 0)
 
     def _read_relay(self) -> can.Message | None:
         n, fds = self._recv_fds()

@@ -22,6 +22,8 @@ import os
 import select
 import socket
 import termios
+import time
+from collections.abc import Callable
 from typing import Final
 
 from protocol.relayclient import Exact, Masks, accepts, compile_filters
@@ -32,7 +34,7 @@ from protocol.relayrecord import (
     unpack_peer,
 )
 
-__all__ = ["Peer", "Peers", "record_waiting", "wait_readable"]
+__all__ = ["Peer", "Peers", "poll_precisely", "record_waiting", "wait_readable"]
 
 _FD_SETSIZE: Final = 1024  #: glibc's: ``select`` holds descriptors below it
 _ROUTES_MAX: Final = 4096  #: (id, extended) pairs whose receivers are remembered at once
@@ -206,6 +208,24 @@ def wait_readable(fd: int, timeout: float | None) -> bool:
     p = select.poll()
     p.register(fd, select.POLLIN)
     return bool(p.poll(None if timeout is None else timeout * 1000.0))
+
+
+def poll_precisely(
+    poll_ms: Callable[[int], list[tuple[int, int]]], fd: int, timeout: float
+) -> list[tuple[int, int]]:
+    """What ``poll_ms(ms)`` (a poll or an epoll of ``fd``, waiting whole milliseconds)
+    reports within ``timeout`` seconds, waited to the microsecond: the whole
+    milliseconds in the poll itself (a frame that comes meanwhile costs one call), the
+    rest in :func:`wait_readable`, then the poll asked at once."""
+    deadline = time.monotonic() + timeout
+    whole = int(timeout * 1000.0)  # never past the deadline
+    if whole >= 1:
+        events = poll_ms(whole)
+        if events:
+            return events
+    if wait_readable(fd, deadline - time.monotonic()):
+        return poll_ms(0)
+    return []
 
 
 def record_waiting(sock: socket.socket) -> bool:

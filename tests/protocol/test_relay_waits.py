@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import resource
+import select
 import socket
 import statistics
 import time
@@ -16,7 +17,7 @@ import pytest
 
 from protocol.relay import Relay
 from protocol.relaybus import RelayBus
-from protocol.relaypeers import wait_readable
+from protocol.relaypeers import poll_precisely, wait_readable
 
 
 @pytest.fixture
@@ -41,18 +42,42 @@ def wait_spread(bus: RelayBus, short: float, long: float, rounds: int = 40) -> f
     return statistics.median(diffs)
 
 
+@pytest.mark.parametrize(("short", "long"), [(0.0002, 0.0008), (0.0012, 0.0018)])
 @pytest.mark.parametrize("direct", [True, False], ids=["direct", "relayed"])
-def test_recv_waits_follow_a_sub_millisecond_timeout(relay: Relay, direct: bool) -> None:
-    # 0.2 ms and 0.8 ms: both round up to one whole millisecond in poll/epoll_wait, so
-    # there the two waits last alike; here they differ by their difference, 0.6 ms
+def test_recv_waits_follow_the_timeout_to_the_microsecond(
+    relay: Relay, direct: bool, short: float, long: float
+) -> None:
+    # 0.2 and 0.8 ms both round up to one whole millisecond in poll/epoll_wait, 1.2 and
+    # 1.8 ms to two, so there each pair lasts alike; here the two differ by 0.6 ms
+    # (the whole milliseconds waited in the poll, the rest in select)
     peer = RelayBus(str(relay.path))  # with a peer, the direct bus has a link to wait on
     bus = RelayBus(str(relay.path), direct=direct)
     try:
         assert bus.direct is direct
-        assert wait_spread(bus, 0.0002, 0.0008) > 0.0004
+        assert wait_spread(bus, short, long) > 0.0004
     finally:
         bus.shutdown()
         peer.shutdown()
+
+
+def test_poll_precisely_returns_what_the_poll_reports() -> None:
+    """A frame inside the whole milliseconds is the poll's own answer (one call); on a
+    quiet descriptor the poll is asked for whole milliseconds only, never more."""
+    a, b = socket.socketpair()
+    with a, b:
+        p = select.poll()
+        p.register(a.fileno(), select.POLLIN)
+        asked: list[int] = []
+
+        def poll_ms(ms: int) -> list[tuple[int, int]]:
+            asked.append(ms)
+            return p.poll(ms)
+
+        assert poll_precisely(poll_ms, a.fileno(), 0.0025) == [] and asked == [2]
+        b.send(b"x")
+        asked.clear()
+        assert poll_precisely(poll_ms, a.fileno(), 0.0025) == [(a.fileno(), select.POLLIN)]
+        assert asked == [2]  # answered by the poll itself: no select, no second poll
 
 
 def test_wait_readable_reports_readiness_and_times_out() -> None:
