@@ -30,7 +30,6 @@ import collections
 import contextlib
 import math
 import os
-import select
 import time
 from typing import Any, Final
 
@@ -38,6 +37,7 @@ from protocol.busload import LoadAccount
 from protocol.canwire import arbitration_key
 from protocol.relay import Relay
 from protocol.relayrecord import FRAME_SIZE
+from protocol.relaywait import wait_readable
 
 __all__ = ["QUEUE_MAX", "ArbitratedRelay", "Durations", "Wire"]
 
@@ -203,8 +203,8 @@ class ArbitratedRelay(Relay):
 
     def _woken(self) -> float:
         """Hand on what the wire finished, then wait for a record or the end of the
-        frame on the wire, to the microsecond: ``epoll_wait`` counts whole milliseconds,
-        ``select`` on the epoll descriptor does not (the relay then polls it at once)."""
+        frame on the wire, to the microsecond (:func:`protocol.relaywait.wait_readable` on
+        the epoll descriptor; the relay then polls it at once)."""
         self._fresh = True
         self._hand_on(time.monotonic())
         end = self.wire.next_end()
@@ -212,7 +212,7 @@ class ArbitratedRelay(Relay):
             return self.flush_period / 2
         wait = min(self.flush_period / 2, end - time.monotonic())
         if wait > 0:
-            select.select([self._ep.fileno()], [], [], wait)
+            wait_readable(self._ep.fileno(), wait)
         return 0.0
 
     def _hand_on(self, now: float) -> None:

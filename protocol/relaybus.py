@@ -55,7 +55,6 @@ from protocol.relaypaths import (
     default_socket_path,
     relay_listens,
 )
-from protocol.relaypeers import poll_precisely, wait_readable
 from protocol.relayrecord import (
     FRAME_SIZE,
     HELLO,
@@ -67,6 +66,7 @@ from protocol.relayrecord import (
     pack_hello,
     unpack_hello,
 )
+from protocol.relaywait import poll_precisely, wait_readable
 
 __all__ = [
     "ENV_BUS",

@@ -22,7 +22,7 @@ from typing import Final
 import can
 
 from protocol.relayclient import Exact, Masks, accepts
-from protocol.relaypeers import Peers, poll_precisely, record_waiting
+from protocol.relaypeers import Peers, record_waiting
 from protocol.relayrecord import (
     F_BRS,
     F_DELIVERED,
@@ -46,6 +46,7 @@ from protocol.relayrecord import (
     TIMESTAMP_OFFSET,
     frame_problem,
 )
+from protocol.relaywait import poll_precisely
 
 __all__ = ["DirectDelivery", "unpack_frame"]
 

@@ -17,7 +17,7 @@ import pytest
 
 from protocol.relay import Relay
 from protocol.relaybus import RelayBus
-from protocol.relaypeers import poll_precisely, wait_readable
+from protocol.relaywait import poll_precisely, wait_readable
 
 
 @pytest.fixture
