@@ -76,6 +76,7 @@ def emulator_configs(args: argparse.Namespace) -> tuple[Scenario, Any, Any]:
         **({"encoder_rate_ms": args.encoder_period * 1e3} if args.encoder_period else {}),
         **({"idle_exit": args.idle_exit} if args.idle_exit else {}),
         **({"max_sim_seconds": args.seconds} if args.seconds else {}),
+        **({"sched_fifo_priority": args.fifo} if args.fifo is not None else {}),
     }
     if args.timing_out:
         # cyclic estimates of both axes plus the RTR replies at every T, with room

@@ -52,6 +52,11 @@ class EmulatorNodeConfig:
     #: leaves on its instant as a drive's timer sends it, not a sleep's overshoot late
     #: (0: sleep to it); at most 5 ms
     broadcast_spin: float = 200e-6
+    #: realtime: run the twin's loop SCHED_FIFO at this priority (1..99) if permitted, so
+    #: that its broadcasts keep their instants as a drive's own timer does whatever the
+    #: host runs beside it (a failure is reported, never raised); unset: SCHED_OTHER
+    #: (``dualcan jitter --fifo PRIO`` sets it to PRIO − 1); lockstep never changes it
+    sched_fifo_priority: int | None = None
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -67,6 +72,9 @@ class EmulatorNodeConfig:
         b = self.broadcast_spin
         if isinstance(b, bool) or not isinstance(b, int | float) or not 0.0 <= b <= 5e-3:
             raise ConfigError(f"broadcast_spin: expected 0 .. 0.005 s, got {b!r}")
+        q = self.sched_fifo_priority
+        if q is not None and (isinstance(q, bool) or not isinstance(q, int) or not 1 <= q <= 99):
+            raise ConfigError(f"sched_fifo_priority: expected a whole number 1 .. 99, got {q!r}")
 
 
 #: ceilings (docs/hardware.md, "Bounds of every number"): divergence guard [rad/s],

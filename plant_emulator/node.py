@@ -38,6 +38,7 @@ from plant_emulator.endpoint import CanSimpleEndpoint
 from plant_emulator.gearbox import Gearbox
 from plant_emulator.physics.plant import Plant
 from plant_emulator.records import Records
+from plant_emulator.schedule import SchedulerReport, fifo
 from plant_emulator.stepping import Stepping
 from protocol import framekinds, frametable
 from protocol.hardware import HardwareProfile, load_profile
@@ -72,6 +73,8 @@ class EmulatorNode(Stepping, DrivePair, CanSimpleEndpoint):
         self.records = Records(cfg.truth_capacity, cfg.estimate_capacity, cfg.clock)
         self._stop = False
         self.exit_reason = "running"
+        #: the twin's scheduling while it ran (realtime: plant_emulator.schedule)
+        self.scheduler: SchedulerReport | None = None
         self.clean_idle = False  # idle exit after a controller left the axes IDLE, no error
 
     # ------------------------------------------------------------------ control
@@ -86,7 +89,11 @@ class EmulatorNode(Stepping, DrivePair, CanSimpleEndpoint):
             if self.cfg.clock == "lockstep":
                 self._run_lockstep()
             else:
-                self._run_realtime()
+                with fifo(self.cfg.sched_fifo_priority) as sch:
+                    self.scheduler = sch
+                    if sch.error is not None:
+                        self.log(f"dualcan emulator: SCHED_FIFO not applied: {sch.error}")
+                    self._run_realtime()
         finally:
             self._drain_events()
             self.status.update(force=True, state="stopped", reason=self.exit_reason)
@@ -140,6 +147,7 @@ class EmulatorNode(Stepping, DrivePair, CanSimpleEndpoint):
             "can_error": self.can_error,
             "second_sender": self.one_master.summary(),
             "clock": self.cfg.clock,
+            "scheduler": None if self.scheduler is None else self.scheduler.as_dict(),
             "sim_steps": self.sim_step,
             "published": self.published,
             "rx_total": self.rx_total,

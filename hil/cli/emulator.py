@@ -9,6 +9,7 @@ from hil.cliargs import (
     add_bus_arguments,
     add_clock_argument,
     add_config_argument,
+    add_fifo_argument,
     add_hardware_argument,
     add_period_argument,
     add_scenario_argument,
@@ -46,6 +47,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--idle-exit", type=duration, help="exit if no frame for this long (default: 30s)"
+    )
+    add_fifo_argument(
+        p,
+        "realtime: run the twin's loop SCHED_FIFO at PRIO if permitted, as [emulator] "
+        "sched_fifo_priority (default: the config's; unset: not asked for)",
     )
     add_status_file_argument(p)
     add_summary_argument(p)

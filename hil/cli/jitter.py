@@ -125,7 +125,13 @@ def _add_loop_group(p: argparse.ArgumentParser) -> None:
     )
     add_gc_argument(g, "GC policy (default: freeze)")
     add_affinity_argument(g, "pin the loop to CPUs, e.g. 1 or 0,1 (default: not pinned)", _cpus)
-    add_fifo_argument(g, "SCHED_FIFO priority, also for cyclictest (default: not asked for)", _prio)
+    add_fifo_argument(
+        g,
+        "SCHED_FIFO priority of the loop and of cyclictest, and one below it of the "
+        "twin, so that its broadcasts keep their instants as a drive's timer does "
+        "(unless [emulator] sched_fifo_priority is set; default: not asked for)",
+        _prio,
+    )
     g.add_argument("--inject-stall", metavar="CYCLE:DURATION", help=argparse.SUPPRESS)
 
 

@@ -153,8 +153,27 @@ def _run_options(opts: JitterOptions, out: Path) -> RunOptions:
             "--timing-seconds",
             f"{opts.seconds + 60:g}",
             *(("--hardware", opts.hardware) if opts.hardware is not None else ()),
+            *_twin_flags(opts),
         ),
     )
+
+
+def twin_priority(opts: JitterOptions) -> int | None:
+    """The twin's SCHED_FIFO priority for ``--fifo PRIO``: one below the loop's (at
+    least 1), so that its broadcasts keep their instants as a drive's timer does and the
+    firmware under test still comes first; None without ``--fifo``, or when the config's
+    ``[emulator] sched_fifo_priority`` decides (docs/timing.md, "The twin's broadcasts
+    under ``--fifo``")."""
+    from hil.runconfig import load_table
+
+    if opts.fifo is None or "sched_fifo_priority" in load_table(opts.config, "emulator"):
+        return None
+    return max(1, opts.fifo - 1)
+
+
+def _twin_flags(opts: JitterOptions) -> tuple[str, ...]:
+    prio = twin_priority(opts)
+    return () if prio is None else ("--fifo", str(prio))
 
 
 def _save_cyclictest(path: Path, ct: CyclictestResult) -> None:

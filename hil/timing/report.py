@@ -139,6 +139,7 @@ def build_report(
     if z is None or loop is None or "loop_k" not in z:
         return _without_records(report, ct, ct_status, notes)
     report["realtime"] = _realtime(opts, loop, notes)
+    report["realtime"]["twin"] = (summary.get("emulator") or {}).get("scheduler")
     report["loop"] = {k: v for k, v in loop.items() if k != "realtime"}
     completed = ctl.get("fault") is None and summary.get("interrupted") is None
     la = analyse_loop(z, loop, round(opts.seconds / opts.period) if completed else None)

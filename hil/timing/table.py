@@ -150,7 +150,17 @@ def _loop_line(rt: dict[str, Any]) -> str:
             else f"{applied['policy']} {applied['priority']}, CPUs {applied['affinity']}"
         )
         + "".join(f"; NOT APPLIED: {e}" for e in rt["errors"])
+        + _twin_part(rt.get("twin"))
     )
+
+
+def _twin_part(twin: dict[str, Any] | None) -> str:
+    """The twin's scheduling, when it was asked for (``[emulator] sched_fifo_priority``)."""
+    if not twin or twin.get("requested_priority") is None:
+        return ""
+    if twin.get("error"):
+        return f"; twin: NOT SCHED_FIFO {twin['requested_priority']}: {twin['error']}"
+    return f"; twin: {twin['policy']} {twin['priority']}"
 
 
 def _per_cycle(report: dict[str, Any]) -> list[str]:
