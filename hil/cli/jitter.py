@@ -145,7 +145,8 @@ def _add_cyclictest_group(p: argparse.ArgumentParser) -> None:
         "--cyclictest-cpu",
         type=int,
         metavar="CPU",
-        help="pin cyclictest to a CPU (default: not pinned)",
+        help="pin cyclictest to a CPU (default: the loop's, when --affinity names one "
+        "CPU, so that both see its stalls; else not pinned)",
     )
 
 

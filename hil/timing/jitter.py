@@ -55,13 +55,26 @@ def _start_cyclictest(opts: JitterOptions, notes: list[str]) -> tuple[Cyclictest
     if found is None:
         notes.append(CYCLICTEST_MISSING)
         return None, "missing"
-    run = CyclictestRun.start(
-        opts.period, priority=opts.fifo, cpu=opts.cyclictest_cpu, binary=found
-    )
+    cpu = cyclictest_cpu(opts)
+    if cpu is not None and opts.cyclictest_cpu is None:
+        notes.append(f"cyclictest on CPU {cpu}, the loop's (--affinity): both see its stalls")
+    run = CyclictestRun.start(opts.period, priority=opts.fifo, cpu=cpu, binary=found)
     if run is None:  # pragma: no cover - found above
         notes.append(CYCLICTEST_MISSING)
         return None, "missing"
     return run, "running"
+
+
+def cyclictest_cpu(opts: JitterOptions) -> int | None:
+    """cyclictest's CPU: ``--cyclictest-cpu``; else the loop's, when ``--affinity`` pins
+    the loop to one CPU, so that both see the stalls of one virtual CPU and the
+    like-for-like rule compares them (docs/timing.md, "cyclictest beside our loop");
+    else not pinned."""
+    if opts.cyclictest_cpu is not None:
+        return opts.cyclictest_cpu
+    if opts.affinity is not None and len(opts.affinity) == 1:
+        return opts.affinity[0]
+    return None
 
 
 def _controller_flags(opts: JitterOptions) -> list[str]:

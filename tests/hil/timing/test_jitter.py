@@ -141,3 +141,13 @@ def test_no_cyclictest_flag_is_reported() -> None:
 def test_bad_options_are_usage_errors(bad: str) -> None:
     r = _dualcan("jitter", bad, timeout=60)
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cyclictest_follows_a_loop_pinned_to_one_cpu() -> None:
+    from hil.timing.jitter import cyclictest_cpu
+    from hil.timing.options import JitterOptions
+
+    assert cyclictest_cpu(JitterOptions()) is None  # neither pinned: both float
+    assert cyclictest_cpu(JitterOptions(affinity=(1,))) == 1  # the loop's CPU
+    assert cyclictest_cpu(JitterOptions(affinity=(0, 1))) is None  # no one CPU to share
+    assert cyclictest_cpu(JitterOptions(affinity=(1,), cyclictest_cpu=0)) == 0  # as asked
