@@ -17,9 +17,17 @@ positive definite with the re-symmetrisation below (tested over 10⁵ steps, and
 against a textbook (12) over random steps). After each update P is re-symmetrised,
 P ← ½(P + Pᵀ), in place: rounding leaves a relative asymmetry of ~1e-12 that would
 otherwise random-walk over long runs.
+
+The inverse in K_k: filterpy inverts S = H_k−1 P_k H_k−1ᵀ + R_ε with the filter's ``inv``
+(``numpy.linalg.inv`` unless set; filterpy documents it as the one to replace). S is
+2 × 2 here (two wheels), and :func:`S_inverse` is its closed form, adj S / det S:
+about a tenth of LAPACK's call and the error state around it (0.4 against 3.3 µs,
+hot; docs/timing.md, "What was made cheaper").
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import numpy.typing as npt
@@ -59,6 +67,21 @@ def fill_H(H: F64, phi: F64, tau_r: float, tau_l: float) -> None:
     H[1, 2 * L + 1] = tau_r
 
 
+def S_inverse(S: F64, out: F64) -> F64:
+    """(H_k−1 P_k H_k−1ᵀ + R_ε)⁻¹ of K_k in (12), S of shape (2, 2), written into ``out``
+    (shape (2, 2)) and returned: adj S / det S. A singular or non-finite S is left to
+    ``numpy.linalg.inv``, which raises or returns what it always did."""
+    a, b, c, d = S.ravel().tolist()
+    det = a * d - b * c
+    if not (math.isfinite(det) and det != 0.0):
+        return np.asarray(np.linalg.inv(S), dtype=np.float64)
+    out[0, 0] = d / det
+    out[0, 1] = -b / det
+    out[1, 0] = -c / det
+    out[1, 1] = a / det
+    return out
+
+
 class WeightEstimator:
     """Kalman estimator of ŵ and P (Lemma 3.1) holding a filterpy ``KalmanFilter``."""
 
@@ -75,6 +98,11 @@ class WeightEstimator:
         self._z = np.zeros((2, 1))  # y_k as filterpy's column vector
         self._sym = np.zeros((n, n))  # scratch for the re-symmetrisation
         self._pht = np.zeros((n, 2))  # scratch of warm()
+        self._SI = np.zeros((2, 2))  # S⁻¹, rewritten by each update (filterpy's kf.SI)
+        self.kf.inv = self._S_inverse  # filterpy's hook for inverting S
+
+    def _S_inverse(self, S: F64) -> F64:
+        return S_inverse(S, self._SI)
 
     @property
     def w(self) -> F64:

@@ -12,7 +12,7 @@ from scipy.optimize import minimize
 from firmware.core import dual, tna
 from firmware.core.config import ControllerConfig, EstimatorConfig, RBFConfig
 from firmware.core.controller import Controller
-from firmware.core.estimator import WeightEstimator, fill_H, initial_weights
+from firmware.core.estimator import S_inverse, WeightEstimator, fill_H, initial_weights
 from firmware.core.rbf import GaussianRBF, rbf_centres
 from plant_emulator.physics import model
 from plant_emulator.physics.params import RobotParams
@@ -135,6 +135,33 @@ def test_estimator_equals_textbook_kalman_12_over_500_steps() -> None:
         P = P - K @ H @ P
     np.testing.assert_allclose(est.w, w, rtol=1e-7, atol=1e-10)
     np.testing.assert_allclose(est.P, P, rtol=1e-6, atol=1e-12)
+
+
+def test_S_inverse_is_numpys_inverse_and_leaves_the_singular_to_numpy() -> None:
+    rng = np.random.default_rng(1)
+    out = np.zeros((2, 2))
+    for _ in range(2000):  # the S of (12) is symmetric positive definite; any 2x2 inverts
+        A = rng.normal(0, 1, (2, 2)) * 10.0 ** rng.uniform(-6, 6)
+        for S in (A @ A.T + np.eye(2) * 1e-9, A):
+            got = S_inverse(S, out)
+            assert got is out
+            np.testing.assert_allclose(got @ S, np.eye(2), atol=1e-9 * np.linalg.cond(S))
+            np.testing.assert_allclose(got, np.linalg.inv(S), rtol=1e-12 * np.linalg.cond(S))
+    with pytest.raises(np.linalg.LinAlgError):  # det 0: numpy's own error, as before
+        S_inverse(np.array([[1.0, 2.0], [2.0, 4.0]]), out)
+    nan = S_inverse(np.array([[math.nan, 0.0], [0.0, 1.0]]), out)
+    assert nan is not out and np.isnan(nan).any()  # numpy's non-finite result, as before
+
+
+def test_the_estimator_inverts_S_in_closed_form_into_one_array() -> None:
+    cfg = EstimatorConfig()
+    est = WeightEstimator(3, cfg, initial_weights(3, cfg, 0))
+    phi = np.full(3, 0.5)
+    est.update(phi, 0.2, -0.1, 0.01, 0.02)
+    SI = est.kf.SI
+    np.testing.assert_allclose(SI, np.linalg.inv(est.kf.S), rtol=1e-12)
+    est.update(phi, 0.1, 0.3, -0.02, 0.01)
+    assert est.kf.SI is SI  # rewritten in place, allocated once
 
 
 @pytest.mark.timeout(1800)  # CPU-bound: minutes on a loaded 2-core machine
