@@ -19,16 +19,11 @@ import contextlib
 import os
 from dataclasses import dataclass
 
+from protocol.osscheduler import read_scheduler
+
 
 def _err(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
-
-
-_POLICY_NAMES = {
-    getattr(os, name): name
-    for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
-    if hasattr(os, name)
-}
 
 
 @dataclass(frozen=True)
@@ -62,15 +57,6 @@ class RealtimeState:
         self.affinity: set[int] | None = None
         self.policy: int | None = None
         self.priority: int = 0
-
-
-def read_scheduler() -> tuple[str, int]:
-    try:
-        policy = os.sched_getscheduler(0)
-        priority = os.sched_getparam(0).sched_priority
-    except (OSError, AttributeError) as exc:
-        return f"unknown ({_err(exc)})", 0
-    return _POLICY_NAMES.get(policy, str(policy)), int(priority)
 
 
 def apply_realtime(

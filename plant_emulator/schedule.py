@@ -9,7 +9,8 @@ firmware, would be what came late (docs/timing.md, "The twin's broadcasts under
 realtime run and restores the policy after it.
 
 Its own room because it changes with the operating system, not with the drives; the
-firmware has its own (``firmware.realtime``), which the emulator may not import. A
+firmware has its own (``firmware.realtime``), which the emulator may not import; both
+read the policy back with :func:`protocol.osscheduler.read_scheduler`. A
 failure (EPERM without CAP_SYS_NICE, a platform without the call) never raises: it is
 reported in :class:`SchedulerReport`, and the run goes on as SCHED_OTHER.
 """
@@ -20,6 +21,8 @@ import contextlib
 import os
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
+
+from protocol.osscheduler import read_scheduler
 
 
 @dataclass(frozen=True)
@@ -35,27 +38,12 @@ class SchedulerReport:
         return asdict(self)
 
 
-def _policy_name(policy: int) -> str:
-    for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE"):
-        if getattr(os, name, None) == policy:
-            return name
-    return str(policy)
-
-
-def read_policy() -> tuple[str, int]:
-    """(policy name, priority) of the calling thread; ("unknown …", 0) if unreadable."""
-    try:
-        return _policy_name(os.sched_getscheduler(0)), int(os.sched_getparam(0).sched_priority)
-    except (OSError, AttributeError) as exc:
-        return f"unknown ({type(exc).__name__}: {exc})", 0
-
-
 @contextlib.contextmanager
 def fifo(priority: int | None) -> Iterator[SchedulerReport]:
     """The calling thread SCHED_FIFO at ``priority`` for the ``with`` block (None:
     unchanged), its previous policy restored after it; yields what is in force."""
     if priority is None:
-        policy, prio = read_policy()
+        policy, prio = read_scheduler()
         yield SchedulerReport(None, policy, prio, None)
         return
     error: str | None = None
@@ -65,7 +53,7 @@ def fifo(priority: int | None) -> Iterator[SchedulerReport]:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
         error = f"{type(exc).__name__}: {exc}"
-    policy, prio = read_policy()
+    policy, prio = read_scheduler()
     try:
         yield SchedulerReport(priority, policy, prio, error)
     finally:

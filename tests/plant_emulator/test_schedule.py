@@ -20,8 +20,9 @@ import pytest
 from hil.timing.jitter import twin_priority
 from hil.timing.options import JitterOptions
 from plant_emulator.config import EmulatorNodeConfig
-from plant_emulator.schedule import fifo, read_policy
+from plant_emulator.schedule import fifo
 from protocol.configtools import ConfigError
+from protocol.osscheduler import read_scheduler
 from tests.support import Nodes
 
 
@@ -48,10 +49,10 @@ def _fifo_permitted() -> bool:
 
 def test_fifo_applies_reads_back_and_restores_or_says_why_not() -> None:
     def body() -> tuple[Any, tuple[str, int], tuple[str, int]]:
-        before = read_policy()
+        before = read_scheduler()
         with fifo(7) as rep:
-            inside = read_policy()
-        return rep, inside, (before, read_policy())
+            inside = read_scheduler()
+        return rep, inside, (before, read_scheduler())
 
     rep, inside, (before, after) = _in_thread(body)
     assert before == ("SCHED_OTHER", 0) and after == before  # restored either way
@@ -67,7 +68,7 @@ def test_fifo_applies_reads_back_and_restores_or_says_why_not() -> None:
 def test_no_priority_changes_nothing() -> None:
     def body() -> Any:
         with fifo(None) as rep:
-            return rep, read_policy()
+            return rep, read_scheduler()
 
     rep, inside = _in_thread(body)
     assert rep.requested_priority is None and rep.error is None
